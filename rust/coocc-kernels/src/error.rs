@@ -1,0 +1,65 @@
+//! The one error type of the kernels. Every fallible entry point validates its
+//! arguments and returns `KernelError` instead of panicking, so that the bindings can
+//! turn each failure into a Python exception that names the offending argument.
+
+use thiserror::Error;
+
+/// What went wrong, and with which argument.
+#[derive(Debug, Clone, PartialEq, Eq, Error)]
+pub enum KernelError {
+    /// An argument has a value the kernel cannot work with (NaN, non-positive size,
+    /// inverted range, mismatched lengths, ...).
+    #[error("argument '{name}': {message}")]
+    InvalidArgument { name: &'static str, message: String },
+    /// The request is valid but would need more memory or index space than allowed.
+    #[error("argument '{name}': {message}")]
+    TooLarge { name: &'static str, message: String },
+}
+
+impl KernelError {
+    pub fn invalid(name: &'static str, message: impl Into<String>) -> Self {
+        Self::InvalidArgument {
+            name,
+            message: message.into(),
+        }
+    }
+
+    pub fn too_large(name: &'static str, message: impl Into<String>) -> Self {
+        Self::TooLarge {
+            name,
+            message: message.into(),
+        }
+    }
+
+    /// The argument the error is about.
+    pub fn argument(&self) -> &'static str {
+        match self {
+            Self::InvalidArgument { name, .. } | Self::TooLarge { name, .. } => name,
+        }
+    }
+}
+
+pub type Result<T> = std::result::Result<T, KernelError>;
+
+/// Fails with the index of the first non-finite value, checked in parallel.
+pub(crate) fn require_finite(name: &'static str, values: &[f32]) -> Result<()> {
+    use rayon::prelude::*;
+    match values.par_iter().position_first(|v| !v.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(KernelError::invalid(
+            name,
+            format!("value at flat index {i} is {} (must be finite)", values[i]),
+        )),
+    }
+}
+
+/// Fails unless `len` is a multiple of `width` (rows of a flattened (n, width) array).
+pub(crate) fn require_rows(name: &'static str, len: usize, width: usize) -> Result<usize> {
+    if width == 0 || len % width != 0 {
+        return Err(KernelError::invalid(
+            name,
+            format!("flat length {len} is not a multiple of the row width {width}"),
+        ));
+    }
+    Ok(len / width)
+}
