@@ -1,1 +1,250 @@
+//! `coocc._native`: thin pyo3 bindings over `coocc-kernels`.
+//!
+//! Inputs are borrowed zero-copy from C-contiguous numpy arrays; outputs are Rust
+//! vectors handed to numpy without a copy. Every kernel runs with the GIL released,
+//! and neither a kernel error nor a panic escapes as anything but a Python exception.
 
+use std::panic::{catch_unwind, AssertUnwindSafe};
+
+use coocc_kernels::knn::{self as knn_core, Backend};
+use coocc_kernels::rays::{self as rays_core, RayConfig};
+use coocc_kernels::voxelize::{self as voxel, VoxelGrid, VoxelizeOptions};
+use coocc_kernels::KernelError;
+use numpy::ndarray::{ArrayD, IxDyn};
+use numpy::{Element, IntoPyArray, PyArrayDyn, PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use pyo3::exceptions::{PyRuntimeError, PyValueError};
+use pyo3::prelude::*;
+
+fn to_py_err(e: KernelError) -> PyErr {
+    PyValueError::new_err(e.to_string())
+}
+
+/// Runs `f` with the GIL released; kernel errors become ValueError and a panic (a bug)
+/// becomes RuntimeError instead of aborting the interpreter.
+fn detached<T: Send>(py: Python<'_>, f: impl FnOnce() -> coocc_kernels::Result<T> + Send) -> PyResult<T> {
+    match py.detach(|| catch_unwind(AssertUnwindSafe(f))) {
+        Ok(result) => result.map_err(to_py_err),
+        Err(panic) => {
+            let msg = panic
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| panic.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "unknown panic".into());
+            Err(PyRuntimeError::new_err(format!("internal error in coocc kernel (please report): {msg}")))
+        }
+    }
+}
+
+/// The contiguous buffer of `arr`, or ValueError naming the argument.
+fn slice_of<'a, T: Element>(name: &str, arr: &'a PyReadonlyArrayDyn<'_, T>) -> PyResult<&'a [T]> {
+    arr.as_slice().map_err(|_| {
+        PyValueError::new_err(format!(
+            "argument '{name}': array must be C-contiguous (use numpy.ascontiguousarray)"
+        ))
+    })
+}
+
+fn require_shape(name: &str, arr: &PyReadonlyArrayDyn<'_, impl Element>, ndim: usize, last: &[usize]) -> PyResult<()> {
+    let shape = arr.shape();
+    if shape.len() != ndim || shape[ndim - last.len()..] != *last {
+        let want: Vec<String> = (0..ndim - last.len()).map(|_| "n".to_string()).chain(last.iter().map(|d| d.to_string())).collect();
+        return Err(PyValueError::new_err(format!(
+            "argument '{name}': expected shape ({}), got {shape:?}",
+            want.join(", ")
+        )));
+    }
+    Ok(())
+}
+
+fn array<'py, T: Element>(py: Python<'py>, shape: &[usize], data: Vec<T>) -> PyResult<Bound<'py, PyArrayDyn<T>>> {
+    let a = ArrayD::from_shape_vec(IxDyn(shape), data).map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+    Ok(a.into_pyarray(py))
+}
+
+type VoxelizeOut<'py> = (
+    Bound<'py, PyArrayDyn<i64>>,
+    Bound<'py, PyArrayDyn<i32>>,
+    Bound<'py, PyArrayDyn<i32>>,
+    Bound<'py, PyArrayDyn<i32>>,
+    Bound<'py, PyArrayDyn<f32>>,
+    Option<Bound<'py, PyArrayDyn<f32>>>,
+    Option<Bound<'py, PyArrayDyn<f32>>>,
+);
+
+/// Voxelize `(N, F)` float32 points; returns (point_voxel, coords, batch, counts, mean,
+/// max or None, padded or None).
+#[pyfunction]
+#[pyo3(signature = (points, voxel_size, pc_range, batch=None, max_points=None, max_voxels=None, with_max=false))]
+#[allow(clippy::too_many_arguments)]
+fn voxelize<'py>(
+    py: Python<'py>,
+    points: PyReadonlyArrayDyn<'py, f32>,
+    voxel_size: [f64; 3],
+    pc_range: [f64; 6],
+    batch: Option<PyReadonlyArrayDyn<'py, i64>>,
+    max_points: Option<usize>,
+    max_voxels: Option<usize>,
+    with_max: bool,
+) -> PyResult<VoxelizeOut<'py>> {
+    if points.ndim() != 2 {
+        return Err(PyValueError::new_err(format!("argument 'points': expected shape (n, f), got {:?}", points.shape())));
+    }
+    let f = points.shape()[1];
+    let pts = slice_of("points", &points)?;
+    let b = match &batch {
+        Some(b) => {
+            require_shape("batch", b, 1, &[])?;
+            Some(slice_of("batch", b)?)
+        }
+        None => None,
+    };
+    let options = VoxelizeOptions { max_points_per_voxel: max_points, max_voxels, with_max };
+    let v = detached(py, || {
+        let grid = VoxelGrid::new(voxel_size, pc_range)?;
+        voxel::voxelize(pts, f, &grid, b, &options)
+    })?;
+    let m = v.counts.len();
+    Ok((
+        array(py, &[v.point_voxel.len()], v.point_voxel)?,
+        array(py, &[m, 3], v.coords)?,
+        array(py, &[m], v.batch)?,
+        array(py, &[m], v.counts)?,
+        array(py, &[m, f], v.mean)?,
+        v.max.map(|x| array(py, &[m, f], x)).transpose()?,
+        v.padded.map(|x| array(py, &[m, max_points.unwrap_or(0), f], x)).transpose()?,
+    ))
+}
+
+fn parse_backend(name: &str) -> PyResult<Backend> {
+    Ok(match name {
+        "auto" => Backend::Auto,
+        "grid" => Backend::Grid,
+        "kdtree" => Backend::KdTree,
+        "bruteforce" => Backend::BruteForce,
+        other => {
+            return Err(PyValueError::new_err(format!(
+                "argument 'backend': unknown backend {other:?}; choose 'auto', 'grid', 'kdtree' or 'bruteforce'"
+            )))
+        }
+    })
+}
+
+/// Exact radius KNN; returns ((Q, k) int64 indices, (Q, k) float32 distances).
+#[pyfunction]
+#[pyo3(signature = (queries, refs, k, radius, query_batch=None, ref_batch=None, backend="auto", cell_size=None))]
+#[allow(clippy::too_many_arguments)]
+fn knn_radius<'py>(
+    py: Python<'py>,
+    queries: PyReadonlyArrayDyn<'py, f32>,
+    refs: PyReadonlyArrayDyn<'py, f32>,
+    k: usize,
+    radius: f32,
+    query_batch: Option<PyReadonlyArrayDyn<'py, i64>>,
+    ref_batch: Option<PyReadonlyArrayDyn<'py, i64>>,
+    backend: &str,
+    cell_size: Option<f32>,
+) -> PyResult<(Bound<'py, PyArrayDyn<i64>>, Bound<'py, PyArrayDyn<f32>>)> {
+    let backend = parse_backend(backend)?;
+    require_shape("queries", &queries, 2, &[3])?;
+    require_shape("refs", &refs, 2, &[3])?;
+    let q = slice_of("queries", &queries)?;
+    let r = slice_of("refs", &refs)?;
+    let mut batches = [None, None];
+    for (slot, (name, arr)) in batches.iter_mut().zip([("query_batch", &query_batch), ("ref_batch", &ref_batch)]) {
+        if let Some(a) = arr {
+            require_shape(name, a, 1, &[])?;
+            *slot = Some(slice_of(name, a)?);
+        }
+    }
+    let [qb, rb] = batches;
+    let out = detached(py, || knn_core::knn_radius(q, r, qb, rb, k, radius, backend, cell_size))?;
+    let nq = queries.shape()[0];
+    Ok((array(py, &[nq, k], out.indices)?, array(py, &[nq, k], out.distances)?))
+}
+
+type RaysOut<'py> = (
+    Bound<'py, PyArrayDyn<f32>>,
+    Bound<'py, PyArrayDyn<f32>>,
+    Bound<'py, PyArrayDyn<f32>>,
+    Bound<'py, PyArrayDyn<f32>>,
+    Bound<'py, PyArrayDyn<f32>>,
+    Bound<'py, PyArrayDyn<f32>>,
+    Option<Bound<'py, PyArrayDyn<bool>>>,
+    Option<Bound<'py, PyArrayDyn<f32>>>,
+);
+
+/// Ray samples for `(N, 3, 3)` intrinsics and `(N, 4, 4)` cam_to_lidar; returns
+/// (depths, points, deltas, directions, depth_to_distance, origins, valid, grid).
+#[pyfunction]
+#[pyo3(signature = (intrinsics, cam_to_lidar, image_size, downsample, n_samples, near, far, post_transform=None, pc_range=None, with_grid=false))]
+#[allow(clippy::too_many_arguments)]
+fn ray_samples<'py>(
+    py: Python<'py>,
+    intrinsics: PyReadonlyArrayDyn<'py, f32>,
+    cam_to_lidar: PyReadonlyArrayDyn<'py, f32>,
+    image_size: (usize, usize),
+    downsample: usize,
+    n_samples: usize,
+    near: f32,
+    far: f32,
+    post_transform: Option<PyReadonlyArrayDyn<'py, f32>>,
+    pc_range: Option<[f64; 6]>,
+    with_grid: bool,
+) -> PyResult<RaysOut<'py>> {
+    require_shape("intrinsics", &intrinsics, 3, &[3, 3])?;
+    require_shape("cam_to_lidar", &cam_to_lidar, 3, &[4, 4])?;
+    let k = slice_of("intrinsics", &intrinsics)?;
+    let t = slice_of("cam_to_lidar", &cam_to_lidar)?;
+    let post = match &post_transform {
+        Some(p) => {
+            require_shape("post_transform", p, 3, &[3, 3])?;
+            Some(slice_of("post_transform", p)?)
+        }
+        None => None,
+    };
+    let cfg = RayConfig {
+        image_hw: [image_size.0, image_size.1],
+        downsample,
+        n_samples,
+        near,
+        far,
+        volume: pc_range,
+        with_grid,
+    };
+    let out = detached(py, || rays_core::ray_samples(k, t, post, &cfg))?;
+    let [n, h, w, s] = [out.num_cameras, out.rays_hw[0], out.rays_hw[1], out.n_samples];
+    Ok((
+        array(py, &[s], out.depths)?,
+        array(py, &[n, h, w, s, 3], out.points)?,
+        array(py, &[n, h, w, s], out.deltas)?,
+        array(py, &[n, h, w, 3], out.directions)?,
+        array(py, &[n, h, w], out.depth_to_distance)?,
+        array(py, &[n, h, w, 3], out.origins)?,
+        out.valid.map(|v| array(py, &[n, h, w, s], v)).transpose()?,
+        out.grid.map(|g| array(py, &[n, h, w, s, 3], g)).transpose()?,
+    ))
+}
+
+/// Address of the buffer a kernel would read from `arr` (tests check it is the
+/// caller's memory, i.e. that no copy was made on the way in).
+#[pyfunction]
+fn buffer_address(arr: PyReadonlyArrayDyn<'_, f32>) -> PyResult<usize> {
+    Ok(slice_of("arr", &arr)?.as_ptr() as usize)
+}
+
+/// Number of threads the kernels run on (RAYON_NUM_THREADS, else the core count).
+#[pyfunction]
+fn num_threads() -> usize {
+    rayon::current_num_threads()
+}
+
+#[pymodule]
+fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(voxelize, m)?)?;
+    m.add_function(wrap_pyfunction!(knn_radius, m)?)?;
+    m.add_function(wrap_pyfunction!(ray_samples, m)?)?;
+    m.add_function(wrap_pyfunction!(buffer_address, m)?)?;
+    m.add_function(wrap_pyfunction!(num_threads, m)?)?;
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    Ok(())
+}

@@ -283,7 +283,7 @@ mod tests {
             }
             for backend in [Backend::KdTree, Backend::Auto] {
                 assert_eq!(
-                    knn_radius(&queries, &refs, None, None, k, radius, backend).unwrap(),
+                    knn_radius(&queries, &refs, None, None, k, radius, backend, None).unwrap(),
                     expect
                 );
             }
@@ -297,7 +297,8 @@ mod tests {
         let rb: Vec<i64> = (0..500).map(|i| (i % 3) as i64).collect();
         let qb = vec![2i64, 1, 0];
         for backend in [Backend::Grid, Backend::KdTree, Backend::BruteForce] {
-            let out = knn_radius(&queries, &refs, Some(&qb), Some(&rb), 3, 1.0, backend).unwrap();
+            let out =
+                knn_radius(&queries, &refs, Some(&qb), Some(&rb), 3, 1.0, backend, None).unwrap();
             assert_eq!(&out.indices[..3], &[2, 5, 8], "{backend:?}");
             assert_eq!(&out.indices[3..6], &[1, 4, 7], "{backend:?}");
             assert_eq!(&out.distances[3..6], &[1.0, 1.0, 1.0]);

@@ -278,6 +278,7 @@ fn near_integer(points: &[[f32; 3]]) -> bool {
 }
 
 /// Exact radius KNN. `queries` and `refs` are `(n, 3)` row-major; see the module docs.
+/// `cell_size` tunes the grid backend (default `radius / 2`).
 pub fn knn_radius(
     queries: &[f32],
     refs: &[f32],
@@ -286,6 +287,7 @@ pub fn knn_radius(
     k: usize,
     radius: f32,
     backend: Backend,
+    cell_size: Option<f32>,
 ) -> Result<Neighbours> {
     let p = problem(queries, refs, query_batch, ref_batch, k, radius)?;
     let backend = match backend {
@@ -299,7 +301,7 @@ pub fn knn_radius(
         b => b,
     };
     Ok(match backend {
-        Backend::Grid => grid::search(&p, None)?,
+        Backend::Grid => grid::search(&p, cell_size)?,
         Backend::KdTree => kdtree::search(&p),
         Backend::BruteForce | Backend::Auto => brute::search(&p),
     })
@@ -333,63 +335,32 @@ mod tests {
     #[test]
     fn bad_arguments_are_named() {
         let q = [0.0f32; 3];
-        let arg = |r: Result<Neighbours>| r.unwrap_err().argument();
+        let arg = |q: &[f32],
+                   r: &[f32],
+                   qb: Option<&[i64]>,
+                   rb: Option<&[i64]>,
+                   k: usize,
+                   radius: f32| {
+            knn_radius(q, r, qb, rb, k, radius, Backend::Auto, None)
+                .unwrap_err()
+                .argument()
+        };
+        assert_eq!(arg(&q, &q, None, None, 0, 1.0), "k");
+        assert_eq!(arg(&q, &q, None, None, 1, f32::NAN), "radius");
+        assert_eq!(arg(&q, &q, None, None, 1, -1.0), "radius");
         assert_eq!(
-            arg(knn_radius(&q, &q, None, None, 0, 1.0, Backend::Auto)),
-            "k"
-        );
-        assert_eq!(
-            arg(knn_radius(&q, &q, None, None, 1, f32::NAN, Backend::Auto)),
-            "radius"
-        );
-        assert_eq!(
-            arg(knn_radius(&q, &q, None, None, 1, -1.0, Backend::Auto)),
-            "radius"
-        );
-        assert_eq!(
-            arg(knn_radius(
-                &[0.0, f32::INFINITY, 0.0],
-                &q,
-                None,
-                None,
-                1,
-                1.0,
-                Backend::Auto
-            )),
+            arg(&[0.0, f32::INFINITY, 0.0], &q, None, None, 1, 1.0),
             "queries"
         );
+        assert_eq!(arg(&q, &[0.0; 4], None, None, 1, 1.0), "refs");
+        assert_eq!(arg(&q, &q, Some(&[0]), None, 1, 1.0), "ref_batch");
         assert_eq!(
-            arg(knn_radius(&q, &[0.0; 4], None, None, 1, 1.0, Backend::Auto)),
-            "refs"
-        );
-        assert_eq!(
-            arg(knn_radius(&q, &q, Some(&[0]), None, 1, 1.0, Backend::Auto)),
-            "ref_batch"
-        );
-        assert_eq!(
-            arg(knn_radius(
-                &q,
-                &q,
-                Some(&[0, 1]),
-                Some(&[0]),
-                1,
-                1.0,
-                Backend::Auto
-            )),
+            arg(&q, &q, Some(&[0, 1]), Some(&[0]), 1, 1.0),
             "query_batch"
         );
-        assert_eq!(
-            arg(knn_radius(
-                &q,
-                &q,
-                Some(&[0]),
-                Some(&[-1]),
-                1,
-                1.0,
-                Backend::Auto
-            )),
-            "ref_batch"
-        );
+        assert_eq!(arg(&q, &q, Some(&[0]), Some(&[-1]), 1, 1.0), "ref_batch");
+        let grid_cell = knn_radius(&q, &q, None, None, 1, 1.0, Backend::Grid, Some(0.01));
+        assert_eq!(grid_cell.unwrap_err().argument(), "cell_size");
     }
 
     #[test]

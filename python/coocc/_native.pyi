@@ -1,0 +1,57 @@
+"""Typed stubs of the Rust extension module (kept honest by mypy.stubtest in the tests)."""
+
+import numpy as np
+import numpy.typing as npt
+
+__version__: str
+
+def voxelize(
+    points: npt.NDArray[np.float32],
+    voxel_size: tuple[float, float, float] | list[float],
+    pc_range: tuple[float, float, float, float, float, float] | list[float],
+    batch: npt.NDArray[np.int64] | None = None,
+    max_points: int | None = None,
+    max_voxels: int | None = None,
+    with_max: bool = False,
+) -> tuple[
+    npt.NDArray[np.int64],
+    npt.NDArray[np.int32],
+    npt.NDArray[np.int32],
+    npt.NDArray[np.int32],
+    npt.NDArray[np.float32],
+    npt.NDArray[np.float32] | None,
+    npt.NDArray[np.float32] | None,
+]: ...
+def knn_radius(
+    queries: npt.NDArray[np.float32],
+    refs: npt.NDArray[np.float32],
+    k: int,
+    radius: float,
+    query_batch: npt.NDArray[np.int64] | None = None,
+    ref_batch: npt.NDArray[np.int64] | None = None,
+    backend: str = "auto",
+    cell_size: float | None = None,
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32]]: ...
+def ray_samples(
+    intrinsics: npt.NDArray[np.float32],
+    cam_to_lidar: npt.NDArray[np.float32],
+    image_size: tuple[int, int],
+    downsample: int,
+    n_samples: int,
+    near: float,
+    far: float,
+    post_transform: npt.NDArray[np.float32] | None = None,
+    pc_range: tuple[float, float, float, float, float, float] | list[float] | None = None,
+    with_grid: bool = False,
+) -> tuple[
+    npt.NDArray[np.float32],
+    npt.NDArray[np.float32],
+    npt.NDArray[np.float32],
+    npt.NDArray[np.float32],
+    npt.NDArray[np.float32],
+    npt.NDArray[np.float32],
+    npt.NDArray[np.bool_] | None,
+    npt.NDArray[np.float32] | None,
+]: ...
+def buffer_address(arr: npt.NDArray[np.float32]) -> int: ...
+def num_threads() -> int: ...

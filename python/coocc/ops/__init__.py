@@ -1,0 +1,23 @@
+"""Geometry kernels: Rust (rayon) for numpy arrays and CPU tensors, torch twins with the
+same semantics for CUDA tensors (``engine="torch"`` forces the twin anywhere).
+
+- :func:`voxelize` — LiDAR voxelization, dynamic (mean/max) and hard (padded).
+- :func:`knn_radius` — exact radius-bounded KNN (grid, KD-tree, brute force).
+- :func:`ray_samples` — pixel-centre ray samples for volume rendering, and
+  :func:`sample_volume`, the trilinear lookup of a (B, C, X, Y, Z) volume at them.
+"""
+
+from coocc.ops.knn import Neighbours, knn_radius
+from coocc.ops.rays import RaySamples, ray_samples, sample_volume
+from coocc.ops.voxelize import Voxels, grid_shape, voxelize
+
+__all__ = [
+    "Neighbours",
+    "RaySamples",
+    "Voxels",
+    "grid_shape",
+    "knn_radius",
+    "ray_samples",
+    "sample_volume",
+    "voxelize",
+]
