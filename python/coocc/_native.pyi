@@ -1,14 +1,18 @@
 """Typed stubs of the Rust extension module (kept honest by mypy.stubtest in the tests)."""
 
+from collections.abc import Sequence
+
 import numpy as np
 import numpy.typing as npt
+
+__all__ = ["__version__", "buffer_address", "knn_radius", "num_threads", "ray_samples", "voxelize"]
 
 __version__: str
 
 def voxelize(
     points: npt.NDArray[np.float32],
-    voxel_size: tuple[float, float, float] | list[float],
-    pc_range: tuple[float, float, float, float, float, float] | list[float],
+    voxel_size: Sequence[float],
+    pc_range: Sequence[float],
     batch: npt.NDArray[np.int64] | None = None,
     max_points: int | None = None,
     max_voxels: int | None = None,
@@ -41,7 +45,7 @@ def ray_samples(
     near: float,
     far: float,
     post_transform: npt.NDArray[np.float32] | None = None,
-    pc_range: tuple[float, float, float, float, float, float] | list[float] | None = None,
+    pc_range: Sequence[float] | None = None,
     with_grid: bool = False,
 ) -> tuple[
     npt.NDArray[np.float32],

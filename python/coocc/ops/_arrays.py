@@ -59,7 +59,10 @@ def check_array(
             f"(convert with .astype(numpy.{want.name}) or .to(torch.{want.name}))"
         )
     got = tuple(x.shape)
-    if len(got) != len(shape) or any(w is not None and g != w for g, w in zip(got, shape)):
+    mismatch = len(got) != len(shape) or any(
+        w is not None and g != w for g, w in zip(got, shape, strict=True)
+    )
+    if mismatch:
         pretty = ", ".join("n" if w is None else str(w) for w in shape)
         raise ValueError(f"argument '{name}': expected shape ({pretty}), got {got}")
     contiguous = x.is_contiguous() if isinstance(x, torch.Tensor) else x.flags.c_contiguous
@@ -92,15 +95,15 @@ def check_batch_ids(name: str, ids: object, n: int) -> Array:
 def same_kind(name: str, reference_name: str, x: Array, reference: Array) -> None:
     """Arrays of one call must all be numpy or all be tensors on one device."""
     if is_tensor(x) != is_tensor(reference):
-        raise TypeError(
-            f"argument '{name}': mixes numpy and torch inputs with '{reference_name}'"
+        raise TypeError(f"argument '{name}': mixes numpy and torch inputs with '{reference_name}'")
+    if (
+        isinstance(x, torch.Tensor)
+        and isinstance(reference, torch.Tensor)
+        and x.device != reference.device
+    ):
+        raise ValueError(
+            f"argument '{name}': on {x.device}, but '{reference_name}' is on {reference.device}"
         )
-    if isinstance(x, torch.Tensor) and isinstance(reference, torch.Tensor):
-        if x.device != reference.device:
-            raise ValueError(
-                f"argument '{name}': on {x.device}, but '{reference_name}' is on "
-                f"{reference.device}"
-            )
 
 
 def to_numpy(x: Array) -> npt.NDArray[Any]:

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from coocc import _native
-from coocc.ops import _arrays as A
+from coocc.ops import _arrays as arr
 from coocc.ops import torch_twins
 
 BACKENDS = ("auto", "grid", "kdtree", "bruteforce")
@@ -39,13 +39,13 @@ class Neighbours:
 
 
 def knn_radius(
-    queries: A.Array,
-    refs: A.Array,
+    queries: arr.Array,
+    refs: arr.Array,
     k: int,
     radius: float,
     *,
-    query_batch: A.Array | None = None,
-    ref_batch: A.Array | None = None,
+    query_batch: arr.Array | None = None,
+    ref_batch: arr.Array | None = None,
     backend: str = "auto",
     cell_size: float | None = None,
     engine: str = "auto",
@@ -69,46 +69,48 @@ def knn_radius(
     Returns:
         :class:`Neighbours` as numpy arrays or tensors, like the input.
     """
-    k = A.check_positive_int("k", k)
-    r = A.check_float("radius", radius, positive=True)
+    k = arr.check_positive_int("k", k)
+    r = arr.check_float("radius", radius, positive=True)
     if backend not in BACKENDS:
-        raise ValueError(f"argument 'backend': unknown backend {backend!r}; choose one of {BACKENDS}")
+        raise ValueError(
+            f"argument 'backend': unknown backend {backend!r}; choose one of {BACKENDS}"
+        )
     if cell_size is not None:
-        cell_size = A.check_float("cell_size", cell_size, positive=True)
-    q = A.check_array("queries", queries, np.float32, (None, 3))
-    rf = A.check_array("refs", refs, np.float32, (None, 3))
-    A.same_kind("refs", "queries", rf, q)
+        cell_size = arr.check_float("cell_size", cell_size, positive=True)
+    q = arr.check_array("queries", queries, np.float32, (None, 3))
+    rf = arr.check_array("refs", refs, np.float32, (None, 3))
+    arr.same_kind("refs", "queries", rf, q)
     if (query_batch is None) != (ref_batch is None):
         missing = "ref_batch" if ref_batch is None else "query_batch"
         raise ValueError(f"argument '{missing}': query_batch and ref_batch go together")
     qb = rb = None
     if query_batch is not None and ref_batch is not None:
-        qb = A.check_batch_ids("query_batch", query_batch, q.shape[0])
-        rb = A.check_batch_ids("ref_batch", ref_batch, rf.shape[0])
-        A.same_kind("query_batch", "queries", qb, q)
-        A.same_kind("ref_batch", "queries", rb, q)
+        qb = arr.check_batch_ids("query_batch", query_batch, q.shape[0])
+        rb = arr.check_batch_ids("ref_batch", ref_batch, rf.shape[0])
+        arr.same_kind("query_batch", "queries", qb, q)
+        arr.same_kind("ref_batch", "queries", rb, q)
 
-    if A.use_torch(engine, q, rf):
-        A.check_array("queries", q, np.float32, (None, 3), finite=True)
-        A.check_array("refs", rf, np.float32, (None, 3), finite=True)
+    if arr.use_torch(engine, q, rf):
+        arr.check_array("queries", q, np.float32, (None, 3), finite=True)
+        arr.check_array("refs", rf, np.float32, (None, 3), finite=True)
         idx, dist = torch_twins.knn_radius(
-            A.to_torch(q),
-            A.to_torch(rf),
+            arr.to_torch(q),
+            arr.to_torch(rf),
             k,
             r,
-            query_batch=None if qb is None else A.to_torch(qb),
-            ref_batch=None if rb is None else A.to_torch(rb),
+            query_batch=None if qb is None else arr.to_torch(qb),
+            ref_batch=None if rb is None else arr.to_torch(rb),
         )
-        return Neighbours(A.from_torch_like(q, idx), A.from_torch_like(q, dist))
+        return Neighbours(arr.from_torch_like(q, idx), arr.from_torch_like(q, dist))
 
     idx_np, dist_np = _native.knn_radius(
-        A.to_numpy(q),
-        A.to_numpy(rf),
+        arr.to_numpy(q),
+        arr.to_numpy(rf),
         k,
         r,
-        query_batch=None if qb is None else A.to_numpy(qb),
-        ref_batch=None if rb is None else A.to_numpy(rb),
+        query_batch=None if qb is None else arr.to_numpy(qb),
+        ref_batch=None if rb is None else arr.to_numpy(rb),
         backend=backend,
         cell_size=cell_size,
     )
-    return Neighbours(A.like(q, idx_np), A.like(q, dist_np))
+    return Neighbours(arr.like(q, idx_np), arr.like(q, dist_np))

@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 
 from coocc import _native
-from coocc.ops import _arrays as A
+from coocc.ops import _arrays as arr
 from coocc.ops import torch_twins
 
 
@@ -50,15 +50,15 @@ class RaySamples:
 
 
 def ray_samples(
-    intrinsics: A.Array,
-    cam_to_lidar: A.Array,
+    intrinsics: arr.Array,
+    cam_to_lidar: arr.Array,
     image_size: Sequence[int],
     *,
     downsample: int = 16,
     n_samples: int = 112,
     near: float = 2.0,
     far: float = 58.0,
-    post_transform: A.Array | None = None,
+    post_transform: arr.Array | None = None,
     pc_range: Sequence[float] | None = None,
     with_grid: bool = True,
     engine: str = "auto",
@@ -78,60 +78,62 @@ def ray_samples(
         with_grid: compute ``grid`` (needs ``pc_range``).
         engine: "auto" (Rust for numpy/CPU tensors, torch for CUDA), "native" or "torch".
     """
-    k = A.check_array("intrinsics", intrinsics, np.float32, (None, 3, 3), finite=True)
-    t = A.check_array("cam_to_lidar", cam_to_lidar, np.float32, (k.shape[0], 4, 4), finite=True)
-    A.same_kind("cam_to_lidar", "intrinsics", t, k)
+    k = arr.check_array("intrinsics", intrinsics, np.float32, (None, 3, 3), finite=True)
+    t = arr.check_array("cam_to_lidar", cam_to_lidar, np.float32, (k.shape[0], 4, 4), finite=True)
+    arr.same_kind("cam_to_lidar", "intrinsics", t, k)
     post = None
     if post_transform is not None:
-        post = A.check_array(
+        post = arr.check_array(
             "post_transform", post_transform, np.float32, (k.shape[0], 3, 3), finite=True
         )
-        A.same_kind("post_transform", "intrinsics", post, k)
+        arr.same_kind("post_transform", "intrinsics", post, k)
     if len(image_size) != 2:
         raise ValueError(f"argument 'image_size': expected (H, W), got {image_size}")
-    hw = (A.check_positive_int("image_size", image_size[0]),
-          A.check_positive_int("image_size", image_size[1]))
-    downsample = A.check_positive_int("downsample", downsample)
-    n_samples = A.check_positive_int("n_samples", n_samples, minimum=2)
-    near_f = A.check_float("near", near)
-    far_f = A.check_float("far", far)
+    hw = (
+        arr.check_positive_int("image_size", image_size[0]),
+        arr.check_positive_int("image_size", image_size[1]),
+    )
+    downsample = arr.check_positive_int("downsample", downsample)
+    n_samples = arr.check_positive_int("n_samples", n_samples, minimum=2)
+    near_f = arr.check_float("near", near)
+    far_f = arr.check_float("far", far)
     if near_f < 0:
         raise ValueError(f"argument 'near': must be >= 0, got {near_f}")
     if far_f <= near_f:
         raise ValueError(f"argument 'far': must be > near ({near_f}), got {far_f}")
-    rng = None if pc_range is None else A.check_range("pc_range", pc_range)
+    rng = None if pc_range is None else arr.check_range("pc_range", pc_range)
     with_grid = with_grid and rng is not None
     if hw[0] < downsample or hw[1] < downsample:
         raise ValueError(f"argument 'image_size': {hw} is smaller than downsample {downsample}")
 
-    if A.use_torch(engine, k, t):
+    if arr.use_torch(engine, k, t):
         out = torch_twins.ray_samples(
-            A.to_torch(k),
-            A.to_torch(t),
+            arr.to_torch(k),
+            arr.to_torch(t),
             hw,
             downsample=downsample,
             n_samples=n_samples,
             near=near_f,
             far=far_f,
-            post_transform=None if post is None else A.to_torch(post),
+            post_transform=None if post is None else arr.to_torch(post),
             pc_range=rng,
             with_grid=with_grid,
         )
-        return RaySamples(*(A.from_torch_like(k, x) for x in out))
+        return RaySamples(*(arr.from_torch_like(k, x) for x in out))
 
     res = _native.ray_samples(
-        A.to_numpy(k),
-        A.to_numpy(t),
+        arr.to_numpy(k),
+        arr.to_numpy(t),
         hw,
         downsample,
         n_samples,
         near_f,
         far_f,
-        post_transform=None if post is None else A.to_numpy(post),
+        post_transform=None if post is None else arr.to_numpy(post),
         pc_range=rng,
         with_grid=with_grid,
     )
-    return RaySamples(*(A.like(k, x) for x in res))
+    return RaySamples(*(arr.like(k, x) for x in res))
 
 
 def sample_volume(volume: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:

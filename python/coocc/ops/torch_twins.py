@@ -241,7 +241,9 @@ def ray_samples(
     steps = torch.empty_like(depths)
     steps[:-1] = depths[1:] - depths[:-1]
     steps[-1] = depths[-1] - depths[-2]
-    points = trans[:, None, None, None, :] + depths[None, None, None, :, None] * d32[:, :, :, None, :]
+    points = (
+        trans[:, None, None, None, :] + depths[None, None, None, :, None] * d32[:, :, :, None, :]
+    )
     deltas = steps[None, None, None, :] * norm32[..., None]
     n = intrinsics.shape[0]
     origins = trans[:, None, None, :].expand(n, hd, wd, 3).contiguous()

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from coocc import _native
-from coocc.ops import _arrays as A
+from coocc.ops import _arrays as arr
 from coocc.ops import torch_twins
 
 
@@ -47,22 +47,24 @@ class Voxels:
 
 def grid_shape(voxel_size: Sequence[float], pc_range: Sequence[float]) -> tuple[int, int, int]:
     """Voxels per axis of a range: ``round((hi - lo) / vs)`` (half away from zero)."""
-    vs = A.check_floats("voxel_size", voxel_size, 3)
+    vs = arr.check_floats("voxel_size", voxel_size, 3)
     if any(v <= 0 for v in vs):
         raise ValueError(f"argument 'voxel_size': every entry must be > 0, got {list(vs)}")
-    r = A.check_range("pc_range", pc_range)
+    r = arr.check_range("pc_range", pc_range)
     dims = tuple(math.floor((r[a + 3] - r[a]) / vs[a] + 0.5) for a in range(3))
     if any(d < 1 for d in dims):
         raise ValueError(f"argument 'voxel_size': larger than the range extent ({dims})")
+    if dims[0] * dims[1] * dims[2] >= 2**62:
+        raise ValueError(f"argument 'voxel_size': a grid of {dims} voxels has more than 2^62 cells")
     return (dims[0], dims[1], dims[2])
 
 
 def voxelize(
-    points: A.Array,
+    points: arr.Array,
     voxel_size: Sequence[float] | float,
     pc_range: Sequence[float],
     *,
-    batch: A.Array | None = None,
+    batch: arr.Array | None = None,
     max_points: int | None = None,
     max_voxels: int | None = None,
     with_max: bool = False,
@@ -84,42 +86,44 @@ def voxelize(
     Returns:
         :class:`Voxels`, numpy arrays for numpy input and tensors for tensor input.
     """
-    vs = A.check_floats("voxel_size", voxel_size, 3)
+    vs = arr.check_floats("voxel_size", voxel_size, 3)
     shape = grid_shape(vs, pc_range)
-    rng = A.check_range("pc_range", pc_range)
-    pts = A.check_array("points", points, np.float32, (None, None))
+    rng = arr.check_range("pc_range", pc_range)
+    pts = arr.check_array("points", points, np.float32, (None, None))
     if pts.shape[1] < 3:
         raise ValueError(f"argument 'points': need at least 3 columns (x, y, z), got {pts.shape}")
     ids = None
     if batch is not None:
-        ids = A.check_batch_ids("batch", batch, pts.shape[0])
-        A.same_kind("batch", "points", ids, pts)
+        ids = arr.check_batch_ids("batch", batch, pts.shape[0])
+        arr.same_kind("batch", "points", ids, pts)
     if max_points is not None:
-        max_points = A.check_positive_int("max_points", max_points)
+        max_points = arr.check_positive_int("max_points", max_points)
     if max_voxels is not None:
-        max_voxels = A.check_positive_int("max_voxels", max_voxels)
+        max_voxels = arr.check_positive_int("max_voxels", max_voxels)
 
-    if A.use_torch(engine, pts):
-        A.check_array("points", pts, np.float32, (None, None), finite=True)
+    if arr.use_torch(engine, pts):
+        arr.check_array("points", pts, np.float32, (None, None), finite=True)
         out = torch_twins.voxelize(
-            A.to_torch(pts),
+            arr.to_torch(pts),
             vs,
             rng,
             shape,
-            batch=None if ids is None else A.to_torch(ids),
+            batch=None if ids is None else arr.to_torch(ids),
             max_points=max_points,
             max_voxels=max_voxels,
             with_max=with_max,
         )
-        return Voxels(*(A.from_torch_like(pts, t) for t in out), grid_shape=shape)
+        pv, coords, b, counts, mean, vmax, padded = (arr.from_torch_like(pts, t) for t in out)
+        return Voxels(pv, coords, b, counts, mean, vmax, padded, grid_shape=shape)
 
     res = _native.voxelize(
-        A.to_numpy(pts),
+        arr.to_numpy(pts),
         vs,
         rng,
-        batch=None if ids is None else A.to_numpy(ids),
+        batch=None if ids is None else arr.to_numpy(ids),
         max_points=max_points,
         max_voxels=max_voxels,
         with_max=with_max,
     )
-    return Voxels(*(A.like(pts, r) for r in res), grid_shape=shape)
+    pv, coords, b, counts, mean, vmax, padded = (arr.like(pts, r) for r in res)
+    return Voxels(pv, coords, b, counts, mean, vmax, padded, grid_shape=shape)

@@ -55,7 +55,7 @@ pub(crate) fn require_finite(name: &'static str, values: &[f32]) -> Result<()> {
 
 /// Fails unless `len` is a multiple of `width` (rows of a flattened (n, width) array).
 pub(crate) fn require_rows(name: &'static str, len: usize, width: usize) -> Result<usize> {
-    if width == 0 || len % width != 0 {
+    if width == 0 || !len.is_multiple_of(width) {
         return Err(KernelError::invalid(
             name,
             format!("flat length {len} is not a multiple of the row width {width}"),

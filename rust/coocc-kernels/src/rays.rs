@@ -105,7 +105,7 @@ struct Camera {
 }
 
 fn cameras(intrinsics: &[f32], cam_to_lidar: &[f32], post: Option<&[f32]>) -> Result<Vec<Camera>> {
-    if intrinsics.len() % 9 != 0 {
+    if !intrinsics.len().is_multiple_of(9) {
         return Err(KernelError::invalid(
             "intrinsics",
             "must have shape (..., 3, 3)",

@@ -63,6 +63,17 @@ impl VoxelGrid {
             }
             dims[a] = n as u64;
         }
+        // Keys of (batch, x, y, z) are u64: keep a wide margin for the batch factor.
+        if dims[0]
+            .checked_mul(dims[1])
+            .and_then(|v| v.checked_mul(dims[2]))
+            .is_none_or(|cells| cells >= 1 << 62)
+        {
+            return Err(KernelError::too_large(
+                "voxel_size",
+                format!("a grid of {dims:?} voxels has more than 2^62 cells"),
+            ));
+        }
         Ok(Self {
             lo: [pc_range[0], pc_range[1], pc_range[2]],
             voxel_size,
@@ -124,6 +135,8 @@ pub struct Voxels {
 }
 
 /// Groups `points` (`(N, F)` row-major, xyz first) into voxels of `grid`.
+// Feature loops index several parallel rows at once; indices read clearest.
+#[allow(clippy::needless_range_loop)]
 /// `batch` optionally gives a non-negative batch id per point.
 pub fn voxelize(
     points: &[f32],

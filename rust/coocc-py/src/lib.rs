@@ -6,7 +6,7 @@
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
 
-use coocc_kernels::knn::{self as knn_core, Backend};
+use coocc_kernels::knn::{self as knn_core, Backend, KnnParams};
 use coocc_kernels::rays::{self as rays_core, RayConfig};
 use coocc_kernels::voxelize::{self as voxel, VoxelGrid, VoxelizeOptions};
 use coocc_kernels::KernelError;
@@ -21,7 +21,10 @@ fn to_py_err(e: KernelError) -> PyErr {
 
 /// Runs `f` with the GIL released; kernel errors become ValueError and a panic (a bug)
 /// becomes RuntimeError instead of aborting the interpreter.
-fn detached<T: Send>(py: Python<'_>, f: impl FnOnce() -> coocc_kernels::Result<T> + Send) -> PyResult<T> {
+fn detached<T: Send>(
+    py: Python<'_>,
+    f: impl FnOnce() -> coocc_kernels::Result<T> + Send,
+) -> PyResult<T> {
     match py.detach(|| catch_unwind(AssertUnwindSafe(f))) {
         Ok(result) => result.map_err(to_py_err),
         Err(panic) => {
@@ -30,7 +33,9 @@ fn detached<T: Send>(py: Python<'_>, f: impl FnOnce() -> coocc_kernels::Result<T
                 .map(|s| s.to_string())
                 .or_else(|| panic.downcast_ref::<String>().cloned())
                 .unwrap_or_else(|| "unknown panic".into());
-            Err(PyRuntimeError::new_err(format!("internal error in coocc kernel (please report): {msg}")))
+            Err(PyRuntimeError::new_err(format!(
+                "internal error in coocc kernel (please report): {msg}"
+            )))
         }
     }
 }
@@ -44,10 +49,18 @@ fn slice_of<'a, T: Element>(name: &str, arr: &'a PyReadonlyArrayDyn<'_, T>) -> P
     })
 }
 
-fn require_shape(name: &str, arr: &PyReadonlyArrayDyn<'_, impl Element>, ndim: usize, last: &[usize]) -> PyResult<()> {
+fn require_shape(
+    name: &str,
+    arr: &PyReadonlyArrayDyn<'_, impl Element>,
+    ndim: usize,
+    last: &[usize],
+) -> PyResult<()> {
     let shape = arr.shape();
     if shape.len() != ndim || shape[ndim - last.len()..] != *last {
-        let want: Vec<String> = (0..ndim - last.len()).map(|_| "n".to_string()).chain(last.iter().map(|d| d.to_string())).collect();
+        let want: Vec<String> = (0..ndim - last.len())
+            .map(|_| "n".to_string())
+            .chain(last.iter().map(|d| d.to_string()))
+            .collect();
         return Err(PyValueError::new_err(format!(
             "argument '{name}': expected shape ({}), got {shape:?}",
             want.join(", ")
@@ -56,8 +69,13 @@ fn require_shape(name: &str, arr: &PyReadonlyArrayDyn<'_, impl Element>, ndim: u
     Ok(())
 }
 
-fn array<'py, T: Element>(py: Python<'py>, shape: &[usize], data: Vec<T>) -> PyResult<Bound<'py, PyArrayDyn<T>>> {
-    let a = ArrayD::from_shape_vec(IxDyn(shape), data).map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+fn array<'py, T: Element>(
+    py: Python<'py>,
+    shape: &[usize],
+    data: Vec<T>,
+) -> PyResult<Bound<'py, PyArrayDyn<T>>> {
+    let a = ArrayD::from_shape_vec(IxDyn(shape), data)
+        .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
     Ok(a.into_pyarray(py))
 }
 
@@ -87,7 +105,10 @@ fn voxelize<'py>(
     with_max: bool,
 ) -> PyResult<VoxelizeOut<'py>> {
     if points.ndim() != 2 {
-        return Err(PyValueError::new_err(format!("argument 'points': expected shape (n, f), got {:?}", points.shape())));
+        return Err(PyValueError::new_err(format!(
+            "argument 'points': expected shape (n, f), got {:?}",
+            points.shape()
+        )));
     }
     let f = points.shape()[1];
     let pts = slice_of("points", &points)?;
@@ -98,7 +119,11 @@ fn voxelize<'py>(
         }
         None => None,
     };
-    let options = VoxelizeOptions { max_points_per_voxel: max_points, max_voxels, with_max };
+    let options = VoxelizeOptions {
+        max_points_per_voxel: max_points,
+        max_voxels,
+        with_max,
+    };
     let v = detached(py, || {
         let grid = VoxelGrid::new(voxel_size, pc_range)?;
         voxel::voxelize(pts, f, &grid, b, &options)
@@ -111,7 +136,9 @@ fn voxelize<'py>(
         array(py, &[m], v.counts)?,
         array(py, &[m, f], v.mean)?,
         v.max.map(|x| array(py, &[m, f], x)).transpose()?,
-        v.padded.map(|x| array(py, &[m, max_points.unwrap_or(0), f], x)).transpose()?,
+        v.padded
+            .map(|x| array(py, &[m, max_points.unwrap_or(0), f], x))
+            .transpose()?,
     ))
 }
 
@@ -129,6 +156,8 @@ fn parse_backend(name: &str) -> PyResult<Backend> {
     })
 }
 
+type KnnOut<'py> = (Bound<'py, PyArrayDyn<i64>>, Bound<'py, PyArrayDyn<f32>>);
+
 /// Exact radius KNN; returns ((Q, k) int64 indices, (Q, k) float32 distances).
 #[pyfunction]
 #[pyo3(signature = (queries, refs, k, radius, query_batch=None, ref_batch=None, backend="auto", cell_size=None))]
@@ -143,23 +172,35 @@ fn knn_radius<'py>(
     ref_batch: Option<PyReadonlyArrayDyn<'py, i64>>,
     backend: &str,
     cell_size: Option<f32>,
-) -> PyResult<(Bound<'py, PyArrayDyn<i64>>, Bound<'py, PyArrayDyn<f32>>)> {
+) -> PyResult<KnnOut<'py>> {
     let backend = parse_backend(backend)?;
     require_shape("queries", &queries, 2, &[3])?;
     require_shape("refs", &refs, 2, &[3])?;
     let q = slice_of("queries", &queries)?;
     let r = slice_of("refs", &refs)?;
     let mut batches = [None, None];
-    for (slot, (name, arr)) in batches.iter_mut().zip([("query_batch", &query_batch), ("ref_batch", &ref_batch)]) {
+    for (slot, (name, arr)) in batches
+        .iter_mut()
+        .zip([("query_batch", &query_batch), ("ref_batch", &ref_batch)])
+    {
         if let Some(a) = arr {
             require_shape(name, a, 1, &[])?;
             *slot = Some(slice_of(name, a)?);
         }
     }
     let [qb, rb] = batches;
-    let out = detached(py, || knn_core::knn_radius(q, r, qb, rb, k, radius, backend, cell_size))?;
+    let params = KnnParams {
+        k,
+        radius,
+        backend,
+        cell_size,
+    };
+    let out = detached(py, || knn_core::knn_radius(q, r, qb, rb, &params))?;
     let nq = queries.shape()[0];
-    Ok((array(py, &[nq, k], out.indices)?, array(py, &[nq, k], out.distances)?))
+    Ok((
+        array(py, &[nq, k], out.indices)?,
+        array(py, &[nq, k], out.distances)?,
+    ))
 }
 
 type RaysOut<'py> = (
@@ -212,7 +253,12 @@ fn ray_samples<'py>(
         with_grid,
     };
     let out = detached(py, || rays_core::ray_samples(k, t, post, &cfg))?;
-    let [n, h, w, s] = [out.num_cameras, out.rays_hw[0], out.rays_hw[1], out.n_samples];
+    let [n, h, w, s] = [
+        out.num_cameras,
+        out.rays_hw[0],
+        out.rays_hw[1],
+        out.n_samples,
+    ];
     Ok((
         array(py, &[s], out.depths)?,
         array(py, &[n, h, w, s, 3], out.points)?,
@@ -221,7 +267,9 @@ fn ray_samples<'py>(
         array(py, &[n, h, w], out.depth_to_distance)?,
         array(py, &[n, h, w, 3], out.origins)?,
         out.valid.map(|v| array(py, &[n, h, w, s], v)).transpose()?,
-        out.grid.map(|g| array(py, &[n, h, w, s, 3], g)).transpose()?,
+        out.grid
+            .map(|g| array(py, &[n, h, w, s, 3], g))
+            .transpose()?,
     ))
 }
 

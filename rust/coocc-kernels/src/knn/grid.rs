@@ -252,7 +252,7 @@ pub fn search(p: &Problem, cell_size: Option<f32>) -> Result<Neighbours> {
 
 #[cfg(test)]
 mod tests {
-    use super::super::{brute, knn_radius, problem, test_support::points, Backend};
+    use super::super::{brute, knn_radius, problem, test_support::points, Backend, KnnParams};
     use super::*;
 
     #[test]
@@ -283,7 +283,14 @@ mod tests {
             }
             for backend in [Backend::KdTree, Backend::Auto] {
                 assert_eq!(
-                    knn_radius(&queries, &refs, None, None, k, radius, backend, None).unwrap(),
+                    knn_radius(
+                        &queries,
+                        &refs,
+                        None,
+                        None,
+                        &KnnParams::new(k, radius, backend)
+                    )
+                    .unwrap(),
                     expect
                 );
             }
@@ -297,8 +304,14 @@ mod tests {
         let rb: Vec<i64> = (0..500).map(|i| (i % 3) as i64).collect();
         let qb = vec![2i64, 1, 0];
         for backend in [Backend::Grid, Backend::KdTree, Backend::BruteForce] {
-            let out =
-                knn_radius(&queries, &refs, Some(&qb), Some(&rb), 3, 1.0, backend, None).unwrap();
+            let out = knn_radius(
+                &queries,
+                &refs,
+                Some(&qb),
+                Some(&rb),
+                &KnnParams::new(3, 1.0, backend),
+            )
+            .unwrap();
             assert_eq!(&out.indices[..3], &[2, 5, 8], "{backend:?}");
             assert_eq!(&out.indices[3..6], &[1, 4, 7], "{backend:?}");
             assert_eq!(&out.distances[3..6], &[1.0, 1.0, 1.0]);

@@ -277,18 +277,41 @@ fn near_integer(points: &[[f32; 3]]) -> bool {
         .all(|p| p.iter().all(|v| (v - v.round()).abs() <= 1e-3))
 }
 
+/// What to search for: `k` neighbours within `radius`, with which backend.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KnnParams {
+    pub k: usize,
+    pub radius: f32,
+    pub backend: Backend,
+    /// Cell edge of the grid backend (default `radius / 2`, at least `radius / 8`).
+    pub cell_size: Option<f32>,
+}
+
+impl KnnParams {
+    pub fn new(k: usize, radius: f32, backend: Backend) -> Self {
+        Self {
+            k,
+            radius,
+            backend,
+            cell_size: None,
+        }
+    }
+}
+
 /// Exact radius KNN. `queries` and `refs` are `(n, 3)` row-major; see the module docs.
-/// `cell_size` tunes the grid backend (default `radius / 2`).
 pub fn knn_radius(
     queries: &[f32],
     refs: &[f32],
     query_batch: Option<&[i64]>,
     ref_batch: Option<&[i64]>,
-    k: usize,
-    radius: f32,
-    backend: Backend,
-    cell_size: Option<f32>,
+    params: &KnnParams,
 ) -> Result<Neighbours> {
+    let KnnParams {
+        k,
+        radius,
+        backend,
+        cell_size,
+    } = *params;
     let p = problem(queries, refs, query_batch, ref_batch, k, radius)?;
     let backend = match backend {
         Backend::Auto => {
@@ -341,7 +364,7 @@ mod tests {
                    rb: Option<&[i64]>,
                    k: usize,
                    radius: f32| {
-            knn_radius(q, r, qb, rb, k, radius, Backend::Auto, None)
+            knn_radius(q, r, qb, rb, &KnnParams::new(k, radius, Backend::Auto))
                 .unwrap_err()
                 .argument()
         };
@@ -359,7 +382,11 @@ mod tests {
             "query_batch"
         );
         assert_eq!(arg(&q, &q, Some(&[0]), Some(&[-1]), 1, 1.0), "ref_batch");
-        let grid_cell = knn_radius(&q, &q, None, None, 1, 1.0, Backend::Grid, Some(0.01));
+        let params = KnnParams {
+            cell_size: Some(0.01),
+            ..KnnParams::new(1, 1.0, Backend::Grid)
+        };
+        let grid_cell = knn_radius(&q, &q, None, None, &params);
         assert_eq!(grid_cell.unwrap_err().argument(), "cell_size");
     }
 
