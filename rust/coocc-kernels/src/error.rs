@@ -44,13 +44,18 @@ pub type Result<T> = std::result::Result<T, KernelError>;
 /// Fails with the index of the first non-finite value, checked in parallel.
 pub(crate) fn require_finite(name: &'static str, values: &[f32]) -> Result<()> {
     use rayon::prelude::*;
-    match values.par_iter().position_first(|v| !v.is_finite()) {
-        None => Ok(()),
-        Some(i) => Err(KernelError::invalid(
-            name,
-            format!("value at flat index {i} is {} (must be finite)", values[i]),
-        )),
+    // Branch-free scan in chunks (vectorises); locate the culprit only on failure.
+    let ok = values
+        .par_chunks(1 << 14)
+        .all(|c| c.iter().fold(true, |acc, v| acc & v.is_finite()));
+    if ok {
+        return Ok(());
     }
+    let i = values.iter().position(|v| !v.is_finite()).unwrap_or(0);
+    Err(KernelError::invalid(
+        name,
+        format!("value at flat index {i} is {} (must be finite)", values[i]),
+    ))
 }
 
 /// Fails unless `len` is a multiple of `width` (rows of a flattened (n, width) array).

@@ -4,6 +4,7 @@
 //! input and returns [`KernelError`] rather than panicking. Results never depend on the
 //! number of threads.
 
+pub mod alloc;
 pub mod error;
 pub mod knn;
 pub mod rays;

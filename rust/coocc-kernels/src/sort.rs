@@ -4,6 +4,8 @@
 
 use rayon::prelude::*;
 
+use crate::alloc::{advised_vec, collect_advised};
+
 /// Keys equal to this value are left out of the result (points outside a grid).
 pub const SKIP: u64 = u64::MAX;
 
@@ -24,19 +26,30 @@ impl<T> SharedMut<T> {
     }
 }
 
+/// The kept indices in `(key, index)` order, and their keys in that order.
+pub struct Sorted {
+    pub order: Vec<u32>,
+    pub keys: Vec<u64>,
+}
+
 /// Indices `i` with `keys[i] != SKIP`, ordered by `(keys[i], i)`.
+pub fn argsort_keys(keys: &[u64], key_bound: u64) -> Vec<u32> {
+    sort_keys(keys, key_bound).order
+}
+
+/// Like [`argsort_keys`], also returning the sorted keys.
 ///
 /// `key_bound` is an exclusive upper bound of the kept keys. Runs as one parallel
 /// counting pass on the high bits of the key (which preserves index order inside each
 /// bucket) followed by independent sorts of the buckets.
-pub fn argsort_keys(keys: &[u64], key_bound: u64) -> Vec<u32> {
-    assert!(
-        keys.len() < u32::MAX as usize,
-        "argsort_keys: too many keys"
-    );
+pub fn sort_keys(keys: &[u64], key_bound: u64) -> Sorted {
+    assert!(keys.len() < u32::MAX as usize, "sort_keys: too many keys");
     let n = keys.len();
     if n == 0 || key_bound == 0 {
-        return Vec::new();
+        return Sorted {
+            order: Vec::new(),
+            keys: Vec::new(),
+        };
     }
     let key_bits = 64 - (key_bound - 1).leading_zeros();
     let shift = key_bits.saturating_sub(BUCKET_BITS);
@@ -49,7 +62,9 @@ pub fn argsort_keys(keys: &[u64], key_bound: u64) -> Vec<u32> {
             .map(|(i, &k)| (k, i as u32))
             .collect();
         pairs.par_sort_unstable();
-        return pairs.into_par_iter().map(|(_, i)| i).collect();
+        let order = collect_advised(pairs.par_iter().map(|p| p.1));
+        let keys = collect_advised(pairs.par_iter().map(|p| p.0));
+        return Sorted { order, keys };
     }
     let n_buckets = (((key_bound - 1) >> shift) + 1) as usize;
     let chunk = MIN_CHUNK.max(n.div_ceil(4 * rayon::current_num_threads().max(1)));
@@ -84,7 +99,7 @@ pub fn argsort_keys(keys: &[u64], key_bound: u64) -> Vec<u32> {
     }
 
     let low_mask = if shift == 0 { 0 } else { (1u64 << shift) - 1 };
-    let mut packed = vec![0u64; kept];
+    let mut packed: Vec<u64> = advised_vec(kept);
     let out = SharedMut(packed.as_mut_ptr());
     keys.par_chunks(chunk)
         .zip(chunk_offsets.into_par_iter())
@@ -95,23 +110,47 @@ pub fn argsort_keys(keys: &[u64], key_bound: u64) -> Vec<u32> {
                 if k != SKIP {
                     let b = (k >> shift) as usize;
                     // SAFETY: the offsets of different chunks and buckets are disjoint
-                    // ranges of `packed`, computed from the same histograms.
+                    // ranges of `packed` (within its capacity), from the same histograms.
                     unsafe { out.write(offsets[b], ((k & low_mask) << 32) | (base + j) as u64) };
                     offsets[b] += 1;
                 }
             }
         });
+    // SAFETY: every one of the `kept` slots was written above.
+    unsafe { packed.set_len(kept) };
 
-    // Sort each bucket by (low key bits, index): packed values are unique.
-    let mut slices: Vec<&mut [u64]> = Vec::with_capacity(n_buckets);
-    let mut rest: &mut [u64] = &mut packed;
-    for b in 0..n_buckets {
-        let (head, tail) = rest.split_at_mut(bucket_start[b + 1] - bucket_start[b]);
-        slices.push(head);
-        rest = tail;
+    // Sort each bucket by (low key bits, index), then unpack order and keys.
+    let mut order: Vec<u32> = advised_vec(kept);
+    let mut sorted_keys: Vec<u64> = advised_vec(kept);
+    // SAFETY: u32/u64 have no invalid bit patterns; every slot is written below.
+    unsafe {
+        order.set_len(kept);
+        sorted_keys.set_len(kept);
     }
-    slices.into_par_iter().for_each(|s| s.sort_unstable());
-    packed.into_par_iter().map(|p| p as u32).collect()
+    let mut jobs = Vec::with_capacity(n_buckets);
+    let (mut rest_p, mut rest_o, mut rest_k) =
+        (&mut packed[..], &mut order[..], &mut sorted_keys[..]);
+    for b in 0..n_buckets {
+        let len = bucket_start[b + 1] - bucket_start[b];
+        let (p, tp) = rest_p.split_at_mut(len);
+        let (o, to) = rest_o.split_at_mut(len);
+        let (k, tk) = rest_k.split_at_mut(len);
+        jobs.push((b as u64, p, o, k));
+        (rest_p, rest_o, rest_k) = (tp, to, tk);
+    }
+    jobs.into_par_iter()
+        .with_min_len(8)
+        .for_each(|(b, p, o, k)| {
+            p.sort_unstable();
+            for ((v, oi), ki) in p.iter().zip(o.iter_mut()).zip(k.iter_mut()) {
+                *oi = *v as u32;
+                *ki = (b << shift) | (v >> 32);
+            }
+        });
+    Sorted {
+        order,
+        keys: sorted_keys,
+    }
 }
 
 #[cfg(test)]

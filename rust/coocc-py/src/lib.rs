@@ -15,6 +15,12 @@ use numpy::{Element, IntoPyArray, PyArrayDyn, PyReadonlyArrayDyn, PyUntypedArray
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 
+// jemalloc keeps freed pages for reuse, so the large buffers a kernel allocates on every
+// call do not page-fault afresh each time (glibc returns them to the OS at once).
+#[cfg(not(target_env = "msvc"))]
+#[global_allocator]
+static ALLOCATOR: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
+
 fn to_py_err(e: KernelError) -> PyErr {
     PyValueError::new_err(e.to_string())
 }

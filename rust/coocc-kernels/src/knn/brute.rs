@@ -1,7 +1,7 @@
 //! Brute force: every query against every ref of its batch. The reference the other
 //! backends are tested against, and a baseline in the benchmarks.
 
-use super::{distance, for_each_query, num_batches, BatchGroups, Neighbours, Problem};
+use super::{for_each_query, num_batches, squared_distance, BatchGroups, Neighbours, Problem};
 
 pub fn search(p: &Problem) -> Neighbours {
     let groups = BatchGroups::new(p.refs.len(), p.ref_batch, num_batches(p));
@@ -9,7 +9,7 @@ pub fn search(p: &Problem) -> Neighbours {
         let b = p.query_batch.map_or(0, |b| b[q] as usize);
         let query = &p.queries[q];
         for &r in groups.members(b) {
-            top.offer(distance(query, &p.refs[r as usize]), r as i64);
+            top.offer_squared(squared_distance(query, &p.refs[r as usize]), r as i64);
         }
     })
 }

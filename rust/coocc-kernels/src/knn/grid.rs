@@ -5,66 +5,118 @@
 //! that cannot hold anything closer. The cell table is dense when that is cheap and a
 //! sorted key list otherwise, so a huge sparse range never allocates a huge table.
 
+use std::borrow::Cow;
+
 use rayon::prelude::*;
 
-use super::{distance, for_each_query, num_batches, Neighbours, Problem};
+use super::{
+    for_each_query, for_each_query_in_order, num_batches, squared_distance, Neighbours, Problem,
+    TopK,
+};
+use crate::alloc::{advised_vec, collect_advised};
 use crate::error::{KernelError, Result};
-use crate::sort::argsort_keys;
+use crate::sort::{argsort_keys, sort_keys, SharedMut, Sorted};
 
-/// The largest ring count: cells may not be smaller than radius / 8.
-const MAX_RINGS: usize = 9;
-const SPAN: usize = 2 * MAX_RINGS + 1;
 /// Relative slack when pruning by bounds, covering f32 rounding of distances.
 const SLACK: f64 = 1e-5;
 /// A dense table may use at most this many cells per ref (plus a fixed allowance).
 const DENSE_CELLS_PER_REF: u64 = 16;
 const DENSE_MAX_CELLS: u64 = 1 << 28;
 
-enum CellTable {
-    /// `start[key]..start[key + 1]` in the sorted refs.
-    Dense { start: Vec<u32> },
-    /// Non-empty cells only: `keys[j]` spans `start[j]..start[j + 1]`.
-    Sparse { keys: Vec<u64>, start: Vec<u32> },
+/// Where each cell's refs are in the sorted order.
+trait CellTable: Sync {
+    fn range(&self, key: u64) -> std::ops::Range<usize>;
 }
 
-impl CellTable {
+/// `start[key]..start[key + 1]`, for every key.
+struct DenseTable {
+    start: Vec<u32>,
+}
+
+/// Non-empty cells only: `keys[j]` spans `start[j]..start[j + 1]`.
+struct SparseTable {
+    keys: Vec<u64>,
+    start: Vec<u32>,
+}
+
+impl CellTable for DenseTable {
+    #[inline(always)]
+    fn range(&self, key: u64) -> std::ops::Range<usize> {
+        // SAFETY-free fast path: keys come from in-range cells, so key + 1 <= key_bound.
+        self.start[key as usize] as usize..self.start[key as usize + 1] as usize
+    }
+}
+
+impl CellTable for SparseTable {
     #[inline]
     fn range(&self, key: u64) -> std::ops::Range<usize> {
-        match self {
-            Self::Dense { start } => start[key as usize] as usize..start[key as usize + 1] as usize,
-            Self::Sparse { keys, start } => match keys.binary_search(&key) {
-                Ok(j) => start[j] as usize..start[j + 1] as usize,
-                Err(_) => 0..0,
-            },
+        match self.keys.binary_search(&key) {
+            Ok(j) => self.start[j] as usize..self.start[j + 1] as usize,
+            Err(_) => 0..0,
         }
     }
 }
 
-struct Grid {
-    origin: [f64; 3],
-    cell: f64,
-    dims: [i64; 3],
-    table: CellTable,
-    /// Refs in (cell key, index) order, and their original indices.
-    points: Vec<[f32; 3]>,
-    index: Vec<u32>,
+enum Table {
+    Dense(DenseTable),
+    Sparse(SparseTable),
 }
 
-impl Grid {
-    fn build(p: &Problem, cell: f64, batches: u64) -> Result<Self> {
-        let mut lo = [f64::INFINITY; 3];
-        let mut hi = [f64::NEG_INFINITY; 3];
-        for r in p.refs {
-            for a in 0..3 {
-                lo[a] = lo[a].min(r[a] as f64);
-                hi[a] = hi[a].max(r[a] as f64);
-            }
-        }
+struct Grid<'a> {
+    origin: [f64; 3],
+    cell: f64,
+    inv_cell: f64,
+    dims: [i64; 3],
+    table: Table,
+    /// Refs in (cell key, index) order, and their original indices (`None` when the
+    /// refs were already in that order).
+    points: Cow<'a, [[f32; 3]]>,
+    index: Option<Vec<u32>>,
+}
+
+/// Per-axis minimum and maximum of the points, in f64.
+fn bounds(points: &[[f32; 3]]) -> ([f64; 3], [f64; 3]) {
+    points
+        .par_iter()
+        .fold(
+            || ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]),
+            |(mut lo, mut hi), p| {
+                // Plain comparisons: inputs are finite, so min/max need no NaN handling.
+                for a in 0..3 {
+                    let v = p[a] as f64;
+                    if v < lo[a] {
+                        lo[a] = v;
+                    }
+                    if v > hi[a] {
+                        hi[a] = v;
+                    }
+                }
+                (lo, hi)
+            },
+        )
+        .reduce(
+            || ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]),
+            |(l1, h1), (l2, h2)| {
+                (
+                    std::array::from_fn(|a| l1[a].min(l2[a])),
+                    std::array::from_fn(|a| h1[a].max(h2[a])),
+                )
+            },
+        )
+}
+
+impl<'a> Grid<'a> {
+    /// `pad` empty cells are added around the refs' box, so that queries inside it can
+    /// visit every offset without bounds checks.
+    fn build(p: &Problem<'a>, cell: f64, batches: u64, pad: i64) -> Result<Self> {
+        let (lo, hi) = bounds(p.refs);
         // Refs on integer coordinates sit at cell centres when cell == 1.
-        let origin = [lo[0] - cell / 2.0, lo[1] - cell / 2.0, lo[2] - cell / 2.0];
+        let margin = cell / 2.0 + pad as f64 * cell;
+        let origin = [lo[0] - margin, lo[1] - margin, lo[2] - margin];
+        let inv_cell = 1.0 / cell;
         let mut dims = [0i64; 3];
         for a in 0..3 {
-            dims[a] = ((hi[a] - origin[a]) / cell).floor() as i64 + 1;
+            dims[a] = ((hi[a] - origin[a]) * inv_cell).floor() as i64 + 1 + pad;
         }
         let key_bound = (dims[0] as u64)
             .checked_mul(dims[1] as u64)
@@ -77,62 +129,94 @@ impl Grid {
                     format!("the refs span {dims:?} cells of size {cell}; use the kdtree backend"),
                 )
             })?;
-        let keys: Vec<u64> = p
-            .refs
-            .par_iter()
-            .enumerate()
-            .map(|(i, r)| {
-                let b = p.ref_batch.map_or(0, |b| b[i] as u64);
-                let c = cell_of(r, &origin, cell);
-                key_of(b, [c[0] as u64, c[1] as u64, c[2] as u64], &dims)
+        let keys: Vec<u64> = collect_advised(p.refs.par_iter().enumerate().map(|(i, r)| {
+            let b = p.ref_batch.map_or(0, |b| b[i] as u64);
+            let c = cell_of(r, &origin, inv_cell);
+            key_of(b, [c[0] as u64, c[1] as u64, c[2] as u64], &dims)
+        }));
+        let (points, index, sorted_keys) = if is_sorted(&keys) {
+            (Cow::Borrowed(p.refs), None, keys)
+        } else {
+            let Sorted {
+                order,
+                keys: sorted_keys,
+            } = sort_keys(&keys, key_bound);
+            drop(keys);
+            let points = collect_advised(order.par_iter().map(|&i| p.refs[i as usize]));
+            (Cow::Owned(points), Some(order), sorted_keys)
+        };
+        let n = p.refs.len();
+        let table = if key_bound <= DENSE_MAX_CELLS
+            && key_bound <= DENSE_CELLS_PER_REF * n as u64 + (1 << 16)
+        {
+            Table::Dense(DenseTable {
+                start: dense_starts(&sorted_keys, key_bound as usize),
             })
-            .collect();
-        let order = argsort_keys(&keys, key_bound);
-        let points: Vec<[f32; 3]> = order.par_iter().map(|&i| p.refs[i as usize]).collect();
-        let sorted_keys: Vec<u64> = order.par_iter().map(|&i| keys[i as usize]).collect();
-        let n = p.refs.len() as u64;
-        let table =
-            if key_bound <= DENSE_MAX_CELLS && key_bound <= DENSE_CELLS_PER_REF * n + (1 << 16) {
-                let mut start = vec![0u32; key_bound as usize + 1];
-                // start[key] = first sorted position whose key >= key.
-                let mut next = 0usize;
-                for (pos, &k) in sorted_keys.iter().enumerate() {
-                    while next <= k as usize {
-                        start[next] = pos as u32;
-                        next += 1;
-                    }
+        } else {
+            let mut ks = Vec::new();
+            let mut start = Vec::new();
+            for (pos, &k) in sorted_keys.iter().enumerate() {
+                if pos == 0 || k != sorted_keys[pos - 1] {
+                    ks.push(k);
+                    start.push(pos as u32);
                 }
-                for s in &mut start[next..] {
-                    *s = sorted_keys.len() as u32;
-                }
-                CellTable::Dense { start }
-            } else {
-                let mut ks = Vec::new();
-                let mut start = Vec::new();
-                for (pos, &k) in sorted_keys.iter().enumerate() {
-                    if pos == 0 || k != sorted_keys[pos - 1] {
-                        ks.push(k);
-                        start.push(pos as u32);
-                    }
-                }
-                start.push(sorted_keys.len() as u32);
-                CellTable::Sparse { keys: ks, start }
-            };
+            }
+            start.push(n as u32);
+            Table::Sparse(SparseTable { keys: ks, start })
+        };
         Ok(Self {
             origin,
             cell,
+            inv_cell,
             dims,
             table,
             points,
-            index: order,
+            index,
         })
     }
 }
 
+/// `start[key]` = first sorted position whose key is `>= key`, for every key up to
+/// `key_bound` (inclusive), written in parallel: each position fills the keys between
+/// its predecessor's key and its own.
+fn dense_starts(sorted_keys: &[u64], key_bound: usize) -> Vec<u32> {
+    let n = sorted_keys.len();
+    let mut start: Vec<u32> = advised_vec(key_bound + 1);
+    let out = SharedMut(start.as_mut_ptr());
+    sorted_keys
+        .par_iter()
+        .enumerate()
+        .with_min_len(4096)
+        .for_each(|(pos, &k)| {
+            let from = if pos == 0 {
+                0
+            } else {
+                sorted_keys[pos - 1] as usize + 1
+            };
+            for key in from..=k as usize {
+                // SAFETY: the ranges (prev_key, key] of different positions are disjoint.
+                unsafe { out.write(key, pos as u32) };
+            }
+        });
+    let last = sorted_keys.last().map_or(0, |&k| k as usize + 1);
+    // SAFETY: the tail [last, key_bound] is written only here.
+    (last..key_bound + 1)
+        .into_par_iter()
+        .with_min_len(1 << 16)
+        .for_each(|key| unsafe { out.write(key, n as u32) });
+    // SAFETY: every slot 0..=key_bound was written exactly once above.
+    unsafe { start.set_len(key_bound + 1) };
+    start
+}
+
 #[inline]
-fn cell_of(r: &[f32; 3], origin: &[f64; 3], cell: f64) -> [i64; 3] {
+fn cell_of(r: &[f32; 3], origin: &[f64; 3], inv_cell: f64) -> [i64; 3] {
     // Clamped so that adding a ring offset can never overflow.
-    let f = |a: usize| (((r[a] as f64 - origin[a]) / cell).floor()).clamp(-1e15, 1e15) as i64;
+    let f = |a: usize| {
+        ((r[a] as f64 - origin[a]) * inv_cell)
+            .floor()
+            .clamp(-1e15, 1e15) as i64
+    };
     [f(0), f(1), f(2)]
 }
 
@@ -141,27 +225,47 @@ fn key_of(b: u64, c: [u64; 3], dims: &[i64; 3]) -> u64 {
     ((b * dims[0] as u64 + c[0]) * dims[1] as u64 + c[1]) * dims[2] as u64 + c[2]
 }
 
-/// Cell offsets within `rings` rings, ordered by ring; `ring_start[m]` indexes ring m.
-fn ring_offsets(rings: usize) -> (Vec<[i64; 3]>, Vec<usize>) {
-    let m = rings as i64;
-    let mut all: Vec<[i64; 3]> = Vec::new();
+/// Cell offsets `o` ordered by the distance (in cells) from the centre of cell 0 to the
+/// box of cell `o`, `sqrt(Σ max(|o_a| − ½, 0)²)`, keeping those up to `reach` cells.
+///
+/// For a query at distance `e` (in cells) from its cell's centre, every point of cell `o`
+/// is at least `(that distance − e)` cells away (triangle inequality). The bound grows
+/// along the list, so a scan can stop at the first offset that exceeds the current k-th
+/// distance; for voxel coordinates (`e = 0`) the bound is exact.
+fn ordered_offsets(reach: f64) -> Vec<([i64; 3], f64)> {
+    let m = (reach + 0.5).floor() as i64 + 1;
+    let mut all = Vec::new();
     for dx in -m..=m {
         for dy in -m..=m {
             for dz in -m..=m {
-                all.push([dx, dy, dz]);
+                let o = [dx, dy, dz];
+                let c: f64 = o
+                    .iter()
+                    .map(|v| (v.abs() as f64 - 0.5).max(0.0).powi(2))
+                    .sum();
+                if c.sqrt() <= reach + 1e-9 {
+                    all.push((o, c.sqrt()));
+                }
             }
         }
     }
-    let ring = |o: &[i64; 3]| o.iter().map(|v| v.abs()).max().unwrap_or(0) as usize;
-    all.sort_by_key(|o| (ring(o), *o));
-    let mut ring_start = vec![0usize; rings + 2];
-    for o in &all {
-        ring_start[ring(o) + 1] += 1;
-    }
-    for i in 0..=rings {
-        ring_start[i + 1] += ring_start[i];
-    }
-    (all, ring_start)
+    all.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+    all
+}
+
+/// The largest |component| of any offset: how far a scan can step from its cell.
+fn max_offset(offsets: &[([i64; 3], f64)]) -> i64 {
+    offsets
+        .iter()
+        .flat_map(|(o, _)| o.iter().map(|v| v.abs()))
+        .max()
+        .unwrap_or(0)
+}
+
+/// Whether the keys are already in non-decreasing order (the common case: voxel
+/// coordinates come out of `nonzero` or `voxelize` sorted).
+fn is_sorted(keys: &[u64]) -> bool {
+    keys.par_windows(2).with_min_len(4096).all(|w| w[0] <= w[1])
 }
 
 /// Grid search; `cell_size` defaults to `radius / 2` and must be at least `radius / 8`.
@@ -184,70 +288,92 @@ pub fn search(p: &Problem, cell_size: Option<f32>) -> Result<Neighbours> {
         return Ok(for_each_query(p.queries.len(), p.k, p.radius, |_, _| {}));
     }
     let batches = num_batches(p) as u64;
-    let grid = Grid::build(p, cell, batches)?;
-    let rings = ((radius / cell).ceil() as usize + 1).min(MAX_RINGS);
-    let (offsets, ring_start) = ring_offsets(rings);
-    let slack_abs = cell * 1e-6;
+    // Any match is within radius + (largest offset from a cell centre) of that centre.
+    let offsets = ordered_offsets(radius / cell + 3f64.sqrt() / 2.0);
+    let grid = Grid::build(p, cell, batches, max_offset(&offsets))?;
 
-    Ok(for_each_query(p.queries.len(), p.k, p.radius, |q, top| {
+    match &grid.table {
+        Table::Dense(t) => Ok(scan(p, &grid, t, &offsets, batches)),
+        Table::Sparse(t) => Ok(scan(p, &grid, t, &offsets, batches)),
+    }
+}
+
+/// Runs every query against the grid (monomorphised per table kind).
+fn scan<T: CellTable>(
+    p: &Problem,
+    grid: &Grid,
+    table: &T,
+    offsets: &[([i64; 3], f64)],
+    batches: u64,
+) -> Neighbours {
+    let slack_abs = grid.cell * 1e-6;
+    let [_, d1, d2] = grid.dims;
+    // Key step of each offset, valid whenever the offset cell is inside the grid.
+    let steps: Vec<(i64, f64, [i64; 3])> = offsets
+        .iter()
+        .map(|(o, c)| ((o[0] * d1 + o[1]) * d2 + o[2], *c, *o))
+        .collect();
+    let reach = max_offset(offsets);
+
+    let run = |q: usize, top: &mut TopK| {
         let query = &p.queries[q];
         let b = p.query_batch.map_or(0, |b| b[q] as u64);
         if b >= batches {
             return;
         }
-        let c = cell_of(query, &grid.origin, grid.cell);
-        // Squared distance from the query to the slab of cell c+d, per axis.
-        let mut gap = [[f64::INFINITY; SPAN]; 3];
+        let c = cell_of(query, &grid.origin, grid.inv_cell);
+        let mut e2 = 0.0;
         for a in 0..3 {
-            let qa = query[a] as f64;
-            for (slot, d) in (-(rings as i64)..=rings as i64).enumerate() {
-                let ci = c[a] + d;
-                if ci < 0 || ci >= grid.dims[a] {
-                    continue;
-                }
-                let lo = grid.origin[a] + ci as f64 * grid.cell;
-                let hi = lo + grid.cell;
-                let g = (lo - qa).max(qa - hi).max(0.0);
-                gap[a][slot] = g * g;
-            }
+            let centre = grid.origin[a] + (c[a] as f64 + 0.5) * grid.cell;
+            e2 += (query[a] as f64 - centre).powi(2);
         }
-        let limit = |bound: f32| {
-            let b = bound as f64 * (1.0 + SLACK) + slack_abs;
-            b * b
+        let e = e2.sqrt() * grid.inv_cell;
+        let limit = |bound: f32| (bound as f64 * (1.0 + SLACK) + slack_abs) * grid.inv_cell;
+        let mut bound = limit(top.bound());
+        // Away from the grid's faces no offset can leave it: skip the per-axis checks.
+        let interior = (0..3).all(|a| c[a] >= reach && c[a] + reach < grid.dims[a]);
+        let base = if interior {
+            key_of(b, c.map(|v| v as u64), &grid.dims) as i64
+        } else {
+            0
         };
-        let mut bound2 = limit(top.bound());
-        let r = rings as i64;
-        for m in 0..=rings {
-            if m >= 1 {
-                let ring_min = (m - 1) as f64 * grid.cell;
-                if ring_min * ring_min > bound2 {
-                    break;
-                }
+        for &(step, centre_dist, o) in &steps {
+            if centre_dist - e > bound {
+                break;
             }
-            for o in &offsets[ring_start[m]..ring_start[m + 1]] {
-                let (sx, sy, sz) = (
-                    (o[0] + r) as usize,
-                    (o[1] + r) as usize,
-                    (o[2] + r) as usize,
-                );
-                let lb2 = gap[0][sx] + gap[1][sy] + gap[2][sz];
-                if lb2 > bound2 {
+            let key = if interior {
+                (base + step) as u64
+            } else {
+                let cc = [c[0] + o[0], c[1] + o[1], c[2] + o[2]];
+                if (0..3).any(|a| cc[a] < 0 || cc[a] >= grid.dims[a]) {
                     continue;
                 }
-                let cc = [
-                    (c[0] + o[0]) as u64,
-                    (c[1] + o[1]) as u64,
-                    (c[2] + o[2]) as u64,
-                ];
-                for j in grid.table.range(key_of(b, cc, &grid.dims)) {
-                    top.offer(distance(query, &grid.points[j]), grid.index[j] as i64);
-                }
-                if top.is_full() {
-                    bound2 = limit(top.bound());
-                }
+                key_of(b, cc.map(|v| v as u64), &grid.dims)
+            };
+            for j in table.range(key) {
+                let index = grid.index.as_ref().map_or(j, |ix| ix[j] as usize);
+                top.offer_squared(squared_distance(query, &grid.points[j]), index as i64);
+            }
+            if top.is_full() {
+                bound = limit(top.bound());
             }
         }
-    }))
+    };
+
+    // Visit queries in cell order so that neighbouring queries share cache lines.
+    let query_cells: Vec<u64> = collect_advised(p.queries.par_iter().enumerate().map(|(q, x)| {
+        let b = p.query_batch.map_or(0, |b| b[q] as u64).min(batches);
+        let c = cell_of(x, &grid.origin, grid.inv_cell);
+        let cc = [0, 1, 2].map(|a| c[a].clamp(0, grid.dims[a] - 1) as u64);
+        key_of(b, cc, &grid.dims)
+    }));
+    if is_sorted(&query_cells) {
+        drop(query_cells);
+        return for_each_query(p.queries.len(), p.k, p.radius, run);
+    }
+    let visit = argsort_keys(&query_cells, key_of(batches + 1, [0; 3], &grid.dims));
+    drop(query_cells);
+    for_each_query_in_order(&visit, p.k, p.radius, run)
 }
 
 #[cfg(test)]
@@ -256,10 +382,13 @@ mod tests {
     use super::*;
 
     #[test]
-    fn ring_offsets_cover_the_cube_in_ring_order() {
-        let (o, rs) = ring_offsets(2);
-        assert_eq!(o.len(), 125);
-        assert_eq!(rs, vec![0, 1, 27, 125]);
+    fn offsets_are_ordered_by_centre_distance() {
+        let o = ordered_offsets(1.0);
+        // The centre cell, its 6 faces (0.5), 12 edges (0.71) and 8 corners (0.87).
+        assert_eq!(o.len(), 27);
+        assert_eq!(o[0], ([0, 0, 0], 0.0));
+        assert!(o.windows(2).all(|w| w[0].1 <= w[1].1));
+        assert_eq!(ordered_offsets(1.5).len(), 27 + 6);
     }
 
     #[test]

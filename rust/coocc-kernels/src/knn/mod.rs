@@ -12,7 +12,9 @@ pub mod kdtree;
 
 use rayon::prelude::*;
 
+use crate::alloc::filled;
 use crate::error::{require_finite, require_rows, KernelError, Result};
+use crate::sort::SharedMut;
 
 /// Which search structure to use. All give identical results.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -49,10 +51,23 @@ pub struct Problem<'a> {
 /// The one definition of distance: f32, summed in x, y, z order, then sqrt.
 #[inline(always)]
 pub fn distance(a: &[f32; 3], b: &[f32; 3]) -> f32 {
+    squared_distance(a, b).sqrt()
+}
+
+/// The square that [`distance`] takes the root of.
+#[inline(always)]
+pub fn squared_distance(a: &[f32; 3], b: &[f32; 3]) -> f32 {
     let dx = a[0] - b[0];
     let dy = a[1] - b[1];
     let dz = a[2] - b[2];
-    (dx * dx + dy * dy + dz * dz).sqrt()
+    dx * dx + dy * dy + dz * dz
+}
+
+/// A squared distance above which `sqrt` certainly exceeds `bound` (the root is
+/// monotone; the small margin absorbs rounding), so the root need not be taken.
+#[inline]
+fn square_cutoff(bound: f32) -> f32 {
+    (bound as f64 * bound as f64 * (1.0 + 1e-6)) as f32
 }
 
 /// A query's output row kept sorted by `(distance, index)`; holds at most `k`.
@@ -61,6 +76,8 @@ pub(crate) struct TopK<'a> {
     idx: &'a mut [i64],
     len: usize,
     radius: f32,
+    /// `square_cutoff(self.bound())`, kept up to date.
+    cutoff_sq: f32,
 }
 
 impl<'a> TopK<'a> {
@@ -72,6 +89,16 @@ impl<'a> TopK<'a> {
             idx,
             len: 0,
             radius,
+            cutoff_sq: square_cutoff(radius),
+        }
+    }
+
+    /// Offers a candidate by its squared distance: the root is only taken when it can
+    /// matter, and the result is exactly that of `offer(d2.sqrt(), i)`.
+    #[inline]
+    pub(crate) fn offer_squared(&mut self, d2: f32, i: i64) {
+        if d2 <= self.cutoff_sq {
+            self.offer(d2.sqrt(), i);
         }
     }
 
@@ -117,6 +144,9 @@ impl<'a> TopK<'a> {
         }
         self.dist[pos] = d;
         self.idx[pos] = i;
+        if self.len == k {
+            self.cutoff_sq = square_cutoff(self.dist[k - 1]);
+        }
     }
 }
 
@@ -130,8 +160,8 @@ pub(crate) fn for_each_query<F>(
 where
     F: Fn(usize, &mut TopK) + Sync,
 {
-    let mut indices = vec![-1i64; num_queries * k];
-    let mut distances = vec![f32::INFINITY; num_queries * k];
+    let mut indices = filled(num_queries * k, -1i64);
+    let mut distances = filled(num_queries * k, f32::INFINITY);
     distances
         .par_chunks_mut(k)
         .zip(indices.par_chunks_mut(k))
@@ -141,6 +171,48 @@ where
             let mut top = TopK::new(d, i, radius);
             per_query(q, &mut top);
         });
+    Neighbours {
+        k,
+        indices,
+        distances,
+    }
+}
+
+/// Like [`for_each_query`], visiting the queries in `order` (a permutation chosen for
+/// memory locality); each result still lands in its query's row.
+pub(crate) fn for_each_query_in_order<F>(
+    order: &[u32],
+    k: usize,
+    radius: f32,
+    per_query: F,
+) -> Neighbours
+where
+    F: Fn(usize, &mut TopK) + Sync,
+{
+    let n = order.len();
+    let mut indices = filled(n * k, -1i64);
+    let mut distances = filled(n * k, f32::INFINITY);
+    let (ip, dp) = (
+        SharedMut(indices.as_mut_ptr()),
+        SharedMut(distances.as_mut_ptr()),
+    );
+    order.par_chunks(256).for_each_init(
+        || (vec![0f32; k], vec![0i64; k]),
+        |(d, i), chunk| {
+            for &q in chunk {
+                let q = q as usize;
+                let mut top = TopK::new(d, i, radius);
+                per_query(q, &mut top);
+                for j in 0..k {
+                    // SAFETY: `order` is a permutation, so row q is written once.
+                    unsafe {
+                        dp.write(q * k + j, d[j]);
+                        ip.write(q * k + j, i[j]);
+                    }
+                }
+            }
+        },
+    );
     Neighbours {
         k,
         indices,
@@ -272,9 +344,11 @@ pub fn problem<'a>(
 
 /// Whether every coordinate is within 1e-3 of an integer (voxel coordinates).
 fn near_integer(points: &[[f32; 3]]) -> bool {
-    points
-        .par_iter()
-        .all(|p| p.iter().all(|v| (v - v.round()).abs() <= 1e-3))
+    points.par_chunks(1 << 12).all(|c| {
+        c.iter()
+            .flatten()
+            .fold(true, |acc, v| acc & ((v - v.round()).abs() <= 1e-3))
+    })
 }
 
 /// What to search for: `k` neighbours within `radius`, with which backend.

@@ -1,0 +1,49 @@
+//! Large buffers. A fresh allocation of tens of MB costs one page fault per 4 KiB on
+//! first touch, which on virtual machines rivals the kernels themselves. On Linux we ask
+//! for transparent huge pages (`MADV_HUGEPAGE`) before the first write, so that the
+//! same buffer faults in 2 MiB steps.
+
+use rayon::prelude::*;
+
+/// Below this size the allocator's own reuse is good enough.
+const ADVISE_MIN_BYTES: usize = 4 << 20;
+
+/// An empty vector with room for `len` elements, advised for huge pages.
+pub fn advised_vec<T>(len: usize) -> Vec<T> {
+    let v: Vec<T> = Vec::with_capacity(len);
+    let bytes = len * std::mem::size_of::<T>();
+    #[cfg(target_os = "linux")]
+    if bytes >= ADVISE_MIN_BYTES {
+        let page = 4096usize;
+        let start = v.as_ptr() as usize;
+        let aligned = start.div_ceil(page) * page;
+        let end = start + bytes;
+        if end > aligned {
+            // SAFETY: the range lies inside the allocation just made; MADV_HUGEPAGE is
+            // a hint that never changes the contents, and failure is harmless.
+            unsafe {
+                libc::madvise(
+                    aligned as *mut libc::c_void,
+                    end - aligned,
+                    libc::MADV_HUGEPAGE,
+                );
+            }
+        }
+    }
+    let _ = bytes;
+    v
+}
+
+/// `len` copies of `value`, written in parallel into an advised buffer.
+pub fn filled<T: Copy + Send + Sync>(len: usize, value: T) -> Vec<T> {
+    let mut v = advised_vec(len);
+    rayon::iter::repeat_n(value, len).collect_into_vec(&mut v);
+    v
+}
+
+/// Collects an indexed parallel iterator into an advised buffer.
+pub fn collect_advised<T: Send, I: IndexedParallelIterator<Item = T>>(it: I) -> Vec<T> {
+    let mut v = advised_vec(it.len());
+    it.collect_into_vec(&mut v);
+    v
+}
