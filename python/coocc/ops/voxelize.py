@@ -54,6 +54,8 @@ def grid_shape(voxel_size: Sequence[float], pc_range: Sequence[float]) -> tuple[
     dims = tuple(math.floor((r[a + 3] - r[a]) / vs[a] + 0.5) for a in range(3))
     if any(d < 1 for d in dims):
         raise ValueError(f"argument 'voxel_size': larger than the range extent ({dims})")
+    if max(dims) > 2**24:
+        raise ValueError(f"argument 'voxel_size': more than 2^24 voxels on an axis ({dims})")
     if dims[0] * dims[1] * dims[2] >= 2**62:
         raise ValueError(f"argument 'voxel_size': a grid of {dims} voxels has more than 2^62 cells")
     return (dims[0], dims[1], dims[2])

@@ -2,6 +2,10 @@
 use coocc_kernels::knn::{knn_radius, Backend, KnnParams};
 use std::time::Instant;
 
+// The allocator the Python module uses (buffers are reused rather than re-faulted).
+#[global_allocator]
+static ALLOCATOR: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
+
 fn main() {
     let mut s = 1u64;
     let mut rnd = move || {

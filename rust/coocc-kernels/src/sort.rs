@@ -9,7 +9,6 @@ use crate::alloc::{advised_vec, collect_advised};
 /// Keys equal to this value are left out of the result (points outside a grid).
 pub const SKIP: u64 = u64::MAX;
 
-const BUCKET_BITS: u32 = 12;
 const MIN_CHUNK: usize = 1 << 15;
 
 /// A raw pointer that may cross threads; every use writes disjoint positions.
@@ -39,22 +38,21 @@ pub fn argsort_keys(keys: &[u64], key_bound: u64) -> Vec<u32> {
 
 /// Like [`argsort_keys`], also returning the sorted keys.
 ///
-/// `key_bound` is an exclusive upper bound of the kept keys. Runs as one parallel
-/// counting pass on the high bits of the key (which preserves index order inside each
-/// bucket) followed by independent sorts of the buckets.
+/// `key_bound` is an exclusive upper bound of the kept keys. Keys of up to 32 bits are
+/// packed with their index into one u64 and put through a parallel LSD radix sort
+/// (stable passes of at most 12 bits: per-chunk histograms, then each chunk scatters
+/// its elements in order), so the result is the same for any thread count. Wider keys
+/// fall back to a comparison sort of (key, index) pairs.
 pub fn sort_keys(keys: &[u64], key_bound: u64) -> Sorted {
     assert!(keys.len() < u32::MAX as usize, "sort_keys: too many keys");
-    let n = keys.len();
-    if n == 0 || key_bound == 0 {
+    if keys.is_empty() || key_bound == 0 {
         return Sorted {
             order: Vec::new(),
             keys: Vec::new(),
         };
     }
     let key_bits = 64 - (key_bound - 1).leading_zeros();
-    let shift = key_bits.saturating_sub(BUCKET_BITS);
-    if shift > 32 {
-        // Key space too wide to pack (key low bits, index) into one u64.
+    if key_bits > 32 {
         let mut pairs: Vec<(u64, u32)> = keys
             .par_iter()
             .enumerate()
@@ -66,91 +64,92 @@ pub fn sort_keys(keys: &[u64], key_bound: u64) -> Sorted {
         let keys = collect_advised(pairs.par_iter().map(|p| p.0));
         return Sorted { order, keys };
     }
-    let n_buckets = (((key_bound - 1) >> shift) + 1) as usize;
-    let chunk = MIN_CHUNK.max(n.div_ceil(4 * rayon::current_num_threads().max(1)));
+    let chunk = MIN_CHUNK.max(keys.len().div_ceil(rayon::current_num_threads().max(1)));
+    // Keep the valid keys, packed as (key << 32 | index), in index order.
+    let kept: Vec<usize> = keys
+        .par_chunks(chunk)
+        .map(|c| c.iter().filter(|&&k| k != SKIP).count())
+        .collect();
+    let total: usize = kept.iter().sum();
+    let mut packed: Vec<u64> = advised_vec(total);
+    {
+        let out = SharedMut(packed.as_mut_ptr());
+        let starts: Vec<usize> = kept
+            .iter()
+            .scan(0, |acc, &n| {
+                let s = *acc;
+                *acc += n;
+                Some(s)
+            })
+            .collect();
+        keys.par_chunks(chunk)
+            .zip(starts.into_par_iter())
+            .enumerate()
+            .for_each(|(ci, (c, mut pos))| {
+                for (j, &k) in c.iter().enumerate() {
+                    if k != SKIP {
+                        // SAFETY: chunk ci owns positions starts[ci]..starts[ci] + kept[ci].
+                        unsafe { out.write(pos, (k << 32) | (ci * chunk + j) as u64) };
+                        pos += 1;
+                    }
+                }
+            });
+        // SAFETY: all `total` slots were written.
+        unsafe { packed.set_len(total) };
+    }
+    let passes = key_bits.div_ceil(RADIX_BITS).max(1);
+    let digit_bits = key_bits.div_ceil(passes);
+    let mut scratch: Vec<u64> = advised_vec(total);
+    // SAFETY: every slot is written by the first scatter before it is read.
+    unsafe { scratch.set_len(total) };
+    for pass in 0..passes {
+        let shift = 32 + pass * digit_bits;
+        radix_pass(&packed, &mut scratch, shift, digit_bits, chunk);
+        std::mem::swap(&mut packed, &mut scratch);
+    }
+    drop(scratch);
+    let order = collect_advised(packed.par_iter().map(|&v| v as u32));
+    let keys = collect_advised(packed.par_iter().map(|&v| v >> 32));
+    Sorted { order, keys }
+}
 
-    // Per-chunk histograms of the bucket ids.
-    let histograms: Vec<Vec<u32>> = keys
+/// Largest digit of one radix pass (4096 buckets).
+const RADIX_BITS: u32 = 12;
+
+/// One stable counting pass on the digit at `shift`: `src` → `dst`.
+fn radix_pass(src: &[u64], dst: &mut [u64], shift: u32, bits: u32, chunk: usize) {
+    let buckets = 1usize << bits;
+    let mask = (buckets - 1) as u64;
+    let histograms: Vec<Vec<usize>> = src
         .par_chunks(chunk)
         .map(|c| {
-            let mut h = vec![0u32; n_buckets];
-            for &k in c {
-                if k != SKIP {
-                    h[(k >> shift) as usize] += 1;
-                }
+            let mut h = vec![0usize; buckets];
+            for &v in c {
+                h[((v >> shift) & mask) as usize] += 1;
             }
             h
         })
         .collect();
-    // Bucket starts, then each chunk's first slot inside each bucket.
-    let mut bucket_start = vec![0usize; n_buckets + 1];
-    for b in 0..n_buckets {
-        let total: usize = histograms.iter().map(|h| h[b] as usize).sum();
-        bucket_start[b + 1] = bucket_start[b] + total;
-    }
-    let kept = bucket_start[n_buckets];
-    let mut chunk_offsets: Vec<Vec<usize>> = Vec::with_capacity(histograms.len());
-    let mut running = bucket_start[..n_buckets].to_vec();
-    for h in &histograms {
-        chunk_offsets.push(running.clone());
-        for b in 0..n_buckets {
-            running[b] += h[b] as usize;
+    // Digit-major, chunk-minor offsets keep the pass stable.
+    let mut offsets = vec![vec![0usize; buckets]; histograms.len()];
+    let mut running = 0usize;
+    for d in 0..buckets {
+        for (c, h) in histograms.iter().enumerate() {
+            offsets[c][d] = running;
+            running += h[d];
         }
     }
-
-    let low_mask = if shift == 0 { 0 } else { (1u64 << shift) - 1 };
-    let mut packed: Vec<u64> = advised_vec(kept);
-    let out = SharedMut(packed.as_mut_ptr());
-    keys.par_chunks(chunk)
-        .zip(chunk_offsets.into_par_iter())
-        .enumerate()
-        .for_each(|(ci, (c, mut offsets))| {
-            let base = ci * chunk;
-            for (j, &k) in c.iter().enumerate() {
-                if k != SKIP {
-                    let b = (k >> shift) as usize;
-                    // SAFETY: the offsets of different chunks and buckets are disjoint
-                    // ranges of `packed` (within its capacity), from the same histograms.
-                    unsafe { out.write(offsets[b], ((k & low_mask) << 32) | (base + j) as u64) };
-                    offsets[b] += 1;
-                }
+    let out = SharedMut(dst.as_mut_ptr());
+    src.par_chunks(chunk)
+        .zip(offsets.into_par_iter())
+        .for_each(|(c, mut off)| {
+            for &v in c {
+                let d = ((v >> shift) & mask) as usize;
+                // SAFETY: the offset ranges of (digit, chunk) pairs are disjoint.
+                unsafe { out.write(off[d], v) };
+                off[d] += 1;
             }
         });
-    // SAFETY: every one of the `kept` slots was written above.
-    unsafe { packed.set_len(kept) };
-
-    // Sort each bucket by (low key bits, index), then unpack order and keys.
-    let mut order: Vec<u32> = advised_vec(kept);
-    let mut sorted_keys: Vec<u64> = advised_vec(kept);
-    // SAFETY: u32/u64 have no invalid bit patterns; every slot is written below.
-    unsafe {
-        order.set_len(kept);
-        sorted_keys.set_len(kept);
-    }
-    let mut jobs = Vec::with_capacity(n_buckets);
-    let (mut rest_p, mut rest_o, mut rest_k) =
-        (&mut packed[..], &mut order[..], &mut sorted_keys[..]);
-    for b in 0..n_buckets {
-        let len = bucket_start[b + 1] - bucket_start[b];
-        let (p, tp) = rest_p.split_at_mut(len);
-        let (o, to) = rest_o.split_at_mut(len);
-        let (k, tk) = rest_k.split_at_mut(len);
-        jobs.push((b as u64, p, o, k));
-        (rest_p, rest_o, rest_k) = (tp, to, tk);
-    }
-    jobs.into_par_iter()
-        .with_min_len(8)
-        .for_each(|(b, p, o, k)| {
-            p.sort_unstable();
-            for ((v, oi), ki) in p.iter().zip(o.iter_mut()).zip(k.iter_mut()) {
-                *oi = *v as u32;
-                *ki = (b << shift) | (v >> 32);
-            }
-        });
-    Sorted {
-        order,
-        keys: sorted_keys,
-    }
 }
 
 #[cfg(test)]

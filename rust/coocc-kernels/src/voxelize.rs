@@ -5,8 +5,9 @@
 
 use rayon::prelude::*;
 
+use crate::alloc::advised_vec;
 use crate::error::{require_finite, require_rows, KernelError, Result};
-use crate::sort::{argsort_keys, SharedMut, SKIP};
+use crate::sort::{sort_keys, SharedMut, Sorted, SKIP};
 
 /// A regular voxel grid over an axis-aligned range.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -15,6 +16,10 @@ pub struct VoxelGrid {
     pub voxel_size: [f64; 3],
     /// Number of voxels per axis, `round((hi - lo) / voxel_size)`.
     pub dims: [u64; 3],
+    /// The same in the forms the per-point index needs (f32 arithmetic, f64 bounds).
+    lo32: [f32; 3],
+    size32: [f32; 3],
+    dims64: [f64; 3],
 }
 
 impl VoxelGrid {
@@ -55,10 +60,11 @@ impl VoxelGrid {
                     ),
                 ));
             }
-            if n > (1u64 << 31) as f64 {
+            // Indices stay exact in f32 arithmetic below 2^24.
+            if n > (1u64 << 24) as f64 {
                 return Err(KernelError::too_large(
                     "voxel_size",
-                    format!("axis {a}: {n} voxels per axis exceeds 2^31"),
+                    format!("axis {a}: {n} voxels per axis exceeds 2^24"),
                 ));
             }
             dims[a] = n as u64;
@@ -78,6 +84,9 @@ impl VoxelGrid {
             lo: [pc_range[0], pc_range[1], pc_range[2]],
             voxel_size,
             dims,
+            lo32: [pc_range[0] as f32, pc_range[1] as f32, pc_range[2] as f32],
+            size32: voxel_size.map(|v| v as f32),
+            dims64: dims.map(|d| d as f64),
         })
     }
 
@@ -87,14 +96,56 @@ impl VoxelGrid {
     #[inline]
     pub fn index_of(&self, p: &[f32]) -> Option<[u64; 3]> {
         let mut out = [0u64; 3];
+        let mut inside = true;
         for a in 0..3 {
-            let f = ((p[a] - self.lo[a] as f32) / self.voxel_size[a] as f32).floor();
-            if !(f >= 0.0 && (f as f64) < self.dims[a] as f64) {
-                return None;
-            }
-            out[a] = f as u64;
+            let f = ((p[a] - self.lo32[a]) / self.size32[a]).floor();
+            inside &= f >= 0.0 && (f as f64) < self.dims64[a];
+            // Signed conversion is one instruction; the value is checked above.
+            out[a] = f as i64 as u64;
         }
-        Some(out)
+        inside.then_some(out)
+    }
+
+    /// The `(batch, x, y, z)` key of every point, [`SKIP`] outside the grid: the same
+    /// arithmetic as [`Self::index_of`], arranged in blocks of columns so that the
+    /// compiler vectorises the divisions and comparisons.
+    pub fn keys(&self, points: &[f32], num_features: usize, batch: Option<&[i64]>) -> Vec<u64> {
+        const BLOCK: usize = 64;
+        let cells = self.num_cells();
+        let [_, dy, dz] = self.dims;
+        let mut keys: Vec<u64> = advised_vec(points.len() / num_features);
+        // SAFETY: every slot is written below (chunks cover the whole vector).
+        unsafe { keys.set_len(points.len() / num_features) };
+        keys.par_chunks_mut(BLOCK)
+            .zip(points.par_chunks(BLOCK * num_features))
+            .enumerate()
+            .for_each(|(blk, (out, rows))| {
+                let n = out.len();
+                let mut idx = [[0i32; BLOCK]; 3];
+                let mut inside = [true; BLOCK];
+                for a in 0..3 {
+                    let mut col = [0f32; BLOCK];
+                    for (j, c) in col.iter_mut().enumerate().take(n) {
+                        *c = rows[j * num_features + a];
+                    }
+                    let (lo, size, dim) = (self.lo32[a], self.size32[a], self.dims64[a] as f32);
+                    for j in 0..BLOCK {
+                        let f = ((col[j] - lo) / size).floor();
+                        inside[j] &= f >= 0.0 && f < dim;
+                        idx[a][j] = f as i32;
+                    }
+                }
+                for j in 0..n {
+                    out[j] = if inside[j] {
+                        let b = batch.map_or(0, |b| b[blk * BLOCK + j] as u64);
+                        let [x, y, z] = [0, 1, 2].map(|a| idx[a][j] as u64);
+                        b * cells + (x * dy + y) * dz + z
+                    } else {
+                        SKIP
+                    };
+                }
+            });
+        keys
     }
 
     pub fn num_cells(&self) -> u64 {
@@ -191,24 +242,17 @@ pub fn voxelize(
             KernelError::too_large("pc_range", "batch × grid cells overflows 64-bit keys")
         })?;
 
-    let [_, dy, dz] = grid.dims;
-    let keys: Vec<u64> = points
-        .par_chunks(num_features)
-        .enumerate()
-        .map(|(i, p)| match grid.index_of(p) {
-            None => SKIP,
-            Some([x, y, z]) => {
-                let b = batch.map_or(0, |b| b[i] as u64);
-                b * cells + (x * dy + y) * dz + z
-            }
-        })
-        .collect();
-    let order = argsort_keys(&keys, key_bound);
+    let keys = grid.keys(points, num_features, batch);
+    let Sorted {
+        order,
+        keys: sorted_keys,
+    } = sort_keys(&keys, key_bound);
+    drop(keys);
 
     // Segment boundaries of equal keys in sorted order.
-    let mut starts: Vec<usize> = Vec::new();
-    for (pos, &pi) in order.iter().enumerate() {
-        if pos == 0 || keys[pi as usize] != keys[order[pos - 1] as usize] {
+    let mut starts: Vec<usize> = Vec::with_capacity(order.len() / 2 + 1);
+    for (pos, &k) in sorted_keys.iter().enumerate() {
+        if pos == 0 || k != sorted_keys[pos - 1] {
             starts.push(pos);
         }
     }
@@ -254,12 +298,15 @@ pub fn voxelize(
                 let v = kept_voxels[out_v];
                 let members = &order[starts[v]..starts[v + 1]];
                 let kept = &members[..members.len().min(cap)];
-                let key = keys[kept[0] as usize];
-                let cell = key % cells;
-                *b = (key / cells) as i32;
-                c[0] = (cell / (dy * dz)) as i32;
-                c[1] = ((cell / dz) % dy) as i32;
-                c[2] = (cell % dz) as i32;
+                // Decode from the first point rather than dividing the key (u64 division is slow).
+                let first = kept[0] as usize;
+                let [x, y, z] = grid
+                    .index_of(&points[first * f..first * f + 3])
+                    .unwrap_or([0; 3]);
+                *b = batch.map_or(0, |b| b[first] as i32);
+                c[0] = x as i32;
+                c[1] = y as i32;
+                c[2] = z as i32;
                 *count = kept.len() as i32;
                 sum.fill(0.0);
                 mx.fill(f32::NEG_INFINITY);

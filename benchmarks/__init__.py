@@ -1,0 +1,1 @@
+"""Benchmarks: coocc side by side with its peers, in one process, as ratios."""

@@ -1,0 +1,113 @@
+"""Inputs of the DESIGN §5 benchmark cases, shared by the benchmarks and the tests.
+
+Voxel coordinates are produced the way the pipeline produces them (``nonzero`` of an
+occupancy volume, i.e. sorted), optionally shuffled; LiDAR points come in scan order
+(sweep, azimuth, beam) like a real spinning sensor's, from a simple scene.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class KnnCase:
+    name: str
+    grid: tuple[int, int, int]
+    n_refs: int
+    n_queries: int
+    k: int = 2
+    radius: float = 2.0
+
+
+KNN_CASES = [
+    KnnCase("100x100x8 grid, 60k cam / 15k lidar voxels", (100, 100, 8), 60_000, 15_000),
+    KnnCase("512x512x40 grid, 2.1M cam / 200k lidar voxels", (512, 512, 40), 2_100_000, 200_000),
+]
+
+
+def voxel_coordinates(
+    rng: np.random.Generator, grid: tuple[int, int, int], n: int, *, shuffled: bool = False
+) -> np.ndarray:
+    """(n, 3) float32 distinct voxel indices, in ``nonzero`` order unless shuffled."""
+    cells = int(np.prod(grid))
+    flat = np.sort(rng.choice(cells, size=n, replace=False))
+    if shuffled:
+        flat = rng.permutation(flat)
+    return np.stack(np.unravel_index(flat, grid), axis=1).astype(np.float32)
+
+
+def knn_inputs(case: KnnCase, seed: int = 0, *, shuffled: bool = False):
+    rng = np.random.default_rng(seed)
+    refs = voxel_coordinates(rng, case.grid, case.n_refs, shuffled=shuffled)
+    queries = voxel_coordinates(rng, case.grid, case.n_queries, shuffled=shuffled)
+    return queries, refs
+
+
+def uniform_points(n_refs: int, n_queries: int, k_target: float, seed: int = 0):
+    """Uniform float points in the unit cube and the radius holding ~k_target refs."""
+    rng = np.random.default_rng(seed)
+    refs = rng.random((n_refs, 3), dtype=np.float32)
+    queries = rng.random((n_queries, 3), dtype=np.float32)
+    radius = float((k_target / (n_refs * 4.0 / 3.0 * np.pi)) ** (1.0 / 3.0))
+    return queries, refs, radius
+
+
+def lidar_sweeps(
+    n_points: int = 340_000,
+    sweeps: int = 10,
+    beams: int = 32,
+    seed: int = 0,
+) -> np.ndarray:
+    """(n_points, 5) float32 [x, y, z, intensity, sweep time] from a spinning LiDAR.
+
+    The scene: flat ground 1.8 m below the sensor and walls (buildings, vehicles) at
+    azimuth-dependent ranges; the ego moves 0.5 m forward per sweep. Points are in
+    scan order — sweep, azimuth, beam — as a real sensor delivers them.
+    """
+    rng = np.random.default_rng(seed)
+    per_sweep = n_points // sweeps
+    n_az = per_sweep // beams
+    elev = np.deg2rad(np.linspace(10.0, -30.0, beams))
+    az = np.linspace(-np.pi, np.pi, n_az, endpoint=False)
+    # Walls: a piecewise-constant range per azimuth sector, 6-45 m.
+    sectors = rng.uniform(6.0, 45.0, 72)
+    wall = sectors[((az + np.pi) / (2 * np.pi) * 72).astype(int) % 72]
+    out = []
+    for s in range(sweeps):
+        a, e = np.meshgrid(az, elev, indexing="ij")  # (n_az, beams): azimuth-major
+        ground = np.where(e < 0, 1.8 / np.maximum(np.tan(-e), 1e-6), np.inf)
+        horizontal = np.minimum(ground * np.cos(e), wall[:, None])
+        rng_noise = rng.normal(0.0, 0.02, a.shape)
+        r = horizontal / np.cos(e) + rng_noise
+        x = r * np.cos(e) * np.cos(a) - 0.5 * s
+        y = r * np.cos(e) * np.sin(a)
+        z = r * np.sin(e)
+        pts = np.stack(
+            [x, y, z, rng.random(a.shape), np.full(a.shape, -0.05 * s)], axis=-1
+        ).reshape(-1, 5)
+        out.append(pts)
+    pts = np.concatenate(out)
+    if len(pts) < n_points:
+        pts = np.concatenate([pts, pts[: n_points - len(pts)]])
+    return pts.astype(np.float32)
+
+
+def nuscenes_like_rig(n_cams: int = 6):
+    """(N, 3, 3) intrinsics and (N, 4, 4) cam_to_lidar of a nuScenes-like six-camera rig
+    at 1600×900 (DESIGN §4)."""
+    yaws = [0.0, 55.0, -55.0, 110.0, -110.0, 180.0][:n_cams]
+    ks, ts = [], []
+    for yaw in yaws:
+        f = 800.0 if yaw == 180.0 else 1266.0
+        ks.append([[f, 0.0, 816.0], [0.0, f, 491.0], [0.0, 0.0, 1.0]])
+        y = np.deg2rad(yaw)
+        fwd = np.array([np.cos(y), np.sin(y), 0.0])
+        left = np.array([-np.sin(y), np.cos(y), 0.0])
+        t = np.eye(4)
+        t[:3, :3] = np.stack([-left, [0.0, 0.0, -1.0], fwd], axis=1)
+        t[:3, 3] = [1.0 * np.cos(y), 1.0 * np.sin(y), 1.5]
+        ts.append(t)
+    return np.asarray(ks, np.float32), np.asarray(ts, np.float32)
