@@ -8,6 +8,7 @@
 
 use rayon::prelude::*;
 
+use crate::alloc::advised_vec;
 use crate::error::{require_finite, KernelError, Result};
 use crate::sort::SharedMut;
 
@@ -239,70 +240,85 @@ pub fn ray_samples(
     let f = cfg.downsample;
     let half = (f as f64 - 1.0) / 2.0;
 
-    let mut points = vec![0f32; rays * s_n * 3];
-    let mut deltas = vec![0f32; rays * s_n];
-    let mut directions = vec![0f32; rays * 3];
-    let mut depth_to_distance = vec![0f32; rays];
-    let mut origins = vec![0f32; rays * 3];
-    let mut valid = cfg.volume.map(|_| vec![false; rays * s_n]);
-    let mut grid = cfg.with_grid.then(|| vec![0f32; rays * s_n * 3]);
+    // Outputs are written once each, straight into fresh (huge-page advised) buffers:
+    // zero-filling ~100 MB first would cost as much as computing it.
+    let mut points: Vec<f32> = advised_vec(rays * s_n * 3);
+    let mut deltas: Vec<f32> = advised_vec(rays * s_n);
+    let mut directions: Vec<f32> = advised_vec(rays * 3);
+    let mut depth_to_distance: Vec<f32> = advised_vec(rays);
+    let mut origins: Vec<f32> = advised_vec(rays * 3);
+    let mut valid: Option<Vec<bool>> = cfg.volume.map(|_| advised_vec(rays * s_n));
+    let mut grid: Option<Vec<f32>> = cfg.with_grid.then(|| advised_vec(rays * s_n * 3));
     let volume_f32 = cfg.volume.map(|v| {
         let lo = [v[0] as f32, v[1] as f32, v[2] as f32];
         let hi = [v[3] as f32, v[4] as f32, v[5] as f32];
         let scale = [0, 1, 2].map(|a| (2.0 / (v[a + 3] - v[a])) as f32);
         (lo, hi, scale)
     });
+    let pts_ptr = SharedMut(points.as_mut_ptr());
+    let delta_ptr = SharedMut(deltas.as_mut_ptr());
+    let dir_ptr = SharedMut(directions.as_mut_ptr());
+    let scale_ptr = SharedMut(depth_to_distance.as_mut_ptr());
+    let origin_ptr = SharedMut(origins.as_mut_ptr());
     let valid_ptr = valid.as_mut().map(|v| SharedMut(v.as_mut_ptr()));
     let grid_ptr = grid.as_mut().map(|g| SharedMut(g.as_mut_ptr()));
 
-    points
-        .par_chunks_mut(s_n * 3)
-        .zip(deltas.par_chunks_mut(s_n))
-        .zip(directions.par_chunks_mut(3))
-        .zip(depth_to_distance.par_iter_mut())
-        .zip(origins.par_chunks_mut(3))
-        .enumerate()
-        .with_min_len(64)
-        .for_each(|(ray, ((((pts, dl), dir), scale), origin))| {
-            let cam = &cams[ray / (hd * wd)];
-            let (i, j) = ((ray / wd) % hd, ray % wd);
-            let (u, v) = ((j * f) as f64 + half, (i * f) as f64 + half);
-            let m = &cam.pixel_to_cam;
-            let dc = [0, 1, 2].map(|r| m[r * 3] * u + m[r * 3 + 1] * v + m[r * 3 + 2]);
-            let dc = dc.map(|x| x / dc[2]);
-            let r = &cam.rot;
-            let dlid =
-                [0, 1, 2].map(|a| r[a * 3] * dc[0] + r[a * 3 + 1] * dc[1] + r[a * 3 + 2] * dc[2]);
-            let norm = (dlid[0] * dlid[0] + dlid[1] * dlid[1] + dlid[2] * dlid[2]).sqrt();
-            let d32 = dlid.map(|x| x as f32);
-            let norm32 = norm as f32;
-            *scale = norm32;
+    (0..rays).into_par_iter().with_min_len(64).for_each(|ray| {
+        let cam = &cams[ray / (hd * wd)];
+        let (i, j) = ((ray / wd) % hd, ray % wd);
+        let (u, v) = ((j * f) as f64 + half, (i * f) as f64 + half);
+        let m = &cam.pixel_to_cam;
+        let dc = [0, 1, 2].map(|r| m[r * 3] * u + m[r * 3 + 1] * v + m[r * 3 + 2]);
+        let dc = dc.map(|x| x / dc[2]);
+        let r = &cam.rot;
+        let dlid =
+            [0, 1, 2].map(|a| r[a * 3] * dc[0] + r[a * 3 + 1] * dc[1] + r[a * 3 + 2] * dc[2]);
+        let norm = (dlid[0] * dlid[0] + dlid[1] * dlid[1] + dlid[2] * dlid[2]).sqrt();
+        let d32 = dlid.map(|x| x as f32);
+        let norm32 = norm as f32;
+        // SAFETY: every index written below belongs to this ray only, lies within the
+        // capacity of its buffer, and every slot of every buffer is written by some ray.
+        unsafe {
+            scale_ptr.write(ray, norm32);
             for a in 0..3 {
-                dir[a] = (dlid[a] / norm) as f32;
-                origin[a] = cam.trans[a];
+                dir_ptr.write(ray * 3 + a, (dlid[a] / norm) as f32);
+                origin_ptr.write(ray * 3 + a, cam.trans[a]);
             }
             for s in 0..s_n {
+                let flat = ray * s_n + s;
                 let z = depths[s];
                 let p = [0, 1, 2].map(|a| cam.trans[a] + z * d32[a]);
-                pts[s * 3..s * 3 + 3].copy_from_slice(&p);
-                dl[s] = steps[s] * norm32;
+                for a in 0..3 {
+                    pts_ptr.write(flat * 3 + a, p[a]);
+                }
+                delta_ptr.write(flat, steps[s] * norm32);
                 if let Some((lo, hi, sc)) = volume_f32 {
-                    let flat = ray * s_n + s;
-                    let inside = (0..3).all(|a| p[a] >= lo[a] && p[a] < hi[a]);
-                    // SAFETY: sample `flat` belongs to this ray only.
-                    unsafe {
-                        if let Some(vp) = valid_ptr {
-                            vp.write(flat, inside);
-                        }
-                        if let Some(gp) = grid_ptr {
-                            for a in 0..3 {
-                                gp.write(flat * 3 + (2 - a), (p[a] - lo[a]) * sc[a] - 1.0);
-                            }
+                    if let Some(vp) = valid_ptr {
+                        vp.write(flat, (0..3).all(|a| p[a] >= lo[a] && p[a] < hi[a]));
+                    }
+                    if let Some(gp) = grid_ptr {
+                        for a in 0..3 {
+                            gp.write(flat * 3 + (2 - a), (p[a] - lo[a]) * sc[a] - 1.0);
                         }
                     }
                 }
             }
-        });
+        }
+    });
+    // SAFETY: all slots were written above.
+    unsafe {
+        points.set_len(rays * s_n * 3);
+        deltas.set_len(rays * s_n);
+        directions.set_len(rays * 3);
+        depth_to_distance.set_len(rays);
+        origins.set_len(rays * 3);
+        if let Some(v) = valid.as_mut() {
+            v.set_len(rays * s_n);
+        }
+        if let Some(g) = grid.as_mut() {
+            g.set_len(rays * s_n * 3);
+        }
+    }
 
     Ok(RaySamples {
         num_cameras: cams.len(),

@@ -5,7 +5,7 @@
 
 use rayon::prelude::*;
 
-use crate::alloc::advised_vec;
+use crate::alloc::{advised_vec, filled};
 use crate::error::{require_finite, require_rows, KernelError, Result};
 use crate::sort::{sort_keys, SharedMut, Sorted, SKIP};
 
@@ -275,13 +275,15 @@ pub fn voxelize(
     let cap = options.max_points_per_voxel.unwrap_or(usize::MAX);
     let f = num_features;
 
-    let mut point_voxel = vec![-1i64; n];
-    let mut coords = vec![0i32; m * 3];
-    let mut batch_out = vec![0i32; m];
-    let mut counts = vec![0i32; m];
-    let mut mean = vec![0f32; m * f];
-    let mut max = options.with_max.then(|| vec![0f32; m * f]);
-    let mut padded = options.max_points_per_voxel.map(|p| vec![0f32; m * p * f]);
+    let mut point_voxel = filled(n, -1i64);
+    let mut coords = filled(m * 3, 0i32);
+    let mut batch_out = filled(m, 0i32);
+    let mut counts = filled(m, 0i32);
+    let mut mean = filled(m * f, 0f32);
+    let mut max = options.with_max.then(|| filled(m * f, 0f32));
+    let mut padded = options
+        .max_points_per_voxel
+        .map(|p| filled(m * p * f, 0f32));
 
     let pv = SharedMut(point_voxel.as_mut_ptr());
     let max_ptr = max.as_mut().map(|v| SharedMut(v.as_mut_ptr()));

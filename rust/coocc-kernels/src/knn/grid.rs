@@ -72,6 +72,8 @@ struct Grid<'a> {
     /// refs were already in that order).
     points: Cow<'a, [[f32; 3]]>,
     index: Option<Vec<u32>>,
+    /// Every ref sits exactly on its cell's centre (voxel coordinates with cell = 1).
+    at_centres: bool,
 }
 
 /// Per-axis minimum and maximum of the points, in f64.
@@ -164,7 +166,16 @@ impl<'a> Grid<'a> {
             start.push(n as u32);
             Table::Sparse(SparseTable { keys: ks, start })
         };
+        let at_centres = p.refs.par_chunks(1 << 12).all(|c| {
+            c.iter().all(|r| {
+                (0..3).all(|a| {
+                    let t = (r[a] as f64 - origin[a]) * inv_cell;
+                    t - t.floor() == 0.5
+                })
+            })
+        });
         Ok(Self {
+            at_centres,
             origin,
             cell,
             inv_cell,
@@ -233,18 +244,33 @@ fn key_of(b: u64, c: [u64; 3], dims: &[i64; 3]) -> u64 {
 /// along the list, so a scan can stop at the first offset that exceeds the current k-th
 /// distance; for voxel coordinates (`e = 0`) the bound is exact.
 fn ordered_offsets(reach: f64) -> Vec<([i64; 3], f64)> {
+    offsets_by(reach, |o| {
+        o.iter()
+            .map(|v| (v.abs() as f64 - 0.5).max(0.0).powi(2))
+            .sum::<f64>()
+            .sqrt()
+    })
+}
+
+/// Cell offsets ordered by centre-to-centre distance `|o|`: when every ref sits on its
+/// cell's centre, a ref in cell `o` is at least `|o| − e` cells from the query — a
+/// tighter bound, so far fewer cells are visited.
+fn centre_offsets(reach: f64) -> Vec<([i64; 3], f64)> {
+    offsets_by(reach, |o| {
+        o.iter().map(|v| (*v as f64).powi(2)).sum::<f64>().sqrt()
+    })
+}
+
+fn offsets_by(reach: f64, dist: impl Fn(&[i64; 3]) -> f64) -> Vec<([i64; 3], f64)> {
     let m = (reach + 0.5).floor() as i64 + 1;
     let mut all = Vec::new();
     for dx in -m..=m {
         for dy in -m..=m {
             for dz in -m..=m {
                 let o = [dx, dy, dz];
-                let c: f64 = o
-                    .iter()
-                    .map(|v| (v.abs() as f64 - 0.5).max(0.0).powi(2))
-                    .sum();
-                if c.sqrt() <= reach + 1e-9 {
-                    all.push((o, c.sqrt()));
+                let d = dist(&o);
+                if d <= reach + 1e-9 {
+                    all.push((o, d));
                 }
             }
         }
@@ -289,8 +315,14 @@ pub fn search(p: &Problem, cell_size: Option<f32>) -> Result<Neighbours> {
     }
     let batches = num_batches(p) as u64;
     // Any match is within radius + (largest offset from a cell centre) of that centre.
-    let offsets = ordered_offsets(radius / cell + 3f64.sqrt() / 2.0);
+    let reach = radius / cell + 3f64.sqrt() / 2.0;
+    let offsets = ordered_offsets(reach);
     let grid = Grid::build(p, cell, batches, max_offset(&offsets))?;
+    let offsets = if grid.at_centres {
+        centre_offsets(reach)
+    } else {
+        offsets
+    };
 
     match &grid.table {
         Table::Dense(t) => Ok(scan(p, &grid, t, &offsets, batches)),
