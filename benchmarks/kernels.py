@@ -167,33 +167,105 @@ def spconv_generator(vs: float, rng: list[float], f: int, max_points: int, max_v
 
 def bench_knn(report: Report, repeat: int, quick: bool) -> None:
     for case in cases.KNN_CASES[:1] if quick else cases.KNN_CASES:
-        q, r = cases.knn_inputs(case)
-        k, rad = case.k, case.radius
-        ours = knn_radius(q, r, k, rad)
-        t_ours = median_ms(lambda: knn_radius(q, r, k, rad), repeat)
-        base = report.add(Row("knn_radius", case.name, "coocc (auto → grid)", t_ours, 1.0, "reference"))
-        ref_dist = ours.distances
+        bench_knn_case(report, case, repeat)
 
-        def add(impl: str, fn: Callable[[], np.ndarray], *, exact: bool, reps: int, scale: float = 1.0, n_q: int | None = None, note: str = "") -> Row:
-            res = fn()
-            t = median_ms(fn, reps) * scale
-            expect = ref_dist if n_q is None else ref_dist[:n_q]
-            return report.add(Row("knn_radius", case.name, impl, t, t / base.median_ms, same_distances(res, expect, exact=exact), note))
 
-        add("coocc kdtree backend", lambda: knn_radius(q, r, k, rad, backend="kdtree").distances, exact=True, reps=repeat)
-        qs, rs = cases.knn_inputs(case, shuffled=True)
-        shuffled = knn_radius(qs, rs, k, rad)
-        t_sh = median_ms(lambda: knn_radius(qs, rs, k, rad), repeat)
-        report.add(Row("knn_radius", case.name, "coocc (shuffled input order)", t_sh, t_sh / base.median_ms, "n/a", f"{len(shuffled.indices)} queries"))
-        tq, tr = torch.from_numpy(q), torch.from_numpy(r)
-        add("coocc torch twin (CPU)", lambda: knn_radius(tq, tr, k, rad, engine="torch").distances.numpy(), exact=True, reps=max(1, repeat // 3))
-        pyk = add("pykdtree build+query", lambda: pykdtree_knn(q, r, k, rad), exact=False, reps=max(1, repeat // 2))
-        add("scipy cKDTree(workers=-1)", lambda: scipy_knn(q, r, k, rad), exact=False, reps=max(1, repeat // 3))
-        add("numpy dense grid", lambda: numpy_dense_grid_knn(q, r, k, rad), exact=False, reps=max(1, repeat // 3))
-        n_sub = min(len(q), 2000)
-        scale = len(q) / n_sub
-        add("torch cdist brute force", lambda: torch_brute_knn(q[:n_sub], r, k, rad), exact=False, reps=1, scale=scale, n_q=n_sub, note="" if scale == 1 else f"extrapolated from {n_sub} queries")
-        report.targets.append({"target": f"knn {case.name}: >= 5x pykdtree", "value": pyk.ratio, "met": bool(pyk.ratio and pyk.ratio >= 5)})
+def bench_knn_case(report: Report, case: cases.KnnCase, repeat: int) -> None:
+    q, r = cases.knn_inputs(case)
+    k, rad = case.k, case.radius
+    ours = knn_radius(q, r, k, rad)
+    t_ours = median_ms(lambda: knn_radius(q, r, k, rad), repeat)
+    base = report.add(Row("knn_radius", case.name, "coocc (auto → grid)", t_ours, 1.0, "reference"))
+    ref_dist = ours.distances
+
+    def add(
+        impl: str,
+        fn: Callable[[], np.ndarray],
+        *,
+        exact: bool,
+        reps: int,
+        scale: float = 1.0,
+        n_q: int | None = None,
+        note: str = "",
+    ) -> Row:
+        res = fn()
+        t = median_ms(fn, reps) * scale
+        expect = ref_dist if n_q is None else ref_dist[:n_q]
+        return report.add(
+            Row(
+                "knn_radius",
+                case.name,
+                impl,
+                t,
+                t / base.median_ms,
+                same_distances(res, expect, exact=exact),
+                note,
+            )
+        )
+
+    add(
+        "coocc kdtree backend",
+        lambda: knn_radius(q, r, k, rad, backend="kdtree").distances,
+        exact=True,
+        reps=repeat,
+    )
+    qs, rs = cases.knn_inputs(case, shuffled=True)
+    shuffled = knn_radius(qs, rs, k, rad)
+    t_sh = median_ms(lambda: knn_radius(qs, rs, k, rad), repeat)
+    report.add(
+        Row(
+            "knn_radius",
+            case.name,
+            "coocc (shuffled input order)",
+            t_sh,
+            t_sh / base.median_ms,
+            "n/a",
+            f"{len(shuffled.indices)} queries",
+        )
+    )
+    tq, tr = torch.from_numpy(q), torch.from_numpy(r)
+    add(
+        "coocc torch twin (CPU)",
+        lambda: knn_radius(tq, tr, k, rad, engine="torch").distances.numpy(),
+        exact=True,
+        reps=max(1, repeat // 3),
+    )
+    pyk = add(
+        "pykdtree build+query",
+        lambda: pykdtree_knn(q, r, k, rad),
+        exact=False,
+        reps=max(1, repeat // 2),
+    )
+    add(
+        "scipy cKDTree(workers=-1)",
+        lambda: scipy_knn(q, r, k, rad),
+        exact=False,
+        reps=max(1, repeat // 3),
+    )
+    add(
+        "numpy dense grid",
+        lambda: numpy_dense_grid_knn(q, r, k, rad),
+        exact=False,
+        reps=max(1, repeat // 3),
+    )
+    n_sub = min(len(q), 2000)
+    scale = len(q) / n_sub
+    add(
+        "torch cdist brute force",
+        lambda: torch_brute_knn(q[:n_sub], r, k, rad),
+        exact=False,
+        reps=1,
+        scale=scale,
+        n_q=n_sub,
+        note="" if scale == 1 else f"extrapolated from {n_sub} queries",
+    )
+    report.targets.append(
+        {
+            "target": f"knn {case.name}: >= 5x pykdtree",
+            "value": pyk.ratio,
+            "met": bool(pyk.ratio and pyk.ratio >= 5),
+        }
+    )
 
 
 def bench_knn_kdtree(report: Report, repeat: int, quick: bool) -> None:
@@ -203,14 +275,48 @@ def bench_knn_kdtree(report: Report, repeat: int, quick: bool) -> None:
     name = f"{n_refs // 1000}k uniform refs, {n_q // 1000}k queries, k=8, r≈12 nbrs"
     ours = knn_radius(q, r, k, rad, backend="kdtree")
     t = median_ms(lambda: knn_radius(q, r, k, rad, backend="kdtree"), max(1, repeat // 2))
-    report.add(Row("knn_radius kdtree", name, "coocc kdtree backend", t, 1.0, "reference", f"mean found {float(ours.mask.sum(1).mean()):.1f}"))
+    report.add(
+        Row(
+            "knn_radius kdtree",
+            name,
+            "coocc kdtree backend",
+            t,
+            1.0,
+            "reference",
+            f"mean found {float(ours.mask.sum(1).mean()):.1f}",
+        )
+    )
     res = {}
-    for impl, fn in [("pykdtree build+query", lambda: pykdtree_knn(q, r, k, rad)), ("scipy cKDTree(workers=-1)", lambda: scipy_knn(q, r, k, rad))]:
+    for impl, fn in [
+        ("pykdtree build+query", lambda: pykdtree_knn(q, r, k, rad)),
+        ("scipy cKDTree(workers=-1)", lambda: scipy_knn(q, r, k, rad)),
+    ]:
         out = fn()
         tp = median_ms(fn, max(1, repeat // 3))
-        res[impl] = report.add(Row("knn_radius kdtree", name, impl, tp, tp / t, same_distances(out, ours.distances, exact=False)))
-    report.targets.append({"target": "kdtree backend >= pykdtree speed", "value": res["pykdtree build+query"].ratio, "met": res["pykdtree build+query"].ratio >= 1})
-    report.targets.append({"target": "kdtree backend >= 2x scipy cKDTree(workers=-1)", "value": res["scipy cKDTree(workers=-1)"].ratio, "met": res["scipy cKDTree(workers=-1)"].ratio >= 2})
+        res[impl] = report.add(
+            Row(
+                "knn_radius kdtree",
+                name,
+                impl,
+                tp,
+                tp / t,
+                same_distances(out, ours.distances, exact=False),
+            )
+        )
+    report.targets.append(
+        {
+            "target": "kdtree backend >= pykdtree speed",
+            "value": res["pykdtree build+query"].ratio,
+            "met": res["pykdtree build+query"].ratio >= 1,
+        }
+    )
+    report.targets.append(
+        {
+            "target": "kdtree backend >= 2x scipy cKDTree(workers=-1)",
+            "value": res["scipy cKDTree(workers=-1)"].ratio,
+            "met": res["scipy cKDTree(workers=-1)"].ratio >= 2,
+        }
+    )
 
 
 def bench_voxelize(report: Report, repeat: int, quick: bool) -> None:
@@ -220,17 +326,49 @@ def bench_voxelize(report: Report, repeat: int, quick: bool) -> None:
     name = f"{len(pts) // 1000}k LiDAR points (10 sweeps), 0.2 m, 512x512x40"
     dyn = voxelize(pts, vs, rng)
     t_dyn = median_ms(lambda: voxelize(pts, vs, rng), repeat)
-    report.add(Row("voxelize dynamic mean", name, "coocc", t_dyn, 1.0, "reference", f"{len(dyn.counts)} voxels"))
+    report.add(
+        Row(
+            "voxelize dynamic mean",
+            name,
+            "coocc",
+            t_dyn,
+            1.0,
+            "reference",
+            f"{len(dyn.counts)} voxels",
+        )
+    )
     tp = torch.from_numpy(pts)
     uniq, mean = torch_unique_voxelize(tp, vs, rng, dims)
-    ours_key = (dyn.coords[:, 0].astype(np.int64) * dims[1] + dyn.coords[:, 1]) * dims[2] + dyn.coords[:, 2]
-    agree = "same voxels, means 1e-6" if np.array_equal(uniq.numpy(), ours_key) and np.allclose(mean.numpy(), dyn.mean, atol=1e-5) else "differ"
+    ours_key = (dyn.coords[:, 0].astype(np.int64) * dims[1] + dyn.coords[:, 1]) * dims[
+        2
+    ] + dyn.coords[:, 2]
+    agree = (
+        "same voxels, means 1e-6"
+        if np.array_equal(uniq.numpy(), ours_key) and np.allclose(mean.numpy(), dyn.mean, atol=1e-5)
+        else "differ"
+    )
     t_t = median_ms(lambda: torch_unique_voxelize(tp, vs, rng, dims), repeat)
-    tu = report.add(Row("voxelize dynamic mean", name, "torch unique+index_add", t_t, t_t / t_dyn, agree))
+    tu = report.add(
+        Row("voxelize dynamic mean", name, "torch unique+index_add", t_t, t_t / t_dyn, agree)
+    )
     tw = voxelize(tp, vs, rng, engine="torch")
     t_tw = median_ms(lambda: voxelize(tp, vs, rng, engine="torch"), max(1, repeat // 2))
-    report.add(Row("voxelize dynamic mean", name, "coocc torch twin (CPU)", t_tw, t_tw / t_dyn, "identical" if np.array_equal(tw.coords.numpy(), dyn.coords) and np.array_equal(tw.mean.numpy(), dyn.mean) else "differ"))
-    report.targets.append({"target": "voxelize >= 4x torch unique+index_add", "value": tu.ratio, "met": tu.ratio >= 4})
+    report.add(
+        Row(
+            "voxelize dynamic mean",
+            name,
+            "coocc torch twin (CPU)",
+            t_tw,
+            t_tw / t_dyn,
+            "identical"
+            if np.array_equal(tw.coords.numpy(), dyn.coords)
+            and np.array_equal(tw.mean.numpy(), dyn.mean)
+            else "differ",
+        )
+    )
+    report.targets.append(
+        {"target": "voxelize >= 4x torch unique+index_add", "value": tu.ratio, "met": tu.ratio >= 4}
+    )
 
     mp, mv = 10, 120_000
     hard = voxelize(pts, vs, rng, max_points=mp, max_voxels=mv)
@@ -239,32 +377,72 @@ def bench_voxelize(report: Report, repeat: int, quick: bool) -> None:
     try:
         gen = spconv_generator(vs, rng, pts.shape[1], mp, mv)
     except ImportError:
-        report.add(Row("voxelize hard (10 pts, 120k voxels)", name, "spconv PointToVoxel (CPU)", float("nan"), None, "", "spconv not installed"))
+        report.add(
+            Row(
+                "voxelize hard (10 pts, 120k voxels)",
+                name,
+                "spconv PointToVoxel (CPU)",
+                float("nan"),
+                None,
+                "",
+                "spconv not installed",
+            )
+        )
         return
     vox, idx_zyx, num = gen(tp)
     sp_coords = idx_zyx.numpy()[:, ::-1].astype(np.int32)
     sp_mean = (vox.sum(1) / num[:, None]).numpy()
     order = np.lexsort(sp_coords.T[::-1])
-    same = np.array_equal(sp_coords[order], hard.coords) and np.allclose(sp_mean[order], hard.mean, atol=1e-5)
+    same = np.array_equal(sp_coords[order], hard.coords) and np.allclose(
+        sp_mean[order], hard.mean, atol=1e-5
+    )
     t_sp = median_ms(lambda: gen(tp), repeat)
-    sp = report.add(Row("voxelize hard (10 pts, 120k voxels)", name, "spconv PointToVoxel (CPU)", t_sp, t_sp / t_h, "same voxels, means 1e-5" if same else "differ"))
-    report.targets.append({"target": "voxelize >= 6x spconv PointToVoxel", "value": sp.ratio, "met": sp.ratio >= 6})
+    sp = report.add(
+        Row(
+            "voxelize hard (10 pts, 120k voxels)",
+            name,
+            "spconv PointToVoxel (CPU)",
+            t_sp,
+            t_sp / t_h,
+            "same voxels, means 1e-5" if same else "differ",
+        )
+    )
+    report.targets.append(
+        {"target": "voxelize >= 6x spconv PointToVoxel", "value": sp.ratio, "met": sp.ratio >= 6}
+    )
 
 
 def bench_rays(report: Report, repeat: int, quick: bool) -> None:
     k, t = cases.nuscenes_like_rig()
     hw = (448, 800) if quick else (896, 1600)
     rng = [-50.0, -50.0, -5.0, 50.0, 50.0, 3.0]
-    name = f"6 cams, {hw[0]}x{hw[1]}/16, n_s=112 ({6 * (hw[0] // 16) * (hw[1] // 16) * 112 / 1e6:.2f} M points)"
+    n_points = 6 * (hw[0] // 16) * (hw[1] // 16) * 112
+    name = f"6 cams, {hw[0]}x{hw[1]}/16, n_s=112 ({n_points / 1e6:.2f} M points)"
     ours = ray_samples(k, t, hw, pc_range=rng)
     t_o = median_ms(lambda: ray_samples(k, t, hw, pc_range=rng), repeat)
     report.add(Row("ray_samples (+valid, grid)", name, "coocc", t_o, 1.0, "reference"))
     tk, tt = torch.from_numpy(k), torch.from_numpy(t)
     twin = ray_samples(tk, tt, hw, pc_range=rng, engine="torch")
-    same = all(np.allclose(getattr(ours, f), getattr(twin, f).numpy(), rtol=1e-6, atol=1e-6) for f in ("points", "deltas", "grid")) and np.array_equal(ours.valid, twin.valid.numpy())
-    t_t = median_ms(lambda: ray_samples(tk, tt, hw, pc_range=rng, engine="torch"), max(1, repeat // 2))
-    tw = report.add(Row("ray_samples (+valid, grid)", name, "torch twin (CPU)", t_t, t_t / t_o, "same (1e-6)" if same else "differ"))
-    report.targets.append({"target": "ray_samples >= 4x torch twin", "value": tw.ratio, "met": tw.ratio >= 4})
+    same = all(
+        np.allclose(getattr(ours, f), getattr(twin, f).numpy(), rtol=1e-6, atol=1e-6)
+        for f in ("points", "deltas", "grid")
+    ) and np.array_equal(ours.valid, twin.valid.numpy())
+    t_t = median_ms(
+        lambda: ray_samples(tk, tt, hw, pc_range=rng, engine="torch"), max(1, repeat // 2)
+    )
+    tw = report.add(
+        Row(
+            "ray_samples (+valid, grid)",
+            name,
+            "torch twin (CPU)",
+            t_t,
+            t_t / t_o,
+            "same (1e-6)" if same else "differ",
+        )
+    )
+    report.targets.append(
+        {"target": "ray_samples >= 4x torch twin", "value": tw.ratio, "met": tw.ratio >= 4}
+    )
 
 
 THREAD_PROBE = """
@@ -286,13 +464,35 @@ def bench_threads(report: Report, repeat: int, quick: bool) -> None:
     times = {}
     for n in (1, 2):
         env = dict(os.environ, RAYON_NUM_THREADS=str(n))
-        out = subprocess.run([sys.executable, "-c", THREAD_PROBE, str(n_cases), str(repeat)], env=env, capture_output=True, text=True, check=True)
+        out = subprocess.run(
+            [sys.executable, "-c", THREAD_PROBE, str(n_cases), str(repeat)],
+            env=env,
+            capture_output=True,
+            text=True,
+            check=True,
+        )
         times[n] = json.loads(out.stdout)
     for name in times[1]:
         one, two = times[1][name], times[2][name]
-        report.add(Row("knn_radius threads", name, "coocc, 1 thread", one, one / two, "", "ratio = 1 thread / 2 threads"))
+        report.add(
+            Row(
+                "knn_radius threads",
+                name,
+                "coocc, 1 thread",
+                one,
+                one / two,
+                "",
+                "ratio = 1 thread / 2 threads",
+            )
+        )
         report.add(Row("knn_radius threads", name, "coocc, 2 threads", two, 1.0, ""))
-        report.targets.append({"target": f"knn {name}: 2 threads >= 1.6x 1 thread", "value": one / two, "met": one / two >= 1.6})
+        report.targets.append(
+            {
+                "target": f"knn {name}: 2 threads >= 1.6x 1 thread",
+                "value": one / two,
+                "met": one / two >= 1.6,
+            }
+        )
 
 
 def print_report(report: Report) -> None:
@@ -305,7 +505,9 @@ def print_report(report: Report) -> None:
             table.add_section()
         last_case = (row.job, row.case)
         ratio = "" if row.ratio is None else f"{row.ratio:.2f}x"
-        table.add_row(row.job, row.case, row.impl, f"{row.median_ms:.2f}", ratio, row.agrees, row.note)
+        table.add_row(
+            row.job, row.case, row.impl, f"{row.median_ms:.2f}", ratio, row.agrees, row.note
+        )
     console.print(table)
     targets = Table(title="targets (issue 2)")
     for col in ("target", "measured", "met"):
@@ -320,11 +522,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, help="also write the rows and targets here")
     parser.add_argument("--repeat", type=int, default=15, help="timed repetitions per row")
     parser.add_argument("--quick", action="store_true", help="small cases only (smoke test)")
-    parser.add_argument("--only", choices=["knn", "kdtree", "voxelize", "rays", "threads"], action="append")
+    parser.add_argument(
+        "--only", choices=["knn", "kdtree", "voxelize", "rays", "threads"], action="append"
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(os.cpu_count() or 1)
     report = Report()
-    jobs = {"knn": bench_knn, "kdtree": bench_knn_kdtree, "voxelize": bench_voxelize, "rays": bench_rays, "threads": bench_threads}
+    jobs = {
+        "knn": bench_knn,
+        "kdtree": bench_knn_kdtree,
+        "voxelize": bench_voxelize,
+        "rays": bench_rays,
+        "threads": bench_threads,
+    }
     for name, job in jobs.items():
         if args.only and name not in args.only:
             continue
@@ -333,8 +543,19 @@ def main(argv: list[str] | None = None) -> int:
     print_report(report)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        meta = {"machine": platform.platform(), "cpus": os.cpu_count(), "rayon_threads": _native.num_threads(), "torch": torch.__version__, "torch_threads": torch.get_num_threads()}
-        args.json.write_text(json.dumps({"meta": meta, "rows": [asdict(r) for r in report.rows], "targets": report.targets}, indent=2))
+        meta = {
+            "machine": platform.platform(),
+            "cpus": os.cpu_count(),
+            "rayon_threads": _native.num_threads(),
+            "torch": torch.__version__,
+            "torch_threads": torch.get_num_threads(),
+        }
+        args.json.write_text(
+            json.dumps(
+                {"meta": meta, "rows": [asdict(r) for r in report.rows], "targets": report.targets},
+                indent=2,
+            )
+        )
         console.print(f"wrote {args.json}")
     return 0
 

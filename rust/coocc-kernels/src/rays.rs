@@ -217,6 +217,8 @@ fn check_config(cfg: &RayConfig) -> Result<[usize; 2]> {
 
 /// Samples `n_samples` points on every pixel-centre ray of every camera.
 /// `intrinsics` is `(N, 3, 3)`, `cam_to_lidar` `(N, 4, 4)`, `post` `(N, 3, 3)`, row-major.
+// Several output buffers are indexed by the same axis; indices read clearest.
+#[allow(clippy::needless_range_loop)]
 pub fn ray_samples(
     intrinsics: &[f32],
     cam_to_lidar: &[f32],
