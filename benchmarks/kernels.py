@@ -103,8 +103,9 @@ def torch_brute_knn(q: np.ndarray, r: np.ndarray, k: int, radius: float) -> np.n
     """cdist + topk in query chunks; distances recomputed the kernels' way for checking."""
     tq, tr = torch.from_numpy(q), torch.from_numpy(r)
     out = []
-    for s in range(0, len(q), 1024):
-        d = torch.cdist(tq[s : s + 1024], tr)
+    step = max(1, (1 << 26) // max(1, len(r)))  # keep each distance block near 256 MB
+    for s in range(0, len(q), step):
+        d = torch.cdist(tq[s : s + step], tr)
         vals, _ = torch.topk(d, k, dim=1, largest=False)
         out.append(torch.where(vals <= radius * (1 + 1e-6), vals, torch.inf))
     return torch.cat(out).numpy()
@@ -248,7 +249,7 @@ def bench_knn_case(report: Report, case: cases.KnnCase, repeat: int) -> None:
         exact=False,
         reps=max(1, repeat // 3),
     )
-    n_sub = min(len(q), 2000)
+    n_sub = min(len(q), 2000 if len(r) <= 100_000 else 200)
     scale = len(q) / n_sub
     add(
         "torch cdist brute force",

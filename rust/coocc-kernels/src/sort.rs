@@ -97,6 +97,22 @@ pub fn sort_keys(keys: &[u64], key_bound: u64) -> Sorted {
         // SAFETY: all `total` slots were written.
         unsafe { packed.set_len(total) };
     }
+    radix_sort_packed(&mut packed, key_bound);
+    let order = collect_advised(packed.par_iter().map(|&v| v as u32));
+    let keys = collect_advised(packed.par_iter().map(|&v| v >> 32));
+    Sorted { order, keys }
+}
+
+/// Sorts `(key << 32) | index` values with `key < key_bound <= 2^32` by a parallel LSD
+/// radix sort on the key bits. Stable, so equal keys keep their input order, and the
+/// result does not depend on the thread count.
+pub fn radix_sort_packed(packed: &mut Vec<u64>, key_bound: u64) {
+    let total = packed.len();
+    if total < 2 || key_bound <= 1 {
+        return;
+    }
+    let key_bits = 64 - (key_bound - 1).leading_zeros();
+    let chunk = MIN_CHUNK.max(total.div_ceil(rayon::current_num_threads().max(1)));
     let passes = key_bits.div_ceil(RADIX_BITS).max(1);
     let digit_bits = key_bits.div_ceil(passes);
     let mut scratch: Vec<u64> = advised_vec(total);
@@ -104,13 +120,9 @@ pub fn sort_keys(keys: &[u64], key_bound: u64) -> Sorted {
     unsafe { scratch.set_len(total) };
     for pass in 0..passes {
         let shift = 32 + pass * digit_bits;
-        radix_pass(&packed, &mut scratch, shift, digit_bits, chunk);
-        std::mem::swap(&mut packed, &mut scratch);
+        radix_pass(packed, &mut scratch, shift, digit_bits, chunk);
+        std::mem::swap(packed, &mut scratch);
     }
-    drop(scratch);
-    let order = collect_advised(packed.par_iter().map(|&v| v as u32));
-    let keys = collect_advised(packed.par_iter().map(|&v| v >> 32));
-    Sorted { order, keys }
 }
 
 /// Largest digit of one radix pass (4096 buckets).

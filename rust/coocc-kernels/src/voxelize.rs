@@ -7,7 +7,7 @@ use rayon::prelude::*;
 
 use crate::alloc::{advised_vec, filled};
 use crate::error::{require_finite, require_rows, KernelError, Result};
-use crate::sort::{sort_keys, SharedMut, Sorted, SKIP};
+use crate::sort::{radix_sort_packed, sort_keys, SharedMut, Sorted, SKIP};
 
 /// A regular voxel grid over an axis-aligned range.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -110,11 +110,23 @@ impl VoxelGrid {
     /// arithmetic as [`Self::index_of`], arranged in blocks of columns so that the
     /// compiler vectorises the divisions and comparisons.
     pub fn keys(&self, points: &[f32], num_features: usize, batch: Option<&[i64]>) -> Vec<u64> {
+        self.keys_with(points, num_features, batch, |_, key| key)
+    }
+
+    /// [`Self::keys`], each passed through `emit(point index, key)` on the way out.
+    fn keys_with<T: Copy + Default + Send>(
+        &self,
+        points: &[f32],
+        num_features: usize,
+        batch: Option<&[i64]>,
+        emit: impl Fn(usize, u64) -> T + Sync,
+    ) -> Vec<T> {
         const BLOCK: usize = 64;
         let cells = self.num_cells();
         let [_, dy, dz] = self.dims;
-        let mut keys: Vec<u64> = advised_vec(points.len() / num_features);
-        // SAFETY: every slot is written below (chunks cover the whole vector).
+        let mut keys: Vec<T> = advised_vec(points.len() / num_features);
+        // SAFETY: T is plain data and every slot is written below (the chunks cover
+        // the whole vector) before anything reads it.
         unsafe { keys.set_len(points.len() / num_features) };
         keys.par_chunks_mut(BLOCK)
             .zip(points.par_chunks(BLOCK * num_features))
@@ -136,13 +148,15 @@ impl VoxelGrid {
                     }
                 }
                 for j in 0..n {
-                    out[j] = if inside[j] {
-                        let b = batch.map_or(0, |b| b[blk * BLOCK + j] as u64);
+                    let i = blk * BLOCK + j;
+                    let key = if inside[j] {
+                        let b = batch.map_or(0, |b| b[i] as u64);
                         let [x, y, z] = [0, 1, 2].map(|a| idx[a][j] as u64);
                         b * cells + (x * dy + y) * dz + z
                     } else {
                         SKIP
                     };
+                    out[j] = emit(i, key);
                 }
             });
         keys
@@ -183,6 +197,47 @@ pub struct Voxels {
     pub max: Option<Vec<f32>>,
     /// `(M, max_points, F)` kept points, zero padded, in hard mode.
     pub padded: Option<Vec<f32>>,
+}
+
+/// The points inside the grid as `(rank << 32) | point index`, sorted: ranks order
+/// voxels by `(batch, x, y, z)` and points of one voxel stay in input order.
+///
+/// When every key fits in 32 bits (always, without a large batch) the key itself is the
+/// rank: keys and indices are packed in the same pass that computes them, and a parallel
+/// LSD radix sort orders them; points outside the grid carry the key `key_bound` and
+/// sort to the end, where they are cut off. Wider keys go through [`sort_keys`] and are
+/// replaced by their rank among the distinct keys.
+fn group_points(
+    grid: &VoxelGrid,
+    points: &[f32],
+    f: usize,
+    batch: Option<&[i64]>,
+    key_bound: u64,
+) -> Vec<u64> {
+    if key_bound < u32::MAX as u64 {
+        let mut packed = grid.keys_with(points, f, batch, |i, key| {
+            let key = if key == SKIP { key_bound } else { key };
+            (key << 32) | i as u64
+        });
+        radix_sort_packed(&mut packed, key_bound + 1);
+        let inside = packed.partition_point(|&v| (v >> 32) < key_bound);
+        packed.truncate(inside);
+        return packed;
+    }
+    let keys = grid.keys(points, f, batch);
+    let Sorted {
+        order,
+        keys: sorted,
+    } = sort_keys(&keys, key_bound);
+    let mut rank = 0u64;
+    (0..order.len())
+        .map(|pos| {
+            if pos > 0 && sorted[pos] != sorted[pos - 1] {
+                rank += 1;
+            }
+            (rank << 32) | order[pos] as u64
+        })
+        .collect()
 }
 
 /// Groups `points` (`(N, F)` row-major, xyz first) into voxels of `grid`.
@@ -242,31 +297,29 @@ pub fn voxelize(
             KernelError::too_large("pc_range", "batch × grid cells overflows 64-bit keys")
         })?;
 
-    let keys = grid.keys(points, num_features, batch);
-    let Sorted {
-        order,
-        keys: sorted_keys,
-    } = sort_keys(&keys, key_bound);
-    drop(keys);
+    let packed = group_points(grid, points, num_features, batch, key_bound);
+    // The point index at a sorted position.
+    let order = |pos: usize| packed[pos] as u32;
 
     // Segment boundaries of equal keys in sorted order.
-    let mut starts: Vec<usize> = Vec::with_capacity(order.len() / 2 + 1);
-    for (pos, &k) in sorted_keys.iter().enumerate() {
-        if pos == 0 || k != sorted_keys[pos - 1] {
-            starts.push(pos);
-        }
-    }
+    let mut starts: Vec<usize> = packed
+        .par_iter()
+        .enumerate()
+        .with_min_len(1 << 14)
+        .filter(|&(pos, &v)| pos == 0 || (v >> 32) != (packed[pos - 1] >> 32))
+        .map(|(pos, _)| pos)
+        .collect();
     let all_voxels = starts.len();
-    starts.push(order.len());
+    starts.push(packed.len());
 
     // Voxel cap: keep the voxels whose first point index is smallest.
     let kept_voxels: Vec<usize> = match options.max_voxels {
         Some(cap) if cap < all_voxels => {
-            let mut firsts: Vec<u32> = (0..all_voxels).map(|v| order[starts[v]]).collect();
+            let mut firsts: Vec<u32> = (0..all_voxels).map(|v| order(starts[v])).collect();
             let (_, nth, _) = firsts.select_nth_unstable(cap - 1);
             let threshold = *nth;
             (0..all_voxels)
-                .filter(|&v| order[starts[v]] <= threshold)
+                .filter(|&v| order(starts[v]) <= threshold)
                 .collect()
         }
         _ => (0..all_voxels).collect(),
@@ -281,9 +334,8 @@ pub fn voxelize(
     let mut counts = filled(m, 0i32);
     let mut mean = filled(m * f, 0f32);
     let mut max = options.with_max.then(|| filled(m * f, 0f32));
-    let mut padded = options
-        .max_points_per_voxel
-        .map(|p| filled(m * p * f, 0f32));
+    // Written once in full below (points, then zero padding): no fill pass first.
+    let mut padded: Option<Vec<f32>> = options.max_points_per_voxel.map(|p| advised_vec(m * p * f));
 
     let pv = SharedMut(point_voxel.as_mut_ptr());
     let max_ptr = max.as_mut().map(|v| SharedMut(v.as_mut_ptr()));
@@ -298,10 +350,10 @@ pub fn voxelize(
             || (vec![0f64; f], vec![0f32; f]),
             |(sum, mx), (out_v, (((c, b), count), mean_row))| {
                 let v = kept_voxels[out_v];
-                let members = &order[starts[v]..starts[v + 1]];
+                let members = &packed[starts[v]..starts[v + 1]];
                 let kept = &members[..members.len().min(cap)];
                 // Decode from the first point rather than dividing the key (u64 division is slow).
-                let first = kept[0] as usize;
+                let first = kept[0] as u32 as usize;
                 let [x, y, z] = grid
                     .index_of(&points[first * f..first * f + 3])
                     .unwrap_or([0; 3]);
@@ -312,7 +364,8 @@ pub fn voxelize(
                 *count = kept.len() as i32;
                 sum.fill(0.0);
                 mx.fill(f32::NEG_INFINITY);
-                for (slot, &pi) in kept.iter().enumerate() {
+                for (slot, &packed_point) in kept.iter().enumerate() {
+                    let pi = packed_point as u32;
                     let p = &points[pi as usize * f..(pi as usize + 1) * f];
                     for j in 0..f {
                         sum[j] += p[j] as f64;
@@ -330,6 +383,12 @@ pub fn voxelize(
                         }
                     }
                 }
+                if let Some(pad) = pad_ptr {
+                    // SAFETY: the rows after this voxel's points are its own padding.
+                    for slot in kept.len() * f..cap * f {
+                        unsafe { pad.write(out_v * cap * f + slot, 0.0) };
+                    }
+                }
                 for j in 0..f {
                     mean_row[j] = (sum[j] / kept.len() as f64) as f32;
                 }
@@ -341,6 +400,10 @@ pub fn voxelize(
             },
         );
 
+    if let (Some(pad), Some(p)) = (padded.as_mut(), options.max_points_per_voxel) {
+        // SAFETY: every voxel wrote all of its `p * f` slots above.
+        unsafe { pad.set_len(m * p * f) };
+    }
     Ok(Voxels {
         num_features: f,
         point_voxel,
