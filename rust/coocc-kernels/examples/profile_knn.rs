@@ -69,7 +69,17 @@ fn main() {
                 std::hint::black_box(out);
                 best_all = best_all.min(t.elapsed().as_secs_f64() * 1e3);
             }
-            println!("{dims:?} {backend:?}: build-ish {best:.2} ms, total {best_all:.2} ms");
+            let faults = || {
+                let mut u: libc::rusage = unsafe { std::mem::zeroed() };
+                unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) };
+                u.ru_minflt
+            };
+            let f0 = faults();
+            for _ in 0..10 {
+                std::hint::black_box(knn_radius(&queries, &refs, None, None, &p).unwrap());
+            }
+            let per_call = (faults() - f0) as f64 / 10.0;
+            println!("{dims:?} {backend:?}: build-ish {best:.2} ms, total {best_all:.2} ms, {per_call:.0} page faults per call");
         }
     }
 }

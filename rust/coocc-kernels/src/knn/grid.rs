@@ -131,11 +131,27 @@ impl<'a> Grid<'a> {
                     format!("the refs span {dims:?} cells of size {cell}; use the kdtree backend"),
                 )
             })?;
-        let keys: Vec<u64> = collect_advised(p.refs.par_iter().enumerate().map(|(i, r)| {
-            let b = p.ref_batch.map_or(0, |b| b[i] as u64);
-            let c = cell_of(r, &origin, inv_cell);
-            key_of(b, [c[0] as u64, c[1] as u64, c[2] as u64], &dims)
-        }));
+        // Cell keys, and (in the same pass) whether every ref sits on its cell's centre.
+        const CHUNK: usize = 4096;
+        let mut keys: Vec<u64> = advised_vec(p.refs.len());
+        // SAFETY: every slot is written by the chunks below before it is read.
+        unsafe { keys.set_len(p.refs.len()) };
+        let at_centres = keys
+            .par_chunks_mut(CHUNK)
+            .zip(p.refs.par_chunks(CHUNK))
+            .enumerate()
+            .map(|(ci, (out, refs))| {
+                let mut centred = true;
+                for (j, (k, r)) in out.iter_mut().zip(refs).enumerate() {
+                    let b = p.ref_batch.map_or(0, |b| b[ci * CHUNK + j] as u64);
+                    let t = [0, 1, 2].map(|a| (r[a] as f64 - origin[a]) * inv_cell);
+                    let c = t.map(|v| v.floor());
+                    centred &= (0..3).all(|a| t[a] - c[a] == 0.5);
+                    *k = key_of(b, c.map(|v| v as u64), &dims);
+                }
+                centred
+            })
+            .reduce(|| true, |a, b| a && b);
         let (points, index, sorted_keys) = if is_sorted(&keys) {
             (Cow::Borrowed(p.refs), None, keys)
         } else {
@@ -166,14 +182,6 @@ impl<'a> Grid<'a> {
             start.push(n as u32);
             Table::Sparse(SparseTable { keys: ks, start })
         };
-        let at_centres = p.refs.par_chunks(1 << 12).all(|c| {
-            c.iter().all(|r| {
-                (0..3).all(|a| {
-                    let t = (r[a] as f64 - origin[a]) * inv_cell;
-                    t - t.floor() == 0.5
-                })
-            })
-        });
         Ok(Self {
             at_centres,
             origin,
@@ -226,7 +234,8 @@ fn cell_of(r: &[f32; 3], origin: &[f64; 3], inv_cell: f64) -> [i64; 3] {
     let f = |a: usize| {
         ((r[a] as f64 - origin[a]) * inv_cell)
             .floor()
-            .clamp(-1e15, 1e15) as i64
+            .max(-1e15)
+            .min(1e15) as i64
     };
     [f(0), f(1), f(2)]
 }

@@ -347,7 +347,7 @@ fn near_integer(points: &[[f32; 3]]) -> bool {
     points.par_chunks(1 << 12).all(|c| {
         c.iter()
             .flatten()
-            .fold(true, |acc, v| acc & ((v - v.round()).abs() <= 1e-3))
+            .fold(true, |acc, v| acc & ((v - v.round_ties_even()).abs() <= 1e-3))
     })
 }
 
