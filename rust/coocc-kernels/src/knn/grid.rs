@@ -228,6 +228,9 @@ fn dense_starts(sorted_keys: &[u64], key_bound: usize) -> Vec<u32> {
     start
 }
 
+// max/min compile to two instructions; `clamp` adds an assertion and NaN handling that
+// finite inputs do not need, and it showed in the profile.
+#[allow(clippy::manual_clamp)]
 #[inline]
 fn cell_of(r: &[f32; 3], origin: &[f64; 3], inv_cell: f64) -> [i64; 3] {
     // Clamped so that adding a ring offset can never overflow.
