@@ -135,16 +135,22 @@ impl VoxelGrid {
                 let n = out.len();
                 let mut idx = [[0i32; BLOCK]; 3];
                 let mut inside = [true; BLOCK];
+                let mut cols = [[0f32; BLOCK]; 3];
+                for (j, row) in rows.chunks_exact(num_features).enumerate() {
+                    cols[0][j] = row[0];
+                    cols[1][j] = row[1];
+                    cols[2][j] = row[2];
+                }
                 for a in 0..3 {
-                    let mut col = [0f32; BLOCK];
-                    for (j, c) in col.iter_mut().enumerate().take(n) {
-                        *c = rows[j * num_features + a];
-                    }
                     let (lo, size, dim) = (self.lo32[a], self.size32[a], self.dims64[a] as f32);
                     for j in 0..BLOCK {
-                        let f = ((col[j] - lo) / size).floor();
+                        let f = ((cols[a][j] - lo) / size).floor();
                         inside[j] &= f >= 0.0 && f < dim;
-                        idx[a][j] = f as i32;
+                        // Clamped into [0, dim) first, so the unchecked conversion (one
+                        // vector instruction) is exact; outside points are masked anyway.
+                        let clamped = f.max(0.0).min(dim - 1.0);
+                        // SAFETY: `clamped` is finite and within [0, 2^24).
+                        idx[a][j] = unsafe { clamped.to_int_unchecked::<i32>() };
                     }
                 }
                 for j in 0..n {
@@ -160,6 +166,17 @@ impl VoxelGrid {
                 }
             });
         keys
+    }
+
+    /// [`Self::index_of`] for a point known to be inside the grid (no range checks).
+    #[inline]
+    fn index_of_inside(&self, p: &[f32]) -> [u64; 3] {
+        std::array::from_fn(|a| {
+            let f = ((p[a] - self.lo32[a]) / self.size32[a]).floor();
+            let clamped = f.max(0.0).min(self.dims64[a] as f32 - 1.0);
+            // SAFETY: finite and within [0, 2^24).
+            unsafe { clamped.to_int_unchecked::<i32>() as u64 }
+        })
     }
 
     pub fn num_cells(&self) -> u64 {
@@ -326,6 +343,7 @@ pub fn voxelize(
     };
     let m = kept_voxels.len();
     let cap = options.max_points_per_voxel.unwrap_or(usize::MAX);
+    let with_max = options.with_max;
     let f = num_features;
 
     let mut point_voxel = filled(n, -1i64);
@@ -354,9 +372,7 @@ pub fn voxelize(
                 let kept = &members[..members.len().min(cap)];
                 // Decode from the first point rather than dividing the key (u64 division is slow).
                 let first = kept[0] as u32 as usize;
-                let [x, y, z] = grid
-                    .index_of(&points[first * f..first * f + 3])
-                    .unwrap_or([0; 3]);
+                let [x, y, z] = grid.index_of_inside(&points[first * f..first * f + 3]);
                 *b = batch.map_or(0, |b| b[first] as i32);
                 c[0] = x as i32;
                 c[1] = y as i32;
@@ -369,7 +385,11 @@ pub fn voxelize(
                     let p = &points[pi as usize * f..(pi as usize + 1) * f];
                     for j in 0..f {
                         sum[j] += p[j] as f64;
-                        mx[j] = mx[j].max(p[j]);
+                    }
+                    if with_max {
+                        for j in 0..f {
+                            mx[j] = mx[j].max(p[j]);
+                        }
                     }
                     // SAFETY: each point belongs to exactly one voxel, and each voxel's
                     // padded rows and max row are written by this iteration only.

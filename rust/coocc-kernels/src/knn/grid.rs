@@ -147,7 +147,7 @@ impl<'a> Grid<'a> {
                     let t = [0, 1, 2].map(|a| (r[a] as f64 - origin[a]) * inv_cell);
                     let c = t.map(|v| v.floor());
                     centred &= (0..3).all(|a| t[a] - c[a] == 0.5);
-                    *k = key_of(b, c.map(|v| v as u64), &dims);
+                    *k = key_of(b, c.map(|v| v as i64 as u64), &dims);
                 }
                 centred
             })

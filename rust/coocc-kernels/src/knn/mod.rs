@@ -345,9 +345,9 @@ pub fn problem<'a>(
 /// Whether every coordinate is within 1e-3 of an integer (voxel coordinates).
 fn near_integer(points: &[[f32; 3]]) -> bool {
     points.par_chunks(1 << 12).all(|c| {
-        c.iter()
-            .flatten()
-            .fold(true, |acc, v| acc & ((v - v.round_ties_even()).abs() <= 1e-3))
+        c.iter().flatten().fold(true, |acc, v| {
+            acc & ((v - v.round_ties_even()).abs() <= 1e-3)
+        })
     })
 }
 
