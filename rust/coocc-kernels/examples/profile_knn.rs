@@ -65,7 +65,11 @@ fn main() {
             let mut best_all = f64::INFINITY;
             for _ in 0..5 {
                 let t = Instant::now();
-                let out = rayon::scope(|_| knn_radius(&queries, &refs, None, None, &p).unwrap());
+                let out = if std::env::var("SCOPE").is_ok() {
+                    rayon::scope(|_| knn_radius(&queries, &refs, None, None, &p).unwrap())
+                } else {
+                    knn_radius(&queries, &refs, None, None, &p).unwrap()
+                };
                 std::hint::black_box(out);
                 best_all = best_all.min(t.elapsed().as_secs_f64() * 1e3);
             }
