@@ -21,6 +21,15 @@ use pyo3::prelude::*;
 #[global_allocator]
 static ALLOCATOR: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
 
+/// jemalloc's options, read at its start-up. By default it gives requests over 8 MiB a
+/// dedicated arena whose pages go back to the OS at once, so every large kernel output
+/// would page-fault afresh on each call (measured: ray sampling 3× slower);
+/// `oversize_threshold:0` lets them follow the normal 10 s decay and be reused.
+#[cfg(not(target_env = "msvc"))]
+#[allow(non_upper_case_globals)]
+#[export_name = "_rjem_malloc_conf"]
+pub static malloc_conf: &[u8; 21] = b"oversize_threshold:0\0";
+
 fn to_py_err(e: KernelError) -> PyErr {
     PyValueError::new_err(e.to_string())
 }
