@@ -196,6 +196,12 @@ RUN_ALL = textwrap.dedent(
     t = np.tile(np.eye(4, dtype=np.float32), (3, 1, 1))
     s = ray_samples(k, t, (480, 640), downsample=8, pc_range=[-50, -50, -5, 50, 50, 3])
     h.update(s.points.tobytes()); h.update(s.grid.tobytes())
+    from coocc.ops import raycast
+    lab = (rng.random((64, 64, 16)) < 0.05).astype(np.uint8) * 3
+    o = rng.uniform(-8, 8, (50_000, 3)).astype(np.float32)
+    d = rng.normal(size=(50_000, 3)).astype(np.float32)
+    c = raycast(lab, o, d, voxel_size=0.25, pc_range=[-8, -8, -2, 8, 8, 2])
+    h.update(c.distance.tobytes()); h.update(c.voxel.tobytes()); h.update(c.face.tobytes())
     print(json.dumps({"threads": _native.num_threads(), "digest": h.hexdigest()}))
     """
 )

@@ -5,7 +5,15 @@ from collections.abc import Sequence
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["__version__", "buffer_address", "knn_radius", "num_threads", "ray_samples", "voxelize"]
+__all__ = [
+    "__version__",
+    "buffer_address",
+    "knn_radius",
+    "num_threads",
+    "ray_samples",
+    "raycast",
+    "voxelize",
+]
 
 __version__: str
 
@@ -56,6 +64,19 @@ def ray_samples(
     npt.NDArray[np.float32],
     npt.NDArray[np.bool_] | None,
     npt.NDArray[np.float32] | None,
+]: ...
+def raycast(
+    labels: npt.NDArray[np.uint8],
+    origin: Sequence[float],
+    voxel_size: Sequence[float],
+    origins: npt.NDArray[np.float32],
+    directions: npt.NDArray[np.float32],
+    max_distance: float = ...,
+) -> tuple[
+    npt.NDArray[np.float32],
+    npt.NDArray[np.uint8],
+    npt.NDArray[np.int32],
+    npt.NDArray[np.int8],
 ]: ...
 def buffer_address(arr: npt.NDArray[np.float32]) -> int: ...
 def num_threads() -> int: ...

@@ -5,19 +5,24 @@ same semantics for CUDA tensors (``engine="torch"`` forces the twin anywhere).
 - :func:`knn_radius` — exact radius-bounded KNN (grid, KD-tree, brute force).
 - :func:`ray_samples` — pixel-centre ray samples for volume rendering, and
   :func:`sample_volume`, the trilinear lookup of a (B, C, X, Y, Z) volume at them.
+- :func:`raycast` — first solid voxel along rays through a label volume (DDA), for
+  the synthetic sensors.
 """
 
 from coocc.ops.knn import Neighbours, knn_radius
+from coocc.ops.raycast import RayHits, raycast
 from coocc.ops.rays import RaySamples, ray_samples, sample_volume
 from coocc.ops.voxelize import Voxels, grid_shape, voxelize
 
 __all__ = [
     "Neighbours",
+    "RayHits",
     "RaySamples",
     "Voxels",
     "grid_shape",
     "knn_radius",
     "ray_samples",
+    "raycast",
     "sample_volume",
     "voxelize",
 ]

@@ -260,3 +260,93 @@ def ray_samples(
             )
             grid = ((points - lo) * sc - 1.0).flip(-1).contiguous()
     return depths, points, deltas, directions, norm32, origins, valid, grid
+
+
+def raycast(
+    labels: torch.Tensor,
+    lo: tuple[float, float, float],
+    voxel_size: tuple[float, ...],
+    origins: torch.Tensor,
+    directions: torch.Tensor,
+    max_distance: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """See :func:`coocc.ops.raycast`: the same DDA, all rays stepping together (the
+    active set shrinks as rays hit or leave), in the same float64 operation order."""
+    dev = origins.device
+    n = origins.shape[0]
+    dims = torch.tensor(labels.shape, dtype=torch.int64, device=dev)
+    lo_t = torch.tensor(lo, dtype=torch.float64, device=dev)
+    vs = torch.tensor(voxel_size, dtype=torch.float64, device=dev)
+    o = origins.to(torch.float64)
+    d = directions.to(torch.float64)
+    if bool((d == 0).all(dim=1).any()):
+        raise ValueError("argument 'directions': a ray has a zero direction")
+    d = d / torch.sqrt((d * d).sum(dim=1, keepdim=True))
+    hi = lo_t + dims.to(torch.float64) * vs
+
+    t_enter = torch.zeros(n, dtype=torch.float64, device=dev)
+    t_exit = torch.full((n,), max_distance, dtype=torch.float64, device=dev)
+    face = torch.full((n,), -1, dtype=torch.int64, device=dev)
+    miss = torch.zeros(n, dtype=torch.bool, device=dev)
+    for a in range(3):
+        da, oa = d[:, a], o[:, a]
+        flat = da == 0
+        miss |= flat & ((oa < lo_t[a]) | (oa >= hi[a]))
+        safe = torch.where(flat, torch.ones_like(da), da)
+        t0, t1 = (lo_t[a] - oa) / safe, (hi[a] - oa) / safe
+        near, far = torch.minimum(t0, t1), torch.maximum(t0, t1)
+        update = ~flat & (near > t_enter)
+        t_enter = torch.where(update, near, t_enter)
+        face = torch.where(update, 2 * a + (da < 0).long(), face)
+        t_exit = torch.where(flat, t_exit, torch.minimum(t_exit, far))
+    miss |= t_enter > t_exit
+
+    p = o + t_enter[:, None] * d
+    idx = torch.floor((p - lo_t) / vs).long().clamp(min=torch.zeros_like(dims), max=dims - 1)
+    pos = d > 0
+    step = torch.where(pos, 1, torch.where(d < 0, -1, 0))
+    boundary = lo_t + (idx + pos.long()).to(torch.float64) * vs
+    safe_d = torch.where(d == 0, torch.ones_like(d), d)
+    t_max = torch.where(d == 0, torch.inf, (boundary - o) / safe_d)
+    t_delta = torch.where(d == 0, torch.inf, vs / safe_d.abs())
+
+    out_t = torch.full((n,), math.inf, dtype=torch.float32, device=dev)
+    out_label = torch.zeros(n, dtype=torch.uint8, device=dev)
+    out_voxel = torch.full((n, 3), -1, dtype=torch.int32, device=dev)
+    out_face = torch.full((n,), -1, dtype=torch.int8, device=dev)
+    active = torch.nonzero(~miss).squeeze(1)
+    t = t_enter[active]
+    idx, step, t_max, t_delta = idx[active], step[active], t_max[active], t_delta[active]
+    face, t_exit = face[active], t_exit[active]
+    strides = torch.tensor(
+        [labels.shape[1] * labels.shape[2], labels.shape[2], 1], dtype=torch.int64, device=dev
+    )
+    flat_labels = labels.reshape(-1)
+    while active.numel():
+        lab = flat_labels[(idx * strides).sum(dim=1)]
+        hit = lab != 0
+        if bool(hit.any()):
+            rows = active[hit]
+            out_t[rows] = t[hit].to(torch.float32)
+            out_label[rows] = lab[hit]
+            out_voxel[rows] = idx[hit].to(torch.int32)
+            out_face[rows] = face[hit].to(torch.int8)
+        # Step across the nearest boundary (argmin takes the first, i.e. lowest, axis).
+        axis = torch.argmin(t_max, dim=1)
+        r = torch.arange(axis.shape[0], device=dev)
+        t = t_max[r, axis]
+        new_idx = idx.clone()
+        new_idx[r, axis] += step[r, axis]
+        inside = (new_idx[r, axis] >= 0) & (new_idx[r, axis] < dims[axis])
+        keep = ~hit & (t <= t_exit) & inside
+        t_max[r, axis] += t_delta[r, axis]
+        face = 2 * axis + (step[r, axis] < 0).long()
+        active, t, idx = active[keep], t[keep], new_idx[keep]
+        step, t_max, t_delta, face, t_exit = (
+            step[keep],
+            t_max[keep],
+            t_delta[keep],
+            face[keep],
+            t_exit[keep],
+        )
+    return out_t, out_label, out_voxel, out_face

@@ -7,6 +7,7 @@
 use std::panic::{catch_unwind, AssertUnwindSafe};
 
 use coocc_kernels::knn::{self as knn_core, Backend, KnnParams};
+use coocc_kernels::raycast::{self as raycast_core, LabelVolume};
 use coocc_kernels::rays::{self as rays_core, RayConfig};
 use coocc_kernels::voxelize::{self as voxel, VoxelGrid, VoxelizeOptions};
 use coocc_kernels::KernelError;
@@ -288,6 +289,51 @@ fn ray_samples<'py>(
     ))
 }
 
+type RaycastOut<'py> = (
+    Bound<'py, PyArrayDyn<f32>>,
+    Bound<'py, PyArrayDyn<u8>>,
+    Bound<'py, PyArrayDyn<i32>>,
+    Bound<'py, PyArrayDyn<i8>>,
+);
+
+/// First solid voxel along each ray of an `(X, Y, Z)` uint8 label volume whose grid
+/// starts at `origin` with `voxel_size`; returns (distance, label, voxel, face).
+#[pyfunction]
+#[pyo3(signature = (labels, origin, voxel_size, origins, directions, max_distance=f32::INFINITY))]
+fn raycast<'py>(
+    py: Python<'py>,
+    labels: PyReadonlyArrayDyn<'py, u8>,
+    origin: [f64; 3],
+    voxel_size: [f64; 3],
+    origins: PyReadonlyArrayDyn<'py, f32>,
+    directions: PyReadonlyArrayDyn<'py, f32>,
+    max_distance: f32,
+) -> PyResult<RaycastOut<'py>> {
+    if labels.ndim() != 3 {
+        return Err(PyValueError::new_err(format!(
+            "argument 'labels': expected shape (X, Y, Z), got {:?}",
+            labels.shape()
+        )));
+    }
+    let dims = [labels.shape()[0], labels.shape()[1], labels.shape()[2]];
+    require_shape("origins", &origins, 2, &[3])?;
+    require_shape("directions", &directions, 2, &[3])?;
+    let l = slice_of("labels", &labels)?;
+    let o = slice_of("origins", &origins)?;
+    let d = slice_of("directions", &directions)?;
+    let hits = detached(py, || {
+        let vol = LabelVolume::new(l, dims, origin, voxel_size)?;
+        raycast_core::raycast(&vol, o, d, max_distance)
+    })?;
+    let n = origins.shape()[0];
+    Ok((
+        array(py, &[n], hits.distance)?,
+        array(py, &[n], hits.label)?,
+        array(py, &[n, 3], hits.voxel)?,
+        array(py, &[n], hits.face)?,
+    ))
+}
+
 /// Address of the buffer a kernel would read from `arr` (tests check it is the
 /// caller's memory, i.e. that no copy was made on the way in).
 #[pyfunction]
@@ -306,6 +352,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(voxelize, m)?)?;
     m.add_function(wrap_pyfunction!(knn_radius, m)?)?;
     m.add_function(wrap_pyfunction!(ray_samples, m)?)?;
+    m.add_function(wrap_pyfunction!(raycast, m)?)?;
     m.add_function(wrap_pyfunction!(buffer_address, m)?)?;
     m.add_function(wrap_pyfunction!(num_threads, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
