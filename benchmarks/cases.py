@@ -111,3 +111,20 @@ def nuscenes_like_rig(n_cams: int = 6):
         t[:3, 3] = [1.0 * np.cos(y), 1.0 * np.sin(y), 1.5]
         ts.append(t)
     return np.asarray(ks, np.float32), np.asarray(ts, np.float32)
+
+
+def street_volume(seed: int = 0):
+    """A (400, 400, 32) uint8 label volume at 0.25 m over [-50, 50]² × [-3, 5]: ground,
+    and random boxes standing on it (buildings at the sides, vehicles on the road)."""
+    rng = np.random.default_rng(seed)
+    vs = 0.25
+    pc_range = [-50.0, -50.0, -3.0, 50.0, 50.0, 5.0]
+    labels = np.zeros((400, 400, 32), np.uint8)
+    labels[:, :, :4] = 11  # ground up to z = -2 m
+    for _ in range(300):
+        x, y = rng.integers(0, 390, 2)
+        sx, sy = rng.integers(4, 40, 2)
+        h = rng.integers(6, 28)
+        labels[x : x + sx, y : y + sy, 4 : 4 + h] = rng.integers(1, 17)
+    labels[180:220, 180:220, 4:] = 0  # keep the sensor rig in the clear
+    return labels, vs, pc_range

@@ -26,7 +26,7 @@ from rich.table import Table
 
 from benchmarks import cases
 from coocc import _native
-from coocc.ops import knn_radius, ray_samples, voxelize
+from coocc.ops import knn_radius, ray_samples, raycast, voxelize
 
 console = Console(width=None if sys.stdout.isatty() else 180)
 
@@ -446,6 +446,54 @@ def bench_rays(report: Report, repeat: int, quick: bool) -> None:
     )
 
 
+def bench_raycast(report: Report, repeat: int, quick: bool) -> None:
+    """Synthetic-camera rendering: every pixel ray of a six-camera rig into a scene volume."""
+    labels, vs, rng = cases.street_volume()
+    k, t = cases.nuscenes_like_rig()
+    hw = (112, 200) if quick else (225, 400)
+    rays = ray_samples(k, t, hw, downsample=1, n_samples=2, near=1.0, far=2.0)
+    origins = rays.origins.reshape(-1, 3).copy()
+    dirs = rays.directions.reshape(-1, 3).copy()
+    name = f"{len(dirs) / 1e3:.0f}k rays, {labels.shape} volume at {vs} m"
+    ours = raycast(labels, origins, dirs, voxel_size=vs, pc_range=rng, max_distance=80.0)
+    t_o = median_ms(
+        lambda: raycast(labels, origins, dirs, voxel_size=vs, pc_range=rng, max_distance=80.0),
+        repeat,
+    )
+    report.add(
+        Row(
+            "raycast (DDA)",
+            name,
+            "coocc",
+            t_o,
+            1.0,
+            "reference",
+            f"{float(ours.hit.mean()) * 100:.0f}% hit",
+        )
+    )
+    tl, to_, td = (torch.from_numpy(x) for x in (labels, origins, dirs))
+
+    def twin():
+        return raycast(tl, to_, td, voxel_size=vs, pc_range=rng, max_distance=80.0, engine="torch")
+
+    tw = twin()
+    same = all(
+        np.array_equal(getattr(ours, f), getattr(tw, f).numpy())
+        for f in ("distance", "label", "voxel", "face")
+    )
+    t_t = median_ms(twin, max(1, repeat // 3))
+    report.add(
+        Row(
+            "raycast (DDA)",
+            name,
+            "torch twin (CPU)",
+            t_t,
+            t_t / t_o,
+            "identical" if same else "differ",
+        )
+    )
+
+
 THREAD_PROBE = """
 import json, sys
 from benchmarks import cases
@@ -524,7 +572,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeat", type=int, default=15, help="timed repetitions per row")
     parser.add_argument("--quick", action="store_true", help="small cases only (smoke test)")
     parser.add_argument(
-        "--only", choices=["knn", "kdtree", "voxelize", "rays", "threads"], action="append"
+        "--only",
+        choices=["knn", "kdtree", "voxelize", "rays", "raycast", "threads"],
+        action="append",
     )
     args = parser.parse_args(argv)
     torch.set_num_threads(os.cpu_count() or 1)
@@ -534,6 +584,7 @@ def main(argv: list[str] | None = None) -> int:
         "kdtree": bench_knn_kdtree,
         "voxelize": bench_voxelize,
         "rays": bench_rays,
+        "raycast": bench_raycast,
         "threads": bench_threads,
     }
     for name, job in jobs.items():

@@ -281,11 +281,12 @@ def raycast(
     d = directions.to(torch.float64)
     if bool((d == 0).all(dim=1).any()):
         raise ValueError("argument 'directions': a ray has a zero direction")
-    d = d / torch.sqrt((d * d).sum(dim=1, keepdim=True))
+    # Traverse with the direction as given, in units of its length (as the kernel does).
+    norm = torch.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2])
     hi = lo_t + dims.to(torch.float64) * vs
 
     t_enter = torch.zeros(n, dtype=torch.float64, device=dev)
-    t_exit = torch.full((n,), max_distance, dtype=torch.float64, device=dev)
+    t_exit = float(np.float32(max_distance)) / norm
     face = torch.full((n,), -1, dtype=torch.int64, device=dev)
     miss = torch.zeros(n, dtype=torch.bool, device=dev)
     for a in range(3):
@@ -327,7 +328,7 @@ def raycast(
         hit = lab != 0
         if bool(hit.any()):
             rows = active[hit]
-            out_t[rows] = t[hit].to(torch.float32)
+            out_t[rows] = (t[hit] * norm[rows]).to(torch.float32)
             out_label[rows] = lab[hit]
             out_voxel[rows] = idx[hit].to(torch.int32)
             out_face[rows] = face[hit].to(torch.int8)

@@ -82,7 +82,8 @@ pub struct RayHits {
 /// One ray's hit: (distance, label, voxel, face).
 pub type Hit = (f64, u8, [i64; 3], i8);
 
-/// Casts one ray; `dir` must be unit length. `None` on a miss.
+/// Casts one ray. Distances (`t`, `max_distance`) are in units of `|dir|`, so they are
+/// metric for a unit `dir`. `None` on a miss.
 pub fn cast(vol: &LabelVolume, origin: [f64; 3], dir: [f64; 3], max_distance: f64) -> Option<Hit> {
     // Slab test against the whole volume box.
     let mut t_enter = 0.0f64;
@@ -200,10 +201,11 @@ pub fn raycast(
         .for_each(|(r, (((dist, lab), vox), fc))| {
             let o: [f64; 3] = std::array::from_fn(|a| origins[r * 3 + a] as f64);
             let d: [f64; 3] = std::array::from_fn(|a| directions[r * 3 + a] as f64);
+            // Traverse with the direction as given (exactly reproducible: no root), in
+            // units of its length; only the reported distance needs the norm.
             let norm = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-            let d = d.map(|v| v / norm);
-            if let Some((t, l, i, f)) = cast(vol, o, d, max_distance as f64) {
-                *dist = t as f32;
+            if let Some((t, l, i, f)) = cast(vol, o, d, max_distance as f64 / norm) {
+                *dist = (t * norm) as f32;
                 *lab = l;
                 for a in 0..3 {
                     vox[a] = i[a] as i32;
