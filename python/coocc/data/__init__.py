@@ -1,0 +1,5 @@
+"""Datasets: readers and writers of the field's formats (DESIGN §4), label tables."""
+
+from coocc.data.errors import DataFormatError
+
+__all__ = ["DataFormatError"]

@@ -1,0 +1,18 @@
+"""The one error of the data layer: a file that is not what its format says."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class DataFormatError(ValueError):
+    """A data file is missing a field, truncated, or holds values out of range.
+
+    The message names the file and the field, so that a bad sample never silently
+    becomes zeros and the user knows which file to look at.
+    """
+
+    def __init__(self, path: str | Path, field: str, problem: str) -> None:
+        self.path = Path(path)
+        self.field = field
+        super().__init__(f"{self.path}: {field}: {problem}")

@@ -1,0 +1,168 @@
+"""SemanticKITTI semantic scene completion (DESIGN §4).
+
+``sequences/SS/voxels/NNNNNN.{bin,invalid,occluded}`` are bit-packed uint8, most
+significant bit first, unpacking to 256×256×32 in C order of (x, y, z) (z fastest);
+``.label`` is uint16 per voxel (raw ids, mapped to 20 classes by the learning map, invalid
+voxels → 255). ``velodyne/NNNNNN.bin`` is float32 × 4 (x, y, z, remission). ``calib.txt``
+holds P2 (3×4) and Tr (3×4, padded to 4×4); the image projection is P2·Tr.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from coocc.data.errors import DataFormatError
+from coocc.data.formats._io import read_bytes, read_records, write_atomic
+from coocc.data.labels import IGNORE, KITTI_LEARNING_MAP, kitti_learning_lut
+
+GRID = (256, 256, 32)
+VOXEL_SIZE = 0.2
+ORIGIN = (0.0, -25.6, -2.0)
+PC_RANGE = (0.0, -25.6, -2.0, 51.2, 25.6, 4.4)
+SPLITS = {
+    "train": ("00", "01", "02", "03", "04", "05", "06", "07", "09", "10"),
+    "val": ("08",),
+    "test": tuple(f"{s:02d}" for s in range(11, 22)),
+}
+
+
+def unpack_bits(packed: np.ndarray) -> np.ndarray:
+    """(n/8,) uint8 → (n,) bool, most significant bit first."""
+    return np.unpackbits(packed, bitorder="big").astype(bool)
+
+
+def pack_bits(mask: np.ndarray) -> np.ndarray:
+    """(n,) bool, n a multiple of 8 → (n/8,) uint8, most significant bit first."""
+    return np.packbits(mask.reshape(-1).astype(np.uint8), bitorder="big")
+
+
+def read_bitmask(path: str | Path, field: str = "voxels") -> np.ndarray:
+    """A bit-packed voxel file → (256, 256, 32) bool."""
+    raw = np.frombuffer(read_bytes(path, field), dtype=np.uint8)
+    want = int(np.prod(GRID)) // 8
+    if raw.size != want:
+        raise DataFormatError(path, field, f"{raw.size} bytes, expected {want} for {GRID}")
+    return unpack_bits(raw).reshape(GRID)
+
+
+def write_bitmask(path: str | Path, mask: np.ndarray) -> None:
+    if mask.shape != GRID:
+        raise ValueError(f"argument 'mask': expected shape {GRID}, got {mask.shape}")
+    write_atomic(path, pack_bits(mask).tobytes())
+
+
+def read_label(path: str | Path, invalid: np.ndarray | None = None) -> np.ndarray:
+    """A ``.label`` file → (256, 256, 32) uint8 classes 0..19, 255 where ``invalid``."""
+    raw = read_records(path, "label", np.dtype("<u2"), 1).reshape(-1)
+    if raw.size != int(np.prod(GRID)):
+        raise DataFormatError(path, "label", f"{raw.size} voxels, expected {int(np.prod(GRID))}")
+    classes = kitti_learning_lut()[raw]
+    unknown = classes < 0
+    if unknown.any():
+        bad = sorted(set(raw[unknown].tolist()))[:5]
+        raise DataFormatError(path, "label", f"raw ids {bad} are not in the learning map")
+    out: np.ndarray = classes.astype(np.uint8).reshape(GRID)
+    if invalid is not None:
+        out[invalid] = IGNORE
+    return out
+
+
+_CLASS_TO_RAW = {cls: raw for raw, cls in sorted(KITTI_LEARNING_MAP.items(), reverse=True)}
+
+
+def write_label(path: str | Path, classes: np.ndarray) -> None:
+    """(256, 256, 32) classes 0..19 → ``.label`` with one raw id per class (255 is written
+    as 0, 'unlabeled'; store the invalid mask in ``.invalid``)."""
+    if classes.shape != GRID:
+        raise ValueError(f"argument 'classes': expected shape {GRID}, got {classes.shape}")
+    flat = classes.reshape(-1).astype(np.int64)
+    lut = np.zeros(256, dtype="<u2")
+    for cls, raw in _CLASS_TO_RAW.items():
+        lut[cls] = raw
+    bad = (flat > 19) & (flat != IGNORE)
+    if bad.any():
+        raise ValueError(f"argument 'classes': values {sorted(set(flat[bad].tolist()))[:5]} > 19")
+    write_atomic(path, lut[flat].astype("<u2").tobytes())
+
+
+def read_velodyne(path: str | Path) -> np.ndarray:
+    """(N, 4) float32 x, y, z, remission."""
+    pts = read_records(path, "points", np.dtype("<f4"), 4)
+    if not np.isfinite(pts).all():
+        raise DataFormatError(path, "points", "contains NaN or infinite values")
+    return pts
+
+
+def write_velodyne(path: str | Path, points: np.ndarray) -> None:
+    if points.ndim != 2 or points.shape[1] != 4:
+        raise ValueError(f"argument 'points': expected (N, 4), got {points.shape}")
+    write_atomic(path, points.astype("<f4").tobytes())
+
+
+@dataclass(frozen=True)
+class KittiCalib:
+    """Camera 2 projection and the LiDAR → camera transform of a sequence."""
+
+    p2: np.ndarray  # (3, 4)
+    tr: np.ndarray  # (4, 4) velodyne → rectified camera 0
+
+    @property
+    def lidar_to_image(self) -> np.ndarray:
+        """(3, 4) P2 · Tr: LiDAR points (homogeneous) → image pixels (homogeneous)."""
+        out: np.ndarray = self.p2 @ self.tr
+        return out
+
+    @property
+    def intrinsics(self) -> np.ndarray:
+        """(3, 3) K of camera 2 (the left 3×3 of P2)."""
+        return self.p2[:, :3].copy()
+
+    @property
+    def cam_to_lidar(self) -> np.ndarray:
+        """(4, 4) camera 2 → LiDAR, with P2's baseline folded into the translation."""
+        k = self.intrinsics
+        shift = np.eye(4)
+        shift[:3, 3] = np.linalg.solve(k, self.p2[:, 3])
+        return np.linalg.inv(shift @ self.tr)
+
+
+def read_calib(path: str | Path) -> KittiCalib:
+    p = Path(path)
+    text = read_bytes(p, "calib").decode("ascii", errors="replace")
+    rows: dict[str, np.ndarray] = {}
+    for line in text.splitlines():
+        if ":" not in line:
+            continue
+        key, values = line.split(":", 1)
+        try:
+            rows[key.strip()] = np.array([float(v) for v in values.split()], dtype=np.float64)
+        except ValueError:
+            raise DataFormatError(p, key.strip(), "not a list of numbers") from None
+    mats = {}
+    for key in ("P2", "Tr"):
+        if key not in rows:
+            raise DataFormatError(p, key, "missing")
+        if rows[key].size != 12:
+            raise DataFormatError(p, key, f"{rows[key].size} numbers, expected 12")
+        if not np.isfinite(rows[key]).all():
+            raise DataFormatError(p, key, "contains NaN or infinite values")
+        mats[key] = rows[key].reshape(3, 4)
+    tr = np.eye(4)
+    tr[:3] = mats["Tr"]
+    if abs(np.linalg.det(mats["P2"][:, :3])) < 1e-9 or abs(np.linalg.det(tr)) < 1e-9:
+        raise DataFormatError(p, "P2/Tr", "singular matrix")
+    return KittiCalib(mats["P2"], tr)
+
+
+def write_calib(path: str | Path, calib: KittiCalib) -> None:
+    def row(name: str, m: np.ndarray) -> str:
+        return f"{name}: " + " ".join(f"{v:.12e}" for v in m.reshape(-1)) + "\n"
+
+    p0 = calib.p2.copy()
+    p0[:, 3] = 0.0
+    text = row("P0", p0) + row("P1", p0) + row("P2", calib.p2) + row("P3", calib.p2)
+    text += row("Tr", calib.tr[:3])
+    write_atomic(path, text.encode("ascii"))
