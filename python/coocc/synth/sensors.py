@@ -101,8 +101,14 @@ class SensorRig:
 
 def nuscenes_rig(scale: float = 1.0) -> list[Camera]:
     """Six cameras like nuScenes' (DESIGN §4) at ``scale`` × 1600×900."""
-    yaws = {"CAM_FRONT": 0, "CAM_FRONT_LEFT": 55, "CAM_FRONT_RIGHT": -55,
-            "CAM_BACK_LEFT": 110, "CAM_BACK_RIGHT": -110, "CAM_BACK": 180}  # fmt: skip
+    yaws = {
+        "CAM_FRONT": 0,
+        "CAM_FRONT_LEFT": 55,
+        "CAM_FRONT_RIGHT": -55,
+        "CAM_BACK_LEFT": 110,
+        "CAM_BACK_RIGHT": -110,
+        "CAM_BACK": 180,
+    }
     h, w = round(900 * scale), round(1600 * scale)
     cams = []
     for name, yaw_deg in yaws.items():
@@ -114,10 +120,13 @@ def nuscenes_rig(scale: float = 1.0) -> list[Camera]:
 
 def kitti_camera(scale: float = 1.0) -> Camera:
     """One front camera like KITTI's (DESIGN §4) at ``scale`` × 1241×376."""
-    k = np.array([[718.0 * scale, 0, 607.0 * scale], [0, 718.0 * scale, 185.0 * scale], [0, 0, 1]],
-                 np.float32)  # fmt: skip
-    return Camera(k, camera_pose(0.0, height=-0.08), (round(376 * scale), round(1241 * scale)),
-                  "image_2")  # fmt: skip
+    k = np.array(
+        [[718.0 * scale, 0, 607.0 * scale], [0, 718.0 * scale, 185.0 * scale], [0, 0, 1]],
+        np.float32,
+    )
+    return Camera(
+        k, camera_pose(0.0, height=-0.08), (round(376 * scale), round(1241 * scale)), "image_2"
+    )
 
 
 def camera_pose(yaw_deg: float, height: float, forward: float = 0.5) -> np.ndarray:
@@ -132,14 +141,27 @@ def camera_pose(yaw_deg: float, height: float, forward: float = 0.5) -> np.ndarr
     return t.astype(np.float32)
 
 
-def scan(labels: np.ndarray, grid: SceneGrid, lidar: Lidar, rng: np.random.Generator,
-         origin: tuple[float, float, float] = (0.0, 0.0, 0.0), time: float = 0.0, noise: bool = True) -> Sweep:  # fmt: skip
+def scan(
+    labels: np.ndarray,
+    grid: SceneGrid,
+    lidar: Lidar,
+    rng: np.random.Generator,
+    origin: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    time: float = 0.0,
+    noise: bool = True,
+) -> Sweep:
     """One sweep from ``origin`` (in the current LiDAR frame): the returns of every beam
     that hits within range, with range noise and dropout when ``noise``."""
     d = lidar.directions()
     o = np.broadcast_to(np.asarray(origin, np.float32), d.shape).copy()
-    hits = raycast(labels, o, d, voxel_size=grid.voxel_size, pc_range=grid.pc_range,
-                   max_distance=lidar.max_range)  # fmt: skip
+    hits = raycast(
+        labels,
+        o,
+        d,
+        voxel_size=grid.voxel_size,
+        pc_range=grid.pc_range,
+        max_distance=lidar.max_range,
+    )
     keep = hits.hit
     if noise:
         keep &= rng.random(len(d)) >= lidar.dropout
@@ -155,17 +177,31 @@ def scan(labels: np.ndarray, grid: SceneGrid, lidar: Lidar, rng: np.random.Gener
     return Sweep(out, lab)
 
 
-def render(labels: np.ndarray, grid: SceneGrid, camera: Camera, rng: np.random.Generator,
-           noise: bool = True) -> CameraImage:  # fmt: skip
+def render(
+    labels: np.ndarray,
+    grid: SceneGrid,
+    camera: Camera,
+    rng: np.random.Generator,
+    noise: bool = True,
+) -> CameraImage:
     """Renders one camera: per-class albedo, Lambert shading from the face normals,
     per-voxel texture noise, and a sky gradient where nothing is hit."""
-    rays = ray_samples(camera.intrinsics[None], camera.cam_to_lidar[None], camera.image_size,
-                       downsample=1, n_samples=2, near=1.0, far=2.0, with_grid=False)  # fmt: skip
+    rays = ray_samples(
+        camera.intrinsics[None],
+        camera.cam_to_lidar[None],
+        camera.image_size,
+        downsample=1,
+        n_samples=2,
+        near=1.0,
+        far=2.0,
+        with_grid=False,
+    )
     h, w = camera.image_size
     o = rays.origins.reshape(-1, 3)
     d = rays.directions.reshape(-1, 3)
-    hits = raycast(labels, o, d, voxel_size=grid.voxel_size, pc_range=grid.pc_range,
-                   max_distance=150.0)  # fmt: skip
+    hits = raycast(
+        labels, o, d, voxel_size=grid.voxel_size, pc_range=grid.pc_range, max_distance=150.0
+    )
     hit = hits.hit
     lab = hits.label
     face = np.where(hit, hits.face, 5)
