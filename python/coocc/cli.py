@@ -1,0 +1,91 @@
+"""The ``coocc`` command."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import click
+from rich.console import Console
+from rich.progress import Progress
+
+console = Console()
+
+
+@click.group()
+@click.version_option(package_name="coocc")
+def main() -> None:
+    """coocc: multi-modal (LiDAR + camera) 3D semantic occupancy prediction."""
+
+
+@main.command()
+@click.option(
+    "--preset",
+    type=click.Choice(["nusc-tiny", "kitti"]),
+    default="nusc-tiny",
+    show_default=True,
+    help="Sensor rig, grids and output layout.",
+)
+@click.option(
+    "--out",
+    type=click.Path(file_okay=False, path_type=Path),
+    required=True,
+    help="Dataset root to write.",
+)
+@click.option("--samples", type=click.IntRange(1), default=8, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the first sample.")
+@click.option("--split", default="train", show_default=True, help="Split name (nuScenes index).")
+@click.option("--sweeps", type=click.IntRange(1), default=None, help="LiDAR sweeps per sample.")
+@click.option(
+    "--miscalib-rot",
+    type=click.FloatRange(0),
+    default=0.0,
+    show_default=True,
+    help="Std (degrees) of the rotation error of the written camera calibration.",
+)
+@click.option(
+    "--miscalib-trans",
+    type=click.FloatRange(0),
+    default=0.0,
+    show_default=True,
+    help="Std (cm) of the translation error of the written camera calibration.",
+)
+def synth(
+    preset: str,
+    out: Path,
+    samples: int,
+    seed: int,
+    split: str,
+    sweeps: int | None,
+    miscalib_rot: float,
+    miscalib_trans: float,
+) -> None:
+    """Generate a synthetic multi-sensor dataset in the nuScenes or SemanticKITTI layout."""
+    from coocc.synth.presets import LAYOUTS
+    from coocc.synth.presets import preset as make_preset
+    from coocc.synth.sample import make_sample
+    from coocc.synth.writers import write_kitti, write_nuscenes
+
+    overrides: dict[str, object] = {
+        "miscalib_rot_deg": miscalib_rot,
+        "miscalib_trans_cm": miscalib_trans,
+    }
+    if sweeps is not None:
+        overrides["sweeps"] = sweeps
+    cfg = make_preset(preset, **overrides)
+    made = []
+    start = time.perf_counter()
+    with Progress(console=console, transient=True) as progress:
+        task = progress.add_task("rendering", total=samples)
+        for i in range(samples):
+            made.append(make_sample(seed + i, cfg))
+            progress.advance(task)
+    if LAYOUTS[preset] == "nuscenes":
+        where = write_nuscenes(out, made, split=split)
+    else:
+        where = write_kitti(out, made)
+    elapsed = time.perf_counter() - start
+    console.print(
+        f"wrote {samples} samples to {where} in {elapsed:.1f} s "
+        f"({elapsed / samples:.2f} s per sample)"
+    )

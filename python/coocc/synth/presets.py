@@ -1,0 +1,48 @@
+"""Generator presets: what `coocc synth --preset` names."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from coocc.data.formats import semantickitti as kitti
+from coocc.synth.sample import SynthConfig, TargetGrid
+from coocc.synth.scene import SceneGrid
+from coocc.synth.sensors import Lidar, kitti_camera, nuscenes_rig
+
+NUSC_RANGE = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)
+
+
+def nusc_tiny() -> SynthConfig:
+    """CPU-friendly nuScenes-like: six cameras at 320×180, 0.25 m scene, SurroundOcc GT
+    (0.5 m, 200×200×16), 32-beam LiDAR, 3 sweeps."""
+    return SynthConfig(
+        scene=SceneGrid(NUSC_RANGE, 0.25, -1.8),
+        target=TargetGrid(NUSC_RANGE, 0.5),
+        cameras=nuscenes_rig(0.2),
+        lidar=Lidar(),
+        sweeps=3,
+    )
+
+
+def kitti_like() -> SynthConfig:
+    """KITTI-like: one front camera at 620×188, 0.1 m scene, SemanticKITTI GT (0.2 m,
+    256×256×32), 64-beam LiDAR (+2° to −24.8°)."""
+    return SynthConfig(
+        scene=SceneGrid(kitti.PC_RANGE, 0.1, -1.73),
+        target=TargetGrid(kitti.PC_RANGE, 0.2),
+        cameras=[kitti_camera(0.5)],
+        lidar=Lidar(beams=64, elevation_deg=(2.0, -24.8), azimuth_steps=2048, max_range=80.0),
+        sweeps=1,
+    )
+
+
+PRESETS = {"nusc-tiny": nusc_tiny, "kitti": kitti_like}
+LAYOUTS = {"nusc-tiny": "nuscenes", "kitti": "kitti"}
+
+
+def preset(name: str, **overrides: object) -> SynthConfig:
+    if name not in PRESETS:
+        raise ValueError(
+            f"argument 'preset': unknown preset {name!r}; choose from {sorted(PRESETS)}"
+        )
+    return dataclasses.replace(PRESETS[name](), **overrides)  # type: ignore[arg-type]

@@ -1,0 +1,119 @@
+"""One synthetic sample: scene, LiDAR sweeps with ego motion, camera images, the
+occupancy ground truth on the target grid, and the calibration to write (possibly
+perturbed, to study robustness to miscalibration)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from coocc.ops.voxelize import grid_shape
+from coocc.synth.scene import SceneGrid, generate_scene
+from coocc.synth.sensors import Camera, CameraImage, Lidar, Sweep, render, scan
+
+
+@dataclass(frozen=True)
+class TargetGrid:
+    """The ground-truth grid: each target voxel covers `factor`³ fine voxels."""
+
+    pc_range: tuple[float, float, float, float, float, float]
+    voxel_size: float
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return grid_shape([self.voxel_size] * 3, self.pc_range)
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """What to generate (the presets below fill it)."""
+
+    scene: SceneGrid
+    target: TargetGrid
+    cameras: list[Camera]
+    lidar: Lidar = field(default_factory=Lidar)
+    sweeps: int = 1
+    sweep_interval: float = 0.05  # seconds between sweeps
+    ego_speed: float = 8.0  # m/s along the LiDAR x axis
+    miscalib_rot_deg: float = 0.0  # std of the written calibration's rotation error
+    miscalib_trans_cm: float = 0.0  # std of the written calibration's translation error
+
+
+@dataclass(frozen=True)
+class SynthSample:
+    seed: int
+    scene: np.ndarray  # (X, Y, Z) fine labels
+    occupancy: np.ndarray  # (X', Y', Z') uint8 target-grid GT
+    sweeps: list[Sweep]  # sweep 0 is the key frame; points in the *current* LiDAR frame
+    sweep_origins: np.ndarray  # (S, 3) sensor position of each sweep, current frame
+    images: list[CameraImage]
+    cameras: list[Camera]  # the true calibration (what rendered the images)
+    written_cam_to_lidar: np.ndarray  # (N, 4, 4) the calibration to write
+
+
+def downsample_labels(fine: np.ndarray, factor: int) -> np.ndarray:
+    """(X, Y, Z) → (X/f, Y/f, Z/f): free when all f³ fine voxels are free, else the most
+    frequent non-free label among them (ties → the smaller label id)."""
+    x, y, z = (s // factor for s in fine.shape)
+    blocks = fine[: x * factor, : y * factor, : z * factor].reshape(x, factor, y, factor, z, factor)
+    blocks = blocks.transpose(0, 2, 4, 1, 3, 5).reshape(x, y, z, factor**3)
+    best = np.zeros((x, y, z), dtype=np.uint8)
+    best_count = np.zeros((x, y, z), dtype=np.int16)
+    present = np.nonzero(np.bincount(fine.reshape(-1), minlength=256)[1:])[0] + 1
+    for label in present:
+        count = (blocks == label).sum(axis=-1, dtype=np.int16)
+        better = count > best_count
+        best[better] = label
+        best_count[better] = count[better]
+    return best
+
+
+def perturb(
+    cam_to_lidar: np.ndarray, rng: np.random.Generator, rot_deg: float, trans_cm: float
+) -> np.ndarray:
+    """A camera pose with a random rotation (axis uniform, angle ~ N(0, rot_deg)) and a
+    translation offset ~ N(0, trans_cm) per axis."""
+    out = cam_to_lidar.astype(np.float64).copy()
+    if rot_deg > 0:
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        angle = np.deg2rad(rng.normal(0.0, rot_deg))
+        k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+        rot = np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
+        out[:3, :3] = rot @ out[:3, :3]
+    if trans_cm > 0:
+        out[:3, 3] += rng.normal(0.0, trans_cm / 100.0, 3)
+    return out.astype(np.float32)
+
+
+def make_sample(seed: int, cfg: SynthConfig) -> SynthSample:
+    rng = np.random.default_rng(seed)
+    scene = generate_scene(seed, cfg.scene)
+    factor = round(cfg.target.voxel_size / cfg.scene.voxel_size)
+    if abs(factor * cfg.scene.voxel_size - cfg.target.voxel_size) > 1e-9 or tuple(
+        cfg.scene.pc_range
+    ) != tuple(cfg.target.pc_range):
+        raise ValueError(
+            "argument 'cfg': the target grid must cover the scene range with voxels an "
+            "integer multiple of the scene's"
+        )
+    occupancy = downsample_labels(scene, factor)
+    origins = np.zeros((cfg.sweeps, 3), np.float32)
+    sweeps = []
+    for k in range(cfg.sweeps):
+        t = -k * cfg.sweep_interval
+        origins[k, 0] = cfg.ego_speed * t  # the ego drove forward: earlier sweeps behind
+        sweeps.append(scan(scene, cfg.scene, cfg.lidar, rng, origin=tuple(origins[k]), time=t))
+    images = [render(scene, cfg.scene, cam, rng) for cam in cfg.cameras]
+    written = (
+        np.stack(
+            [
+                perturb(c.cam_to_lidar, rng, cfg.miscalib_rot_deg, cfg.miscalib_trans_cm)
+                for c in cfg.cameras
+            ]
+        )
+        if cfg.cameras
+        else np.zeros((0, 4, 4), np.float32)
+    )
+    return SynthSample(seed, scene, occupancy, sweeps, origins, images, cfg.cameras, written)

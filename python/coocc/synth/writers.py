@@ -1,0 +1,123 @@
+"""Writes synthetic samples in the real datasets' layouts, so that everything after this
+point reads them through the same code as real data.
+
+- nuScenes layout: ``index.json`` (our safe index), ``samples/LIDAR_TOP/*.pcd.bin``
+  (float32 × 5: x, y, z, intensity, ring), ``sweeps/LIDAR_TOP/*.pcd.bin`` (in each
+  sweep's own sensor frame), ``samples/<CAM>/*.png``, SurroundOcc-style ``gts/*.npy``.
+- SemanticKITTI layout: ``sequences/SS/{velodyne,image_2,voxels}`` and ``calib.txt``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from coocc.data.formats import occupancy as occ
+from coocc.data.formats import semantickitti as kitti
+from coocc.data.formats._io import write_atomic
+from coocc.data.formats.nuscenes_index import (
+    CameraInfo,
+    SampleIndex,
+    SampleInfo,
+    SweepInfo,
+    save_index,
+)
+from coocc.synth.sample import SynthSample
+
+# nuScenes class → SemanticKITTI class (DESIGN §4 tables).
+NUSC_TO_KITTI = np.array(
+    [0, 14, 2, 5, 1, 5, 3, 6, 18, 5, 4, 9, 10, 11, 17, 13, 15] + [0] * 238 + [255],
+    dtype=np.uint8,
+)
+
+
+def _write_png(path: Path, image: np.ndarray) -> None:
+    import io
+
+    buf = io.BytesIO()
+    Image.fromarray(image).save(buf, format="PNG")
+    write_atomic(path, buf.getvalue())
+
+
+def _lidar_bin(sweep_points: np.ndarray, origin: np.ndarray, beams: int) -> np.ndarray:
+    """(N, 5) x, y, z, intensity, ring in the sweep's own sensor frame."""
+    pts = sweep_points[:, :3] - origin
+    ring = np.zeros(len(pts), np.float32)  # beam ids are not kept by the renderer
+    return np.concatenate([pts, sweep_points[:, 3:4], ring[:, None]], axis=1).astype("<f4")
+
+
+def write_nuscenes(
+    root: str | Path, samples: list[SynthSample], split: str = "train", samples_per_scene: int = 1
+) -> Path:
+    """Writes the samples and returns the index path."""
+    root = Path(root)
+    infos = []
+    for i, s in enumerate(samples):
+        token = f"synth{s.seed:08d}"
+        scene = f"scene-{i // samples_per_scene:04d}"
+        lidar_rel = f"samples/LIDAR_TOP/{token}.pcd.bin"
+        key = s.sweeps[0]
+        write_atomic(root / lidar_rel, _lidar_bin(key.points, s.sweep_origins[0], 0).tobytes())
+        sweeps = []
+        for k in range(1, len(s.sweeps)):
+            rel = f"sweeps/LIDAR_TOP/{token}_{k:02d}.pcd.bin"
+            write_atomic(
+                root / rel, _lidar_bin(s.sweeps[k].points, s.sweep_origins[k], 0).tobytes()
+            )
+            transform = np.eye(4)
+            transform[:3, 3] = s.sweep_origins[k]
+            sweeps.append(
+                SweepInfo(
+                    rel,
+                    transform.tolist(),
+                    float(s.sweeps[k].points[0, 4]) if len(s.sweeps[k].points) else -0.05 * k,
+                )
+            )
+        cams = {}
+        for cam, img, written in zip(s.cameras, s.images, s.written_cam_to_lidar, strict=True):
+            rel = f"samples/{cam.name}/{token}.png"
+            _write_png(root / rel, img.image)
+            cams[cam.name] = CameraInfo(
+                rel,
+                cam.intrinsics.astype(np.float64).tolist(),
+                written.astype(np.float64).tolist(),
+                cam.image_size,
+            )
+        occ_rel = f"gts/{scene}/{token}.npy"
+        occ.write_sparse(root / occ_rel, s.occupancy, occ.SURROUNDOCC)
+        infos.append(SampleInfo(token, scene, 1_000_000 * i, lidar_rel, sweeps, cams, occ_rel))
+    index_path = root / f"index_{split}.json"
+    save_index(index_path, SampleIndex("surroundocc", split, infos))
+    return index_path
+
+
+def write_kitti(root: str | Path, samples: list[SynthSample], sequence: str = "00") -> Path:
+    """Writes the samples as frames of one SemanticKITTI sequence (one camera, image_2;
+    the target grid must be SemanticKITTI's 256×256×32). Returns the sequence folder."""
+    seq = Path(root) / "sequences" / sequence
+    for s in samples:
+        if s.occupancy.shape != kitti.GRID:
+            raise ValueError(
+                f"argument 'samples': occupancy grid {s.occupancy.shape} is not {kitti.GRID}"
+            )
+        if len(s.cameras) != 1:
+            raise ValueError("argument 'samples': the KITTI layout has exactly one camera")
+    for frame, s in enumerate(samples):
+        name = f"{frame:06d}"
+        pts = s.sweeps[0].points
+        kitti.write_velodyne(seq / "velodyne" / f"{name}.bin", pts[:, :4])
+        _write_png(seq / "image_2" / f"{name}.png", s.images[0].image)
+        classes = NUSC_TO_KITTI[s.occupancy]
+        kitti.write_label(seq / "voxels" / f"{name}.label", classes)
+        kitti.write_bitmask(seq / "voxels" / f"{name}.bin", classes > 0)
+        none = np.zeros(kitti.GRID, bool)
+        kitti.write_bitmask(seq / "voxels" / f"{name}.invalid", none)
+        kitti.write_bitmask(seq / "voxels" / f"{name}.occluded", none)
+    cam = samples[0].cameras[0]
+    written = samples[0].written_cam_to_lidar[0].astype(np.float64)
+    p2 = np.zeros((3, 4))
+    p2[:, :3] = cam.intrinsics
+    kitti.write_calib(seq / "calib.txt", kitti.KittiCalib(p2, np.linalg.inv(written)))
+    return seq

@@ -1,0 +1,118 @@
+"""`coocc synth` writes the nuScenes and SemanticKITTI layouts; the format readers read
+them back exactly."""
+
+import json
+import re
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from PIL import Image
+
+from coocc.cli import main
+from coocc.data import DataFormatError
+from coocc.data.formats import occupancy as occ
+from coocc.data.formats import semantickitti as kitti
+from coocc.data.formats.nuscenes_index import load_index
+from coocc.synth.presets import preset
+from coocc.synth.sample import downsample_labels, make_sample
+from coocc.synth.writers import NUSC_TO_KITTI, write_kitti, write_nuscenes
+
+
+@pytest.fixture(scope="module")
+def nusc_samples():
+    cfg = preset("nusc-tiny", miscalib_rot_deg=1.0, miscalib_trans_cm=5.0)
+    return [make_sample(s, cfg) for s in (3, 4)]
+
+
+def test_nuscenes_layout_round_trip(tmp_path, nusc_samples):
+    index_path = write_nuscenes(tmp_path, nusc_samples, split="val")
+    index = load_index(index_path)
+    assert index.gt_layout == "surroundocc" and index.split == "val" and len(index.samples) == 2
+    for info, s in zip(index.samples, nusc_samples, strict=True):
+        key = occ.read_nuscenes_points(tmp_path / info.lidar_path)
+        np.testing.assert_array_equal(key[:, :4], s.sweeps[0].points[:, :4])
+        assert len(info.sweeps) == 2
+        for k, sw in enumerate(info.sweeps, start=1):
+            pts = occ.read_nuscenes_points(tmp_path / sw.path)
+            t = np.asarray(sw.sweep_to_lidar)
+            back = pts[:, :3] @ t[:3, :3].T + t[:3, 3]
+            np.testing.assert_allclose(back, s.sweeps[k].points[:, :3], atol=1e-5)
+            assert sw.time == pytest.approx(-0.05 * k)
+        gt = occ.read_sparse(tmp_path / info.occ_path, occ.SURROUNDOCC)
+        np.testing.assert_array_equal(gt, s.occupancy)
+        assert set(info.cameras) == {c.name for c in s.cameras}
+        for cam, img in zip(s.cameras, s.images, strict=True):
+            c = info.cameras[cam.name]
+            np.testing.assert_array_equal(np.asarray(Image.open(tmp_path / c.path)), img.image)
+            np.testing.assert_allclose(c.intrinsics, cam.intrinsics)
+            # The written calibration carries the requested error; the images do not.
+            r_err = np.asarray(c.cam_to_lidar)[:3, :3] @ cam.cam_to_lidar[:3, :3].T
+            angle = np.degrees(np.arccos(np.clip((np.trace(r_err) - 1) / 2, -1, 1)))
+            assert 0.0 < angle < 5.0
+
+
+def test_ground_truth_is_a_majority_vote_of_the_fine_scene(nusc_samples):
+    s = nusc_samples[0]
+    np.testing.assert_array_equal(s.occupancy, downsample_labels(s.scene, 2))
+    fine = np.zeros((4, 2, 2), np.uint8)
+    fine[0, 0, 0] = 4
+    fine[1, :, :] = [[11, 11], [11, 0]]  # 11 ×3 beats 4 ×1
+    fine[2:, 0, 0] = 16  # 16 ×2 beats free ×6: any solid voxel makes the block solid
+    np.testing.assert_array_equal(downsample_labels(fine, 2)[:, 0, 0], [11, 16])
+    fine[1, 1, 0] = 4  # a tie (4 ×2, 11 ×2) goes to the smaller id
+    assert downsample_labels(fine, 2)[0, 0, 0] == 4
+
+
+def test_kitti_layout_round_trip(tmp_path):
+    cfg = preset("kitti")
+    s = make_sample(5, cfg)
+    seq = write_kitti(tmp_path, [s])
+    occupied = kitti.read_bitmask(seq / "voxels" / "000000.bin")
+    invalid = kitti.read_bitmask(seq / "voxels" / "000000.invalid", "invalid")
+    labels = kitti.read_label(seq / "voxels" / "000000.label", invalid)
+    np.testing.assert_array_equal(labels, NUSC_TO_KITTI[s.occupancy])
+    np.testing.assert_array_equal(occupied, labels > 0)
+    pts = kitti.read_velodyne(seq / "velodyne" / "000000.bin")
+    np.testing.assert_array_equal(pts, s.sweeps[0].points[:, :4])
+    calib = kitti.read_calib(seq / "calib.txt")
+    np.testing.assert_allclose(calib.cam_to_lidar, s.cameras[0].cam_to_lidar, atol=1e-6)
+    image = np.asarray(Image.open(seq / "image_2" / "000000.png"))
+    assert image.shape == (*s.cameras[0].image_size, 3)
+
+
+def test_index_errors_name_the_file_and_field(tmp_path, nusc_samples):
+    path = write_nuscenes(tmp_path, nusc_samples[:1])
+    doc = json.loads(path.read_text())
+    for change, field in [
+        (lambda d: d.update(version=99), "version"),
+        (lambda d: d.update(format="pkl"), "format"),
+        (lambda d: d["samples"][0].pop("lidar_path"), "samples[0].lidar_path"),
+        (
+            lambda d: d["samples"][0]["cameras"]["CAM_FRONT"].update(intrinsics=[[0] * 3] * 3),
+            "samples[0].cameras.CAM_FRONT.intrinsics",
+        ),
+        (
+            lambda d: d["samples"][0]["sweeps"][0].update(sweep_to_lidar=[[1, 0], [0, 1]]),
+            "samples[0].sweeps[0]",
+        ),
+    ]:
+        bad = json.loads(json.dumps(doc))
+        change(bad)
+        broken = tmp_path / "broken.json"
+        broken.write_text(json.dumps(bad))
+        with pytest.raises(DataFormatError, match=r"broken\.json: " + re.escape(field)):
+            load_index(broken)
+    with pytest.raises(DataFormatError, match="file not found"):
+        load_index(tmp_path / "nope.json")
+
+
+def test_cli_synth_writes_a_dataset(tmp_path):
+    result = CliRunner().invoke(
+        main, ["synth", "--out", str(tmp_path), "--samples", "1", "--seed", "7", "--sweeps", "1"]
+    )
+    assert result.exit_code == 0, result.output
+    index = load_index(tmp_path / "index_train.json")
+    assert len(index.samples) == 1 and index.samples[0].token == "synth00000007"
+    bad = CliRunner().invoke(main, ["synth", "--out", str(tmp_path), "--samples", "0"])
+    assert bad.exit_code != 0 and "--samples" in bad.output
