@@ -1,0 +1,255 @@
+"""Torch datasets over the on-disk layouts, giving one batch-dict format.
+
+A sample (after :func:`collate`, with a leading batch axis B):
+
+- ``images``: (N, 3, H, W) float32, ImageNet-normalised; ``images_raw``: the same in [0, 1]
+  (targets of the colour loss).
+- ``intrinsics``: (N, 3, 3) K as calibrated; ``post_transform``: (N, 3, 3) the image
+  augmentation (resize/crop/flip) applied after K; ``cam_to_lidar``: (N, 4, 4).
+- ``points``: (P, 5) float32 x, y, z, intensity, time (s, ≤ 0) of all sweeps in the key
+  frame; after collate ``points_batch``: (ΣP,) int64 sample of each point.
+- ``depth``: (N, H, W) float32 projected key-frame LiDAR depth (camera z), 0 where none.
+- ``occupancy``: (X, Y, Z) uint8 GT (0 free, classes, 255 ignore).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from PIL import Image
+from torch.utils.data import Dataset
+
+from coocc.data.augment import bev_flip_matrix, flip_bev, sample_image_aug
+from coocc.data.errors import DataFormatError
+from coocc.data.formats import occupancy as occ
+from coocc.data.formats import semantickitti as kitti
+from coocc.data.formats.nuscenes_index import load_index
+from coocc.data.geometry import depth_map
+
+IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
+IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
+
+
+@dataclass(frozen=True)
+class AugConfig:
+    """Augmentation of one dataset; all off by default (evaluation)."""
+
+    image_size: tuple[int, int] | None = None  # (H, W) network input; None: as stored
+    scale_jitter: float = 0.0
+    image_flip: bool = False
+    bev_flip: bool = False
+
+
+def load_image(path: Path) -> np.ndarray:
+    if not path.is_file():
+        raise DataFormatError(path, "image", "file not found")
+    try:
+        with Image.open(path) as img:
+            return np.asarray(img.convert("RGB"))
+    except OSError as e:
+        raise DataFormatError(path, "image", f"unreadable ({e})") from None
+
+
+def _finish(
+    images: list[np.ndarray],
+    intrinsics: np.ndarray,
+    cam_to_lidar: np.ndarray,
+    points: np.ndarray,
+    key_points: np.ndarray,
+    occupancy: np.ndarray,
+    aug: AugConfig,
+    rng: np.random.Generator | None,
+    meta: dict[str, Any],
+) -> dict[str, Any]:
+    outs, posts = [], []
+    for img in images:
+        size = aug.image_size or img.shape[:2]
+        a = sample_image_aug(rng, img.shape[:2], size, aug.scale_jitter, aug.image_flip)
+        outs.append(a.apply(img))
+        posts.append(a.matrix())
+    post = np.stack(posts).astype(np.float32)
+    if aug.bev_flip and rng is not None:
+        fx, fy = bool(rng.random() < 0.5), bool(rng.random() < 0.5)
+        points, occupancy, cam_to_lidar = flip_bev(points, occupancy, cam_to_lidar, fx, fy)
+        key_points = key_points.copy()
+        key_points[:, :3] = key_points[:, :3] @ bev_flip_matrix(fx, fy)[:3, :3].T
+    raw = np.stack(outs).astype(np.float32) / 255.0  # (N, H, W, 3)
+    h, w = raw.shape[1:3]
+    depth = np.stack(
+        [
+            depth_map(key_points, intrinsics[c], cam_to_lidar[c], (h, w), post[c])
+            for c in range(len(images))
+        ]
+    )
+    normalised = (raw - IMAGENET_MEAN) / IMAGENET_STD
+    return {
+        "images": torch.from_numpy(np.ascontiguousarray(normalised.transpose(0, 3, 1, 2))),
+        "images_raw": torch.from_numpy(np.ascontiguousarray(raw.transpose(0, 3, 1, 2))),
+        "intrinsics": torch.from_numpy(intrinsics.astype(np.float32)),
+        "post_transform": torch.from_numpy(post),
+        "cam_to_lidar": torch.from_numpy(cam_to_lidar.astype(np.float32)),
+        "points": torch.from_numpy(points.astype(np.float32)),
+        "depth": torch.from_numpy(depth),
+        "occupancy": torch.from_numpy(np.ascontiguousarray(occupancy)),
+        "meta": meta,
+    }
+
+
+class NuScenesOccupancy(Dataset[dict[str, Any]]):
+    """Samples of a nuScenes-layout index (``index_*.json``) with SurroundOcc or
+    nuScenes-Occupancy GT."""
+
+    def __init__(
+        self,
+        index_path: str | Path,
+        *,
+        sweeps: int = 10,
+        aug: AugConfig | None = None,
+        seed: int = 0,
+    ) -> None:
+        self.index_path = Path(index_path)
+        self.root = self.index_path.parent
+        self.index = load_index(self.index_path)
+        layouts = {"surroundocc": occ.SURROUNDOCC, "nuscenes-occupancy": occ.NUSC_OCCUPANCY}
+        if self.index.gt_layout not in layouts:
+            raise DataFormatError(self.index_path, "gt_layout", f"unknown {self.index.gt_layout!r}")
+        self.layout = layouts[self.index.gt_layout]
+        self.sweeps = sweeps
+        self.aug = aug or AugConfig()
+        self.seed = seed
+        self.epoch = 0
+
+    def __len__(self) -> int:
+        return len(self.index.samples)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Augmentation draws depend on (seed, epoch, index): reproducible runs."""
+        self.epoch = epoch
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        info = self.index.samples[i]
+        key = occ.read_nuscenes_points(self.root / info.lidar_path)
+        key5 = np.concatenate([key[:, :4], np.zeros((len(key), 1), np.float32)], axis=1)
+        parts = [key5]
+        for sw in info.sweeps[: max(0, self.sweeps - 1)]:
+            pts = occ.read_nuscenes_points(self.root / sw.path)
+            t = np.asarray(sw.sweep_to_lidar)
+            xyz = pts[:, :3].astype(np.float64) @ t[:3, :3].T + t[:3, 3]
+            parts.append(
+                np.concatenate([xyz, pts[:, 3:4], np.full((len(pts), 1), sw.time)], axis=1).astype(
+                    np.float32
+                )
+            )
+        names = sorted(info.cameras)
+        images = [load_image(self.root / info.cameras[n].path) for n in names]
+        intr = np.stack([np.asarray(info.cameras[n].intrinsics) for n in names])
+        poses = np.stack([np.asarray(info.cameras[n].cam_to_lidar) for n in names])
+        occupancy = (
+            occ.read_sparse(self.root / info.occ_path, self.layout)
+            if info.occ_path
+            else np.zeros(self.layout.grid, np.uint8)
+        )
+        rng = np.random.default_rng([self.seed, self.epoch, i]) if self._augmenting() else None
+        meta = {"token": info.token, "scene": info.scene, "cameras": names}
+        return _finish(
+            images, intr, poses, np.concatenate(parts), key5, occupancy, self.aug, rng, meta
+        )
+
+    def _augmenting(self) -> bool:
+        a = self.aug
+        return a.scale_jitter > 0 or a.image_flip or a.bev_flip
+
+
+class SemanticKittiSSC(Dataset[dict[str, Any]]):
+    """Frames of SemanticKITTI SSC sequences that have voxel labels (one camera)."""
+
+    def __init__(
+        self,
+        root: str | Path,
+        sequences: list[str] | tuple[str, ...],
+        *,
+        aug: AugConfig | None = None,
+        seed: int = 0,
+    ) -> None:
+        self.root = Path(root)
+        self.frames: list[tuple[Path, str]] = []
+        for s in sequences:
+            seq = self.root / "sequences" / s
+            if not seq.is_dir():
+                raise DataFormatError(seq, "sequence", "folder not found")
+            for label in sorted((seq / "voxels").glob("*.label")):
+                self.frames.append((seq, label.stem))
+        if not self.frames:
+            raise DataFormatError(self.root, "voxels", f"no labelled frames in {list(sequences)}")
+        self.calibs = {seq: kitti.read_calib(seq / "calib.txt") for seq, _ in self.frames}
+        self.aug = aug or AugConfig()
+        self.seed = seed
+        self.epoch = 0
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        seq, name = self.frames[i]
+        calib = self.calibs[seq]
+        pts = kitti.read_velodyne(seq / "velodyne" / f"{name}.bin")
+        pts5 = np.concatenate([pts, np.zeros((len(pts), 1), np.float32)], axis=1)
+        invalid = kitti.read_bitmask(seq / "voxels" / f"{name}.invalid", "invalid")
+        occupancy = kitti.read_label(seq / "voxels" / f"{name}.label", invalid)
+        image = load_image(_image_path(seq, name))
+        a = self.aug
+        rng = (
+            np.random.default_rng([self.seed, self.epoch, i])
+            if (a.scale_jitter > 0 or a.image_flip)
+            else None
+        )
+        # The KITTI volume is not symmetric about the sensor: no BEV flips here.
+        aug = AugConfig(a.image_size, a.scale_jitter, a.image_flip, bev_flip=False)
+        meta = {"sequence": seq.name, "frame": name, "cameras": ["image_2"]}
+        return _finish(
+            [image],
+            calib.intrinsics[None],
+            calib.cam_to_lidar[None],
+            pts5,
+            pts5,
+            occupancy,
+            aug,
+            rng,
+            meta,
+        )
+
+
+def _image_path(seq: Path, name: str) -> Path:
+    for ext in (".png", ".jpg"):
+        p = seq / "image_2" / f"{name}{ext}"
+        if p.is_file():
+            return p
+    return seq / "image_2" / f"{name}.png"
+
+
+def collate(samples: list[dict[str, Any]]) -> dict[str, Any]:
+    """Stacks fixed-size fields; concatenates points with a ``points_batch`` index."""
+    out: dict[str, Any] = {}
+    for key in (
+        "images",
+        "images_raw",
+        "intrinsics",
+        "post_transform",
+        "cam_to_lidar",
+        "depth",
+        "occupancy",
+    ):
+        out[key] = torch.stack([s[key] for s in samples])
+    out["points"] = torch.cat([s["points"] for s in samples])
+    out["points_batch"] = torch.cat(
+        [torch.full((len(s["points"]),), b, dtype=torch.int64) for b, s in enumerate(samples)]
+    )
+    out["meta"] = [s["meta"] for s in samples]
+    return out

@@ -1,0 +1,51 @@
+"""Projections shared by the datasets: LiDAR points into cameras, depth maps."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def project_points(
+    points: np.ndarray,
+    intrinsics: np.ndarray,
+    cam_to_lidar: np.ndarray,
+    post_transform: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) LiDAR-frame points → (N, 2) pixel coordinates and (N,) camera depth (z).
+
+    Pixels follow OpenCV (integer = pixel centre); ``post_transform`` is the 3×3 image
+    augmentation applied after K.
+    """
+    lidar_to_cam = np.linalg.inv(cam_to_lidar.astype(np.float64))
+    cam = points[:, :3].astype(np.float64) @ lidar_to_cam[:3, :3].T + lidar_to_cam[:3, 3]
+    proj = intrinsics.astype(np.float64)
+    if post_transform is not None:
+        proj = post_transform.astype(np.float64) @ proj
+    uvw = cam @ proj.T
+    z = cam[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = uvw[:, :2] / uvw[:, 2:3]
+    return uv, z
+
+
+def depth_map(
+    points: np.ndarray,
+    intrinsics: np.ndarray,
+    cam_to_lidar: np.ndarray,
+    image_size: tuple[int, int],
+    post_transform: np.ndarray | None = None,
+    min_depth: float = 0.1,
+) -> np.ndarray:
+    """(H, W) float32 camera-z depth of the nearest LiDAR point per pixel, 0 where none."""
+    h, w = image_size
+    uv, z = project_points(points, intrinsics, cam_to_lidar, post_transform)
+    front = z > min_depth
+    uv = np.where(front[:, None], uv, -1.0)  # behind the camera: no pixel (and no NaN)
+    u = np.round(uv[:, 0]).astype(np.int64)
+    v = np.round(uv[:, 1]).astype(np.int64)
+    ok = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    flat = v[ok] * w + u[ok]
+    depth = np.full(h * w, np.inf)
+    np.minimum.at(depth, flat, z[ok])
+    depth[~np.isfinite(depth)] = 0.0
+    return depth.reshape(h, w).astype(np.float32)
