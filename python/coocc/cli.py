@@ -89,3 +89,91 @@ def synth(
         f"wrote {samples} samples to {where} in {elapsed:.1f} s "
         f"({elapsed / samples:.2f} s per sample)"
     )
+
+
+@main.group()
+def data() -> None:
+    """Dataset tools."""
+
+
+@data.command("nuscenes-index")
+@click.option(
+    "--dataroot",
+    type=click.Path(exists=True, file_okay=False, path_type=Path),
+    help="nuScenes root (holding the version folder of tables).",
+)
+@click.option(
+    "--version",
+    "version",
+    default="v1.0-trainval",
+    show_default=True,
+    type=click.Choice(["v1.0-trainval", "v1.0-mini", "v1.0-test"]),
+)
+@click.option(
+    "--gt-layout",
+    type=click.Choice(["surroundocc", "nuscenes-occupancy"]),
+    default="surroundocc",
+    show_default=True,
+)
+@click.option(
+    "--occ-root", default="gts", show_default=True, help="GT folder, relative to the dataroot."
+)
+@click.option(
+    "--scenes-file",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    help="Scene names of the split, one per line (default: every scene).",
+)
+@click.option("--split", default="all", show_default=True, help="Split name to record.")
+@click.option("--sweeps", type=click.IntRange(1), default=10, show_default=True)
+@click.option(
+    "--from-infos-pickle",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    help="Convert the field's infos .pkl instead of reading the tables.",
+)
+@click.option(
+    "--allow-pickle",
+    is_flag=True,
+    help="Required with --from-infos-pickle: unpickling runs code from the file.",
+)
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True)
+def nuscenes_index(
+    dataroot: Path | None,
+    version: str,
+    gt_layout: str,
+    occ_root: str,
+    scenes_file: Path | None,
+    split: str,
+    sweeps: int,
+    from_infos_pickle: Path | None,
+    allow_pickle: bool,
+    out: Path,
+) -> None:
+    """Build coocc's JSON sample index (versioned, safe) for a nuScenes-layout dataset."""
+    from coocc.data.formats.nuscenes_index import save_index
+    from coocc.data.nuscenes_tables import build_index, index_from_infos_pickle
+
+    if from_infos_pickle is not None:
+        if not allow_pickle:
+            raise click.UsageError(
+                "--from-infos-pickle needs --allow-pickle (unpickling runs code)"
+            )
+        index = index_from_infos_pickle(
+            from_infos_pickle, allow_pickle=True, gt_layout=gt_layout, split=split
+        )
+    else:
+        if dataroot is None:
+            raise click.UsageError("--dataroot is required (or --from-infos-pickle)")
+        scenes = None
+        if scenes_file is not None:
+            scenes = [ln.strip() for ln in scenes_file.read_text().splitlines() if ln.strip()]
+        index = build_index(
+            dataroot,
+            version,
+            gt_layout=gt_layout,
+            occ_root=occ_root,
+            scenes=scenes,
+            split=split,
+            sweeps=sweeps,
+        )
+    save_index(out, index)
+    console.print(f"wrote {len(index.samples)} samples to {out}")

@@ -1,0 +1,217 @@
+"""Builds coocc's sample index from the official nuScenes tables.
+
+The tables are the JSON files of ``{dataroot}/{version}/`` (``scene``, ``sample``,
+``sample_data``, ``calibrated_sensor``, ``ego_pose``, ``sensor``). They are read here
+directly: nuscenes-devkit, which reads the same files, pins numpy < 2 and cannot share an
+environment with the rest of this stack. Transforms are composed exactly as the field's
+info files do: sensor → ego (calibrated_sensor) → global (ego_pose at that sensor's
+timestamp) → back to the key frame's LiDAR.
+
+Importing the field's ``.pkl`` info files is possible with :func:`index_from_infos_pickle`,
+which unpickles (runs code from the file) and therefore requires ``allow_pickle=True``.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from coocc.data.errors import DataFormatError
+from coocc.data.formats.nuscenes_index import CameraInfo, SampleIndex, SampleInfo, SweepInfo
+
+TABLES = ("scene", "sample", "sample_data", "calibrated_sensor", "ego_pose", "sensor")
+GT_LAYOUTS = ("surroundocc", "nuscenes-occupancy")
+
+
+def quaternion_matrix(q: Iterable[float]) -> np.ndarray:
+    """(w, x, y, z) unit quaternion → 3×3 rotation."""
+    w, x, y, z = np.asarray(list(q), dtype=np.float64) / np.linalg.norm(list(q))
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def pose(record: dict[str, Any]) -> np.ndarray:
+    """4×4 from a record with ``rotation`` (w, x, y, z) and ``translation``."""
+    m = np.eye(4)
+    m[:3, :3] = quaternion_matrix(record["rotation"])
+    m[:3, 3] = record["translation"]
+    return m
+
+
+class Tables:
+    """The tables of one nuScenes version, by token."""
+
+    def __init__(self, dataroot: str | Path, version: str) -> None:
+        self.dataroot = Path(dataroot)
+        folder = self.dataroot / version
+        self.by_token: dict[str, dict[str, dict[str, Any]]] = {}
+        for name in TABLES:
+            path = folder / f"{name}.json"
+            if not path.is_file():
+                raise DataFormatError(path, name, "table not found")
+            try:
+                rows = json.loads(path.read_text())
+            except json.JSONDecodeError as e:
+                raise DataFormatError(path, name, f"not JSON ({e})") from None
+            self.by_token[name] = {r["token"]: r for r in rows}
+        self.sensor_of_calib = {
+            t: self.by_token["sensor"][c["sensor_token"]]
+            for t, c in self.by_token["calibrated_sensor"].items()
+        }
+        self.data_of_sample: dict[str, dict[str, dict[str, Any]]] = {}
+        for sd in self.by_token["sample_data"].values():
+            if sd.get("is_key_frame"):
+                channel = self.sensor_of_calib[sd["calibrated_sensor_token"]]["channel"]
+                self.data_of_sample.setdefault(sd["sample_token"], {})[channel] = sd
+
+    def get(self, table: str, token: str) -> dict[str, Any]:
+        return self.by_token[table][token]
+
+    def to_global(self, sd: dict[str, Any]) -> np.ndarray:
+        """4×4 sensor → global of one sample_data record."""
+        calib = self.get("calibrated_sensor", sd["calibrated_sensor_token"])
+        out: np.ndarray = pose(self.get("ego_pose", sd["ego_pose_token"])) @ pose(calib)
+        return out
+
+
+def build_index(
+    dataroot: str | Path,
+    version: str,
+    *,
+    gt_layout: str = "surroundocc",
+    occ_root: str = "gts",
+    scenes: Iterable[str] | None = None,
+    split: str = "all",
+    sweeps: int = 10,
+) -> SampleIndex:
+    """The index of every key frame of ``scenes`` (scene names; None = all)."""
+    if gt_layout not in GT_LAYOUTS:
+        raise ValueError(f"argument 'gt_layout': choose one of {GT_LAYOUTS}, got {gt_layout!r}")
+    t = Tables(dataroot, version)
+    wanted = None if scenes is None else set(scenes)
+    infos = []
+    for scene in sorted(t.by_token["scene"].values(), key=lambda s: s["name"]):
+        if wanted is not None and scene["name"] not in wanted:
+            continue
+        token = scene["first_sample_token"]
+        while token:
+            sample = t.get("sample", token)
+            infos.append(_sample_info(t, scene, sample, gt_layout, occ_root, sweeps))
+            token = sample["next"]
+    if wanted is not None:
+        missing = wanted - {s["name"] for s in t.by_token["scene"].values()}
+        if missing:
+            raise ValueError(f"argument 'scenes': not in {version}: {sorted(missing)[:5]}")
+    return SampleIndex(gt_layout, split, infos)
+
+
+def _sample_info(
+    t: Tables,
+    scene: dict[str, Any],
+    sample: dict[str, Any],
+    gt_layout: str,
+    occ_root: str,
+    n_sweeps: int,
+) -> SampleInfo:
+    data = t.data_of_sample.get(sample["token"], {})
+    if "LIDAR_TOP" not in data:
+        raise DataFormatError(t.dataroot, f"sample {sample['token']}", "no LIDAR_TOP key frame")
+    lidar = data["LIDAR_TOP"]
+    lidar_to_global = t.to_global(lidar)
+    global_to_lidar = np.linalg.inv(lidar_to_global)
+    sweeps = []
+    prev, k = lidar["prev"], 0
+    while prev and k < n_sweeps - 1:
+        sd = t.get("sample_data", prev)
+        transform = global_to_lidar @ t.to_global(sd)
+        dt = (sd["timestamp"] - lidar["timestamp"]) / 1e6
+        sweeps.append(SweepInfo(sd["filename"], transform.tolist(), float(dt)))
+        prev, k = sd["prev"], k + 1
+    cams = {}
+    for channel, sd in sorted(data.items()):
+        if not channel.startswith("CAM"):
+            continue
+        calib = t.get("calibrated_sensor", sd["calibrated_sensor_token"])
+        cam_to_lidar = global_to_lidar @ t.to_global(sd)
+        cams[channel] = CameraInfo(
+            sd["filename"],
+            np.asarray(calib["camera_intrinsic"]).tolist(),
+            cam_to_lidar.tolist(),
+            (int(sd["height"]), int(sd["width"])),
+        )
+    base = Path(lidar["filename"]).name
+    if gt_layout == "surroundocc":
+        occ_path = f"{occ_root}/samples/{base}.npy"
+    else:
+        occ_path = f"{occ_root}/scene_{scene['token']}/occupancy/{lidar['token']}.npy"
+    return SampleInfo(
+        sample["token"],
+        scene["name"],
+        int(sample["timestamp"]),
+        lidar["filename"],
+        sweeps,
+        cams,
+        occ_path,
+    )
+
+
+def index_from_infos_pickle(
+    path: str | Path,
+    *,
+    allow_pickle: bool = False,
+    gt_layout: str = "surroundocc",
+    split: str = "all",
+) -> SampleIndex:
+    """Converts the field's mmdet3d-style ``infos`` pickle. Unpickling runs code from the
+    file, so it needs ``allow_pickle=True`` — use it only on files you trust."""
+    if not allow_pickle:
+        raise ValueError(
+            "argument 'allow_pickle': loading a pickle runs code from it; pass "
+            "allow_pickle=True (CLI: --allow-pickle) only for a file you trust"
+        )
+    import pickle
+
+    with open(path, "rb") as f:
+        doc = pickle.load(f)  # explicitly allowed by the caller
+    rows = doc["infos"] if isinstance(doc, dict) and "infos" in doc else doc
+    infos = []
+    for i, r in enumerate(rows):
+        try:
+            sweeps = []
+            for s in r.get("sweeps", []):
+                m = np.eye(4)
+                m[:3, :3] = np.asarray(s["sensor2lidar_rotation"])
+                m[:3, 3] = s["sensor2lidar_translation"]
+                dt = (s["timestamp"] - r["timestamp"]) / 1e6
+                sweeps.append(SweepInfo(s["data_path"], m.tolist(), float(dt)))
+            cams = {}
+            for name, c in r.get("cams", {}).items():
+                m = np.eye(4)
+                m[:3, :3] = np.asarray(c["sensor2lidar_rotation"])
+                m[:3, 3] = c["sensor2lidar_translation"]
+                cams[name] = CameraInfo(
+                    c["data_path"], np.asarray(c["cam_intrinsic"]).tolist(), m.tolist(), (900, 1600)
+                )
+            infos.append(
+                SampleInfo(
+                    str(r["token"]),
+                    str(r.get("scene_token", "")),
+                    int(r["timestamp"]),
+                    r["lidar_path"],
+                    sweeps,
+                    cams,
+                    r.get("occ_path"),
+                )
+            )
+        except KeyError as e:
+            raise DataFormatError(path, f"infos[{i}].{e.args[0]}", "missing") from None
+    return SampleIndex(gt_layout, split, infos)
