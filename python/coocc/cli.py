@@ -177,3 +177,42 @@ def nuscenes_index(
         )
     save_index(out, index)
     console.print(f"wrote {len(index.samples)} samples to {out}")
+
+
+@main.group()
+def viz() -> None:
+    """Pictures of samples and predictions."""
+
+
+@viz.command("sample")
+@click.option(
+    "--data",
+    type=click.Path(exists=True, path_type=Path),
+    required=True,
+    help="A nuScenes-layout index (index_*.json) or a SemanticKITTI root.",
+)
+@click.option("--sequence", default="00", show_default=True, help="SemanticKITTI sequence.")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
+@click.option("--count", type=click.IntRange(1), default=4, show_default=True)
+def viz_sample(data: Path, sequence: str, out: Path, count: int) -> None:
+    """One PNG per sample: cameras with projected LiDAR depth, BEV and 3D view of the GT."""
+    from coocc.data.datasets import NuScenesOccupancy, SemanticKittiSSC
+    from coocc.data.formats import semantickitti as kitti
+    from coocc.data.labels import KITTI_PALETTE, NUSCENES_PALETTE
+    from coocc.viz import sample_figure
+
+    ds: NuScenesOccupancy | SemanticKittiSSC
+    if data.is_file():
+        nusc = NuScenesOccupancy(data, sweeps=1)
+        ds = nusc
+        vs, rng, palette = nusc.layout.voxel_size, nusc.layout.pc_range, NUSCENES_PALETTE
+    else:
+        ds = SemanticKittiSSC(data, [sequence])
+        vs, rng, palette = kitti.VOXEL_SIZE, kitti.PC_RANGE, KITTI_PALETTE
+    out.mkdir(parents=True, exist_ok=True)
+    for i in range(min(count, len(ds))):
+        sample = ds[i]
+        name = sample["meta"].get("token") or sample["meta"].get("frame")
+        path = out / f"{name}.png"
+        sample_figure(sample, vs, rng, palette).save(path)
+        console.print(f"wrote {path}")
