@@ -494,6 +494,35 @@ def bench_raycast(report: Report, repeat: int, quick: bool) -> None:
     )
 
 
+def bench_synth(report: Report, repeat: int, quick: bool) -> None:
+    """The synthetic generator at the demo preset: one six-camera sample and its parts."""
+    from coocc.synth.presets import preset
+    from coocc.synth.sample import downsample_labels, make_sample
+    from coocc.synth.scene import generate_scene_and_markings
+    from coocc.synth.sensors import render, scan
+
+    cfg = preset("nusc-tiny")
+    rng = np.random.default_rng(0)
+    name = "nusc-tiny: 0.25 m scene, 6 cams 320x180, 3 sweeps, 200x200x16 GT"
+    reps = max(1, repeat // 3)
+    total = median_ms(lambda: make_sample(1, cfg), reps)
+    report.add(
+        Row("synth sample", name, "coocc make_sample (all)", total, None, "", "target <= 1000 ms")
+    )
+    scene, marks = generate_scene_and_markings(1, cfg.scene)
+    parts = {
+        "scene generation": lambda: generate_scene_and_markings(1, cfg.scene),
+        "LiDAR sweep (x1)": lambda: scan(scene, cfg.scene, cfg.lidar, rng),
+        "camera render (x1)": lambda: render(scene, cfg.scene, cfg.cameras[0], rng, markings=marks),
+        "GT majority vote": lambda: downsample_labels(scene, 2),
+    }
+    for part, fn in parts.items():
+        report.add(Row("synth sample", name, part, median_ms(fn, reps), None, ""))
+    report.targets.append(
+        {"target": "six-camera demo sample <= 1 s", "value": 1000.0 / total, "met": total <= 1000.0}
+    )
+
+
 THREAD_PROBE = """
 import json, sys
 from benchmarks import cases
@@ -573,7 +602,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="small cases only (smoke test)")
     parser.add_argument(
         "--only",
-        choices=["knn", "kdtree", "voxelize", "rays", "raycast", "threads"],
+        choices=["knn", "kdtree", "voxelize", "rays", "raycast", "synth", "threads"],
         action="append",
     )
     args = parser.parse_args(argv)
@@ -585,6 +614,7 @@ def main(argv: list[str] | None = None) -> int:
         "voxelize": bench_voxelize,
         "rays": bench_rays,
         "raycast": bench_raycast,
+        "synth": bench_synth,
         "threads": bench_threads,
     }
     for name, job in jobs.items():

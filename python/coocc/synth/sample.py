@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from coocc.ops.voxelize import grid_shape
-from coocc.synth.scene import SceneGrid, generate_scene
+from coocc.synth.scene import SceneGrid, generate_scene_and_markings
 from coocc.synth.sensors import Camera, CameraImage, Lidar, Sweep, render, scan
 
 
@@ -58,15 +58,16 @@ def downsample_labels(fine: np.ndarray, factor: int) -> np.ndarray:
     x, y, z = (s // factor for s in fine.shape)
     blocks = fine[: x * factor, : y * factor, : z * factor].reshape(x, factor, y, factor, z, factor)
     blocks = blocks.transpose(0, 2, 4, 1, 3, 5).reshape(x, y, z, factor**3)
-    best = np.zeros((x, y, z), dtype=np.uint8)
-    best_count = np.zeros((x, y, z), dtype=np.int16)
-    present = np.nonzero(np.bincount(fine.reshape(-1), minlength=256)[1:])[0] + 1
-    for label in present:
-        count = (blocks == label).sum(axis=-1, dtype=np.int16)
-        better = count > best_count
-        best[better] = label
-        best_count[better] = count[better]
-    return best
+    out = np.zeros((x, y, z), dtype=np.uint8)
+    flat = blocks.reshape(-1, factor**3)
+    solid = np.nonzero(flat.any(axis=1))[0]  # most blocks are empty: vote only where not
+    rows = flat[solid].astype(np.int32)
+    counts = (rows[:, :, None] == rows[:, None, :]).sum(axis=-1)  # occurrences of each entry
+    # Most frequent non-free label, ties to the smaller id: maximise count·256 − label.
+    score = np.where(rows > 0, counts * 256 - rows, -(1 << 20))
+    pick = rows[np.arange(len(rows)), np.argmax(score, axis=1)]
+    out.reshape(-1)[solid] = pick.astype(np.uint8)
+    return out
 
 
 def perturb(
@@ -89,7 +90,7 @@ def perturb(
 
 def make_sample(seed: int, cfg: SynthConfig) -> SynthSample:
     rng = np.random.default_rng(seed)
-    scene = generate_scene(seed, cfg.scene)
+    scene, markings = generate_scene_and_markings(seed, cfg.scene)
     factor = round(cfg.target.voxel_size / cfg.scene.voxel_size)
     if abs(factor * cfg.scene.voxel_size - cfg.target.voxel_size) > 1e-9 or tuple(
         cfg.scene.pc_range
@@ -105,7 +106,7 @@ def make_sample(seed: int, cfg: SynthConfig) -> SynthSample:
         t = -k * cfg.sweep_interval
         origins[k, 0] = cfg.ego_speed * t  # the ego drove forward: earlier sweeps behind
         sweeps.append(scan(scene, cfg.scene, cfg.lidar, rng, origin=tuple(origins[k]), time=t))
-    images = [render(scene, cfg.scene, cam, rng) for cam in cfg.cameras]
+    images = [render(scene, cfg.scene, cam, rng, markings=markings) for cam in cfg.cameras]
     written = (
         np.stack(
             [

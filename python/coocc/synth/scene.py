@@ -126,6 +126,14 @@ class _Canvas:
 
 def generate_scene(seed: int, grid: SceneGrid | None = None) -> np.ndarray:
     """A seeded street scene: (X, Y, Z) uint8 labels (0 free, 1..16 nuScenes classes)."""
+    return generate_scene_and_markings(seed, grid)[0]
+
+
+def generate_scene_and_markings(
+    seed: int, grid: SceneGrid | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """The scene and an (X, Y) bool mask of painted lane markings on its roads (dashed
+    centre lines and solid edge lines), which the cameras see and the labels do not."""
     grid = grid or SceneGrid()
     rng = np.random.default_rng(seed)
     cv = _Canvas(grid)
@@ -159,6 +167,15 @@ def generate_scene(seed: int, grid: SceneGrid | None = None) -> np.ndarray:
     gz = cv.z_slice(g - 2 * grid.voxel_size, g)
     cv.labels[:, :, gz] = ground[:, :, None]
     free_ground = ~(main | side)
+    line = 0.6 * grid.voxel_size
+    dashes = np.mod(u, 9.0) < 3.0
+    markings = (np.abs(v) <= line) & dashes
+    markings |= np.abs(np.abs(v) - (road_w / 2 - 0.4)) <= line
+    if cross:
+        across = np.mod(v, 9.0) < 3.0
+        markings |= (np.abs(u - cross_at) <= line) & across
+        markings &= ~((np.abs(u - cross_at) <= cross_w / 2) & (np.abs(v) <= road_w / 2))
+    markings &= main
 
     def to_xy(uu: float, vv: float) -> tuple[float, float]:
         return float(cu * uu - su * vv), float(su * uu + cu * vv)
@@ -241,4 +258,4 @@ def generate_scene(seed: int, grid: SceneGrid | None = None) -> np.ndarray:
         )
         if clear_of_ego(px, py, 3.0):
             cv.box(px, py, 0.0, SIZES[CONE], g, CONE)
-    return cv.labels
+    return cv.labels, markings

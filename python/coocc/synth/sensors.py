@@ -183,6 +183,7 @@ def render(
     camera: Camera,
     rng: np.random.Generator,
     noise: bool = True,
+    markings: np.ndarray | None = None,
 ) -> CameraImage:
     """Renders one camera: per-class albedo, Lambert shading from the face normals,
     per-voxel texture noise, and a sky gradient where nothing is hit."""
@@ -211,7 +212,13 @@ def render(
     v = hits.voxel.astype(np.int64)
     hashed = ((v[:, 0] * 73856093) ^ (v[:, 1] * 19349663) ^ (v[:, 2] * 83492791)) % 1000
     texture = 0.85 + 0.3 * hashed / 1000.0
-    colour = ALBEDO[lab] * (shade * texture)[:, None]
+    albedo = ALBEDO[lab]
+    if markings is not None:
+        # Painted lines on the top faces of road voxels.
+        painted = hit & (lab == 11) & (face == 5)
+        painted[painted] = markings[v[painted, 0], v[painted, 1]]
+        albedo[painted] = 0.92
+    colour = albedo * (shade * texture)[:, None]
     if noise:
         colour = colour + rng.normal(0.0, 0.01, colour.shape)
     elevation = np.clip(d[:, 2], -1, 1)
