@@ -203,3 +203,49 @@ def test_infos_pickle_needs_explicit_permission(tmp_path):
         ],
     )
     assert res.exit_code != 0 and "--allow-pickle" in res.output
+
+
+def test_official_split_without_the_devkit_says_how_to_get_it(tmp_path):
+    root = write_tables(tmp_path / "data")
+    res = CliRunner().invoke(
+        main,
+        [
+            "data",
+            "nuscenes-index",
+            "--dataroot",
+            str(root),
+            "--version",
+            "v1.0-mini",
+            "--split",
+            "mini_val",
+            "--out",
+            str(tmp_path / "i.json"),
+        ],
+    )
+    try:
+        import nuscenes  # noqa: F401
+    except ImportError:
+        assert res.exit_code != 0 and "nuscenes-devkit" in res.output
+    else:  # with the devkit the official list is used: scene-0001 is not in mini_val
+        assert res.exit_code != 0 and "scene" in str(res.exception)
+    names = tmp_path / "scenes.txt"
+    names.write_text("scene-0001\n")
+    res = CliRunner().invoke(
+        main,
+        [
+            "data",
+            "nuscenes-index",
+            "--dataroot",
+            str(root),
+            "--version",
+            "v1.0-mini",
+            "--split",
+            "mini_val",
+            "--scenes-file",
+            str(names),
+            "--out",
+            str(tmp_path / "i.json"),
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    assert load_index(tmp_path / "i.json").split == "mini_val"

@@ -166,6 +166,8 @@ def nuscenes_index(
         scenes = None
         if scenes_file is not None:
             scenes = [ln.strip() for ln in scenes_file.read_text().splitlines() if ln.strip()]
+        elif split != "all":
+            scenes = official_split(split)
         index = build_index(
             dataroot,
             version,
@@ -216,3 +218,23 @@ def viz_sample(data: Path, sequence: str, out: Path, count: int) -> None:
         path = out / f"{name}.png"
         sample_figure(sample, vs, rng, palette).save(path)
         console.print(f"wrote {path}")
+
+
+def official_split(name: str) -> list[str]:
+    """Scene names of an official nuScenes split, from nuscenes-devkit's lists.
+
+    The devkit pins numpy < 2, so it is not a dependency: install it beside coocc with
+    ``pip install --no-deps nuscenes-devkit`` (only its split lists are used), or pass the
+    scene names with --scenes-file.
+    """
+    try:
+        from nuscenes.utils.splits import create_splits_scenes
+    except ImportError:
+        raise click.UsageError(
+            f"--split {name} needs nuscenes-devkit's split lists "
+            "(pip install --no-deps nuscenes-devkit) or --scenes-file"
+        ) from None
+    splits = create_splits_scenes()
+    if name not in splits:
+        raise click.UsageError(f"--split: unknown split {name!r}; choose from {sorted(splits)}")
+    return list(splits[name])
