@@ -91,6 +91,16 @@ def test_image_aug_resizes_and_folds_into_post_transform(nusc_root):
     assert s["images"].shape == (6, 3, 128, 256) and s["depth"].shape == (6, 128, 256)
     assert not torch.allclose(s["post_transform"], torch.eye(3).expand(6, 3, 3))
     assert (s["depth"] > 0).sum() > 100
+    torch.testing.assert_close(s["projection"], s["post_transform"] @ s["intrinsics"])
+    # A key-frame point projected with the folded matrix lands on a pixel whose depth map
+    # value is that point's depth or nearer (the map keeps the nearest point per pixel).
+    key = s["points"][s["points"][:, 4] == 0].numpy()
+    uv, z = project_points(key, s["projection"][0].numpy(), s["cam_to_lidar"][0].numpy())
+    u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+    ok = (z > 0.1) & (u >= 0) & (u < 256) & (v >= 0) & (v < 128)
+    assert ok.sum() > 50
+    d = s["depth"][0].numpy()[v[ok], u[ok]]
+    assert ((d > 0) & (d <= z[ok] + 1e-3)).all()
 
 
 def test_kitti_dataset(tmp_path):

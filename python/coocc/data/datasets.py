@@ -5,7 +5,9 @@ A sample (after :func:`collate`, with a leading batch axis B):
 - ``images``: (N, 3, H, W) float32, ImageNet-normalised; ``images_raw``: the same in [0, 1]
   (targets of the colour loss).
 - ``intrinsics``: (N, 3, 3) K as calibrated; ``post_transform``: (N, 3, 3) the image
-  augmentation (resize/crop/flip) applied after K; ``cam_to_lidar``: (N, 4, 4).
+  augmentation (resize/crop/flip) applied after K; ``projection``: (N, 3, 3) the two
+  folded, ``post_transform · K``, the camera matrix of the augmented image;
+  ``cam_to_lidar``: (N, 4, 4).
 - ``points``: (P, 5) float32 x, y, z, intensity, time (s, ≤ 0) of all sweeps in the key
   frame; after collate ``points_batch``: (ΣP,) int64 sample of each point.
 - ``depth``: (N, H, W) float32 projected key-frame LiDAR depth (camera z), 0 where none.
@@ -91,6 +93,7 @@ def _finish(
         "images_raw": torch.from_numpy(np.ascontiguousarray(raw.transpose(0, 3, 1, 2))),
         "intrinsics": torch.from_numpy(intrinsics.astype(np.float32)),
         "post_transform": torch.from_numpy(post),
+        "projection": torch.from_numpy((post.astype(np.float64) @ intrinsics).astype(np.float32)),
         "cam_to_lidar": torch.from_numpy(cam_to_lidar.astype(np.float32)),
         "points": torch.from_numpy(points.astype(np.float32)),
         "depth": torch.from_numpy(depth),
