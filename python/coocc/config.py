@@ -1,0 +1,308 @@
+"""The typed, validated configuration of a Co-Occ model and its training.
+
+Every derived value (grid shapes, the LiDAR sparse shape and its stride to the fused
+grid, the number of depth bins, the rendering range) is a property computed from the
+range and voxel sizes, never a second number to keep in sync. Unknown keys are errors
+that list the valid ones. Presets are named by :data:`PRESETS`; a run can start from a
+preset or a TOML/JSON file and change single values with ``key.sub=value`` overrides.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, ValidationError, model_validator
+
+from coocc.ops.voxelize import grid_shape
+
+Range6 = tuple[float, float, float, float, float, float]
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot be built: the message says which key and why."""
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _known_keys(cls, data: Any) -> Any:
+        if isinstance(data, dict):
+            unknown = sorted(set(data) - set(cls.model_fields))
+            if unknown:
+                raise ValueError(
+                    f"unknown key(s) {unknown} in {cls.__name__}; valid keys: "
+                    f"{sorted(cls.model_fields)}"
+                )
+        return data
+
+
+class GridConfig(_Section):
+    """The volume and the ground-truth grid."""
+
+    dataset: Literal["nuscenes", "kitti"] = "nuscenes"
+    pc_range: Range6 = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)
+    occ_voxel_size: float = 0.5
+    num_classes: int = 16  # classes 1..N; 0 is free, 255 ignore
+
+    @property
+    def occ_shape(self) -> tuple[int, int, int]:
+        return grid_shape([self.occ_voxel_size] * 3, self.pc_range)
+
+
+class CameraConfig(_Section):
+    enabled: bool = True
+    backbone: Literal["resnet18", "resnet50", "resnet101"] = "resnet50"
+    pretrained: str | None = None  # local weights file; nothing is downloaded
+    image_size: tuple[int, int] = (256, 704)  # (H, W) network input
+    fpn_channels: int = 256
+    feature_stride: int = 16
+    depth_bins: tuple[float, float, float] = (2.0, 58.0, 0.5)  # (min, max, step) metres
+    channels: int = 128
+
+    @property
+    def num_depth_bins(self) -> int:
+        lo, hi, step = self.depth_bins
+        return round((hi - lo) / step)
+
+
+class LidarConfig(_Section):
+    enabled: bool = True
+    voxel_size: float = 0.125
+    max_points_per_voxel: int = 10
+    max_voxels_train: int = 90_000
+    max_voxels_test: int = 120_000
+    sweeps: int = 10
+    channels: int = 128
+    backend: Literal["dense", "spconv"] = "dense"
+
+
+class FusionConfig(_Section):
+    kind: Literal["concat", "weighted", "gsfusion"] = "gsfusion"
+    k: int = 2
+    radius: float = 2.0  # in fused-grid voxels
+    activation: Literal["relu", "sigmoid"] = "relu"
+    two_way: bool = False
+
+
+class DecoderConfig(_Section):
+    channels: int = 128
+    cascade_ratio: int = 2  # fused grid = GT grid / cascade_ratio
+
+
+class RenderConfig(_Section):
+    enabled: bool = True
+    downsample: int = 16
+    n_samples: int = 112
+    lambda_color: float = 1.0
+    lambda_depth: float = 1.0
+    lambda_opacity: float = 0.0
+
+
+class LossConfig(_Section):
+    ce: float = 1.0
+    lovasz: float = 1.0
+    sem_scal: float = 0.0
+    geo_scal: float = 0.0
+    depth: float = 1.0
+    class_weights: Literal["none", "inverse_log_frequency"] = "inverse_log_frequency"
+
+
+class OptimConfig(_Section):
+    lr: float = 1e-4
+    weight_decay: float = 0.01
+    epochs: int = 24
+    milestones: tuple[int, ...] = (20, 23)
+    gamma: float = 0.1
+    grad_clip: float = 5.0
+    batch_size: int = 1
+    accumulate: int = 1
+    amp: bool = True
+
+
+class CoOccConfig(_Section):
+    name: str = "custom"
+    grid: GridConfig = GridConfig()
+    camera: CameraConfig = CameraConfig()
+    lidar: LidarConfig = LidarConfig()
+    fusion: FusionConfig = FusionConfig()
+    decoder: DecoderConfig = DecoderConfig()
+    render: RenderConfig = RenderConfig()
+    loss: LossConfig = LossConfig()
+    optim: OptimConfig = OptimConfig()
+
+    # --- derived -------------------------------------------------------------------------
+
+    @property
+    def fused_voxel_size(self) -> float:
+        """Voxel of the fused (and LSS) volume: the GT voxel × the cascade ratio."""
+        return self.grid.occ_voxel_size * self.decoder.cascade_ratio
+
+    @property
+    def fused_shape(self) -> tuple[int, int, int]:
+        return grid_shape([self.fused_voxel_size] * 3, self.grid.pc_range)
+
+    @property
+    def lidar_sparse_shape(self) -> tuple[int, int, int]:
+        return grid_shape([self.lidar.voxel_size] * 3, self.grid.pc_range)
+
+    @property
+    def lidar_stride(self) -> int:
+        """Downsampling of the LiDAR encoder from its voxels to the fused grid."""
+        return round(self.fused_voxel_size / self.lidar.voxel_size)
+
+    @property
+    def render_range(self) -> tuple[float, float]:
+        """(near, far) of the rendering samples: the camera depth-bin range."""
+        lo, hi, _ = self.camera.depth_bins
+        return lo, hi
+
+    @property
+    def branch(self) -> Literal["camera", "lidar", "fused"]:
+        if self.camera.enabled and self.lidar.enabled:
+            return "fused"
+        return "camera" if self.camera.enabled else "lidar"
+
+    @model_validator(mode="after")
+    def _consistent(self) -> CoOccConfig:
+        if not (self.camera.enabled or self.lidar.enabled):
+            raise ValueError("camera.enabled / lidar.enabled: at least one branch is needed")
+        occ, fused = self.grid.occ_shape, self.fused_shape
+        if any(o != f * self.decoder.cascade_ratio for o, f in zip(occ, fused, strict=True)):
+            raise ValueError(
+                f"decoder.cascade_ratio: {self.decoder.cascade_ratio} does not divide the GT "
+                f"grid {occ} into whole fused voxels ({fused})"
+            )
+        if self.lidar.enabled:
+            ratio = self.fused_voxel_size / self.lidar.voxel_size
+            if abs(ratio - round(ratio)) > 1e-6 or round(ratio) & (round(ratio) - 1):
+                raise ValueError(
+                    f"lidar.voxel_size: the fused voxel ({self.fused_voxel_size} m) must be a "
+                    f"power-of-two multiple of the LiDAR voxel ({self.lidar.voxel_size} m)"
+                )
+        lo, hi, step = self.camera.depth_bins
+        if not (
+            0 < lo < hi and step > 0 and math.isclose((hi - lo) / step, self.camera.num_depth_bins)
+        ):
+            raise ValueError(
+                f"camera.depth_bins: (min, max, step) = {self.camera.depth_bins} must give a "
+                "whole number of bins"
+            )
+        if self.optim.milestones and max(self.optim.milestones) > self.optim.epochs:
+            raise ValueError("optim.milestones: a milestone lies after the last epoch")
+        return self
+
+
+def _preset_dicts() -> dict[str, dict[str, Any]]:
+    nusc = {"grid": {"dataset": "nuscenes"}}
+    return {
+        "tiny-synth": {
+            "name": "tiny-synth",
+            "grid": {"dataset": "nuscenes", "occ_voxel_size": 0.5},
+            "camera": {"backbone": "resnet18", "image_size": (128, 224), "fpn_channels": 64,
+                       "depth_bins": (2.0, 58.0, 1.0), "channels": 32},
+            "lidar": {"voxel_size": 0.25, "max_voxels_train": 40_000, "max_voxels_test": 40_000,
+                      "sweeps": 3, "channels": 32},
+            "decoder": {"channels": 32, "cascade_ratio": 2},
+            "render": {"n_samples": 32},
+            "optim": {"lr": 1e-3, "epochs": 40, "milestones": (30, 36), "batch_size": 2,
+                      "amp": False},
+        },
+        "nusc-r50-256x704": {
+            **nusc, "name": "nusc-r50-256x704",
+            "camera": {"backbone": "resnet50", "image_size": (256, 704)},
+        },
+        "nusc-r101-896x1600": {
+            **nusc, "name": "nusc-r101-896x1600",
+            "camera": {"backbone": "resnet101", "image_size": (896, 1600)},
+        },
+        "openocc-r101": {
+            "name": "openocc-r101",
+            "grid": {"dataset": "nuscenes", "pc_range": (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0),
+                     "occ_voxel_size": 0.2},
+            "camera": {"backbone": "resnet101", "image_size": (896, 1600)},
+            "lidar": {"voxel_size": 0.1},
+            "decoder": {"cascade_ratio": 4},
+        },
+        "kitti-r50": {
+            "name": "kitti-r50",
+            "grid": {"dataset": "kitti", "pc_range": (0.0, -25.6, -2.0, 51.2, 25.6, 4.4),
+                     "occ_voxel_size": 0.2, "num_classes": 19},
+            "camera": {"backbone": "resnet50", "image_size": (384, 1280)},
+            "lidar": {"voxel_size": 0.1, "sweeps": 1},
+        },
+    }  # fmt: skip
+
+
+PRESETS = tuple(_preset_dicts())
+
+
+def _build(data: dict[str, Any], source: str) -> CoOccConfig:
+    try:
+        return CoOccConfig.model_validate(data)
+    except ValidationError as e:
+        lines = []
+        for err in e.errors():
+            where = ".".join(str(p) for p in err["loc"]) or "config"
+            lines.append(f"{where}: {err['msg'].removeprefix('Value error, ')}")
+        raise ConfigError(f"{source}: " + "; ".join(lines)) from None
+
+
+def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in extra.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def parse_override(item: str) -> tuple[list[str], Any]:
+    """``"fusion.k=3"`` → (["fusion", "k"], 3). Values are JSON when they parse as JSON
+    (numbers, true/false, null, lists), else strings."""
+    if "=" not in item:
+        raise ConfigError(f"override {item!r}: expected key=value")
+    key, raw = item.split("=", 1)
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw
+    return key.strip().split("."), value
+
+
+def load_config(source: str | Path, overrides: Iterable[str] = ()) -> CoOccConfig:
+    """A preset name or a ``.toml``/``.json`` file (keys as in :class:`CoOccConfig`; a
+    ``preset = "..."`` key starts from that preset), then ``key=value`` overrides."""
+    presets = _preset_dicts()
+    name = str(source)
+    if name in presets:
+        data = presets[name]
+    else:
+        path = Path(source)
+        if not path.is_file():
+            raise ConfigError(f"config {name!r}: not a preset ({', '.join(PRESETS)}) or a file")
+        text = path.read_text()
+        loaded = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
+        base = loaded.pop("preset", None)
+        if base is not None and base not in presets:
+            raise ConfigError(f"{path}: preset: unknown {base!r}; choose from {list(PRESETS)}")
+        data = _merge(presets[base] if base else {}, loaded)
+    for item in overrides:
+        keys, value = parse_override(item)
+        patch: dict[str, Any] = {keys[-1]: value}
+        for k in reversed(keys[:-1]):
+            patch = {k: patch}
+        data = _merge(data, patch)
+    return _build(data, name)
+
+
+def dump_config(cfg: CoOccConfig) -> str:
+    """JSON of the full configuration (what a run directory keeps)."""
+    return cfg.model_dump_json(indent=2)

@@ -1,0 +1,90 @@
+"""The typed configuration: presets, derived values, overrides, and errors."""
+
+import json
+
+import pytest
+
+from coocc.config import PRESETS, ConfigError, dump_config, load_config, parse_override
+
+
+def test_presets_validate_and_derive_the_papers_grids():
+    assert set(PRESETS) == {
+        "tiny-synth",
+        "nusc-r50-256x704",
+        "nusc-r101-896x1600",
+        "openocc-r101",
+        "kitti-r50",
+    }
+    c = load_config("nusc-r101-896x1600")
+    assert c.grid.occ_shape == (200, 200, 16)
+    assert c.fused_shape == (100, 100, 8) and c.fused_voxel_size == 1.0
+    assert c.camera.num_depth_bins == 112 and c.render_range == (2.0, 58.0)
+    assert c.lidar_sparse_shape == (800, 800, 64) and c.lidar_stride == 8
+    assert (c.fusion.kind, c.fusion.k, c.camera.channels) == ("gsfusion", 2, 128)
+    assert (c.optim.lr, c.optim.weight_decay, c.optim.milestones) == (1e-4, 0.01, (20, 23))
+    o = load_config("openocc-r101")
+    assert o.grid.occ_shape == (512, 512, 40) and o.decoder.cascade_ratio == 4
+    assert o.fused_shape == (128, 128, 10)
+    k = load_config("kitti-r50")
+    assert k.grid.occ_shape == (256, 256, 32) and k.grid.num_classes == 19
+
+
+def test_overrides_are_typed_and_nested():
+    c = load_config(
+        "tiny-synth",
+        [
+            "fusion.k=3",
+            "fusion.activation=sigmoid",
+            "camera.enabled=false",
+            "optim.milestones=[5, 8]",
+        ],
+    )
+    assert c.fusion.k == 3 and c.fusion.activation == "sigmoid"
+    assert c.branch == "lidar" and c.optim.milestones == (5, 8)
+    assert parse_override("a.b=1.5") == (["a", "b"], 1.5)
+    assert parse_override("name=hello") == (["name"], "hello")
+
+
+def test_unknown_keys_list_the_valid_ones():
+    with pytest.raises(
+        ConfigError,
+        match=r"unknown key\(s\) \['kk'\] in FusionConfig; valid keys: "
+        r"\['activation', 'k', 'kind', 'radius', 'two_way'\]",
+    ):
+        load_config("tiny-synth", ["fusion.kk=3"])
+    with pytest.raises(ConfigError, match=r"unknown key\(s\) \['fuson'\] in CoOccConfig"):
+        load_config("tiny-synth", ["fuson.k=3"])
+
+
+@pytest.mark.parametrize(("override", "key"), [
+    ("decoder.cascade_ratio=3", "decoder.cascade_ratio"),
+    ("lidar.voxel_size=0.3", "lidar.voxel_size"),
+    ("camera.depth_bins=[2, 58, 0.75]", "camera.depth_bins"),
+    ("fusion.kind=attention", "fusion.kind"),
+    ("optim.milestones=[100]", "optim.milestones"),
+])  # fmt: skip
+def test_inconsistent_values_name_the_key(override, key):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        load_config("nusc-r50-256x704", [override])
+
+
+def test_both_branches_off_is_an_error():
+    with pytest.raises(ConfigError, match="at least one branch"):
+        load_config("tiny-synth", ["camera.enabled=false", "lidar.enabled=false"])
+
+
+def test_files_start_from_a_preset_and_round_trip(tmp_path):
+    toml = tmp_path / "run.toml"
+    toml.write_text('preset = "nusc-r50-256x704"\n[fusion]\nkind = "weighted"\n')
+    c = load_config(toml)
+    assert c.fusion.kind == "weighted" and c.camera.backbone == "resnet50"
+    dumped = tmp_path / "cfg.json"
+    dumped.write_text(dump_config(c))
+    assert load_config(dumped) == c
+    bad = tmp_path / "bad.toml"
+    bad.write_text('preset = "nusc-r9"\n')
+    with pytest.raises(ConfigError, match="preset: unknown"):
+        load_config(bad)
+    with pytest.raises(ConfigError, match="not a preset"):
+        load_config("nope")
+    assert json.loads(dump_config(c))["name"] == "nusc-r50-256x704"
