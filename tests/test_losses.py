@@ -1,0 +1,143 @@
+"""Losses against naive references on hand-checkable cases."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from coocc.losses import (
+    geo_scal_loss,
+    inverse_log_frequency,
+    lovasz_softmax,
+    occupancy_loss,
+    sem_scal_loss,
+)
+
+
+def naive_lovasz_class(errors, fg):
+    """The Lovasz extension by its definition: Σ m_i (Δ(S_i) − Δ(S_{i−1})) over the
+    prefixes S_i of the errors sorted in decreasing order, Δ the Jaccard loss of S."""
+    order = sorted(range(len(errors)), key=lambda i: -errors[i])
+    fg_set = {i for i, f in enumerate(fg) if f}
+
+    def jaccard_loss(mis):
+        union = fg_set | mis
+        return 1.0 - len(fg_set - mis) / len(union) if union else 0.0
+
+    total, prev, s = 0.0, 0.0, set()
+    for i in order:
+        s.add(i)
+        cur = jaccard_loss(s)
+        total += errors[i] * (cur - prev)
+        prev = cur
+    return total
+
+
+def naive_lovasz(probs, labels):
+    p = probs.reshape(probs.shape[0], -1).T  # (N, C)
+    t = labels.reshape(-1)
+    keep = t != 255
+    p, t = p[keep], t[keep]
+    out = []
+    for c in range(p.shape[1]):
+        fg = t == c
+        if fg.any():
+            out.append(naive_lovasz_class(np.abs(fg.astype(float) - p[:, c]).tolist(), fg.tolist()))
+    return float(np.mean(out))
+
+
+def test_lovasz_equals_its_definition_on_random_inputs():
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        logits = rng.normal(size=(4, 30))
+        probs = np.exp(logits) / np.exp(logits).sum(0)
+        labels = rng.integers(0, 4, 30)
+        labels[rng.random(30) < 0.2] = 255
+        got = lovasz_softmax(torch.from_numpy(probs)[None], torch.from_numpy(labels)[None])
+        assert float(got) == pytest.approx(naive_lovasz(probs, labels), abs=1e-12)
+
+
+def test_lovasz_of_hard_predictions_is_one_minus_iou():
+    labels = np.array([0, 0, 1, 1, 1, 2, 2, 255])
+    pred = np.array([0, 1, 1, 1, 0, 2, 0, 1])
+    probs = np.eye(3)[pred].T  # one-hot (C, N)
+    ious = []
+    for c in range(3):
+        valid = labels != 255
+        inter = ((pred == c) & (labels == c) & valid).sum()
+        union = (((pred == c) | (labels == c)) & valid).sum()
+        ious.append(inter / union)
+    got = lovasz_softmax(torch.from_numpy(probs)[None], torch.from_numpy(labels)[None])
+    assert float(got) == pytest.approx(1 - np.mean(ious))
+
+
+def test_lovasz_gradient_matches_finite_differences():
+    torch.manual_seed(0)
+    logits = torch.randn(1, 3, 12, dtype=torch.float64, requires_grad=True)
+    labels = torch.randint(0, 3, (1, 12))
+    torch.autograd.gradcheck(lambda x: lovasz_softmax(torch.softmax(x, 1), labels), (logits,))
+
+
+def naive_scal(probs, labels):
+    """Per-class precision/recall/specificity with explicit sums over elements."""
+    n_cls = probs.shape[0]
+    valid = [i for i in range(labels.size) if labels.flat[i] != 255]
+    total, count = 0.0, 0
+    for c in range(n_cls):
+        tp = sum(probs[c].flat[i] * (labels.flat[i] == c) for i in valid)
+        psum = sum(probs[c].flat[i] for i in valid)
+        tsum = sum(labels.flat[i] == c for i in valid)
+        if tsum == 0:
+            continue
+        count += 1
+        term = -math.log(tp / psum) - math.log(tp / tsum)
+        neg = sum(labels.flat[i] != c for i in valid)
+        if neg:
+            tn = sum((1 - probs[c].flat[i]) * (labels.flat[i] != c) for i in valid)
+            term += -math.log(tn / neg)
+        total += term
+    return total / count
+
+
+def test_scal_losses_match_loops():
+    rng = np.random.default_rng(1)
+    logits = rng.normal(size=(3, 2, 3, 4))
+    labels = rng.integers(0, 3, (2, 3, 4))
+    labels[0, 0, 0] = 255
+    probs = np.exp(logits) / np.exp(logits).sum(0)
+    t_logits = torch.from_numpy(logits)[None]
+    t_labels = torch.from_numpy(labels)[None]
+    assert float(sem_scal_loss(t_logits, t_labels)) == pytest.approx(naive_scal(probs, labels))
+    occ_p = 1 - probs[0]
+    valid = labels != 255
+    occ_t = (labels > 0) & valid
+    prec = (occ_p * occ_t).sum() / occ_p[valid].sum()
+    rec = (occ_p * occ_t).sum() / occ_t.sum()
+    spec = ((1 - occ_p) * (~occ_t & valid)).sum() / (~occ_t & valid).sum()
+    expect = -math.log(prec) - math.log(rec) - math.log(spec)
+    assert float(geo_scal_loss(t_logits, t_labels)) == pytest.approx(expect)
+
+
+def test_total_loss_ignores_255_and_rejects_nan():
+    logits = torch.randn(1, 4, 2, 2, 2)
+    target = torch.randint(0, 4, (1, 2, 2, 2))
+    parts = occupancy_loss(logits, target, class_weights=None, sem_scal=1.0, geo_scal=1.0)
+    assert set(parts) == {"ce", "lovasz", "sem_scal", "geo_scal", "total"}
+    assert float(parts["total"]) == pytest.approx(
+        float(sum(v for k, v in parts.items() if k != "total"))
+    )
+    changed = logits.clone()
+    ignored = target.clone()
+    ignored[0, 0, 0, 0] = 255
+    changed[0, :, 0, 0, 0] = 100.0  # whatever is predicted at an ignored voxel ...
+    a = occupancy_loss(logits, ignored, class_weights=None)["total"]
+    b = occupancy_loss(changed, ignored, class_weights=None)["total"]
+    assert float(a) == pytest.approx(float(b))  # ... does not matter
+    with pytest.raises(FloatingPointError, match="non-finite"):
+        occupancy_loss(torch.full_like(logits, float("nan")), target, class_weights=None)
+
+
+def test_inverse_log_frequency_weights_rare_classes_up():
+    w = inverse_log_frequency(torch.tensor([1000, 100, 10, 0]))
+    assert w[0] < w[1] < w[2] < w[3] and float(w.mean()) == pytest.approx(1.0)
