@@ -1,0 +1,1 @@
+"""The Co-Occ model: camera and LiDAR branches, fusion, occupancy decoder, rendering."""
