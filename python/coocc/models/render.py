@@ -21,15 +21,19 @@ from coocc.ops import sample_volume
 
 
 class RenderHead(nn.Module):
-    def __init__(self, channels: int, hidden: int = 32) -> None:
+    """``colour=False`` (LiDAR-only models) keeps only the density head: depth rendering."""
+
+    def __init__(self, channels: int, hidden: int = 32, colour: bool = True) -> None:
         super().__init__()
-        self.hidden = hidden
+        self.hidden = hidden if colour else 0
         self.density = nn.Linear(channels, 1)
-        self.colour1 = nn.Linear(channels, hidden)
-        self.colour2 = nn.Linear(hidden, hidden)
-        self.colour3 = nn.Linear(hidden, 3)
+        self.colour1 = nn.Linear(channels, hidden) if colour else None
+        self.colour2 = nn.Linear(hidden, hidden) if colour else None
+        self.colour3 = nn.Linear(hidden, 3) if colour else None
 
     def _first_layers(self) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.colour1 is None:
+            return self.density.weight, self.density.bias
         weight = torch.cat([self.density.weight, self.colour1.weight], dim=0)  # (1+H, C)
         bias = torch.cat([self.density.bias, self.colour1.bias], dim=0)
         return weight, bias
@@ -63,8 +67,11 @@ class RenderHead(nn.Module):
         """
         pre = self.sample_heads(volume, grid)
         sigma = F.relu(pre[..., 0]) * valid.to(pre.dtype)
-        h = F.relu(pre[..., 1:])
-        colour = torch.sigmoid(self.colour3(F.relu(self.colour2(h))))
+        if self.colour2 is None or self.colour3 is None:
+            colour = torch.zeros(*sigma.shape, 3, dtype=pre.dtype, device=pre.device)
+        else:
+            h = F.relu(pre[..., 1:])
+            colour = torch.sigmoid(self.colour3(F.relu(self.colour2(h))))
         return composite(sigma, colour, deltas, depths)
 
 

@@ -1,0 +1,179 @@
+"""The Co-Occ model, assembled from a :class:`coocc.config.CoOccConfig`.
+
+images ─ResNet+FPN─LSS─► F_I ┐
+                              ├─ fusion (GSFusion | concat | weighted) ─► F_IL ─► decoder ─► logits
+points ─voxelize─VFE─3D───► F_L ┘
+training only: rays from every camera → render head on F_IL → colour / depth losses.
+Camera-only and LiDAR-only models skip the fusion and use their one volume.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from coocc.config import CoOccConfig
+from coocc.losses import occupancy_loss
+from coocc.models.camera import CameraBranch
+from coocc.models.decoder import OccupancyDecoder
+from coocc.models.fusion import make_fusion
+from coocc.models.lidar import LidarBranch
+from coocc.models.render import RenderHead, render_losses
+from coocc.ops import ray_samples
+
+
+class CoOcc(nn.Module):
+    def __init__(self, cfg: CoOccConfig, class_weights: torch.Tensor | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg
+        rng = tuple(cfg.grid.pc_range)
+        ch = cfg.camera.channels if cfg.camera.enabled else cfg.lidar.channels
+        if cfg.camera.enabled and cfg.lidar.enabled and cfg.camera.channels != cfg.lidar.channels:
+            raise ValueError("camera.channels / lidar.channels: fusion needs equal channels")
+        self.camera = (
+            CameraBranch(
+                cfg.camera.backbone,
+                cfg.camera.fpn_channels,
+                ch,
+                cfg.camera.depth_bins,
+                cfg.fused_voxel_size,
+                rng,
+                cfg.camera.pretrained,
+            )
+            if cfg.camera.enabled
+            else None
+        )
+        self.lidar = (
+            LidarBranch(
+                ch,
+                cfg.lidar.voxel_size,
+                cfg.fused_voxel_size,
+                rng,
+                cfg.lidar.max_points_per_voxel,
+                (cfg.lidar.max_voxels_train, cfg.lidar.max_voxels_test),
+            )
+            if cfg.lidar.enabled
+            else None
+        )
+        f = cfg.fusion
+        self.fusion = (
+            make_fusion(f.kind, ch, f.k, f.radius, f.activation, f.two_way)
+            if cfg.branch == "fused"
+            else None
+        )
+        self.adapt = nn.Conv3d(ch, cfg.decoder.channels, 1)
+        self.decoder = OccupancyDecoder(
+            cfg.decoder.channels, cfg.grid.num_classes + 1, cfg.decoder.cascade_ratio
+        )
+        self.render = RenderHead(ch, colour=cfg.camera.enabled) if cfg.render.enabled else None
+        self.register_buffer("class_weights", class_weights, persistent=False)
+
+    def forward(self, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
+        """A collated batch (:func:`coocc.data.datasets.collate`) → ``logits``
+        (B, num_classes + 1, X, Y, Z) and, in training, the losses (``loss`` is the sum)."""
+        cfg = self.cfg
+        b = batch["images"].shape[0]
+        out: dict[str, torch.Tensor] = {}
+        volumes = []
+        depth_logits = None
+        if self.camera is not None:
+            cam_vol, depth_logits = self.camera(
+                batch["images"], batch["intrinsics"], batch["post_transform"], batch["cam_to_lidar"]
+            )
+            volumes.append(cam_vol)
+        lidar_mask = None
+        if self.lidar is not None:
+            lid_vol, lidar_mask = self.lidar(batch["points"], batch["points_batch"], b)
+            volumes.append(lid_vol)
+        if self.fusion is not None:
+            fused = self.fusion(volumes[0], volumes[1], None, lidar_mask)
+        else:
+            fused = volumes[0]
+        dec = self.decoder(self.adapt(fused))
+        out["logits"] = dec["logits"]
+        if not self.training or "occupancy" not in batch:
+            return out
+        target = batch["occupancy"].long()
+        weights = self.class_weights if isinstance(self.class_weights, torch.Tensor) else None
+        losses = occupancy_loss(
+            dec["logits"],
+            target,
+            class_weights=weights,
+            ce=cfg.loss.ce,
+            lovasz=cfg.loss.lovasz,
+            sem_scal=cfg.loss.sem_scal,
+            geo_scal=cfg.loss.geo_scal,
+        )
+        total = losses.pop("total")
+        out.update({f"loss_{k}": v for k, v in losses.items()})
+        if depth_logits is not None and cfg.loss.depth:
+            out["loss_depth_net"] = cfg.loss.depth * self._depth_net_loss(
+                depth_logits, batch["depth"]
+            )
+            total = total + out["loss_depth_net"]
+        if self.render is not None:
+            for k, v in self._render_losses(fused, batch).items():
+                out[k] = v
+                total = total + v
+        if not torch.isfinite(total):
+            terms = {k: float(v) for k, v in out.items() if k.startswith("loss")}
+            raise FloatingPointError(f"non-finite loss: {terms}")
+        out["loss"] = total
+        return out
+
+    def _depth_net_loss(self, logits: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+        """Cross-entropy of the DepthNet bins against the nearest projected LiDAR depth in
+        each feature cell (cells without LiDAR depth do not count)."""
+        d, hf, wf = logits.shape[2:]
+        lo, _, step = self.cfg.camera.depth_bins
+        dm = depth.flatten(0, 1)[:, None]
+        near = -F.adaptive_max_pool2d(-torch.where(dm > 0, dm, torch.full_like(dm, 1e9)), (hf, wf))
+        near = near[:, 0]
+        bins = torch.floor((near - lo) / step).long()
+        valid = (near < 1e8) & (bins >= 0) & (bins < d)
+        if not bool(valid.any()):
+            return logits.sum() * 0.0
+        flat = logits.flatten(0, 1).permute(0, 2, 3, 1)[valid]
+        return F.cross_entropy(flat, bins[valid])
+
+    def _render_losses(self, fused: torch.Tensor, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
+        assert self.render is not None
+        cfg = self.cfg
+        b, n, _, h, w = batch["images_raw"].shape
+        near, far = cfg.render_range
+        rays = ray_samples(
+            batch["intrinsics"].flatten(0, 1).contiguous(),
+            batch["cam_to_lidar"].flatten(0, 1).contiguous(),
+            (h, w),
+            downsample=cfg.render.downsample,
+            n_samples=cfg.render.n_samples,
+            near=near,
+            far=far,
+            post_transform=batch["post_transform"].flatten(0, 1).contiguous(),
+            pc_range=cfg.grid.pc_range,
+        )
+        _, hd, wd, s = rays.deltas.shape
+        grid = rays.grid.reshape(b, n * hd * wd, s, 3)
+        depths = rays.depths.to(fused.device).expand(b, n * hd * wd, s)
+        rendered = self.render(
+            fused, grid, rays.deltas.reshape(b, -1, s), depths, rays.valid.reshape(b, -1, s)
+        )
+        per_cam = {
+            "colour": rendered["colour"].reshape(b * n, hd * wd, 3),
+            "depth": rendered["depth"].reshape(b * n, hd * wd),
+        }
+        losses = render_losses(
+            per_cam, (hd, wd), batch["images_raw"].flatten(0, 1), batch["depth"].flatten(0, 1)
+        )
+        out = {"loss_render_depth": cfg.render.lambda_depth * losses["depth"]}
+        if self.camera is not None:
+            out["loss_render_colour"] = cfg.render.lambda_color * losses["colour"]
+        if cfg.render.lambda_opacity:
+            op = rendered["opacity"].clamp(1e-4, 1 - 1e-4)
+            out["loss_opacity"] = (
+                cfg.render.lambda_opacity * -(op * op.log() + (1 - op) * (1 - op).log()).mean()
+            )
+        return out

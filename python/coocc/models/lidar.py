@@ -1,0 +1,87 @@
+"""LiDAR branch: multi-sweep points → voxels (:func:`coocc.ops.voxelize`, per-voxel mean)
+→ a voxel feature encoder → pooled into the fused grid → 3D convolutions.
+
+The dense path never materialises the fine LiDAR grid (800×800×64 at 0.125 m would not
+fit a CPU): each non-empty LiDAR voxel is encoded from its mean point and its offset
+inside the fused cell, and the encodings are max-pooled into the fused grid, where the
+3D convolutions run. An optional sparse (spconv) backend can replace it.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from coocc.ops import voxelize
+from coocc.ops.voxelize import grid_shape
+
+
+def conv_block(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv3d(cin, cout, 3, stride=stride, padding=1, bias=False),
+        nn.BatchNorm3d(cout),
+        nn.ReLU(inplace=True),
+    )
+
+
+class LidarBranch(nn.Module):
+    def __init__(
+        self,
+        channels: int,
+        voxel_size: float,
+        fused_voxel_size: float,
+        pc_range: tuple[float, ...],
+        max_points: int,
+        max_voxels: tuple[int, int],
+        point_features: int = 5,
+    ) -> None:
+        super().__init__()
+        self.voxel_size, self.fused_voxel_size = voxel_size, fused_voxel_size
+        self.pc_range = pc_range
+        self.max_points, self.max_voxels = max_points, max_voxels
+        self.fused_shape = grid_shape([fused_voxel_size] * 3, pc_range)
+        self.vfe = nn.Sequential(
+            nn.Linear(point_features + 3, channels),
+            nn.LayerNorm(channels),
+            nn.ReLU(inplace=True),
+            nn.Linear(channels, channels),
+        )
+        self.encoder = nn.Sequential(conv_block(channels, channels), conv_block(channels, channels))
+
+    def forward(
+        self, points: torch.Tensor, points_batch: torch.Tensor, batch_size: int
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(P, F) points, (P,) sample ids → volume (B, C, X, Y, Z) on the fused grid and the
+        (B, X, Y, Z) mask of fused voxels that hold LiDAR points."""
+        cap = self.max_voxels[0] if self.training else self.max_voxels[1]
+        v = voxelize(
+            points.detach().contiguous(),
+            self.voxel_size,
+            self.pc_range,
+            batch=points_batch.contiguous(),
+            max_points=self.max_points,
+            max_voxels=cap * batch_size,
+        )
+        coords = v.coords.to(points.device).long()
+        lo = torch.tensor(self.pc_range[:3], device=points.device)
+        centre = lo + (coords.float() + 0.5) * self.voxel_size
+        mean = v.mean.to(points.device)
+        fused = torch.floor((centre - lo) / self.fused_voxel_size).long()
+        offset = (
+            centre - (lo + (fused.float() + 0.5) * self.fused_voxel_size)
+        ) / self.fused_voxel_size
+        enc = self.vfe(torch.cat([mean, offset], dim=1))  # (M, C)
+        x, y, z = self.fused_shape
+        b = v.batch.to(points.device).long()
+        flat = ((b * x + fused[:, 0]) * y + fused[:, 1]) * z + fused[:, 2]
+        c = enc.shape[1]
+        pooled = torch.full(
+            (batch_size * x * y * z, c), -torch.inf, device=points.device, dtype=enc.dtype
+        )
+        pooled = pooled.scatter_reduce(0, flat[:, None].expand(-1, c), enc, reduce="amax")
+        mask = torch.isfinite(pooled[:, 0])
+        pooled = torch.where(mask[:, None], pooled, torch.zeros_like(pooled))
+        volume = pooled.view(batch_size, x, y, z, c).permute(0, 4, 1, 2, 3)
+        occupied = mask.view(batch_size, x, y, z)
+        out: torch.Tensor = self.encoder(volume) * occupied[:, None].to(enc.dtype)
+        return out, occupied

@@ -1,0 +1,50 @@
+"""The assembled Co-Occ model on synthetic batches: forward, backward, every parameter
+receives a gradient; the branch variants."""
+
+import pytest
+import torch
+
+from coocc.config import load_config
+from coocc.data.datasets import AugConfig, NuScenesOccupancy, collate
+from coocc.models.coocc import CoOcc
+from coocc.synth.presets import preset
+from coocc.synth.sample import make_sample
+from coocc.synth.writers import write_nuscenes
+
+
+@pytest.fixture(scope="module")
+def batch(tmp_path_factory):
+    root = tmp_path_factory.mktemp("model")
+    write_nuscenes(root, [make_sample(s, preset("nusc-tiny")) for s in (40, 41)])
+    ds = NuScenesOccupancy(
+        root / "index_train.json", sweeps=3, aug=AugConfig(image_size=(128, 224))
+    )
+    return collate([ds[0], ds[1]])
+
+
+@pytest.mark.parametrize("overrides", [
+    [],
+    ["lidar.enabled=false"],
+    ["camera.enabled=false"],
+    ["fusion.kind=concat"],
+    ["fusion.kind=weighted"],
+    ["fusion.two_way=true", "render.lambda_opacity=0.1"],
+])  # fmt: skip
+def test_tiny_model_trains_every_parameter(batch, overrides):
+    torch.manual_seed(0)
+    cfg = load_config(
+        "tiny-synth", ["camera.channels=16", "lidar.channels=16", "decoder.channels=16", *overrides]
+    )
+    model = CoOcc(cfg)
+    model.train()
+    out = model(batch)
+    assert out["logits"].shape == (2, 17, 200, 200, 16)
+    assert torch.isfinite(out["loss"])
+    if cfg.camera.enabled:
+        assert "loss_depth_net" in out and "loss_render_colour" in out
+    out["loss"].backward()
+    missing = [n for n, p in model.named_parameters() if p.grad is None]
+    assert not missing, missing
+    model.eval()
+    with torch.no_grad():
+        assert set(model(batch)) == {"logits"}
