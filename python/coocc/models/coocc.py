@@ -92,11 +92,12 @@ class CoOcc(nn.Module):
             fused = self.fusion(volumes[0], volumes[1], None, lidar_mask)
         else:
             fused = volumes[0]
-        dec = self.decoder(self.adapt(fused))
+        training = self.training and "occupancy" in batch
+        target = batch["occupancy"].long() if training else None
+        dec = self.decoder(self.adapt(fused), target)
         out["logits"] = dec["logits"]
-        if not self.training or "occupancy" not in batch:
+        if target is None:
             return out
-        target = batch["occupancy"].long()
         weights = self.class_weights if isinstance(self.class_weights, torch.Tensor) else None
         losses = occupancy_loss(
             dec["logits"],
@@ -109,6 +110,13 @@ class CoOcc(nn.Module):
         )
         total = losses.pop("total")
         out.update({f"loss_{k}": v for k, v in losses.items()})
+        # The coarse head predicts the class distribution of its children.
+        r = cfg.decoder.cascade_ratio
+        coarse_up = (
+            dec["coarse"].repeat_interleave(r, 2).repeat_interleave(r, 3).repeat_interleave(r, 4)
+        )
+        out["loss_coarse"] = F.cross_entropy(coarse_up, target, weight=weights, ignore_index=255)
+        total = total + out["loss_coarse"]
         if depth_logits is not None and cfg.loss.depth:
             out["loss_depth_net"] = cfg.loss.depth * self._depth_net_loss(
                 depth_logits, batch["depth"]

@@ -28,24 +28,34 @@ class ResBlock3d(nn.Module):
 
 
 class OccupancyDecoder(nn.Module):
-    def __init__(self, channels: int, num_classes: int, cascade_ratio: int) -> None:
+    """Encoder-decoder on the fused grid, a coarse head there, and cascade refinement: the
+    coarse voxels most likely occupied (and, in training, those holding GT occupancy) are
+    split into their r³ children, each predicted from the trilinearly sampled features at
+    its centre plus its offset; every other fine voxel keeps its parent's coarse logits.
+    This keeps the GT-resolution work proportional to the occupied space (the 0.2 m grid
+    has 10.5 M voxels)."""
+
+    def __init__(self, channels: int, num_classes: int, cascade_ratio: int,
+                 max_refine: int = 60_000) -> None:  # fmt: skip
         super().__init__()
         self.cascade_ratio = cascade_ratio
+        self.max_refine = max_refine
         self.stage1 = ResBlock3d(channels, channels)
         self.stage2 = ResBlock3d(channels, 2 * channels, stride=2)
         self.lateral = nn.Conv3d(2 * channels, channels, 1)
         self.merge = ResBlock3d(channels, channels)
         self.coarse_head = nn.Conv3d(channels, num_classes, 1)
         self.refine = nn.Sequential(
-            nn.Conv3d(channels + num_classes, channels, 3, padding=1, bias=False),
-            nn.BatchNorm3d(channels),
-            nn.ReLU(inplace=True),
-            nn.Conv3d(channels, num_classes, 1),
-        )
+            nn.Linear(channels + num_classes + 3, channels), nn.ReLU(inplace=True),
+            nn.Linear(channels, num_classes),
+        )  # fmt: skip
 
-    def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
-        """(B, C, X', Y', Z') fused volume → logits at the fused grid ("coarse") and at the
-        GT grid (X'·r, Y'·r, Z'·r) ("logits")."""
+    def forward(
+        self, x: torch.Tensor, target: torch.Tensor | None = None
+    ) -> dict[str, torch.Tensor]:
+        """(B, C, X', Y', Z') → ``coarse`` logits there and ``logits`` at the GT grid
+        (X'·r, Y'·r, Z'·r); ``target`` (B, X, Y, Z), when given, adds the coarse voxels
+        holding GT occupancy to the refined set."""
         s1 = self.stage1(x)
         s2 = self.stage2(s1)
         up = F.interpolate(
@@ -53,12 +63,54 @@ class OccupancyDecoder(nn.Module):
         )
         feat = self.merge(s1 + up)
         coarse = self.coarse_head(feat)
-        size = tuple(d * self.cascade_ratio for d in feat.shape[-3:])
-        fine_in = torch.cat(
-            [
-                F.interpolate(feat, size=size, mode="trilinear", align_corners=False),
-                F.interpolate(coarse, size=size, mode="trilinear", align_corners=False),
-            ],
-            dim=1,
+        r = self.cascade_ratio
+        b, _, cx, cy, cz = coarse.shape
+        fine = coarse.repeat_interleave(r, 2).repeat_interleave(r, 3).repeat_interleave(r, 4)
+        score = 1.0 - coarse.detach().softmax(dim=1)[:, 0]  # (B, X', Y', Z') occupancy
+        if target is not None:
+            occupied = (target > 0) & (target != 255)
+            gt = occupied.view(b, cx, r, cy, r, cz, r).any(dim=6).any(dim=4).any(dim=2)
+            score = score + 2.0 * gt.to(score.dtype)
+        flat = score.flatten()
+        n = min(self.max_refine, int((flat > 0.5).sum()))
+        if n == 0:
+            return {"coarse": coarse, "logits": fine, "features": feat}
+        chosen = torch.topk(flat, n).indices
+        bi = chosen // (cx * cy * cz)
+        rem = chosen % (cx * cy * cz)
+        ix, iy, iz = rem // (cy * cz), (rem // cz) % cy, rem % cz
+        # Children (r³ per chosen voxel) and their centres in normalised grid coordinates.
+        o = torch.arange(r, device=x.device)
+        ox, oy, oz = torch.meshgrid(o, o, o, indexing="ij")
+        ch = torch.stack([ox, oy, oz], -1).reshape(-1, 3)  # (r³, 3)
+        fx = ix[:, None] * r + ch[None, :, 0]
+        fy = iy[:, None] * r + ch[None, :, 1]
+        fz = iz[:, None] * r + ch[None, :, 2]
+        dims = torch.tensor([cx * r, cy * r, cz * r], device=x.device, dtype=x.dtype)
+        centre = torch.stack([fx, fy, fz], -1).to(x.dtype) + 0.5
+        norm = centre / dims * 2 - 1  # (n, r³, 3) x, y, z in [-1, 1]
+        grid = norm.flip(-1)  # grid_sample reads (z, y, x) for (B, C, X, Y, Z)
+        feats = []
+        for batch_id in range(b):
+            sel = bi == batch_id
+            g = grid[sel].reshape(1, 1, 1, -1, 3)
+            sampled = F.grid_sample(feat[batch_id : batch_id + 1], g, mode="bilinear",
+                                    padding_mode="border", align_corners=False)  # fmt: skip
+            feats.append((sel, sampled.reshape(feat.shape[1], -1).T))
+        c = feat.shape[1]
+        per_child = torch.zeros(n * r**3, c, device=x.device, dtype=feat.dtype)
+        for sel, f in feats:
+            rows = torch.nonzero(sel).squeeze(1)
+            idx = (rows[:, None] * r**3 + torch.arange(r**3, device=x.device)).reshape(-1)
+            per_child = per_child.index_copy(0, idx, f)
+        parent = coarse[bi, :, ix, iy, iz]  # (n, K)
+        offset = (ch.to(x.dtype) + 0.5) / r - 0.5  # (r³, 3)
+        inp = torch.cat([per_child, parent.repeat_interleave(r**3, 0), offset.repeat(n, 1)], 1)
+        logits_children = self.refine(inp)  # (n·r³, K)
+        bb = bi.repeat_interleave(r**3)
+        fine = (
+            fine.permute(0, 2, 3, 4, 1)
+            .index_put((bb, fx.reshape(-1), fy.reshape(-1), fz.reshape(-1)), logits_children)
+            .permute(0, 4, 1, 2, 3)
         )
-        return {"coarse": coarse, "logits": self.refine(fine_in), "features": feat}
+        return {"coarse": coarse, "logits": fine, "features": feat}
