@@ -1,0 +1,31 @@
+"""Every preset builds and trains one step on CPU (reduced image size, batch 1): slow."""
+
+import pytest
+import torch
+
+from coocc.config import PRESETS, load_config
+from coocc.models.coocc import CoOcc
+from tests.model_batches import random_batch
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", [p for p in PRESETS if p != "tiny-synth"])
+def test_preset_forward_backward_every_parameter(name):
+    torch.manual_seed(0)
+    cfg = load_config(name, ["render.n_samples=16"])
+    model = CoOcc(cfg).train()
+    hw = (64, 208) if cfg.grid.dataset == "kitti" else (64, 176)
+    out = model(random_batch(cfg, 1, hw))
+    assert out["logits"].shape == (1, cfg.grid.num_classes + 1, *cfg.grid.occ_shape)
+    out["loss"].backward()
+    missing = [n for n, p in model.named_parameters() if p.grad is None]
+    assert not missing, missing
+
+
+@pytest.mark.slow
+def test_tiny_preset_at_batch_two():
+    cfg = load_config("tiny-synth")
+    model = CoOcc(cfg).train()
+    out = model(random_batch(cfg, 2, (128, 224)))
+    out["loss"].backward()
+    assert not [n for n, p in model.named_parameters() if p.grad is None]
