@@ -9,7 +9,7 @@ export PATH := $(abspath $(VENV))/bin:$(PATH)
 DEV_STAMP := $(VENV)/.dev-installed
 BENCH_STAMP := $(VENV)/.bench-installed
 
-.PHONY: all venv native test test-slow bench bench-rust lint format demo clean
+.PHONY: all venv native test test-slow bench bench-model bench-rust lint format demo clean
 
 all: native
 
@@ -37,6 +37,9 @@ test-slow: native
 
 bench: native $(BENCH_STAMP)
 	$(PY) -m benchmarks.kernels --json bench-results/kernels.json
+
+bench-model: native
+	$(PY) -m benchmarks.model --json bench-results/model.json
 
 bench-rust:
 	cargo bench -p coocc-kernels
