@@ -96,21 +96,12 @@ def lidar_sweeps(
 
 
 def nuscenes_like_rig(n_cams: int = 6):
-    """(N, 3, 3) intrinsics and (N, 4, 4) cam_to_lidar of a nuScenes-like six-camera rig
-    at 1600×900 (DESIGN §4)."""
-    yaws = [0.0, 55.0, -55.0, 110.0, -110.0, 180.0][:n_cams]
-    ks, ts = [], []
-    for yaw in yaws:
-        f = 800.0 if yaw == 180.0 else 1266.0
-        ks.append([[f, 0.0, 816.0], [0.0, f, 491.0], [0.0, 0.0, 1.0]])
-        y = np.deg2rad(yaw)
-        fwd = np.array([np.cos(y), np.sin(y), 0.0])
-        left = np.array([-np.sin(y), np.cos(y), 0.0])
-        t = np.eye(4)
-        t[:3, :3] = np.stack([-left, [0.0, 0.0, -1.0], fwd], axis=1)
-        t[:3, 3] = [1.0 * np.cos(y), 1.0 * np.sin(y), 1.5]
-        ts.append(t)
-    return np.asarray(ks, np.float32), np.asarray(ts, np.float32)
+    """(N, 3, 3) intrinsics and (N, 4, 4) cam_to_lidar of the nuScenes-like rig at
+    1600×900 (DESIGN §4): the synthetic sensors' rig, as arrays."""
+    from coocc.synth.sensors import nuscenes_rig
+
+    cams = nuscenes_rig(1.0)[:n_cams]
+    return np.stack([c.intrinsics for c in cams]), np.stack([c.cam_to_lidar for c in cams])
 
 
 def street_volume(seed: int = 0):

@@ -7,7 +7,7 @@ the writer's business. Frames follow DESIGN §3 (LiDAR/ego frame, OpenCV cameras
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -84,6 +84,7 @@ class Sweep:
 
     points: np.ndarray  # (N, 5) float32 x, y, z, intensity, time (s, <= 0)
     labels: np.ndarray  # (N,) uint8 class of the surface each point hit
+    time: float = 0.0  # seconds relative to the key frame
 
 
 @dataclass(frozen=True)
@@ -91,12 +92,6 @@ class CameraImage:
     image: np.ndarray  # (H, W, 3) uint8
     depth: np.ndarray  # (H, W) float32 camera-z depth of the hit, 0 where sky
     labels: np.ndarray  # (H, W) uint8 class seen by each pixel (0 sky)
-
-
-@dataclass
-class SensorRig:
-    lidar: Lidar = field(default_factory=Lidar)
-    cameras: list[Camera] = field(default_factory=list)
 
 
 def nuscenes_rig(scale: float = 1.0) -> list[Camera]:
@@ -174,7 +169,7 @@ def scan(
     out = np.concatenate(
         [pts, np.clip(inten, 0, 1)[:, None], np.full((len(pts), 1), time)], axis=1
     ).astype(np.float32)
-    return Sweep(out, lab)
+    return Sweep(out, lab, time)
 
 
 def render(

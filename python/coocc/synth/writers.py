@@ -41,7 +41,7 @@ def _write_png(path: Path, image: np.ndarray) -> None:
     write_atomic(path, buf.getvalue())
 
 
-def _lidar_bin(sweep_points: np.ndarray, origin: np.ndarray, beams: int) -> np.ndarray:
+def _lidar_bin(sweep_points: np.ndarray, origin: np.ndarray) -> np.ndarray:
     """(N, 5) x, y, z, intensity, ring in the sweep's own sensor frame."""
     pts = sweep_points[:, :3] - origin
     ring = np.zeros(len(pts), np.float32)  # beam ids are not kept by the renderer
@@ -59,22 +59,14 @@ def write_nuscenes(
         scene = f"scene-{i // samples_per_scene:04d}"
         lidar_rel = f"samples/LIDAR_TOP/{token}.pcd.bin"
         key = s.sweeps[0]
-        write_atomic(root / lidar_rel, _lidar_bin(key.points, s.sweep_origins[0], 0).tobytes())
+        write_atomic(root / lidar_rel, _lidar_bin(key.points, s.sweep_origins[0]).tobytes())
         sweeps = []
         for k in range(1, len(s.sweeps)):
             rel = f"sweeps/LIDAR_TOP/{token}_{k:02d}.pcd.bin"
-            write_atomic(
-                root / rel, _lidar_bin(s.sweeps[k].points, s.sweep_origins[k], 0).tobytes()
-            )
+            write_atomic(root / rel, _lidar_bin(s.sweeps[k].points, s.sweep_origins[k]).tobytes())
             transform = np.eye(4)
             transform[:3, 3] = s.sweep_origins[k]
-            sweeps.append(
-                SweepInfo(
-                    rel,
-                    transform.tolist(),
-                    float(s.sweeps[k].points[0, 4]) if len(s.sweeps[k].points) else -0.05 * k,
-                )
-            )
+            sweeps.append(SweepInfo(rel, transform.tolist(), s.sweeps[k].time))
         cams = {}
         for cam, img, written in zip(s.cameras, s.images, s.written_cam_to_lidar, strict=True):
             rel = f"samples/{cam.name}/{token}.png"

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from coocc.data.errors import DataFormatError
-from coocc.data.formats._io import save_npy_atomic
+from coocc.data.formats._io import read_records, save_npy_atomic
 from coocc.data.labels import FREE, IGNORE
 
 
@@ -89,8 +89,6 @@ def write_sparse(path: str | Path, dense: np.ndarray, layout: SparseLayout) -> N
 
 def read_nuscenes_points(path: str | Path, width: int = 5) -> np.ndarray:
     """A nuScenes LiDAR ``.pcd.bin``: (N, 5) float32 x, y, z, intensity, ring."""
-    from coocc.data.formats._io import read_records
-
     pts = read_records(path, "points", np.dtype("<f4"), width)
     if not np.isfinite(pts).all():
         raise DataFormatError(path, "points", "contains NaN or infinite values")
