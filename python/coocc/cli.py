@@ -12,7 +12,23 @@ from rich.progress import Progress
 console = Console()
 
 
-@click.group()
+class _Group(click.Group):
+    """Turns coocc's own errors (bad config, data, checkpoint) into a one-line message
+    and exit status 1 instead of a traceback."""
+
+    def invoke(self, ctx: click.Context) -> object:
+        from coocc.config import ConfigError
+        from coocc.data.errors import DataFormatError
+        from coocc.training.checkpoint import CheckpointError
+        from coocc.training.trainer import TrainingStoppedError
+
+        try:
+            return super().invoke(ctx)
+        except (ConfigError, DataFormatError, CheckpointError, TrainingStoppedError) as e:
+            raise click.ClickException(str(e)) from None
+
+
+@click.group(cls=_Group)
 @click.version_option(package_name="coocc")
 def main() -> None:
     """coocc: multi-modal (LiDAR + camera) 3D semantic occupancy prediction."""
@@ -91,7 +107,7 @@ def synth(
     )
 
 
-@main.group()
+@main.group(cls=_Group)
 def data() -> None:
     """Dataset tools."""
 
@@ -181,7 +197,191 @@ def nuscenes_index(
     console.print(f"wrote {len(index.samples)} samples to {out}")
 
 
-@main.group()
+_config = click.option(
+    "--config",
+    "config",
+    default="tiny-synth",
+    show_default=True,
+    help="A preset name or a .toml/.json config file.",
+)
+_overrides = click.option(
+    "--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Config override (repeat)."
+)
+_device = click.option(
+    "--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True
+)
+_data = click.option(
+    "--data",
+    type=click.Path(path_type=Path),
+    required=True,
+    help="Dataset root (nuScenes index_*.json or SemanticKITTI sequences/).",
+)
+
+
+_ckpt_config = click.option(
+    "--config",
+    "config",
+    default=None,
+    help="Config to build the model with (default: the one saved in the checkpoint).",
+)
+
+
+@main.command()
+@_config
+@_overrides
+@_data
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
+@click.option("--resume", is_flag=True, help="Continue the run in --out from last.pt.")
+@click.option("--train-split", default="train", show_default=True)
+@click.option("--val-split", default="val", show_default=True, help="'' for none.")
+@_device
+@click.option("--no-progress", is_flag=True, help="No progress bar.")
+def train(
+    config: str,
+    overrides: tuple[str, ...],
+    data: Path,
+    out: Path,
+    resume: bool,
+    train_split: str,
+    val_split: str,
+    device: str,
+    no_progress: bool,
+) -> None:
+    """Train a model (alone, or under torchrun --nproc_per_node=N for DDP)."""
+    from coocc.config import load_config
+    from coocc.evaluation import class_names, results_table
+    from coocc.training.distributed import teardown
+    from coocc.training.trainer import Trainer
+
+    cfg = load_config(config, overrides)
+    try:
+        trainer = Trainer(
+            cfg, data, out, resume=resume, device=device, train_split=train_split,
+            val_split=val_split or None, progress=not no_progress,
+        )  # fmt: skip
+        results = trainer.fit()
+        if trainer.info.is_main and results:
+            console.print(results_table(results, class_names(cfg.grid.dataset), f"{out} (val)"))
+    finally:
+        teardown()
+
+
+@main.command("eval")
+@click.option("--ckpt", type=click.Path(path_type=Path), required=True)
+@_ckpt_config
+@_data
+@click.option("--split", default="val", show_default=True)
+@click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path))
+@click.option(
+    "--miscalib-rot",
+    type=click.FloatRange(0),
+    default=0.0,
+    show_default=True,
+    help="Std (degrees) of a rotation error added to each camera's calibration.",
+)
+@click.option(
+    "--miscalib-trans",
+    type=click.FloatRange(0),
+    default=0.0,
+    show_default=True,
+    help="Std (cm) of a translation error added to each camera's calibration.",
+)
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the noise.")
+@click.option(
+    "--baseline-split",
+    default=None,
+    help="Also score the trivial baseline fitted on this split's GT.",
+)
+@_device
+def eval_cmd(
+    ckpt: Path,
+    config: str | None,
+    data: Path,
+    split: str,
+    json_out: Path | None,
+    miscalib_rot: float,
+    miscalib_trans: float,
+    seed: int,
+    baseline_split: str | None,
+    device: str,
+) -> None:
+    """Score a checkpoint on a split: per-class IoU, mIoU, geometry IoU, range boxes."""
+    import json
+
+    import torch
+
+    from coocc.data.build import open_dataset
+    from coocc.data.datasets import collate
+    from coocc.evaluation import Evaluator, class_names, evaluate, results_table
+    from coocc.predict import load_model
+
+    dev = torch.device("cuda" if device != "cpu" and torch.cuda.is_available() else "cpu")
+    cfg, model = load_model(ckpt, config=config, device=dev)
+    ds = open_dataset(data, split, cfg, train=False)
+    g = cfg.grid
+    names = class_names(g.dataset)
+    evaluator = Evaluator(g.num_classes, g.occ_shape, g.occ_voxel_size, g.pc_range)
+    batches = (collate([ds[i]]) for i in range(len(ds)))
+    evaluate(model, batches, evaluator, dev, amp=cfg.optim.amp,
+             miscalib=(miscalib_rot, miscalib_trans), seed=seed)  # fmt: skip
+    results = {"model": evaluator.results(names=names)}
+    console.print(results_table(results["model"], names, f"{ckpt} on {split} ({len(ds)} samples)"))
+    if baseline_split:
+        results["baseline"] = score_baseline(data, baseline_split, split, cfg)
+        console.print(results_table(results["baseline"], names, "trivial baseline"))
+    results["miscalibration"] = {"rot_deg": miscalib_rot, "trans_cm": miscalib_trans}
+    if json_out is not None:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(results, indent=2))
+        console.print(f"wrote {json_out}")
+
+
+def score_baseline(data: Path, fit_split: str, eval_split: str, cfg: object) -> dict[str, object]:
+    """The trivial baseline (per-voxel most frequent training label) scored on a split."""
+    from coocc.config import CoOccConfig
+    from coocc.data.build import open_dataset
+    from coocc.evaluation import ColumnModeBaseline, Evaluator, class_names
+
+    assert isinstance(cfg, CoOccConfig)
+    g = cfg.grid
+    fit = open_dataset(data, fit_split, cfg, train=False)
+    baseline = ColumnModeBaseline(g.num_classes, g.occ_shape)
+    for i in range(len(fit)):
+        baseline.add(fit.occupancy(i))
+    guess = baseline.prediction()
+    target = open_dataset(data, eval_split, cfg, train=False)
+    evaluator = Evaluator(g.num_classes, g.occ_shape, g.occ_voxel_size, g.pc_range)
+    for i in range(len(target)):
+        evaluator.update(guess, target.occupancy(i))
+    return evaluator.results(names=class_names(g.dataset))
+
+
+@main.command()
+@click.option("--ckpt", type=click.Path(path_type=Path), required=True)
+@_ckpt_config
+@_data
+@click.option("--split", default="val", show_default=True)
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
+@_device
+def predict(ckpt: Path, config: str | None, data: Path, split: str, out: Path, device: str) -> None:
+    """Write predictions: OUT/surroundocc/*.npy ([x, y, z, label]) and OUT/dense/*.npy."""
+    import torch
+
+    from coocc.data.build import open_dataset
+    from coocc.predict import load_model, predictions, sample_name, write_prediction
+
+    dev = torch.device("cuda" if device != "cpu" and torch.cuda.is_available() else "cpu")
+    cfg, model = load_model(ckpt, config=config, device=dev)
+    ds = open_dataset(data, split, cfg, train=False)
+    with Progress(console=console, transient=True) as progress:
+        task = progress.add_task("predicting", total=len(ds))
+        for sample, _, result in predictions(model, ds, dev):
+            write_prediction(out, sample_name(sample["meta"]), result["labels"].numpy())
+            progress.advance(task)
+    console.print(f"wrote {len(ds)} predictions under {out}")
+
+
+@main.group(cls=_Group)
 def viz() -> None:
     """Pictures of samples and predictions."""
 
@@ -220,6 +420,44 @@ def viz_sample(data: Path, sequence: str, out: Path, count: int) -> None:
         console.print(f"wrote {path}")
 
 
+@viz.command("prediction")
+@click.option("--ckpt", type=click.Path(path_type=Path), required=True)
+@_ckpt_config
+@_data
+@click.option("--split", default="val", show_default=True)
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
+@click.option("--count", type=click.IntRange(1), default=4, show_default=True)
+@_device
+def viz_prediction(
+    ckpt: Path, config: str | None, data: Path, split: str, out: Path, count: int, device: str
+) -> None:
+    """One PNG per sample: GT and prediction (BEV, 3D), inputs and rendered colour/depth."""
+    import torch
+
+    from coocc.data.build import open_dataset
+    from coocc.data.labels import KITTI_PALETTE, NUSCENES_PALETTE
+    from coocc.predict import load_model, predictions, sample_name
+    from coocc.viz import prediction_figure
+
+    dev = torch.device("cuda" if device != "cpu" and torch.cuda.is_available() else "cpu")
+    cfg, model = load_model(ckpt, config=config, device=dev)
+    ds = open_dataset(data, split, cfg, train=False)
+    palette = KITTI_PALETTE if cfg.grid.dataset == "kitti" else NUSCENES_PALETTE
+    out.mkdir(parents=True, exist_ok=True)
+    for k, (sample, _, result) in enumerate(predictions(model, ds, dev, with_render=True)):
+        if k >= count:
+            break
+        colour = result.get("render_colour")
+        depth = result.get("render_depth")
+        fig = prediction_figure(
+            sample, result["labels"].numpy(), cfg.grid.occ_voxel_size, cfg.grid.pc_range, palette,
+            None if colour is None else colour.numpy(), None if depth is None else depth.numpy(),
+        )  # fmt: skip
+        path = out / f"{sample_name(sample['meta'])}.png"
+        fig.save(path)
+        console.print(f"wrote {path}")
+
+
 def official_split(name: str) -> list[str]:
     """Scene names of an official nuScenes split, from nuscenes-devkit's lists.
 
@@ -238,3 +476,7 @@ def official_split(name: str) -> list[str]:
     if name not in splits:
         raise click.UsageError(f"--split: unknown split {name!r}; choose from {sorted(splits)}")
     return list(splits[name])
+
+
+if __name__ == "__main__":
+    main()

@@ -126,6 +126,25 @@ class OptimConfig(_Section):
     amp: bool = True
 
 
+class DataConfig(_Section):
+    """Training-time augmentation and loading (evaluation never augments)."""
+
+    scale_jitter: float = 0.0  # ± fraction of the image resize
+    image_flip: bool = False
+    bev_flip: bool = False
+    workers: int = 0  # DataLoader worker processes
+
+
+class TrainConfig(_Section):
+    """The run around the optimiser: seeding, logging, evaluation and checkpoint cadence."""
+
+    seed: int = 0
+    max_steps: int = 0  # stop after this many optimiser steps (0: run all epochs)
+    log_every: int = 1  # optimiser steps between JSONL / TensorBoard records
+    eval_every: int = 1  # epochs between evaluations (0: only at the end)
+    checkpoint_every: int = 0  # optimiser steps between checkpoints (0: once per epoch)
+
+
 class CoOccConfig(_Section):
     name: str = "custom"
     grid: GridConfig = GridConfig()
@@ -136,6 +155,8 @@ class CoOccConfig(_Section):
     render: RenderConfig = RenderConfig()
     loss: LossConfig = LossConfig()
     optim: OptimConfig = OptimConfig()
+    data: DataConfig = DataConfig()
+    train: TrainConfig = TrainConfig()
 
     # --- derived -------------------------------------------------------------------------
 

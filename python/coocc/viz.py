@@ -144,3 +144,61 @@ def sample_figure(
     draw.text((4, top.shape[0] + 4), f"{name}  BEV (GT)", fill=(255, 255, 255))
     draw.text((314, top.shape[0] + 4), "3D voxels (GT)", fill=(0, 0, 0))
     return fig
+
+
+def _depth_image(depth: np.ndarray, max_depth: float = 60.0) -> np.ndarray:
+    """(H, W) metres → (H, W, 3) on the depth ramp; 0 (no depth) → black."""
+    out = depth_colours(depth.reshape(-1), max_depth).reshape(*depth.shape, 3)
+    out[depth <= 0] = 0
+    return out
+
+
+def _resize(image: np.ndarray, size: tuple[int, int], nearest: bool = False) -> np.ndarray:
+    mode = Image.Resampling.NEAREST if nearest else Image.Resampling.BILINEAR
+    return np.asarray(Image.fromarray(image).resize((size[1], size[0]), mode))
+
+
+def prediction_figure(
+    sample: dict[str, Any],
+    labels: np.ndarray,
+    voxel_size: float,
+    pc_range: Sequence[float],
+    palette: np.ndarray = NUSCENES_PALETTE,
+    render_colour: np.ndarray | None = None,
+    render_depth: np.ndarray | None = None,
+) -> Image.Image:
+    """GT and prediction side by side (bird's-eye and 3D views), above one row per camera:
+    the input image, the projected LiDAR depth, and the rendering head's colour and depth
+    (``render_colour`` (N, h, w, 3) in [0, 1], ``render_depth`` (N, h, w) metres)."""
+    raw = (sample["images_raw"].numpy().transpose(0, 2, 3, 1) * 255).astype(np.uint8)
+    h, w = raw.shape[1:3]
+    tiles = []
+    for c in range(len(raw)):
+        row = [raw[c], _depth_image(sample["depth"][c].numpy())]
+        if render_colour is not None:
+            row.append(_resize((np.clip(render_colour[c], 0, 1) * 255).astype(np.uint8), (h, w)))
+        if render_depth is not None:
+            row.append(_resize(_depth_image(render_depth[c]), (h, w)))
+        tiles += row
+    columns = 2 + (render_colour is not None) + (render_depth is not None)
+    cams = _tile(tiles, columns)
+    gt = sample["occupancy"].numpy()
+    views = [
+        _resize(bev(gt, palette), (300, 300), nearest=True),
+        _resize(bev(labels, palette), (300, 300), nearest=True),
+        voxel_view(gt, voxel_size, pc_range, palette, (300, 400)),
+        voxel_view(labels, voxel_size, pc_range, palette, (300, 400)),
+    ]
+    top = _tile(views, 4)
+    width = max(top.shape[1], cams.shape[1])
+    canvas = np.full((top.shape[0] + 16 + cams.shape[0], width, 3), 255, np.uint8)
+    canvas[: top.shape[0], : top.shape[1]] = top
+    canvas[top.shape[0] + 16 :, : cams.shape[1]] = cams
+    fig = Image.fromarray(canvas)
+    draw = ImageDraw.Draw(fig)
+    for k, text in enumerate(("BEV GT", "BEV prediction", "3D GT", "3D prediction")):
+        draw.text((k * 400 + 4, 4), text, fill=(255, 255, 255) if k < 2 else (0, 0, 0))
+    heads = ["input", "LiDAR depth", "rendered colour", "rendered depth"][:columns]
+    for k, text in enumerate(heads):
+        draw.text((k * w + 4, top.shape[0] + 2), text, fill=(0, 0, 0))
+    return fig

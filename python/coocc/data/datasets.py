@@ -133,6 +133,13 @@ class NuScenesOccupancy(Dataset[dict[str, Any]]):
         """Augmentation draws depend on (seed, epoch, index): reproducible runs."""
         self.epoch = epoch
 
+    def occupancy(self, i: int) -> np.ndarray:
+        """(X, Y, Z) uint8 GT of sample i alone (no images or points are read)."""
+        info = self.index.samples[i]
+        if not info.occ_path:
+            raise DataFormatError(self.index_path, f"samples[{i}].occ_path", "no GT for sample")
+        return occ.read_sparse(self.root / info.occ_path, self.layout)
+
     def __getitem__(self, i: int) -> dict[str, Any]:
         info = self.index.samples[i]
         key = occ.read_nuscenes_points(self.root / info.lidar_path)
@@ -199,13 +206,18 @@ class SemanticKittiSSC(Dataset[dict[str, Any]]):
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
 
+    def occupancy(self, i: int) -> np.ndarray:
+        """(X, Y, Z) uint8 GT of frame i alone."""
+        seq, name = self.frames[i]
+        invalid = kitti.read_bitmask(seq / "voxels" / f"{name}.invalid", "invalid")
+        return kitti.read_label(seq / "voxels" / f"{name}.label", invalid)
+
     def __getitem__(self, i: int) -> dict[str, Any]:
         seq, name = self.frames[i]
         calib = self.calibs[seq]
         pts = kitti.read_velodyne(seq / "velodyne" / f"{name}.bin")
         pts5 = np.concatenate([pts, np.zeros((len(pts), 1), np.float32)], axis=1)
-        invalid = kitti.read_bitmask(seq / "voxels" / f"{name}.invalid", "invalid")
-        occupancy = kitti.read_label(seq / "voxels" / f"{name}.label", invalid)
+        occupancy = self.occupancy(i)
         image = load_image(_image_path(seq, name))
         a = self.aug
         rng = (

@@ -49,3 +49,21 @@ def depth_map(
     np.minimum.at(depth, flat, z[ok])
     depth[~np.isfinite(depth)] = 0.0
     return depth.reshape(h, w).astype(np.float32)
+
+
+def perturb_pose(
+    cam_to_lidar: np.ndarray, rng: np.random.Generator, rot_deg: float, trans_cm: float
+) -> np.ndarray:
+    """A camera pose with a random rotation (axis uniform, angle ~ N(0, rot_deg)) and a
+    translation offset ~ N(0, trans_cm) per axis."""
+    out = cam_to_lidar.astype(np.float64).copy()
+    if rot_deg > 0:
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        angle = np.deg2rad(rng.normal(0.0, rot_deg))
+        k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+        rot = np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
+        out[:3, :3] = rot @ out[:3, :3]
+    if trans_cm > 0:
+        out[:3, 3] += rng.normal(0.0, trans_cm / 100.0, 3)
+    return out.astype(np.float32)

@@ -71,9 +71,11 @@ class CoOcc(nn.Module):
         self.render = RenderHead(ch, colour=cfg.camera.enabled) if cfg.render.enabled else None
         self.register_buffer("class_weights", class_weights, persistent=False)
 
-    def forward(self, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
+    def forward(self, batch: dict[str, Any], with_render: bool = False) -> dict[str, torch.Tensor]:
         """A collated batch (:func:`coocc.data.datasets.collate`) → ``logits``
-        (B, num_classes + 1, X, Y, Z) and, in training, the losses (``loss`` is the sum)."""
+        (B, num_classes + 1, X, Y, Z) and, in training, the losses (``loss`` is the sum).
+        ``with_render`` (inference) adds the rendering head's ``render_colour``
+        (B, N, H/16, W/16, 3) and ``render_depth`` (B, N, H/16, W/16) metres."""
         cfg = self.cfg
         b = batch["images"].shape[0]
         out: dict[str, torch.Tensor] = {}
@@ -97,6 +99,11 @@ class CoOcc(nn.Module):
         dec = self.decoder(self.adapt(fused), target)
         out["logits"] = dec["logits"]
         if target is None:
+            if with_render and self.render is not None:
+                per_cam, (hd, wd) = self._render(fused, batch)
+                n = batch["images_raw"].shape[1]
+                out["render_colour"] = per_cam["colour"].reshape(b, n, hd, wd, 3)
+                out["render_depth"] = per_cam["depth"].reshape(b, n, hd, wd)
             return out
         weights = self.class_weights if isinstance(self.class_weights, torch.Tensor) else None
         losses = occupancy_loss(
@@ -147,7 +154,11 @@ class CoOcc(nn.Module):
         flat = logits.flatten(0, 1).permute(0, 2, 3, 1)[valid]
         return F.cross_entropy(flat, bins[valid])
 
-    def _render_losses(self, fused: torch.Tensor, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
+    def _render(
+        self, fused: torch.Tensor, batch: dict[str, Any]
+    ) -> tuple[dict[str, torch.Tensor], tuple[int, int]]:
+        """Rays of every camera through F_IL → per camera (B·N, Hd·Wd) colour (3) and depth,
+        plus opacity (B, rays); and (Hd, Wd)."""
         assert self.render is not None
         cfg = self.cfg
         b, n, _, h, w = batch["images_raw"].shape
@@ -172,7 +183,13 @@ class CoOcc(nn.Module):
         per_cam = {
             "colour": rendered["colour"].reshape(b * n, hd * wd, 3),
             "depth": rendered["depth"].reshape(b * n, hd * wd),
+            "opacity": rendered["opacity"],
         }
+        return per_cam, (hd, wd)
+
+    def _render_losses(self, fused: torch.Tensor, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
+        cfg = self.cfg
+        per_cam, (hd, wd) = self._render(fused, batch)
         losses = render_losses(
             per_cam, (hd, wd), batch["images_raw"].flatten(0, 1), batch["depth"].flatten(0, 1)
         )
@@ -180,7 +197,7 @@ class CoOcc(nn.Module):
         if self.camera is not None:
             out["loss_render_colour"] = cfg.render.lambda_color * losses["colour"]
         if cfg.render.lambda_opacity:
-            op = rendered["opacity"].clamp(1e-4, 1 - 1e-4)
+            op = per_cam["opacity"].clamp(1e-4, 1 - 1e-4)
             out["loss_opacity"] = (
                 cfg.render.lambda_opacity * -(op * op.log() + (1 - op) * (1 - op).log()).mean()
             )

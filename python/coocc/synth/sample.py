@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from coocc.data.geometry import perturb_pose
 from coocc.ops.voxelize import grid_shape
 from coocc.synth.scene import SceneGrid, generate_scene_and_markings
 from coocc.synth.sensors import Camera, CameraImage, Lidar, Sweep, render, scan
@@ -70,24 +71,6 @@ def downsample_labels(fine: np.ndarray, factor: int) -> np.ndarray:
     return out
 
 
-def perturb(
-    cam_to_lidar: np.ndarray, rng: np.random.Generator, rot_deg: float, trans_cm: float
-) -> np.ndarray:
-    """A camera pose with a random rotation (axis uniform, angle ~ N(0, rot_deg)) and a
-    translation offset ~ N(0, trans_cm) per axis."""
-    out = cam_to_lidar.astype(np.float64).copy()
-    if rot_deg > 0:
-        axis = rng.normal(size=3)
-        axis /= np.linalg.norm(axis)
-        angle = np.deg2rad(rng.normal(0.0, rot_deg))
-        k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-        rot = np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * (k @ k)
-        out[:3, :3] = rot @ out[:3, :3]
-    if trans_cm > 0:
-        out[:3, 3] += rng.normal(0.0, trans_cm / 100.0, 3)
-    return out.astype(np.float32)
-
-
 def make_sample(seed: int, cfg: SynthConfig) -> SynthSample:
     rng = np.random.default_rng(seed)
     scene, markings = generate_scene_and_markings(seed, cfg.scene)
@@ -110,7 +93,7 @@ def make_sample(seed: int, cfg: SynthConfig) -> SynthSample:
     written = (
         np.stack(
             [
-                perturb(c.cam_to_lidar, rng, cfg.miscalib_rot_deg, cfg.miscalib_trans_cm)
+                perturb_pose(c.cam_to_lidar, rng, cfg.miscalib_rot_deg, cfg.miscalib_trans_cm)
                 for c in cfg.cameras
             ]
         )

@@ -1,0 +1,67 @@
+"""Process-group helpers: the same training command runs alone or under ``torchrun``
+(NCCL on GPU, gloo on CPU). Rank 0 logs and writes checkpoints."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+
+@dataclass(frozen=True)
+class DistInfo:
+    rank: int
+    world_size: int
+    local_rank: int
+    device: torch.device
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def distributed(self) -> bool:
+        return self.world_size > 1
+
+
+def setup(device: str = "auto") -> DistInfo:
+    """Reads torchrun's environment (RANK, WORLD_SIZE, LOCAL_RANK) and joins the group;
+    without it, a single process. ``device``: auto | cpu | cuda."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    use_cuda = torch.cuda.is_available() if device == "auto" else device == "cuda"
+    if use_cuda and not torch.cuda.is_available():
+        raise ValueError("argument 'device': cuda requested but CUDA is not available")
+    dev = torch.device("cuda", local) if use_cuda else torch.device("cpu")
+    if use_cuda:
+        torch.cuda.set_device(dev)
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if use_cuda else "gloo")
+    return DistInfo(rank, world, local, dev)
+
+
+def teardown() -> None:
+    if dist.is_initialized():
+        dist.destroy_process_group()
+
+
+def all_sum(array: np.ndarray, info: DistInfo) -> np.ndarray:
+    """Element-wise sum across ranks (confusion matrices, loss sums); identity alone."""
+    if not info.distributed:
+        return array
+    t = torch.from_numpy(np.ascontiguousarray(array, dtype=np.float64)).to(info.device)
+    dist.all_reduce(t)
+    return t.cpu().numpy().astype(array.dtype)
+
+
+def broadcast_flag(flag: bool, info: DistInfo) -> bool:
+    """True on every rank when any rank says True (a stop request reaches all ranks)."""
+    if not info.distributed:
+        return flag
+    t = torch.tensor([1.0 if flag else 0.0], device=info.device)
+    dist.all_reduce(t)
+    return bool(t.item() > 0)

@@ -1,0 +1,406 @@
+"""The training loop behind ``coocc train``.
+
+AdamW, a multi-step schedule over epochs, gradient clipping, AMP on CUDA, gradient
+accumulation; a progress bar, TensorBoard events and a JSONL of metrics; evaluation every
+``train.eval_every`` epochs; atomic checkpoints (``last.pt`` and ``best.pt``) from which
+``resume=True`` continues exactly: model, optimiser, scheduler, scaler, RNG states and
+the sampler position are restored, so on CPU the resumed run's losses equal the
+uninterrupted run's.
+
+Run directory::
+
+    config.json       the full configuration
+    class_counts.json GT label counts of the training split (class weights)
+    last.pt best.pt   checkpoints
+    metrics.jsonl     one record per logged step and per evaluation
+    tb/               TensorBoard event files
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Iterator
+from contextlib import nullcontext
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from torch import nn
+from torch.nn.parallel import DistributedDataParallel
+from torch.utils.data import DataLoader
+
+from coocc.config import ConfigError, CoOccConfig, dump_config
+from coocc.data.build import Dataset, open_dataset
+from coocc.data.datasets import collate
+from coocc.evaluation import Evaluator, class_names, evaluate, to_device
+from coocc.losses import inverse_log_frequency
+from coocc.models.coocc import CoOcc
+from coocc.training import checkpoint as ckpt
+from coocc.training.distributed import DistInfo, all_sum, broadcast_flag, setup
+from coocc.training.sampler import ResumableSampler
+
+
+class TrainingStoppedError(RuntimeError):
+    """Training ended early (non-finite loss); the message says why and which checkpoint
+    holds the last good state."""
+
+
+def label_counts(ds: Dataset, num_classes: int, info: DistInfo) -> np.ndarray:
+    """(num_classes + 1,) GT voxel counts of a split (255 left out), shared across ranks."""
+    counts = np.zeros(num_classes + 1, np.int64)
+    for i in range(info.rank, len(ds), info.world_size):
+        occ = ds.occupancy(i)
+        counts += np.bincount(occ[occ != 255].ravel(), minlength=num_classes + 1)[: num_classes + 1]
+    return all_sum(counts, info)
+
+
+class JsonlLog:
+    """metrics.jsonl, appended per record; on resume, records after the checkpoint's step
+    are dropped, so the file reads as one uninterrupted run."""
+
+    def __init__(self, path: Path, keep_until_step: int | None) -> None:
+        self.path = path
+        if keep_until_step is not None and path.is_file():
+            kept = [
+                line
+                for line in path.read_text().splitlines()
+                if line.strip() and json.loads(line).get("step", 0) <= keep_until_step
+            ]
+            path.write_text("".join(f"{line}\n" for line in kept))
+        elif keep_until_step is None:
+            path.write_text("")
+
+    def write(self, record: dict[str, Any]) -> None:
+        with self.path.open("a") as f:
+            f.write(json.dumps(record) + "\n")
+
+
+def read_jsonl(path: str | Path) -> list[dict[str, Any]]:
+    return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+
+
+class Trainer:
+    def __init__(
+        self,
+        cfg: CoOccConfig,
+        data: str | Path,
+        out: str | Path,
+        *,
+        resume: bool = False,
+        device: str = "auto",
+        train_split: str = "train",
+        val_split: str | None = "val",
+        console: Console | None = None,
+        progress: bool = True,
+    ) -> None:
+        self.info = setup(device)
+        self.cfg = cfg
+        self.out = Path(out)
+        self.console = console or Console(stderr=True)
+        self.show_progress = progress and self.info.is_main
+        config_path = self.out / "config.json"
+        if resume:
+            if not (self.out / "last.pt").is_file():
+                raise ckpt.CheckpointError(f"{self.out / 'last.pt'}: nothing to resume")
+            saved = json.loads(config_path.read_text())
+            now = json.loads(dump_config(cfg))
+            diff = sorted(_diff_keys(saved, now))
+            if diff:
+                raise ConfigError(
+                    f"--resume: the config differs from the run's {config_path} at {diff}"
+                )
+        elif (self.out / "last.pt").is_file():
+            raise ConfigError(
+                f"{self.out}: already holds a run (last.pt); pass --resume or a new --out"
+            )
+        if self.info.is_main:
+            self.out.mkdir(parents=True, exist_ok=True)
+            if not resume:
+                config_path.write_text(dump_config(cfg))
+
+        torch.manual_seed(cfg.train.seed)
+        self.train_ds = open_dataset(data, train_split, cfg, train=True)
+        self.val_ds = open_dataset(data, val_split, cfg, train=False) if val_split else None
+        weights = self._class_weights(resume)
+        model = CoOcc(cfg, class_weights=weights).to(self.info.device)
+        if self.info.distributed and self.info.device.type == "cuda":
+            model = nn.SyncBatchNorm.convert_sync_batchnorm(model)  # type: ignore[no-untyped-call]
+        self.model = model
+        self.ddp: nn.Module = (
+            DistributedDataParallel(
+                model,
+                device_ids=[self.info.device.index] if self.info.device.type == "cuda" else None,
+                find_unused_parameters=True,
+            )
+            if self.info.distributed
+            else model
+        )
+        o = cfg.optim
+        self.amp = o.amp and self.info.device.type == "cuda"
+        self.optimizer = torch.optim.AdamW(model.parameters(), lr=o.lr, weight_decay=o.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.MultiStepLR(
+            self.optimizer, milestones=list(o.milestones), gamma=o.gamma
+        )
+        self.scaler = torch.amp.grad_scaler.GradScaler("cuda", enabled=self.amp)
+        per_rank = o.batch_size // self.info.world_size
+        if per_rank * self.info.world_size != o.batch_size:
+            raise ConfigError(
+                f"optim.batch_size: {o.batch_size} is not divisible by {self.info.world_size} ranks"
+            )
+        self.sampler = ResumableSampler(
+            self.train_ds,
+            batch_size=per_rank,
+            num_replicas=self.info.world_size,
+            rank=self.info.rank,
+            seed=cfg.train.seed,
+        )
+        self.loader = DataLoader(
+            self.train_ds,
+            batch_size=per_rank,
+            sampler=self.sampler,
+            collate_fn=collate,
+            num_workers=cfg.data.workers,
+            # Its own generator, so building an iterator never draws from the global RNG.
+            generator=torch.Generator().manual_seed(cfg.train.seed),
+        )
+        self.epoch, self.batch_in_epoch, self.step, self.best = 0, 0, 0, -math.inf
+        if resume:
+            self._restore(ckpt.load(self.out / "last.pt"))
+        self.log = (
+            JsonlLog(self.out / "metrics.jsonl", self.step if resume else None)
+            if self.info.is_main
+            else None
+        )
+        self.tb = self._tensorboard() if self.info.is_main else None
+
+    # --- set-up ----------------------------------------------------------------------------
+
+    def _class_weights(self, resume: bool) -> torch.Tensor | None:
+        if self.cfg.loss.class_weights == "none":
+            return None
+        path = self.out / "class_counts.json"
+        if resume and path.is_file():
+            counts = np.asarray(json.loads(path.read_text()), np.int64)
+        else:
+            counts = label_counts(self.train_ds, self.cfg.grid.num_classes, self.info)
+            if self.info.is_main:
+                path.write_text(json.dumps(counts.tolist()))
+        return inverse_log_frequency(torch.from_numpy(counts))
+
+    def _tensorboard(self) -> Any:
+        from torch.utils.tensorboard import SummaryWriter
+
+        return SummaryWriter(str(self.out / "tb"), purge_step=self.step + 1 if self.step else None)
+
+    def _restore(self, state: dict[str, Any]) -> None:
+        ckpt.load_model_state(self.model, state, self.out / "last.pt")
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.scaler.load_state_dict(state["scaler"])
+        ckpt.set_rng_state(state["rng"])
+        p = state["progress"]
+        self.epoch, self.batch_in_epoch = int(p["epoch"]), int(p["batch"])
+        self.step, self.best = int(p["step"]), float(p["best"])
+
+    def _state(self) -> dict[str, Any]:
+        return {
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "scaler": self.scaler.state_dict(),
+            "rng": ckpt.rng_state(),
+            "progress": {
+                "epoch": self.epoch,
+                "batch": self.batch_in_epoch,
+                "step": self.step,
+                "best": self.best,
+            },
+            "config": dump_config(self.cfg),
+        }
+
+    def save(self, name: str = "last.pt") -> None:
+        if self.info.is_main:
+            ckpt.save_atomic(self._state(), self.out / name)
+
+    # --- the loop --------------------------------------------------------------------------
+
+    @property
+    def steps_per_epoch(self) -> int:
+        return -(-self.sampler.batches_per_epoch() // self.cfg.optim.accumulate)
+
+    @property
+    def total_steps(self) -> int:
+        total = self.cfg.optim.epochs * self.steps_per_epoch
+        return min(total, self.cfg.train.max_steps) if self.cfg.train.max_steps else total
+
+    def fit(self) -> dict[str, Any]:
+        """Trains to the end (or ``train.max_steps``) and returns the last evaluation."""
+        results: dict[str, Any] = {}
+        progress = Progress(
+            TextColumn("[bold]train[/] epoch {task.fields[epoch]}"),
+            BarColumn(),
+            TextColumn("{task.completed}/{task.total} steps"),
+            TextColumn("loss {task.fields[loss]}"),
+            TextColumn("{task.fields[rate]} samples/s"),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+            console=self.console,
+            disable=not self.show_progress,
+        )
+        with progress:
+            task = progress.add_task(
+                "train", total=self.total_steps, completed=self.step, epoch=self.epoch,
+                loss="—", rate="—",
+            )  # fmt: skip
+            try:
+                while self.epoch < self.cfg.optim.epochs and not self._done():
+                    self._train_epoch(progress, task)
+                    if self._done() and self.batch_in_epoch:
+                        break  # stopped inside an epoch: the end-of-epoch work has not come
+                    self.scheduler.step()
+                    self.epoch += 1
+                    self.batch_in_epoch = 0
+                    every = self.cfg.train.eval_every
+                    if every and self.epoch % every == 0 and self.epoch < self.cfg.optim.epochs:
+                        results = self._evaluate()
+                    self.save()
+            except KeyboardInterrupt:
+                self.save()
+                if self.info.is_main:
+                    self.console.print(
+                        f"interrupted: saved {self.out / 'last.pt'} at step {self.step}; "
+                        "continue with --resume"
+                    )
+                raise
+        self.save()
+        results = self._evaluate()
+        if self.info.is_main:
+            (self.out / "final_metrics.json").write_text(json.dumps(results, indent=2))
+        if self.tb is not None:
+            self.tb.close()
+        return results
+
+    def _done(self) -> bool:
+        return bool(self.cfg.train.max_steps) and self.step >= self.cfg.train.max_steps
+
+    def _batches(self) -> Iterator[dict[str, Any]]:
+        self.sampler.set_position(self.epoch, self.batch_in_epoch)
+        self.train_ds.set_epoch(self.epoch)
+        yield from self.loader
+
+    def _train_epoch(self, progress: Progress, task: Any) -> None:
+        o, t = self.cfg.optim, self.cfg.train
+        self.ddp.train()
+        sums: dict[str, float] = {}
+        micro, samples, started = 0, 0, time.perf_counter()
+        n_batches = self.sampler.batches_per_epoch()
+        for batch in self._batches():
+            micro += 1
+            index = self.batch_in_epoch + micro  # batches of this epoch done after this one
+            boundary = micro % o.accumulate == 0 or index == n_batches
+            batch = to_device(batch, self.info.device)
+            sync = nullcontext() if boundary or not self.info.distributed else self.ddp.no_sync()  # type: ignore[operator]
+            bad = None
+            with sync:
+                try:
+                    with torch.autocast(self.info.device.type, enabled=self.amp):
+                        out = self.ddp(batch)
+                except FloatingPointError as e:
+                    bad = str(e)
+                    out = None
+                if broadcast_flag(bad is not None, self.info):
+                    self._stop_non_finite(bad)
+                assert out is not None
+                self.scaler.scale(out["loss"] / o.accumulate).backward()
+            for k, v in out.items():
+                if k.startswith("loss"):
+                    sums[k] = sums.get(k, 0.0) + float(v.detach())
+            samples += batch["images"].shape[0] * self.info.world_size
+            if not boundary:
+                continue
+            self.scaler.unscale_(self.optimizer)
+            grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), o.grad_clip)
+            self.scaler.step(self.optimizer)
+            self.scaler.update()
+            self.optimizer.zero_grad(set_to_none=True)
+            self.step += 1
+            self.batch_in_epoch, micro = index, 0
+            terms = self._reduce({k: v / max(1, o.accumulate) for k, v in sums.items()}, index)
+            sums = {}
+            rate = samples / max(1e-9, time.perf_counter() - started)
+            progress.update(task, advance=1, epoch=self.epoch, loss=f"{terms['loss']:.3f}",
+                            rate=f"{rate:.2f}")  # fmt: skip
+            if self.step % t.log_every == 0:
+                self._log_step(terms, float(grad_norm), rate)
+            if t.checkpoint_every and self.step % t.checkpoint_every == 0:
+                self.save()
+            if self._done():
+                return
+
+    def _reduce(self, terms: dict[str, float], index: int) -> dict[str, float]:
+        """Loss terms averaged over the step's micro-batches and over the ranks."""
+        keys = sorted(terms)
+        vec = all_sum(np.array([terms[k] for k in keys], np.float64), self.info)
+        # The last accumulation window of an epoch can be shorter than `accumulate`.
+        window = index % self.cfg.optim.accumulate or self.cfg.optim.accumulate
+        scale = self.cfg.optim.accumulate / window / self.info.world_size
+        return {k: float(v * scale) for k, v in zip(keys, vec, strict=True)}
+
+    def _log_step(self, terms: dict[str, float], grad_norm: float, rate: float) -> None:
+        if self.log is None:
+            return
+        lr = self.optimizer.param_groups[0]["lr"]
+        record = {"step": self.step, "epoch": self.epoch, "lr": lr, "grad_norm": grad_norm,
+                  "samples_per_s": rate, **terms}  # fmt: skip
+        self.log.write(record)
+        if self.tb is not None:
+            for k, v in terms.items():
+                self.tb.add_scalar(f"train/{k}", v, self.step)
+            self.tb.add_scalar("train/lr", lr, self.step)
+
+    def _stop_non_finite(self, message: str | None) -> None:
+        raise TrainingStoppedError(
+            f"step {self.step + 1}: {message or 'non-finite loss on another rank'}; stopped "
+            f"without saving, the last good checkpoint is {self.out / 'last.pt'}"
+        )
+
+    def _evaluate(self) -> dict[str, Any]:
+        if self.val_ds is None:
+            return {}
+        cfg = self.cfg
+        evaluator = Evaluator(
+            cfg.grid.num_classes, cfg.grid.occ_shape, cfg.grid.occ_voxel_size, cfg.grid.pc_range
+        )
+        indices = range(self.info.rank, len(self.val_ds), self.info.world_size)
+        batches = (collate([self.val_ds[i]]) for i in indices)
+        evaluate(self.model, batches, evaluator, self.info.device, amp=self.amp)
+        results = evaluator.results(self.info, class_names(cfg.grid.dataset))
+        if self.info.is_main:
+            miou = results["all"]["miou"]
+            if self.log is not None:
+                self.log.write({"step": self.step, "epoch": self.epoch, "eval": results})
+            if self.tb is not None:
+                self.tb.add_scalar("val/miou", miou, self.step)
+                self.tb.add_scalar("val/iou", results["all"]["iou"], self.step)
+            if np.isfinite(miou) and miou > self.best:
+                self.best = miou
+                self.save("best.pt")
+            self.console.print(
+                f"epoch {self.epoch} step {self.step}: val mIoU {100 * miou:.1f}, "
+                f"IoU {100 * results['all']['iou']:.1f}"
+            )
+        return results
+
+
+def _diff_keys(a: Any, b: Any, prefix: str = "") -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            out += _diff_keys(a.get(k), b.get(k), f"{prefix}{k}.")
+        return out
+    return [] if a == b else [prefix.rstrip(".")]
