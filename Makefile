@@ -57,8 +57,23 @@ format: $(DEV_STAMP)
 	$(VENV)/bin/ruff format python tests benchmarks
 	$(VENV)/bin/ruff check --fix python tests benchmarks
 
-# The main job. Until training lands it runs the kernel benchmark against the peers.
-demo: bench
+# The main job: synthetic nuScenes-layout data (cached in data/demo), train the tiny fused
+# model, evaluate it on held-out scenes next to the trivial baseline, write pictures.
+DEMO_DATA ?= data/demo
+DEMO_RUN ?= runs/demo
+demo: native
+	@start=$$(date +%s); set -e; \
+	if [ ! -f $(DEMO_DATA)/index_val.json ]; then \
+	  coocc synth --out $(DEMO_DATA) --samples 40 --seed 1000 --split train; \
+	  coocc synth --out $(DEMO_DATA) --samples 8 --seed 5000 --split val; \
+	fi; \
+	rm -rf $(DEMO_RUN); \
+	coocc train --config configs/demo.toml --data $(DEMO_DATA) --out $(DEMO_RUN) --val-split ''; \
+	coocc eval --ckpt $(DEMO_RUN)/last.pt --data $(DEMO_DATA) --split val \
+	  --baseline-split train --json $(DEMO_RUN)/eval.json; \
+	coocc viz prediction --ckpt $(DEMO_RUN)/last.pt --data $(DEMO_DATA) --split val \
+	  --out $(DEMO_RUN)/viz --count 3; \
+	echo "demo finished in $$(( $$(date +%s) - start )) s; results in $(DEMO_RUN)/eval.json"
 
 clean:
-	rm -rf target $(VENV) bench-results
+	rm -rf target $(VENV) bench-results runs

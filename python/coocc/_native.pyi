@@ -7,6 +7,7 @@ import numpy.typing as npt
 
 __all__ = [
     "__version__",
+    "argsort_descending",
     "buffer_address",
     "knn_radius",
     "num_threads",
@@ -78,5 +79,6 @@ def raycast(
     npt.NDArray[np.int32],
     npt.NDArray[np.int8],
 ]: ...
+def argsort_descending(values: npt.NDArray[np.float32]) -> npt.NDArray[np.int64]: ...
 def buffer_address(arr: npt.NDArray[np.float32]) -> int: ...
 def num_threads() -> int: ...

@@ -3,13 +3,30 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import click
 from rich.console import Console
 from rich.progress import Progress
 
 console = Console()
+
+
+def miscalib_options(what: str) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """--miscalib-rot / --miscalib-trans: Gaussian calibration errors, in degrees and cm."""
+
+    def apply(f: Callable[..., Any]) -> Callable[..., Any]:
+        for name, unit in (("--miscalib-trans", "cm"), ("--miscalib-rot", "degrees")):
+            kind = "rotation" if unit == "degrees" else "translation"
+            f = click.option(
+                name, type=click.FloatRange(0), default=0.0, show_default=True,
+                help=f"Std ({unit}) of a {kind} error of {what}, per camera.",
+            )(f)  # fmt: skip
+        return f
+
+    return apply
 
 
 class _Group(click.Group):
@@ -52,20 +69,7 @@ def main() -> None:
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the first sample.")
 @click.option("--split", default="train", show_default=True, help="Split name (nuScenes index).")
 @click.option("--sweeps", type=click.IntRange(1), default=None, help="LiDAR sweeps per sample.")
-@click.option(
-    "--miscalib-rot",
-    type=click.FloatRange(0),
-    default=0.0,
-    show_default=True,
-    help="Std (degrees) of the rotation error of the written camera calibration.",
-)
-@click.option(
-    "--miscalib-trans",
-    type=click.FloatRange(0),
-    default=0.0,
-    show_default=True,
-    help="Std (cm) of the translation error of the written camera calibration.",
-)
+@miscalib_options("the written camera calibration")
 def synth(
     preset: str,
     out: Path,
@@ -272,20 +276,7 @@ def train(
 @_data
 @click.option("--split", default="val", show_default=True)
 @click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path))
-@click.option(
-    "--miscalib-rot",
-    type=click.FloatRange(0),
-    default=0.0,
-    show_default=True,
-    help="Std (degrees) of a rotation error added to each camera's calibration.",
-)
-@click.option(
-    "--miscalib-trans",
-    type=click.FloatRange(0),
-    default=0.0,
-    show_default=True,
-    help="Std (cm) of a translation error added to each camera's calibration.",
-)
+@miscalib_options("the calibration the model is given")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the noise.")
 @click.option(
     "--baseline-split",
@@ -329,6 +320,11 @@ def eval_cmd(
     if baseline_split:
         results["baseline"] = score_baseline(data, baseline_split, split, cfg)
         console.print(results_table(results["baseline"], names, "trivial baseline"))
+        m, b = results["model"]["all"], results["baseline"]["all"]
+        console.print(
+            f"model: mIoU {100 * m['miou']:.1f} / IoU {100 * m['iou']:.1f}   trivial baseline: "
+            f"mIoU {100 * b['miou']:.1f} / IoU {100 * b['iou']:.1f}"
+        )
     results["miscalibration"] = {"rot_deg": miscalib_rot, "trans_cm": miscalib_trans}
     if json_out is not None:
         json_out.parent.mkdir(parents=True, exist_ok=True)

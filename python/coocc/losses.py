@@ -10,6 +10,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from coocc.ops.sort import argsort_descending
+
 IGNORE = 255
 
 
@@ -22,16 +24,14 @@ def _flatten(logits: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, 
     return flat[keep], t[keep]
 
 
-def lovasz_grad(gt_sorted: torch.Tensor) -> torch.Tensor:
-    """Gradient of the Lovasz extension of the Jaccard loss at a sorted ground truth
-    (Berman et al. 2018, Alg. 1): the Jaccard loss of each prefix minus the previous."""
-    gts = gt_sorted.sum()
-    intersection = gts - gt_sorted.cumsum(0)
-    union = gts + (1.0 - gt_sorted).cumsum(0)
-    jaccard = 1.0 - intersection / union
-    if len(gt_sorted) > 1:
-        jaccard[1:] = jaccard[1:] - jaccard[:-1]
-    return jaccard
+def _descending_order(errors: torch.Tensor) -> torch.Tensor:
+    """Stable descending argsort of each row: the radix kernel for finite float32 (the
+    training case); torch's stable sort for other dtypes, and for NaN, which then reaches
+    the loss's non-finite check instead of failing inside the sort."""
+    if errors.dtype == torch.float32 and bool(torch.isfinite(errors).all()):
+        order: torch.Tensor = argsort_descending(errors)
+        return order
+    return torch.sort(errors, dim=1, descending=True, stable=True).indices
 
 
 def lovasz_softmax(
@@ -43,6 +43,11 @@ def lovasz_softmax(
 ) -> torch.Tensor:
     """Lovasz-softmax loss, averaged over the classes present in the target (or all).
 
+    All classes are sorted in one call on a (C, N) error matrix (the radix argsort of
+    :mod:`coocc.ops.sort`; no per-class slicing, whose backward would materialise a full
+    (N, C) gradient each time). The order is a stable descending sort, so ties cannot
+    make the loss depend on the engine or the thread count.
+
     Args:
         probs: (B, C, ...) class probabilities (softmax of the logits).
         target: (B, ...) labels in 0..C-1, 255 ignored.
@@ -51,19 +56,26 @@ def lovasz_softmax(
     p, t = _flatten(probs, target)
     if p.shape[0] == 0:
         return probs.sum() * 0.0
-    losses = []
-    for c in range(p.shape[1]):
-        if ignore_free and c == 0:
-            continue
-        fg = (t == c).to(p.dtype)
-        if classes == "present" and fg.sum() == 0:
-            continue
-        errors = (fg - p[:, c]).abs()
-        errors_sorted, perm = torch.sort(errors, descending=True)
-        losses.append(torch.dot(errors_sorted, lovasz_grad(fg[perm])))
-    if not losses:
+    c = p.shape[1]
+    fg = F.one_hot(t, c).T.to(p.dtype)  # (C, N)
+    errors = (fg - p.T).abs().contiguous()
+    perm = _descending_order(errors.detach())
+    errors_sorted = errors.gather(1, perm)
+    fg_sorted = fg.gather(1, perm)
+    gts = fg_sorted.sum(1, keepdim=True)
+    intersection = gts - fg_sorted.cumsum(1)
+    union = gts + (1.0 - fg_sorted).cumsum(1)
+    jaccard = 1.0 - intersection / union
+    grad = torch.cat([jaccard[:, :1], jaccard[:, 1:] - jaccard[:, :-1]], dim=1)
+    per_class = (errors_sorted * grad).sum(1)  # (C,)
+    keep = torch.ones(c, dtype=torch.bool, device=p.device)
+    if classes == "present":
+        keep &= gts[:, 0] > 0
+    if ignore_free:
+        keep[0] = False
+    if not bool(keep.any()):
         return probs.sum() * 0.0
-    return torch.stack(losses).mean()
+    return per_class[keep].mean()
 
 
 def _bce_to_one(x: torch.Tensor) -> torch.Tensor:

@@ -7,11 +7,13 @@ same semantics for CUDA tensors (``engine="torch"`` forces the twin anywhere).
   :func:`sample_volume`, the trilinear lookup of a (B, C, X, Y, Z) volume at them.
 - :func:`raycast` — first solid voxel along rays through a label volume (DDA), for
   the synthetic sensors.
+- :func:`argsort_descending` — row-wise descending argsort (radix), for Lovasz-softmax.
 """
 
 from coocc.ops.knn import Neighbours, knn_radius
 from coocc.ops.raycast import RayHits, raycast
 from coocc.ops.rays import RaySamples, ray_samples, sample_volume
+from coocc.ops.sort import argsort_descending
 from coocc.ops.voxelize import Voxels, grid_shape, voxelize
 
 __all__ = [
@@ -19,6 +21,7 @@ __all__ = [
     "RayHits",
     "RaySamples",
     "Voxels",
+    "argsort_descending",
     "grid_shape",
     "knn_radius",
     "ray_samples",

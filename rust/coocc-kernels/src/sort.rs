@@ -103,6 +103,47 @@ pub fn sort_keys(keys: &[u64], key_bound: u64) -> Sorted {
     Sorted { order, keys }
 }
 
+/// Per row of a row-major `(rows, cols)` matrix, the column indices by descending value;
+/// equal values keep ascending index order (what a stable descending sort gives), and
+/// `-0.0 == 0.0`. Values must be finite. Used by the Lovasz-softmax loss, whose per-class
+/// sort of every voxel's error dominates a CPU training step under a comparison sort.
+pub fn argsort_rows_descending(values: &[f32], cols: usize) -> crate::Result<Vec<i64>> {
+    crate::error::require_finite("values", values)?;
+    if cols == 0 {
+        return Ok(Vec::new());
+    }
+    if !values.len().is_multiple_of(cols) {
+        return Err(crate::KernelError::invalid(
+            "values",
+            format!(
+                "length {} is not a multiple of {cols} columns",
+                values.len()
+            ),
+        ));
+    }
+    if cols >= u32::MAX as usize {
+        return Err(crate::KernelError::too_large(
+            "values",
+            format!("{cols} columns (at most {})", u32::MAX - 1),
+        ));
+    }
+    let mut out: Vec<i64> = advised_vec(values.len());
+    for row in values.chunks(cols) {
+        // Order-preserving map of f32 to u32 (sign flips the rest), inverted for descending.
+        let keys: Vec<u64> = row
+            .par_iter()
+            .map(|&v| {
+                let b = if v == 0.0 { 0u32 } else { v.to_bits() };
+                let ordered = if b >> 31 == 1 { !b } else { b | 0x8000_0000 };
+                u64::from(!ordered)
+            })
+            .collect();
+        let order = argsort_keys(&keys, 1u64 << 32);
+        out.par_extend(order.par_iter().map(|&i| i64::from(i)));
+    }
+    Ok(out)
+}
+
 /// Sorts `(key << 32) | index` values with `key < key_bound <= 2^32` by a parallel LSD
 /// radix sort on the key bits. Stable, so equal keys keep their input order, and the
 /// result does not depend on the thread count.
@@ -174,6 +215,38 @@ mod tests {
             .collect();
         idx.sort_by_key(|&i| (keys[i as usize], i));
         idx
+    }
+
+    #[test]
+    fn rows_descending_match_a_stable_sort() {
+        let values = [
+            0.5f32,
+            -1.0,
+            0.5,
+            0.0,
+            -0.0,
+            3.0,
+            f32::MIN_POSITIVE,
+            -f32::MIN_POSITIVE, //
+            1.0,
+            1.0,
+            1.0,
+            1.0,
+            2.0,
+            -2.0,
+            1e30,
+            -1e30,
+        ];
+        let got = argsort_rows_descending(&values, 8).unwrap();
+        for (r, row) in values.chunks(8).enumerate() {
+            let mut idx: Vec<usize> = (0..8).collect();
+            idx.sort_by(|&a, &b| row[b].partial_cmp(&row[a]).unwrap()); // stable
+            let want: Vec<i64> = idx.iter().map(|&i| i as i64).collect();
+            assert_eq!(&got[r * 8..(r + 1) * 8], &want[..], "row {r}");
+        }
+        assert!(argsort_rows_descending(&[1.0, f32::NAN], 2).is_err());
+        assert!(argsort_rows_descending(&[1.0, 2.0, 3.0], 2).is_err());
+        assert!(argsort_rows_descending(&[], 0).unwrap().is_empty());
     }
 
     #[test]

@@ -334,6 +334,25 @@ fn raycast<'py>(
     ))
 }
 
+/// Per row of a (R, N) float32 array, the column indices (int64) by descending value,
+/// ties in ascending index order.
+#[pyfunction]
+fn argsort_descending<'py>(
+    py: Python<'py>,
+    values: PyReadonlyArrayDyn<'py, f32>,
+) -> PyResult<Bound<'py, PyArrayDyn<i64>>> {
+    if values.ndim() != 2 {
+        return Err(PyValueError::new_err(format!(
+            "argument 'values': expected shape (R, N), got {:?}",
+            values.shape()
+        )));
+    }
+    let (rows, cols) = (values.shape()[0], values.shape()[1]);
+    let v = slice_of("values", &values)?;
+    let order = detached(py, || coocc_kernels::sort::argsort_rows_descending(v, cols))?;
+    array(py, &[rows, cols], order)
+}
+
 /// Address of the buffer a kernel would read from `arr` (tests check it is the
 /// caller's memory, i.e. that no copy was made on the way in).
 #[pyfunction]
@@ -353,6 +372,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(knn_radius, m)?)?;
     m.add_function(wrap_pyfunction!(ray_samples, m)?)?;
     m.add_function(wrap_pyfunction!(raycast, m)?)?;
+    m.add_function(wrap_pyfunction!(argsort_descending, m)?)?;
     m.add_function(wrap_pyfunction!(buffer_address, m)?)?;
     m.add_function(wrap_pyfunction!(num_threads, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
