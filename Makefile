@@ -9,7 +9,7 @@ export PATH := $(abspath $(VENV))/bin:$(PATH)
 DEV_STAMP := $(VENV)/.dev-installed
 BENCH_STAMP := $(VENV)/.bench-installed
 
-.PHONY: all venv native test test-slow bench bench-model bench-rust lint format demo clean
+.PHONY: all venv native test test-slow bench bench-model bench-gpu bench-rust lint format demo clean
 
 all: native
 
@@ -40,6 +40,11 @@ bench: native $(BENCH_STAMP)
 
 bench-model: native
 	$(PY) -m benchmarks.model --json bench-results/model.json
+
+# On a CUDA machine: the gpu-marked parity tests, then inference latency and peak memory.
+bench-gpu: native
+	$(PY) -m pytest -q -m gpu
+	$(PY) -m benchmarks.gpu --json bench-results/gpu.json
 
 bench-rust:
 	cargo bench -p coocc-kernels

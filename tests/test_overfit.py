@@ -1,4 +1,10 @@
-"""Slow: the tiny model overfits one synthetic sample."""
+"""Slow: the tiny model overfits one synthetic sample.
+
+The criterion is on the occupancy objective (cross-entropy + Lovasz + the coarse head's
+cross-entropy): the rendering terms compare colour and depth rendered at 1/16 of the
+image resolution with per-pixel targets, so they keep a floor of upsampling error that
+no amount of fitting removes; the total is reported alongside.
+"""
 
 import numpy as np
 import pytest
@@ -6,58 +12,61 @@ import torch
 
 from coocc.config import load_config
 from coocc.data.datasets import AugConfig, NuScenesOccupancy, collate
+from coocc.losses import inverse_log_frequency
 from coocc.metrics import ConfusionMatrix
 from coocc.models.coocc import CoOcc
 from coocc.synth.presets import preset
 from coocc.synth.sample import make_sample
 from coocc.synth.writers import write_nuscenes
 
-OVERRIDES = [
-    "camera.channels=16",
-    "lidar.channels=16",
-    "decoder.channels=16",
-    "camera.fpn_channels=32",
-    "render.n_samples=16",
-    "optim.lr=0.003",
-]
+OVERRIDES = ["camera.channels=16", "lidar.channels=16", "decoder.channels=16",
+             "camera.fpn_channels=32", "render.n_samples=16"]  # fmt: skip
+OCCUPANCY_TERMS = ("loss_ce", "loss_lovasz", "loss_coarse")
 
 
-def overfit(tmp_path, max_steps: int, check_every: int = 25):
+def overfit(tmp_path, max_steps: int, lr: float, check_every: int = 25):
     torch.manual_seed(0)
     write_nuscenes(tmp_path, [make_sample(50, preset("nusc-tiny", sweeps=1))])
     ds = NuScenesOccupancy(
         tmp_path / "index_train.json", sweeps=1, aug=AugConfig(image_size=(64, 112))
     )
     batch = collate([ds[0]])
-    model = CoOcc(load_config("tiny-synth", OVERRIDES))
-    opt = torch.optim.AdamW(model.parameters(), lr=3e-3, weight_decay=0.01)
+    occ = batch["occupancy"].flatten().long()
+    weights = inverse_log_frequency(torch.bincount(occ[occ != 255], minlength=17))
+    model = CoOcc(load_config("tiny-synth", OVERRIDES), class_weights=weights)
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=0.01)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, lr, total_steps=max_steps, pct_start=0.1)
     first = None
     history = []
     for step in range(1, max_steps + 1):
         model.train()
-        loss = model(batch)["loss"]
+        out = model(batch)
         opt.zero_grad()
-        loss.backward()
+        out["loss"].backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
         opt.step()
-        value = loss.item()
-        first = value if first is None else first
-        if step % check_every == 0:
+        sched.step()
+        occupancy = sum(float(out[k].detach()) for k in OCCUPANCY_TERMS)
+        first = occupancy if first is None else first
+        if step % check_every == 0 or step == max_steps:
             model.eval()
             with torch.no_grad():
                 pred = model(batch)["logits"].argmax(1)
             cm = ConfusionMatrix(16)
             cm.update(pred, batch["occupancy"])
-            history.append((step, value, cm.miou()))
-            if value * 10 <= first and cm.miou() >= 0.9:
+            history.append(
+                (step, occupancy, float(out["loss"].detach()), cm.miou(), cm.geometry_iou())
+            )
+            if occupancy * 10 <= first and cm.miou() >= 0.9:
                 break
     return first, history
 
 
 @pytest.mark.slow
 def test_tiny_model_overfits_one_sample(tmp_path):
-    first, history = overfit(tmp_path, max_steps=400)
-    _, last, miou = history[-1]
+    first, history = overfit(tmp_path, max_steps=400, lr=3e-3)
+    _, last, total, miou, _ = history[-1]
+    print(f"occupancy loss {first:.3f} → {last:.3f}; history {history}")
+    assert np.isfinite(total)
     assert last * 10 <= first, history
     assert miou >= 0.9, history
-    assert np.isfinite(last)

@@ -85,25 +85,38 @@ def _bce_to_one(x: torch.Tensor) -> torch.Tensor:
 
 def sem_scal_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Per-class precision, recall and specificity of the soft prediction, each pushed to 1
-    (MonoScene); averaged over the classes with any target or prediction mass."""
+    (MonoScene); averaged over the classes present in the target.
+
+    All classes at once, from per-class sums: Σ p, the true-class mass Σ p·[t = c]
+    (a scatter-add, not an (N, C) one-hot product), and specificity's
+    Σ (1 − p)(1 − [t = c]) = N − Σ p − n_c + Σ p·[t = c].
+    """
     p, t = _flatten(torch.softmax(logits, dim=1), target)
-    loss = logits.sum() * 0.0
-    count = 0
-    for c in range(p.shape[1]):
-        pc = p[:, c]
-        tc = (t == c).to(p.dtype)
-        if tc.sum() == 0:
-            continue
-        count += 1
-        nominator = (pc * tc).sum()
-        term = logits.sum() * 0.0
-        if pc.sum() > 0:
-            term = term + _bce_to_one(nominator / pc.sum())
-        term = term + _bce_to_one(nominator / tc.sum())
-        if (1 - tc).sum() > 0:
-            term = term + _bce_to_one(((1 - pc) * (1 - tc)).sum() / (1 - tc).sum())
-        loss = loss + term
-    return loss / max(count, 1)
+    c = p.shape[1]
+    n = p.shape[0]
+    mass = p.sum(0)  # (C,)
+    count = torch.bincount(t, minlength=c).to(p.dtype)
+    hit = torch.zeros(c, dtype=p.dtype, device=p.device).scatter_add(
+        0, t, p.gather(1, t[:, None])[:, 0]
+    )
+    present = count > 0
+    if not bool(present.any()):
+        return logits.sum() * 0.0
+    ones = torch.ones_like(mass)
+    precision = F.binary_cross_entropy(
+        (hit / mass.clamp_min(torch.finfo(p.dtype).tiny)).clamp(0, 1), ones, reduction="none"
+    )
+    recall = F.binary_cross_entropy((hit / count.clamp_min(1)).clamp(0, 1), ones, reduction="none")
+    negatives = n - count
+    specificity = F.binary_cross_entropy(
+        ((n - mass - count + hit) / negatives.clamp_min(1)).clamp(0, 1), ones, reduction="none"
+    )
+    terms = (
+        torch.where(mass > 0, precision, torch.zeros_like(precision))
+        + recall
+        + torch.where(negatives > 0, specificity, torch.zeros_like(specificity))
+    )
+    return terms[present].sum() / present.sum()
 
 
 def geo_scal_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

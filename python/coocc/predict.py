@@ -5,7 +5,7 @@ voxels) and as dense (X, Y, Z) uint8 arrays."""
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -23,29 +23,17 @@ from coocc.training import checkpoint as ckpt
 
 
 def load_model(
-    path: str | Path,
-    *,
-    config: str | None = None,
-    overrides: Iterable[str] = (),
-    device: torch.device | str = "cpu",
+    path: str | Path, *, config: str | None = None, device: torch.device | str = "cpu"
 ) -> tuple[CoOccConfig, CoOcc]:
     """The model of a checkpoint, in eval mode. The configuration is the one saved in the
-    checkpoint unless ``config`` names another (then the shapes must match)."""
+    checkpoint unless ``config`` names another (a preset or file; shapes must match)."""
     state = ckpt.load(path)
     if config is None:
         if not isinstance(state.get("config"), str):
             raise ckpt.CheckpointError(f"{path}: no saved config; pass --config")
-        data = json.loads(state["config"])
-        cfg = CoOccConfig.model_validate(data)
-        if overrides:
-            tmp = Path(path).with_suffix(".config.json")
-            tmp.write_text(state["config"])
-            try:
-                cfg = load_config(tmp, overrides)
-            finally:
-                tmp.unlink()
+        cfg = CoOccConfig.model_validate(json.loads(state["config"]))
     else:
-        cfg = load_config(config, overrides)
+        cfg = load_config(config)
     model = CoOcc(cfg)
     ckpt.load_model_state(model, state, path)
     return cfg, model.to(device).eval()

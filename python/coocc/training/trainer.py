@@ -171,6 +171,9 @@ class Trainer:
         self.epoch, self.batch_in_epoch, self.step, self.best = 0, 0, 0, -math.inf
         if resume:
             self._restore(ckpt.load(self.out / "last.pt"))
+        # RNG state as of the last optimiser step: what a checkpoint taken later (Ctrl-C in
+        # the middle of an accumulation window) must hold for the resume to be exact.
+        self._rng_at_boundary = ckpt.rng_state()
         self.log = (
             JsonlLog(self.out / "metrics.jsonl", self.step if resume else None)
             if self.info.is_main
@@ -213,7 +216,7 @@ class Trainer:
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
             "scaler": self.scaler.state_dict(),
-            "rng": ckpt.rng_state(),
+            "rng": self._rng_at_boundary,
             "progress": {
                 "epoch": self.epoch,
                 "batch": self.batch_in_epoch,
@@ -325,11 +328,15 @@ class Trainer:
                 continue
             self.scaler.unscale_(self.optimizer)
             grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), o.grad_clip)
+            if not self.amp and not bool(torch.isfinite(grad_norm)):
+                # (Under AMP the scaler skips such steps and lowers its scale.)
+                self._stop_non_finite(f"non-finite gradient norm {float(grad_norm)}")
             self.scaler.step(self.optimizer)
             self.scaler.update()
             self.optimizer.zero_grad(set_to_none=True)
             self.step += 1
             self.batch_in_epoch, micro = index, 0
+            self._rng_at_boundary = ckpt.rng_state()
             terms = self._reduce({k: v / max(1, o.accumulate) for k, v in sums.items()}, index)
             sums = {}
             rate = samples / max(1e-9, time.perf_counter() - started)
