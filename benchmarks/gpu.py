@@ -19,10 +19,10 @@ from pathlib import Path
 import torch
 from rich.console import Console
 from rich.table import Table
+from tests.model_batches import random_batch
 
 from coocc.config import load_config
 from coocc.models.coocc import CoOcc
-from tests.model_batches import random_batch
 
 PAPER = {"nusc-r50-256x704": (0.45, 10.75), "nusc-r101-896x1600": (0.58, 11.78)}
 
@@ -74,8 +74,9 @@ def main(argv: list[str] | None = None) -> int:
             r = measure(preset, device, amp, args.repeats)
             paper = PAPER.get(preset)
             rows.append({"preset": preset, "amp": amp, "device": name, **r})
-            table.add_row(preset, "amp" if amp else "fp32", f"{r['seconds']:.3f}",
-                          f"{r['peak_gib']:.2f}", f"{paper[0]} / {paper[1]}" if paper else "—")  # fmt: skip
+            ref = f"{paper[0]} / {paper[1]}" if paper else "—"
+            precision = "amp" if amp else "fp32"
+            table.add_row(preset, precision, f"{r['seconds']:.3f}", f"{r['peak_gib']:.2f}", ref)
     Console().print(table)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
