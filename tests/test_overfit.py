@@ -21,10 +21,12 @@ from coocc.synth.writers import write_nuscenes
 
 OVERRIDES = ["camera.channels=16", "lidar.channels=16", "decoder.channels=16",
              "camera.fpn_channels=32", "render.n_samples=16"]  # fmt: skip
-OCCUPANCY_TERMS = ("loss_ce", "loss_lovasz", "loss_coarse")
+# The final logits' objective. The coarse head's cross-entropy against its children's
+# labels has an entropy floor wherever a coarse voxel's children differ, so it is left out.
+OCCUPANCY_TERMS = ("loss_ce", "loss_lovasz")
 
 
-def overfit(tmp_path, max_steps: int, lr: float, check_every: int = 25):
+def overfit(tmp_path, max_steps: int, lr: float, overrides=OVERRIDES, check_every: int = 25):
     torch.manual_seed(0)
     write_nuscenes(tmp_path, [make_sample(50, preset("nusc-tiny", sweeps=1))])
     ds = NuScenesOccupancy(
@@ -33,7 +35,7 @@ def overfit(tmp_path, max_steps: int, lr: float, check_every: int = 25):
     batch = collate([ds[0]])
     occ = batch["occupancy"].flatten().long()
     weights = inverse_log_frequency(torch.bincount(occ[occ != 255], minlength=17))
-    model = CoOcc(load_config("tiny-synth", OVERRIDES), class_weights=weights)
+    model = CoOcc(load_config("tiny-synth", overrides), class_weights=weights)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=0.01)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, lr, total_steps=max_steps, pct_start=0.1)
     first = None
@@ -57,6 +59,9 @@ def overfit(tmp_path, max_steps: int, lr: float, check_every: int = 25):
             history.append(
                 (step, occupancy, float(out["loss"].detach()), cm.miou(), cm.geometry_iou())
             )
+            terms = {k: round(float(v.detach()), 3) for k, v in out.items() if k.startswith("loss")}
+            ious = [round(float(x), 2) for x in cm.iou()[1:]]
+            print(step, history[-1][1:], terms, ious, flush=True)
             if occupancy * 10 <= first and cm.miou() >= 0.9:
                 break
     return first, history

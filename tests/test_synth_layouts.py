@@ -15,7 +15,7 @@ from coocc.data.formats import occupancy as occ
 from coocc.data.formats import semantickitti as kitti
 from coocc.data.formats.nuscenes_index import load_index
 from coocc.synth.presets import preset
-from coocc.synth.sample import downsample_labels, make_sample
+from coocc.synth.sample import downsample_labels, make_sample, mask_interior
 from coocc.synth.writers import NUSC_TO_KITTI, write_kitti, write_nuscenes
 
 
@@ -54,7 +54,7 @@ def test_nuscenes_layout_round_trip(tmp_path, nusc_samples):
 
 def test_ground_truth_is_a_majority_vote_of_the_fine_scene(nusc_samples):
     s = nusc_samples[0]
-    np.testing.assert_array_equal(s.occupancy, downsample_labels(s.scene, 2))
+    np.testing.assert_array_equal(s.occupancy, mask_interior(downsample_labels(s.scene, 2)))
     fine = np.zeros((4, 2, 2), np.uint8)
     fine[0, 0, 0] = 4
     fine[1, :, :] = [[11, 11], [11, 0]]  # 11 ×3 beats 4 ×1
@@ -72,7 +72,8 @@ def test_kitti_layout_round_trip(tmp_path):
     invalid = kitti.read_bitmask(seq / "voxels" / "000000.invalid", "invalid")
     labels = kitti.read_label(seq / "voxels" / "000000.label", invalid)
     np.testing.assert_array_equal(labels, NUSC_TO_KITTI[s.occupancy])
-    np.testing.assert_array_equal(occupied, labels > 0)
+    np.testing.assert_array_equal(occupied, (labels > 0) & (labels != 255))
+    assert (labels == 255).any()  # interiors are written as invalid
     pts = kitti.read_velodyne(seq / "velodyne" / "000000.bin")
     np.testing.assert_array_equal(pts, s.sweeps[0].points[:, :4])
     calib = kitti.read_calib(seq / "calib.txt")
@@ -116,3 +117,33 @@ def test_cli_synth_writes_a_dataset(tmp_path):
     assert len(index.samples) == 1 and index.samples[0].token == "synth00000007"
     bad = CliRunner().invoke(main, ["synth", "--out", str(tmp_path), "--samples", "0"])
     assert bad.exit_code != 0 and "--samples" in bad.output
+
+
+def test_interiors_are_ignored_and_surfaces_kept():
+    rng = np.random.default_rng(4)
+    labels = (rng.random((7, 6, 5)) < 0.6).astype(np.uint8) * rng.integers(1, 17, (7, 6, 5))
+    labels = labels.astype(np.uint8)
+    got = mask_interior(labels)
+    for x, y, z in np.ndindex(labels.shape):
+        if labels[x, y, z] == 0:
+            assert got[x, y, z] == 0
+            continue
+        exposed = False
+        for d in ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)):
+            n = (x + d[0], y + d[1], z + d[2])
+            inside = all(0 <= n[i] < labels.shape[i] for i in range(3))
+            exposed |= inside and labels[n] == 0
+        assert got[x, y, z] == (labels[x, y, z] if exposed else 255), (x, y, z)
+
+
+def test_synthetic_ground_truth_has_surfaces_not_interiors(nusc_samples):
+    occ = nusc_samples[0].occupancy
+    assert (occ == 255).sum() > 0 and ((occ > 0) & (occ != 255)).sum() > 0
+    solid = (occ > 0) & (occ != 255)
+    free = occ == 0
+    # Every labelled solid voxel touches free space.
+    touches = np.zeros_like(solid)
+    for axis in range(3):
+        for step in (-1, 1):
+            touches |= np.roll(free, step, axis=axis)
+    assert touches[solid].all()

@@ -39,6 +39,7 @@ class SynthConfig:
     ego_speed: float = 8.0  # m/s along the LiDAR x axis
     miscalib_rot_deg: float = 0.0  # std of the written calibration's rotation error
     miscalib_trans_cm: float = 0.0  # std of the written calibration's translation error
+    ignore_interior: bool = True  # solid voxels with no free face neighbour → 255
 
 
 @dataclass(frozen=True)
@@ -71,6 +72,24 @@ def downsample_labels(fine: np.ndarray, factor: int) -> np.ndarray:
     return out
 
 
+def mask_interior(labels: np.ndarray) -> np.ndarray:
+    """Solid voxels whose six face neighbours are all solid (or outside the grid) → 255.
+
+    Real occupancy GT is built from accumulated LiDAR and has surfaces only: the inside of
+    a building, a tree crown or the ground below the surface is never observed, so it is
+    "not known" (ignored), not a class to predict. Free voxels and surfaces keep their label.
+    """
+    solid = labels > 0
+    padded = np.pad(solid, 1, constant_values=True)  # beyond the grid: no evidence of free
+    inner = padded[1:-1, 1:-1, 1:-1].copy()
+    for axis in range(3):
+        for step in (-1, 1):
+            inner &= np.roll(padded, step, axis=axis)[1:-1, 1:-1, 1:-1]
+    out = labels.copy()
+    out[inner] = 255
+    return out
+
+
 def make_sample(seed: int, cfg: SynthConfig) -> SynthSample:
     rng = np.random.default_rng(seed)
     scene, markings = generate_scene_and_markings(seed, cfg.scene)
@@ -83,6 +102,8 @@ def make_sample(seed: int, cfg: SynthConfig) -> SynthSample:
             "integer multiple of the scene's"
         )
     occupancy = downsample_labels(scene, factor)
+    if cfg.ignore_interior:
+        occupancy = mask_interior(occupancy)
     origins = np.zeros((cfg.sweeps, 3), np.float32)
     sweeps = []
     for k in range(cfg.sweeps):

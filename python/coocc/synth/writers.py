@@ -102,11 +102,11 @@ def write_kitti(root: str | Path, samples: list[SynthSample], sequence: str = "0
         kitti.write_velodyne(seq / "velodyne" / f"{name}.bin", pts[:, :4])
         _write_png(seq / "image_2" / f"{name}.png", s.images[0].image)
         classes = NUSC_TO_KITTI[s.occupancy]
-        kitti.write_label(seq / "voxels" / f"{name}.label", classes)
-        kitti.write_bitmask(seq / "voxels" / f"{name}.bin", classes > 0)
-        none = np.zeros(kitti.GRID, bool)
-        kitti.write_bitmask(seq / "voxels" / f"{name}.invalid", none)
-        kitti.write_bitmask(seq / "voxels" / f"{name}.occluded", none)
+        unknown = classes == 255  # unobserved interiors: SemanticKITTI's invalid voxels
+        kitti.write_label(seq / "voxels" / f"{name}.label", np.where(unknown, 0, classes))
+        kitti.write_bitmask(seq / "voxels" / f"{name}.bin", (classes > 0) & ~unknown)
+        kitti.write_bitmask(seq / "voxels" / f"{name}.invalid", unknown)
+        kitti.write_bitmask(seq / "voxels" / f"{name}.occluded", np.zeros(kitti.GRID, bool))
     cam = samples[0].cameras[0]
     written = samples[0].written_cam_to_lidar[0].astype(np.float64)
     p2 = np.zeros((3, 4))
