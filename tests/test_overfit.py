@@ -28,7 +28,7 @@ OCCUPANCY_TERMS = ("loss_ce", "loss_lovasz")
 
 def overfit(tmp_path, max_steps: int, lr: float, overrides=OVERRIDES, check_every: int = 25):
     torch.manual_seed(0)
-    write_nuscenes(tmp_path, [make_sample(50, preset("nusc-tiny", sweeps=1))])
+    write_nuscenes(tmp_path, [make_sample(50, preset("nusc-tiny", sweeps=1, ignore_interior=True))])
     ds = NuScenesOccupancy(
         tmp_path / "index_train.json", sweeps=1, aug=AugConfig(image_size=(64, 112))
     )

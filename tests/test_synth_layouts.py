@@ -54,7 +54,7 @@ def test_nuscenes_layout_round_trip(tmp_path, nusc_samples):
 
 def test_ground_truth_is_a_majority_vote_of_the_fine_scene(nusc_samples):
     s = nusc_samples[0]
-    np.testing.assert_array_equal(s.occupancy, mask_interior(downsample_labels(s.scene, 2)))
+    np.testing.assert_array_equal(s.occupancy, downsample_labels(s.scene, 2))
     fine = np.zeros((4, 2, 2), np.uint8)
     fine[0, 0, 0] = 4
     fine[1, :, :] = [[11, 11], [11, 0]]  # 11 ×3 beats 4 ×1
@@ -65,7 +65,7 @@ def test_ground_truth_is_a_majority_vote_of_the_fine_scene(nusc_samples):
 
 
 def test_kitti_layout_round_trip(tmp_path):
-    cfg = preset("kitti")
+    cfg = preset("kitti", ignore_interior=True)
     s = make_sample(5, cfg)
     seq = write_kitti(tmp_path, [s])
     occupied = kitti.read_bitmask(seq / "voxels" / "000000.bin")
@@ -136,8 +136,10 @@ def test_interiors_are_ignored_and_surfaces_kept():
         assert got[x, y, z] == (labels[x, y, z] if exposed else 255), (x, y, z)
 
 
-def test_synthetic_ground_truth_has_surfaces_not_interiors(nusc_samples):
-    occ = nusc_samples[0].occupancy
+def test_synthetic_ground_truth_can_keep_surfaces_only():
+    s = make_sample(3, preset("nusc-tiny", sweeps=1, ignore_interior=True))
+    occ = s.occupancy
+    np.testing.assert_array_equal(occ, mask_interior(downsample_labels(s.scene, 2)))
     assert (occ == 255).sum() > 0 and ((occ > 0) & (occ != 255)).sum() > 0
     solid = (occ > 0) & (occ != 255)
     free = occ == 0

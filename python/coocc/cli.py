@@ -70,6 +70,12 @@ def main() -> None:
 @click.option("--split", default="train", show_default=True, help="Split name (nuScenes index).")
 @click.option("--sweeps", type=click.IntRange(1), default=None, help="LiDAR sweeps per sample.")
 @miscalib_options("the written camera calibration")
+@click.option(
+    "--ignore-interior",
+    is_flag=True,
+    help="Mark solid voxels without a free face neighbour 255 (surface-only GT, like GT "
+    "built from accumulated LiDAR).",
+)
 def synth(
     preset: str,
     out: Path,
@@ -79,6 +85,7 @@ def synth(
     sweeps: int | None,
     miscalib_rot: float,
     miscalib_trans: float,
+    ignore_interior: bool,
 ) -> None:
     """Generate a synthetic multi-sensor dataset in the nuScenes or SemanticKITTI layout."""
     from coocc.synth.presets import LAYOUTS
@@ -89,6 +96,7 @@ def synth(
     overrides: dict[str, object] = {
         "miscalib_rot_deg": miscalib_rot,
         "miscalib_trans_cm": miscalib_trans,
+        "ignore_interior": ignore_interior,
     }
     if sweeps is not None:
         overrides["sweeps"] = sweeps

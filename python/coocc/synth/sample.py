@@ -39,7 +39,7 @@ class SynthConfig:
     ego_speed: float = 8.0  # m/s along the LiDAR x axis
     miscalib_rot_deg: float = 0.0  # std of the written calibration's rotation error
     miscalib_trans_cm: float = 0.0  # std of the written calibration's translation error
-    ignore_interior: bool = True  # solid voxels with no free face neighbour → 255
+    ignore_interior: bool = False  # solid voxels with no free face neighbour → 255
 
 
 @dataclass(frozen=True)
