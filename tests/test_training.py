@@ -248,3 +248,4 @@ def test_ddp_two_gloo_ranks_match_one_process(data: Path, tmp_path: Path) -> Non
     l2, l1 = losses(two), losses(one)
     assert sorted(l2) == sorted(l1) == [1, 2]
     assert abs(l2[1] - l1[1]) < 0.05 * l1[1], (l1, l2)
+    print(f"DDP 2×gloo vs 1 process: update cosine {cosine:.3f}, losses {l2} vs {l1}")
