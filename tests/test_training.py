@@ -140,6 +140,8 @@ def test_ctrl_c_saves_a_checkpoint(data: Path, tmp_path: Path) -> None:
         [sys.executable, "-m", "coocc.cli", "train", "--out", str(run), "--data", str(data),
          "--no-progress", *sets("train.max_steps=50")],
         env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        # A child of a background job inherits SIGINT as ignored; a user's Ctrl-C is not.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )  # fmt: skip
     deadline = time.monotonic() + 300
     while time.monotonic() < deadline and not ((run / "metrics.jsonl").is_file() and losses(run)):
