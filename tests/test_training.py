@@ -251,3 +251,11 @@ def test_ddp_two_gloo_ranks_match_one_process(data: Path, tmp_path: Path) -> Non
     assert sorted(l2) == sorted(l1) == [1, 2]
     assert abs(l2[1] - l1[1]) < 0.05 * l1[1], (l1, l2)
     print(f"DDP 2×gloo vs 1 process: update cosine {cosine:.3f}, losses {l2} vs {l1}")
+
+
+def test_time_limit_stops_after_the_step_that_crosses_it(data: Path, tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    coocc("train", "--data", str(data), "--out", str(run), "--no-progress", "--val-split", "",
+          *sets("train.time_limit_s=0.001", "optim.epochs=5"))  # fmt: skip
+    assert sorted(losses(run)) == [1]
+    assert ckpt.load(run / "last.pt")["progress"]["step"] == 1

@@ -140,6 +140,7 @@ class TrainConfig(_Section):
 
     seed: int = 0
     max_steps: int = 0  # stop after this many optimiser steps (0: run all epochs)
+    time_limit_s: float = 0.0  # stop after the step that crosses this much training time
     log_every: int = 1  # optimiser steps between JSONL / TensorBoard records
     eval_every: int = 1  # epochs between evaluations (0: only at the end)
     checkpoint_every: int = 0  # optimiser steps between checkpoints (0: once per epoch)

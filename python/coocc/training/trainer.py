@@ -242,7 +242,9 @@ class Trainer:
         return min(total, self.cfg.train.max_steps) if self.cfg.train.max_steps else total
 
     def fit(self) -> dict[str, Any]:
-        """Trains to the end (or ``train.max_steps``) and returns the last evaluation."""
+        """Trains to the end (or ``train.max_steps`` / ``train.time_limit_s``) and returns the
+        last evaluation."""
+        self._started = time.perf_counter()
         results: dict[str, Any] = {}
         progress = Progress(
             TextColumn("[bold]train[/] epoch {task.fields[epoch]}"),
@@ -289,7 +291,13 @@ class Trainer:
         return results
 
     def _done(self) -> bool:
-        return bool(self.cfg.train.max_steps) and self.step >= self.cfg.train.max_steps
+        t = self.cfg.train
+        if t.max_steps and self.step >= t.max_steps:
+            return True
+        # The time limit ends the run as max_steps would (checkpoint, final evaluation);
+        # every rank takes rank 0's clock, so they stop at the same step.
+        over = bool(t.time_limit_s) and time.perf_counter() - self._started >= t.time_limit_s
+        return broadcast_flag(over and self.info.is_main, self.info) if t.time_limit_s else False
 
     def _batches(self) -> Iterator[dict[str, Any]]:
         self.sampler.set_position(self.epoch, self.batch_in_epoch)
