@@ -4,6 +4,13 @@ The criterion is on the occupancy objective (cross-entropy + Lovasz + the coarse
 cross-entropy): the rendering terms compare colour and depth rendered at 1/16 of the
 image resolution with per-pixel targets, so they keep a floor of upsampling error that
 no amount of fitting removes; the total is reported alongside.
+
+Images at tiny-synth's own 128×224: at 64×112 the stride-16 camera features are 4×7 cells
+per camera and the far ground classes (other_flat vs terrain beyond 30 m) carry no signal
+to fit. MonoScene's scene-class affinity terms (sem_scal, geo_scal) speed the fit up
+about threefold. Status (2026-12-13): 0.83 mIoU after 300 steps (manmade 0.41 and
+vegetation 0.26 hold it below 0.9: the free children of part-wall coarse voxels are
+predicted as the wall's class), so this test still fails.
 """
 
 import numpy as np
@@ -20,7 +27,8 @@ from coocc.synth.sample import make_sample
 from coocc.synth.writers import write_nuscenes
 
 OVERRIDES = ["camera.channels=16", "lidar.channels=16", "decoder.channels=16",
-             "camera.fpn_channels=32", "render.n_samples=16"]  # fmt: skip
+             "camera.fpn_channels=32", "render.n_samples=16", "loss.sem_scal=1.0",
+             "loss.geo_scal=1.0"]  # fmt: skip
 # The final logits' objective. The coarse head's cross-entropy against its children's
 # labels has an entropy floor wherever a coarse voxel's children differ, so it is left out.
 OCCUPANCY_TERMS = ("loss_ce", "loss_lovasz")
@@ -30,7 +38,7 @@ def overfit(tmp_path, max_steps: int, lr: float, overrides=OVERRIDES, check_ever
     torch.manual_seed(0)
     write_nuscenes(tmp_path, [make_sample(50, preset("nusc-tiny", sweeps=1, ignore_interior=True))])
     ds = NuScenesOccupancy(
-        tmp_path / "index_train.json", sweeps=1, aug=AugConfig(image_size=(64, 112))
+        tmp_path / "index_train.json", sweeps=1, aug=AugConfig(image_size=(128, 224))
     )
     batch = collate([ds[0]])
     occ = batch["occupancy"].flatten().long()
