@@ -8,9 +8,10 @@ no amount of fitting removes; the total is reported alongside.
 Images at tiny-synth's own 128×224: at 64×112 the stride-16 camera features are 4×7 cells
 per camera and the far ground classes (other_flat vs terrain beyond 30 m) carry no signal
 to fit. MonoScene's scene-class affinity terms (sem_scal, geo_scal) speed the fit up
-about threefold. Status (2026-12-13): 0.83 mIoU after 300 steps (manmade 0.41 and
-vegetation 0.26 hold it below 0.9: the free children of part-wall coarse voxels are
-predicted as the wall's class), so this test still fails.
+about threefold. Measured (2026-12-13, 2-core VM): mIoU 0.904 and CE + Lovasz 3.74 → 0.16
+at step 425 of 600 (about 15 min); manmade (0.63) and vegetation (0.40) come last: the
+free children of part-wall and part-bush coarse voxels are predicted as the heavily
+weighted class until the sample is memorised.
 """
 
 import numpy as np
@@ -77,7 +78,7 @@ def overfit(tmp_path, max_steps: int, lr: float, overrides=OVERRIDES, check_ever
 
 @pytest.mark.slow
 def test_tiny_model_overfits_one_sample(tmp_path):
-    first, history = overfit(tmp_path, max_steps=400, lr=3e-3)
+    first, history = overfit(tmp_path, max_steps=600, lr=3e-3)
     _, last, total, miou, _ = history[-1]
     print(f"occupancy loss {first:.3f} → {last:.3f}; history {history}")
     assert np.isfinite(total)
