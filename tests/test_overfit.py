@@ -1,7 +1,7 @@
 """Slow: the tiny model overfits one synthetic sample.
 
 The criterion is on the final logits' occupancy objective (cross-entropy + Lovasz):
-cross-entropy): the rendering terms compare colour and depth rendered at 1/16 of the
+the rendering terms compare colour and depth rendered at 1/16 of the
 image resolution with per-pixel targets, so they keep a floor of upsampling error that
 no amount of fitting removes; the total is reported alongside.
 
