@@ -80,7 +80,6 @@ class LidarConfig(_Section):
     max_voxels_test: int = 120_000
     sweeps: int = 10
     channels: int = 128
-    backend: Literal["dense", "spconv"] = "dense"
 
 
 class FusionConfig(_Section):

@@ -1,10 +1,11 @@
 """LiDAR branch: multi-sweep points → voxels (:func:`coocc.ops.voxelize`, per-voxel mean)
 → a voxel feature encoder → pooled into the fused grid → 3D convolutions.
 
-The dense path never materialises the fine LiDAR grid (800×800×64 at 0.125 m would not
+This encoder never materialises the fine LiDAR grid (800×800×64 at 0.125 m would not
 fit a CPU): each non-empty LiDAR voxel is encoded from its mean point and its offset
 inside the fused cell, and the encodings are max-pooled into the fused grid, where the
-3D convolutions run. An optional sparse (spconv) backend can replace it.
+3D convolutions run. (A sparse spconv encoder is not offered: spconv's CPU build cannot
+run the backward pass, so it could not be tested here.)
 """
 
 from __future__ import annotations
