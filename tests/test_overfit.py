@@ -1,9 +1,9 @@
 """Slow: the tiny model overfits one synthetic sample.
 
-The criterion is on the final logits' occupancy objective (cross-entropy + Lovasz):
-the rendering terms compare colour and depth rendered at 1/16 of the
-image resolution with per-pixel targets, so they keep a floor of upsampling error that
-no amount of fitting removes; the total is reported alongside.
+The criterion is on the final logits' occupancy objective (cross-entropy + Lovasz): the
+rendering terms compare colour and depth rendered at 1/16 of the image resolution with
+per-pixel targets, so they keep a floor of upsampling error that no amount of fitting
+removes; the total is reported alongside.
 
 Images at tiny-synth's own 128×224: at 64×112 the stride-16 camera features are 4×7 cells
 per camera and the far ground classes (other_flat vs terrain beyond 30 m) carry no signal
@@ -38,13 +38,13 @@ OCCUPANCY_TERMS = ("loss_ce", "loss_lovasz")
 def overfit(tmp_path, max_steps: int, lr: float, overrides=OVERRIDES, check_every: int = 25):
     torch.manual_seed(0)
     write_nuscenes(tmp_path, [make_sample(50, preset("nusc-tiny", sweeps=1, ignore_interior=True))])
-    ds = NuScenesOccupancy(
-        tmp_path / "index_train.json", sweeps=1, aug=AugConfig(image_size=(128, 224))
-    )
+    cfg = load_config("tiny-synth", overrides)
+    aug = AugConfig(image_size=cfg.camera.image_size)  # the preset's own 128×224
+    ds = NuScenesOccupancy(tmp_path / "index_train.json", sweeps=1, aug=aug)
     batch = collate([ds[0]])
     occ = batch["occupancy"].flatten().long()
     weights = inverse_log_frequency(torch.bincount(occ[occ != 255], minlength=17))
-    model = CoOcc(load_config("tiny-synth", overrides), class_weights=weights)
+    model = CoOcc(cfg, class_weights=weights)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=0.01)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, lr, total_steps=max_steps, pct_start=0.1)
     first = None

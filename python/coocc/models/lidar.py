@@ -4,8 +4,8 @@
 This encoder never materialises the fine LiDAR grid (800×800×64 at 0.125 m would not
 fit a CPU): each non-empty LiDAR voxel is encoded from its mean point and its offset
 inside the fused cell, and the encodings are max-pooled into the fused grid, where the
-3D convolutions run. (A sparse spconv encoder is not offered: spconv's CPU build cannot
-run the backward pass, so it could not be tested here.)
+3D convolutions run. There is no sparse (spconv) encoder: spconv's CPU build has no
+working backward pass, so one could not be trained or tested without a GPU.
 """
 
 from __future__ import annotations
