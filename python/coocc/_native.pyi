@@ -1,11 +1,19 @@
 """Typed stubs of the Rust extension module (kept honest by mypy.stubtest in the tests)."""
 
 from collections.abc import Sequence
+from typing import final
 
 import numpy as np
 import numpy.typing as npt
 
 __all__ = [
+    "ArgsortResult",
+    "InvalidArgumentError",
+    "KnnResult",
+    "RaySamplesResult",
+    "RaycastResult",
+    "RequestTooLargeError",
+    "VoxelizeResult",
     "__version__",
     "argsort_descending",
     "buffer_address",
@@ -18,6 +26,70 @@ __all__ = [
 
 __version__: str
 
+class InvalidArgumentError(ValueError): ...
+class RequestTooLargeError(ValueError): ...
+
+@final
+class VoxelizeResult:
+    @property
+    def point_voxel(self) -> npt.NDArray[np.int64]: ...
+    @property
+    def coords(self) -> npt.NDArray[np.int32]: ...
+    @property
+    def batch(self) -> npt.NDArray[np.int32]: ...
+    @property
+    def counts(self) -> npt.NDArray[np.int32]: ...
+    @property
+    def mean(self) -> npt.NDArray[np.float32]: ...
+    @property
+    def max(self) -> npt.NDArray[np.float32] | None: ...
+    @property
+    def voxels(self) -> npt.NDArray[np.float32] | None: ...
+    @property
+    def grid_shape(self) -> tuple[int, int, int]: ...
+
+@final
+class KnnResult:
+    @property
+    def indices(self) -> npt.NDArray[np.int64]: ...
+    @property
+    def distances(self) -> npt.NDArray[np.float32]: ...
+
+@final
+class RaySamplesResult:
+    @property
+    def depths(self) -> npt.NDArray[np.float32]: ...
+    @property
+    def points(self) -> npt.NDArray[np.float32]: ...
+    @property
+    def deltas(self) -> npt.NDArray[np.float32]: ...
+    @property
+    def directions(self) -> npt.NDArray[np.float32]: ...
+    @property
+    def depth_to_distance(self) -> npt.NDArray[np.float32]: ...
+    @property
+    def origins(self) -> npt.NDArray[np.float32]: ...
+    @property
+    def valid(self) -> npt.NDArray[np.bool_] | None: ...
+    @property
+    def grid(self) -> npt.NDArray[np.float32] | None: ...
+
+@final
+class RaycastResult:
+    @property
+    def distance(self) -> npt.NDArray[np.float32]: ...
+    @property
+    def label(self) -> npt.NDArray[np.uint8]: ...
+    @property
+    def voxel(self) -> npt.NDArray[np.int32]: ...
+    @property
+    def face(self) -> npt.NDArray[np.int8]: ...
+
+@final
+class ArgsortResult:
+    @property
+    def indices(self) -> npt.NDArray[np.int64]: ...
+
 def voxelize(
     points: npt.NDArray[np.float32],
     voxel_size: Sequence[float],
@@ -26,15 +98,7 @@ def voxelize(
     max_points: int | None = None,
     max_voxels: int | None = None,
     with_max: bool = False,
-) -> tuple[
-    npt.NDArray[np.int64],
-    npt.NDArray[np.int32],
-    npt.NDArray[np.int32],
-    npt.NDArray[np.int32],
-    npt.NDArray[np.float32],
-    npt.NDArray[np.float32] | None,
-    npt.NDArray[np.float32] | None,
-]: ...
+) -> VoxelizeResult: ...
 def knn_radius(
     queries: npt.NDArray[np.float32],
     refs: npt.NDArray[np.float32],
@@ -44,7 +108,7 @@ def knn_radius(
     ref_batch: npt.NDArray[np.int64] | None = None,
     backend: str = "auto",
     cell_size: float | None = None,
-) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32]]: ...
+) -> KnnResult: ...
 def ray_samples(
     intrinsics: npt.NDArray[np.float32],
     cam_to_lidar: npt.NDArray[np.float32],
@@ -56,29 +120,15 @@ def ray_samples(
     post_transform: npt.NDArray[np.float32] | None = None,
     pc_range: Sequence[float] | None = None,
     with_grid: bool = False,
-) -> tuple[
-    npt.NDArray[np.float32],
-    npt.NDArray[np.float32],
-    npt.NDArray[np.float32],
-    npt.NDArray[np.float32],
-    npt.NDArray[np.float32],
-    npt.NDArray[np.float32],
-    npt.NDArray[np.bool_] | None,
-    npt.NDArray[np.float32] | None,
-]: ...
+) -> RaySamplesResult: ...
 def raycast(
     labels: npt.NDArray[np.uint8],
-    origin: Sequence[float],
+    grid_origin: Sequence[float],
     voxel_size: Sequence[float],
     origins: npt.NDArray[np.float32],
     directions: npt.NDArray[np.float32],
     max_distance: float = ...,
-) -> tuple[
-    npt.NDArray[np.float32],
-    npt.NDArray[np.uint8],
-    npt.NDArray[np.int32],
-    npt.NDArray[np.int8],
-]: ...
-def argsort_descending(values: npt.NDArray[np.float32]) -> npt.NDArray[np.int64]: ...
+) -> RaycastResult: ...
+def argsort_descending(values: npt.NDArray[np.float32]) -> ArgsortResult: ...
 def buffer_address(arr: npt.NDArray[np.float32]) -> int: ...
 def num_threads() -> int: ...

@@ -174,6 +174,7 @@ class CoOcc(nn.Module):
             post_transform=batch["post_transform"].flatten(0, 1).contiguous(),
             pc_range=cfg.grid.pc_range,
         )
+        assert rays.grid is not None and rays.valid is not None  # pc_range was given
         _, hd, wd, s = rays.deltas.shape
         grid = rays.grid.reshape(b, n * hd * wd, s, 3)
         depths = rays.depths.to(fused.device).expand(b, n * hd * wd, s)

@@ -8,8 +8,14 @@ same semantics for CUDA tensors (``engine="torch"`` forces the twin anywhere).
 - :func:`raycast` — first solid voxel along rays through a label volume (DDA), for
   the synthetic sensors.
 - :func:`argsort_descending` — row-wise descending argsort (radix), for Lovasz-softmax.
+
+Every op validates its arguments before it picks an engine, so both engines raise the
+same errors: ``TypeError`` for a wrong type or dtype, :class:`InvalidArgumentError` for
+a value the kernels cannot work with and :class:`RequestTooLargeError` for a valid
+request beyond the kernels' index space (both ``ValueError``), each naming the argument.
 """
 
+from coocc.ops._arrays import InvalidArgumentError, RequestTooLargeError
 from coocc.ops.knn import Neighbours, knn_radius
 from coocc.ops.raycast import RayHits, raycast
 from coocc.ops.rays import RaySamples, ray_samples, sample_volume
@@ -17,9 +23,11 @@ from coocc.ops.sort import argsort_descending
 from coocc.ops.voxelize import Voxels, grid_shape, voxelize
 
 __all__ = [
+    "InvalidArgumentError",
     "Neighbours",
     "RayHits",
     "RaySamples",
+    "RequestTooLargeError",
     "Voxels",
     "argsort_descending",
     "grid_shape",

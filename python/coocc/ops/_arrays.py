@@ -2,7 +2,8 @@
 
 One place decides what the kernels accept (numpy arrays or torch tensors of an exact
 dtype and shape, C-contiguous, finite where coordinates are expected) and raises a
-``TypeError``/``ValueError`` that names the argument otherwise. Nothing here copies a
+``TypeError`` or :class:`InvalidArgumentError` (a ``ValueError``) that names the
+argument otherwise. Nothing here copies a
 valid input: CPU tensors are viewed as numpy arrays sharing their memory.
 """
 
@@ -10,13 +11,20 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Any, TypeAlias
+from typing import Any, TypeAlias, TypeVar
 
 import numpy as np
 import numpy.typing as npt
 import torch
 
+from coocc._native import InvalidArgumentError, RequestTooLargeError
+
+__all__ = ["InvalidArgumentError", "RequestTooLargeError"]
+
 Array: TypeAlias = npt.NDArray[Any] | torch.Tensor
+
+#: The array type of one call: every output has the kind (numpy or tensor) of the input.
+ArrayT = TypeVar("ArrayT", npt.NDArray[Any], torch.Tensor)
 
 _TORCH_DTYPES = {
     np.dtype(np.float32): torch.float32,
@@ -46,7 +54,7 @@ def check_array(
 
     Raises:
         TypeError: ``x`` is not an array/tensor, or has the wrong dtype.
-        ValueError: wrong shape, not C-contiguous, or (``finite=True``) NaN/inf values.
+        InvalidArgumentError: wrong shape, not C-contiguous, or (``finite=True``) NaN/inf values.
     """
     if not isinstance(x, np.ndarray | torch.Tensor):
         raise TypeError(
@@ -65,10 +73,10 @@ def check_array(
     )
     if mismatch:
         pretty = ", ".join("n" if w is None else str(w) for w in shape)
-        raise ValueError(f"argument '{name}': expected shape ({pretty}), got {got}")
+        raise InvalidArgumentError(f"argument '{name}': expected shape ({pretty}), got {got}")
     contiguous = x.is_contiguous() if isinstance(x, torch.Tensor) else x.flags.c_contiguous
     if not contiguous:
-        raise ValueError(
+        raise InvalidArgumentError(
             f"argument '{name}': array must be C-contiguous "
             "(use numpy.ascontiguousarray or tensor.contiguous())"
         )
@@ -79,7 +87,7 @@ def check_array(
             else not bool(np.isfinite(x).all())
         )
         if bad:
-            raise ValueError(f"argument '{name}': contains NaN or infinite values")
+            raise InvalidArgumentError(f"argument '{name}': contains NaN or infinite values")
     return x
 
 
@@ -87,9 +95,11 @@ def check_batch_ids(name: str, ids: object, n: int) -> Array:
     """Batch ids: int64 of length ``n``, all >= 0."""
     arr = check_array(name, ids, np.int64, (None,))
     if arr.shape[0] != n:
-        raise ValueError(f"argument '{name}': length {arr.shape[0]} does not match {n} points")
+        raise InvalidArgumentError(
+            f"argument '{name}': length {arr.shape[0]} does not match {n} points"
+        )
     if arr.shape[0] and int(arr.min()) < 0:
-        raise ValueError(f"argument '{name}': ids must be >= 0")
+        raise InvalidArgumentError(f"argument '{name}': ids must be >= 0")
     return arr
 
 
@@ -102,7 +112,7 @@ def same_kind(name: str, reference_name: str, x: Array, reference: Array) -> Non
         and isinstance(reference, torch.Tensor)
         and x.device != reference.device
     ):
-        raise ValueError(
+        raise InvalidArgumentError(
             f"argument '{name}': on {x.device}, but '{reference_name}' is on {reference.device}"
         )
 
@@ -118,37 +128,11 @@ def to_torch(x: Array) -> torch.Tensor:
     return x if isinstance(x, torch.Tensor) else torch.from_numpy(x)
 
 
-def like(reference: Array, x: npt.NDArray[Any] | None) -> Any:
-    """Returns ``x`` as the kind of ``reference`` (numpy array or CPU tensor), no copy."""
-    if x is None:
-        return None
-    return torch.from_numpy(x) if is_tensor(reference) else x
-
-
-def from_torch_like(reference: Array, x: torch.Tensor | None) -> Any:
-    """Returns a torch result as the kind of ``reference``."""
-    if x is None:
-        return None
-    return x if is_tensor(reference) else x.cpu().numpy()
-
-
-def use_torch(engine: str, *arrays: Array) -> bool:
-    """Whether to run the torch twin: forced, or any input is a non-CPU tensor."""
-    if engine not in ("auto", "native", "torch"):
-        raise ValueError(
-            f"argument 'engine': unknown engine {engine!r}; choose 'auto', 'native' or 'torch'"
-        )
-    on_device = any(isinstance(a, torch.Tensor) and a.device.type != "cpu" for a in arrays)
-    if engine == "native" and on_device:
-        raise ValueError("argument 'engine': 'native' runs on CPU arrays only")
-    return engine == "torch" or (engine == "auto" and on_device)
-
-
 def check_positive_int(name: str, value: object, minimum: int = 1) -> int:
     if isinstance(value, bool) or not isinstance(value, int | np.integer):
         raise TypeError(f"argument '{name}': expected an int, got {type(value).__name__}")
     if value < minimum:
-        raise ValueError(f"argument '{name}': must be >= {minimum}, got {value}")
+        raise InvalidArgumentError(f"argument '{name}': must be >= {minimum}, got {value}")
     return int(value)
 
 
@@ -157,9 +141,9 @@ def check_float(name: str, value: object, *, positive: bool = False) -> float:
         raise TypeError(f"argument '{name}': expected a number, got {type(value).__name__}")
     v = float(value)
     if not math.isfinite(v):
-        raise ValueError(f"argument '{name}': must be finite, got {v}")
+        raise InvalidArgumentError(f"argument '{name}': must be finite, got {v}")
     if positive and v <= 0:
-        raise ValueError(f"argument '{name}': must be > 0, got {v}")
+        raise InvalidArgumentError(f"argument '{name}': must be > 0, got {v}")
     return v
 
 
@@ -171,9 +155,9 @@ def check_floats(name: str, values: object, n: int) -> tuple[float, ...]:
     except TypeError:
         raise TypeError(f"argument '{name}': expected {n} numbers") from None
     if len(seq) != n:
-        raise ValueError(f"argument '{name}': expected {n} numbers, got {len(seq)}")
+        raise InvalidArgumentError(f"argument '{name}': expected {n} numbers, got {len(seq)}")
     if not all(math.isfinite(v) for v in seq):
-        raise ValueError(f"argument '{name}': every entry must be finite, got {seq}")
+        raise InvalidArgumentError(f"argument '{name}': every entry must be finite, got {seq}")
     return tuple(seq)
 
 
@@ -182,7 +166,7 @@ def check_range(name: str, values: object) -> tuple[float, float, float, float, 
     r = check_floats(name, values, 6)
     for a in range(3):
         if r[a + 3] <= r[a]:
-            raise ValueError(
+            raise InvalidArgumentError(
                 f"argument '{name}': axis {a} upper bound {r[a + 3]} must exceed lower bound {r[a]}"
             )
     return (r[0], r[1], r[2], r[3], r[4], r[5])

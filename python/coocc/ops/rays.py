@@ -11,19 +11,21 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Generic
 
 import numpy as np
+import numpy.typing as npt
 import torch
 import torch.nn.functional as F
 
 from coocc import _native
 from coocc.ops import _arrays as arr
-from coocc.ops import torch_twins
+from coocc.ops._arrays import ArrayT
+from coocc.ops._dispatch import dispatch
 
 
 @dataclass(frozen=True)
-class RaySamples:
+class RaySamples(Generic[ArrayT]):
     """Result of :func:`ray_samples` for N cameras, Hd × Wd rays, S samples per ray.
 
     Attributes:
@@ -39,30 +41,30 @@ class RaySamples:
             with ``align_corners=False`` on (B, C, X, Y, Z): last axis is (z, y, x)).
     """
 
-    depths: Any
-    points: Any
-    deltas: Any
-    directions: Any
-    depth_to_distance: Any
-    origins: Any
-    valid: Any
-    grid: Any
+    depths: ArrayT
+    points: ArrayT
+    deltas: ArrayT
+    directions: ArrayT
+    depth_to_distance: ArrayT
+    origins: ArrayT
+    valid: ArrayT | None
+    grid: ArrayT | None
 
 
 def ray_samples(
-    intrinsics: arr.Array,
-    cam_to_lidar: arr.Array,
+    intrinsics: ArrayT,
+    cam_to_lidar: ArrayT,
     image_size: Sequence[int],
     *,
     downsample: int = 16,
     n_samples: int = 112,
     near: float = 2.0,
     far: float = 58.0,
-    post_transform: arr.Array | None = None,
+    post_transform: ArrayT | None = None,
     pc_range: Sequence[float] | None = None,
     with_grid: bool = True,
     engine: str = "auto",
-) -> RaySamples:
+) -> RaySamples[ArrayT]:
     """Samples points along pixel-centre rays of every camera.
 
     Args:
@@ -88,7 +90,7 @@ def ray_samples(
         )
         arr.same_kind("post_transform", "intrinsics", post, k)
     if len(image_size) != 2:
-        raise ValueError(f"argument 'image_size': expected (H, W), got {image_size}")
+        raise arr.InvalidArgumentError(f"argument 'image_size': expected (H, W), got {image_size}")
     hw = (
         arr.check_positive_int("image_size", image_size[0]),
         arr.check_positive_int("image_size", image_size[1]),
@@ -98,42 +100,64 @@ def ray_samples(
     near_f = arr.check_float("near", near)
     far_f = arr.check_float("far", far)
     if near_f < 0:
-        raise ValueError(f"argument 'near': must be >= 0, got {near_f}")
+        raise arr.InvalidArgumentError(f"argument 'near': must be >= 0, got {near_f}")
     if far_f <= near_f:
-        raise ValueError(f"argument 'far': must be > near ({near_f}), got {far_f}")
+        raise arr.InvalidArgumentError(f"argument 'far': must be > near ({near_f}), got {far_f}")
     rng = None if pc_range is None else arr.check_range("pc_range", pc_range)
     with_grid = with_grid and rng is not None
     if hw[0] < downsample or hw[1] < downsample:
-        raise ValueError(f"argument 'image_size': {hw} is smaller than downsample {downsample}")
-
-    if arr.use_torch(engine, k, t):
-        out = torch_twins.ray_samples(
-            arr.to_torch(k),
-            arr.to_torch(t),
-            hw,
-            downsample=downsample,
-            n_samples=n_samples,
-            near=near_f,
-            far=far_f,
-            post_transform=None if post is None else arr.to_torch(post),
-            pc_range=rng,
-            with_grid=with_grid,
+        raise arr.InvalidArgumentError(
+            f"argument 'image_size': {hw} is smaller than downsample {downsample}"
         )
-        return RaySamples(*(arr.from_torch_like(k, x) for x in out))
 
-    res = _native.ray_samples(
-        arr.to_numpy(k),
-        arr.to_numpy(t),
-        hw,
-        downsample,
-        n_samples,
-        near_f,
-        far_f,
-        post_transform=None if post is None else arr.to_numpy(post),
+    _check_projection(k, t, post)
+    return dispatch(
+        RaySamples,
+        engine,
+        {"intrinsics": k, "cam_to_lidar": t, "post_transform": post},
+        native=_native.ray_samples,
+        twin=_ray_samples_torch,
+        image_size=hw,
+        downsample=downsample,
+        n_samples=n_samples,
+        near=near_f,
+        far=far_f,
         pc_range=rng,
         with_grid=with_grid,
     )
-    return RaySamples(*(arr.like(k, x) for x in res))
+
+
+def _small_f64(x: arr.Array) -> npt.NDArray[np.float64]:
+    """A few camera matrices as float64 numpy (copied off any device)."""
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu().numpy().astype(np.float64)
+    return x.astype(np.float64)
+
+
+def _check_projection(k: arr.Array, cam_to_lidar: arr.Array, post: arr.Array | None) -> None:
+    """Both engines invert ``post · K`` per camera and need rigid-like 4×4 poses: a
+    (numerically) singular projection — |det| <= 1e-12 · max|entry|³ — or a last pose
+    row other than [0, 0, 0, 1] is an error naming the argument and the camera."""
+    proj = _small_f64(k)
+    if post is not None:
+        proj = _small_f64(post) @ proj
+    det = np.linalg.det(proj)
+    scale = np.abs(proj).max(axis=(1, 2))
+    singular = ~np.isfinite(det) | (np.abs(det) <= 1e-12 * scale**3)
+    if singular.any():
+        name = "post_transform" if post is not None else "intrinsics"
+        cam = int(np.flatnonzero(singular)[0])
+        raise arr.InvalidArgumentError(
+            f"argument '{name}': camera {cam}: the pixel projection is singular"
+        )
+    bottom = _small_f64(cam_to_lidar)[:, 3, :]
+    wrong = ~(bottom == np.array([0.0, 0.0, 0.0, 1.0])).all(axis=1)
+    if wrong.any():
+        cam = int(np.flatnonzero(wrong)[0])
+        raise arr.InvalidArgumentError(
+            f"argument 'cam_to_lidar': camera {cam}: last row must be [0, 0, 0, 1], "
+            f"got {bottom[cam].tolist()}"
+        )
 
 
 def sample_volume(volume: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
@@ -161,3 +185,80 @@ def sample_volume(volume: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
     flat = grid.reshape(b, 1, 1, -1, 3).to(volume.dtype)
     out = F.grid_sample(volume, flat, mode="bilinear", padding_mode="zeros", align_corners=False)
     return out.reshape(b, volume.shape[1], *rest)
+
+
+def _sample_depths(near: float, far: float, n: int, device: torch.device) -> torch.Tensor:
+    """``near + (far − near) · s / (n − 1)`` in float64, then float32 (as the kernel)."""
+    near32, far32 = float(np.float32(near)), float(np.float32(far))
+    s = torch.arange(n, dtype=torch.float64, device=device)
+    return (near32 + (far32 - near32) * s / (n - 1)).to(torch.float32)
+
+
+def _ray_samples_torch(
+    intrinsics: torch.Tensor,
+    cam_to_lidar: torch.Tensor,
+    post_transform: torch.Tensor | None,
+    *,
+    image_size: tuple[int, int],
+    downsample: int,
+    n_samples: int,
+    near: float,
+    far: float,
+    pc_range: tuple[float, ...] | None,
+    with_grid: bool,
+) -> RaySamples[torch.Tensor]:
+    """The torch twin of :func:`ray_samples`, in the kernel's float64/float32 operation
+    order, for tensors on any device."""
+    dev = intrinsics.device
+    f = downsample
+    hd, wd = image_size[0] // f, image_size[1] // f
+    proj = intrinsics.to(torch.float64)
+    if post_transform is not None:
+        proj = post_transform.to(torch.float64) @ proj
+    pixel_to_cam = torch.linalg.inv(proj)  # (N, 3, 3)
+    half = (f - 1) / 2.0
+    v = torch.arange(hd, dtype=torch.float64, device=dev) * f + half
+    u = torch.arange(wd, dtype=torch.float64, device=dev) * f + half
+    vv, uu = torch.meshgrid(v, u, indexing="ij")
+    pix = torch.stack([uu, vv, torch.ones_like(uu)], dim=-1)  # (Hd, Wd, 3)
+    dc = torch.einsum("nij,hwj->nhwi", pixel_to_cam, pix)
+    dc = dc / dc[..., 2:3]
+    rot = cam_to_lidar[:, :3, :3].to(torch.float64)
+    dl = torch.einsum("nij,nhwj->nhwi", rot, dc)
+    norm = torch.linalg.vector_norm(dl, dim=-1)
+    d32 = dl.to(torch.float32)
+    norm32 = norm.to(torch.float32)
+    directions = (dl / norm[..., None]).to(torch.float32)
+    trans = cam_to_lidar[:, :3, 3]  # float32
+    depths = _sample_depths(near, far, n_samples, dev)
+    steps = torch.empty_like(depths)
+    steps[:-1] = depths[1:] - depths[:-1]
+    steps[-1] = depths[-1] - depths[-2]
+    points = (
+        trans[:, None, None, None, :] + depths[None, None, None, :, None] * d32[:, :, :, None, :]
+    )
+    deltas = steps[None, None, None, :] * norm32[..., None]
+    n = intrinsics.shape[0]
+    origins = trans[:, None, None, :].expand(n, hd, wd, 3).contiguous()
+    valid = grid = None
+    if pc_range is not None:
+        lo = torch.tensor(pc_range[:3], dtype=torch.float32, device=dev)
+        hi = torch.tensor(pc_range[3:], dtype=torch.float32, device=dev)
+        valid = ((points >= lo) & (points < hi)).all(dim=-1)
+        if with_grid:
+            sc = torch.tensor(
+                [np.float32(2.0 / (pc_range[a + 3] - pc_range[a])) for a in range(3)],
+                dtype=torch.float32,
+                device=dev,
+            )
+            grid = ((points - lo) * sc - 1.0).flip(-1).contiguous()
+    return RaySamples(
+        depths=depths,
+        points=points,
+        deltas=deltas,
+        directions=directions,
+        depth_to_distance=norm32,
+        origins=origins,
+        valid=valid,
+        grid=grid,
+    )

@@ -11,17 +11,19 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Generic
 
 import numpy as np
+import torch
 
 from coocc import _native
 from coocc.ops import _arrays as arr
-from coocc.ops import torch_twins
+from coocc.ops._arrays import ArrayT
+from coocc.ops._dispatch import dispatch
 
 
 @dataclass(frozen=True)
-class Voxels:
+class Voxels(Generic[ArrayT]):
     """Result of :func:`voxelize` (numpy arrays or tensors, like the input).
 
     Attributes:
@@ -35,13 +37,13 @@ class Voxels:
         grid_shape: (X, Y, Z) voxels per axis, ``round((hi - lo) / voxel_size)``.
     """
 
-    point_voxel: Any
-    coords: Any
-    batch: Any
-    counts: Any
-    mean: Any
-    max: Any
-    voxels: Any
+    point_voxel: ArrayT
+    coords: ArrayT
+    batch: ArrayT
+    counts: ArrayT
+    mean: ArrayT
+    max: ArrayT | None
+    voxels: ArrayT | None
     grid_shape: tuple[int, int, int]
 
 
@@ -49,29 +51,37 @@ def grid_shape(voxel_size: Sequence[float], pc_range: Sequence[float]) -> tuple[
     """Voxels per axis of a range: ``round((hi - lo) / vs)`` (half away from zero)."""
     vs = arr.check_floats("voxel_size", voxel_size, 3)
     if any(v <= 0 for v in vs):
-        raise ValueError(f"argument 'voxel_size': every entry must be > 0, got {list(vs)}")
+        raise arr.InvalidArgumentError(
+            f"argument 'voxel_size': every entry must be > 0, got {list(vs)}"
+        )
     r = arr.check_range("pc_range", pc_range)
     dims = tuple(math.floor((r[a + 3] - r[a]) / vs[a] + 0.5) for a in range(3))
     if any(d < 1 for d in dims):
-        raise ValueError(f"argument 'voxel_size': larger than the range extent ({dims})")
+        raise arr.InvalidArgumentError(
+            f"argument 'voxel_size': larger than the range extent ({dims})"
+        )
     if max(dims) > 2**24:
-        raise ValueError(f"argument 'voxel_size': more than 2^24 voxels on an axis ({dims})")
+        raise arr.RequestTooLargeError(
+            f"argument 'voxel_size': more than 2^24 voxels on an axis ({dims})"
+        )
     if dims[0] * dims[1] * dims[2] >= 2**62:
-        raise ValueError(f"argument 'voxel_size': a grid of {dims} voxels has more than 2^62 cells")
+        raise arr.RequestTooLargeError(
+            f"argument 'voxel_size': a grid of {dims} voxels has more than 2^62 cells"
+        )
     return (dims[0], dims[1], dims[2])
 
 
 def voxelize(
-    points: arr.Array,
+    points: ArrayT,
     voxel_size: Sequence[float] | float,
     pc_range: Sequence[float],
     *,
-    batch: arr.Array | None = None,
+    batch: ArrayT | None = None,
     max_points: int | None = None,
     max_voxels: int | None = None,
     with_max: bool = False,
     engine: str = "auto",
-) -> Voxels:
+) -> Voxels[ArrayT]:
     """Groups points into the voxels of a regular grid.
 
     Args:
@@ -89,11 +99,13 @@ def voxelize(
         :class:`Voxels`, numpy arrays for numpy input and tensors for tensor input.
     """
     vs = arr.check_floats("voxel_size", voxel_size, 3)
-    shape = grid_shape(vs, pc_range)
+    grid_shape(vs, pc_range)
     rng = arr.check_range("pc_range", pc_range)
-    pts = arr.check_array("points", points, np.float32, (None, None))
+    pts = arr.check_array("points", points, np.float32, (None, None), finite=True)
     if pts.shape[1] < 3:
-        raise ValueError(f"argument 'points': need at least 3 columns (x, y, z), got {pts.shape}")
+        raise arr.InvalidArgumentError(
+            f"argument 'points': need at least 3 columns (x, y, z), got {pts.shape}"
+        )
     ids = None
     if batch is not None:
         ids = arr.check_batch_ids("batch", batch, pts.shape[0])
@@ -102,30 +114,105 @@ def voxelize(
         max_points = arr.check_positive_int("max_points", max_points)
     if max_voxels is not None:
         max_voxels = arr.check_positive_int("max_voxels", max_voxels)
-
-    if arr.use_torch(engine, pts):
-        arr.check_array("points", pts, np.float32, (None, None), finite=True)
-        out = torch_twins.voxelize(
-            arr.to_torch(pts),
-            vs,
-            rng,
-            shape,
-            batch=None if ids is None else arr.to_torch(ids),
-            max_points=max_points,
-            max_voxels=max_voxels,
-            with_max=with_max,
-        )
-        pv, coords, b, counts, mean, vmax, padded = (arr.from_torch_like(pts, t) for t in out)
-        return Voxels(pv, coords, b, counts, mean, vmax, padded, grid_shape=shape)
-
-    res = _native.voxelize(
-        arr.to_numpy(pts),
-        vs,
-        rng,
-        batch=None if ids is None else arr.to_numpy(ids),
+    return dispatch(
+        Voxels,
+        engine,
+        {"points": pts, "batch": ids},
+        native=_native.voxelize,
+        twin=_voxelize_torch,
+        voxel_size=vs,
+        pc_range=rng,
         max_points=max_points,
         max_voxels=max_voxels,
         with_max=with_max,
     )
-    pv, coords, b, counts, mean, vmax, padded = (arr.like(pts, r) for r in res)
-    return Voxels(pv, coords, b, counts, mean, vmax, padded, grid_shape=shape)
+
+
+def _voxelize_torch(
+    points: torch.Tensor,
+    batch: torch.Tensor | None,
+    *,
+    voxel_size: tuple[float, ...],
+    pc_range: tuple[float, ...],
+    max_points: int | None,
+    max_voxels: int | None,
+    with_max: bool,
+) -> Voxels[torch.Tensor]:
+    """The torch twin of :func:`voxelize`: one stable sort of the voxel keys, then
+    segment reductions, for tensors on any device."""
+    shape = grid_shape(voxel_size, pc_range)
+    dev = points.device
+    n, f = points.shape
+    lo = torch.tensor(pc_range[:3], dtype=torch.float32, device=dev)
+    vs = torch.tensor(voxel_size, dtype=torch.float32, device=dev)
+    dims = torch.tensor(shape, dtype=torch.int64, device=dev)
+    fidx = torch.floor((points[:, :3] - lo) / vs)
+    inside = ((fidx >= 0) & (fidx < dims.to(torch.float32))).all(dim=1)
+    idx = fidx.to(torch.int64)
+    cells = int(np.prod(shape))
+    b = batch if batch is not None else torch.zeros(n, dtype=torch.int64, device=dev)
+    key = b * cells + (idx[:, 0] * shape[1] + idx[:, 1]) * shape[2] + idx[:, 2]
+    key = torch.where(inside, key, torch.full_like(key, -1))
+
+    point_ids = torch.nonzero(inside).squeeze(1)
+    sorted_keys, order = torch.sort(key[point_ids], stable=True)
+    members = point_ids[order]  # kept points in (key, index) order
+    uniq, counts_all = torch.unique_consecutive(sorted_keys, return_counts=True)
+    m_all = uniq.shape[0]
+    seg_start = torch.cumsum(counts_all, 0) - counts_all
+    voxel_of_member = torch.repeat_interleave(torch.arange(m_all, device=dev), counts_all)
+    rank = torch.arange(members.shape[0], device=dev) - seg_start[voxel_of_member]
+
+    keep_voxel = torch.ones(m_all, dtype=torch.bool, device=dev)
+    if max_voxels is not None and max_voxels < m_all:
+        firsts = members[seg_start]
+        threshold = torch.kthvalue(firsts, max_voxels).values
+        keep_voxel = firsts <= threshold
+    keep_member = keep_voxel[voxel_of_member]
+    if max_points is not None:
+        keep_member &= rank < max_points
+    new_id = torch.cumsum(keep_voxel.to(torch.int64), 0) - 1
+    m = int(keep_voxel.sum())
+
+    kept = members[keep_member]
+    kept_voxel = new_id[voxel_of_member[keep_member]]
+    kept_rank = rank[keep_member]
+    point_voxel = torch.full((n,), -1, dtype=torch.int64, device=dev)
+    point_voxel[kept] = kept_voxel
+
+    vkey = uniq[keep_voxel]
+    cell = vkey % cells
+    coords = torch.stack(
+        [
+            cell // (shape[1] * shape[2]),
+            (cell // shape[2]) % shape[1],
+            cell % shape[2],
+        ],
+        dim=1,
+    ).to(torch.int32)
+    batch_out = (vkey // cells).to(torch.int32)
+    counts = torch.bincount(kept_voxel, minlength=m).to(torch.int32)
+    feats = points[kept]
+    sums = torch.zeros((m, f), dtype=torch.float64, device=dev)
+    sums.index_add_(0, kept_voxel, feats.to(torch.float64))
+    mean = (sums / counts.clamp(min=1).to(torch.float64)[:, None]).to(torch.float32)
+    vmax = None
+    if with_max:
+        vmax = torch.full((m, f), -math.inf, dtype=torch.float32, device=dev)
+        vmax.scatter_reduce_(
+            0, kept_voxel[:, None].expand(-1, f), feats, reduce="amax", include_self=True
+        )
+    padded = None
+    if max_points is not None:
+        padded = torch.zeros((m, max_points, f), dtype=torch.float32, device=dev)
+        padded[kept_voxel, kept_rank] = feats
+    return Voxels(
+        point_voxel=point_voxel,
+        coords=coords,
+        batch=batch_out,
+        counts=counts,
+        mean=mean,
+        max=vmax,
+        voxels=padded,
+        grid_shape=shape,
+    )

@@ -13,12 +13,8 @@ use rand::seq::index::sample;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-// The allocator and options the Python module uses (see rust/coocc-py/src/lib.rs).
-#[global_allocator]
-static ALLOCATOR: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
-#[allow(non_upper_case_globals)]
-#[export_name = "_rjem_malloc_conf"]
-pub static malloc_conf: &[u8; 21] = b"oversize_threshold:0\0";
+// The allocator and options the Python module uses.
+coocc_kernels::jemalloc_global_allocator!();
 
 /// `n` distinct cells of an `(4s, 4s, s)` grid holding `4n` cells, sorted like `nonzero`.
 fn voxels(n: usize, seed: u64) -> Vec<f32> {

@@ -2,12 +2,8 @@
 use coocc_kernels::knn::{knn_radius, Backend, KnnParams};
 use std::time::Instant;
 
-// The allocator the Python module uses (buffers are reused rather than re-faulted).
-#[global_allocator]
-static ALLOCATOR: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
-#[allow(non_upper_case_globals)]
-#[export_name = "_rjem_malloc_conf"]
-pub static malloc_conf: &[u8; 21] = b"oversize_threshold:0\0";
+// The allocator and options the Python module uses.
+coocc_kernels::jemalloc_global_allocator!();
 
 fn main() {
     let mut s = 1u64;

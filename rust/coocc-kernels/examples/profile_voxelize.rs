@@ -3,12 +3,8 @@
 use coocc_kernels::voxelize::{voxelize, VoxelGrid, VoxelizeOptions};
 use std::time::Instant;
 
-// The allocator the Python module uses (buffers are reused rather than re-faulted).
-#[global_allocator]
-static ALLOCATOR: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
-#[allow(non_upper_case_globals)]
-#[export_name = "_rjem_malloc_conf"]
-pub static malloc_conf: &[u8; 21] = b"oversize_threshold:0\0";
+// The allocator and options the Python module uses.
+coocc_kernels::jemalloc_global_allocator!();
 
 fn main() {
     let mut s = 7u64;

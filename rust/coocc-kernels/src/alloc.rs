@@ -47,3 +47,25 @@ pub fn collect_advised<T: Send, I: IndexedParallelIterator<Item = T>>(it: I) -> 
     it.collect_into_vec(&mut v);
     v
 }
+
+/// jemalloc as the global allocator, configured for the kernels' large outputs.
+///
+/// By default jemalloc gives requests over 8 MiB a dedicated arena whose pages go back
+/// to the OS at once, so every large kernel output would page-fault afresh on each call;
+/// `oversize_threshold:0` lets them follow the normal decay and be reused. Expand this
+/// once in a binary or cdylib that depends on `tikv-jemallocator` (the Python module,
+/// the benchmarks, the examples).
+#[macro_export]
+macro_rules! jemalloc_global_allocator {
+    () => {
+        #[cfg(not(target_env = "msvc"))]
+        #[global_allocator]
+        static ALLOCATOR: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
+
+        /// jemalloc's options, read at its start-up (see the macro's documentation).
+        #[cfg(not(target_env = "msvc"))]
+        #[allow(non_upper_case_globals)]
+        #[export_name = "_rjem_malloc_conf"]
+        pub static malloc_conf: &[u8; 21] = b"oversize_threshold:0\0";
+    };
+}

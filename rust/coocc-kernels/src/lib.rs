@@ -7,6 +7,7 @@
 pub mod alloc;
 pub mod error;
 pub mod knn;
+mod output;
 pub mod raycast;
 pub mod rays;
 pub mod sort;

@@ -10,7 +10,7 @@ use rayon::prelude::*;
 
 use crate::alloc::advised_vec;
 use crate::error::{require_finite, KernelError, Result};
-use crate::sort::SharedMut;
+use crate::output::{assume_written, rows_mut, uninit_slots};
 
 /// What to sample.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -217,7 +217,7 @@ fn check_config(cfg: &RayConfig) -> Result<[usize; 2]> {
 
 /// Samples `n_samples` points on every pixel-centre ray of every camera.
 /// `intrinsics` is `(N, 3, 3)`, `cam_to_lidar` `(N, 4, 4)`, `post` `(N, 3, 3)`, row-major.
-// Several output buffers are indexed by the same axis; indices read clearest.
+// Several output rows are indexed by the same axis; indices read clearest.
 #[allow(clippy::needless_range_loop)]
 pub fn ray_samples(
     intrinsics: &[f32],
@@ -243,7 +243,8 @@ pub fn ray_samples(
     let half = (f as f64 - 1.0) / 2.0;
 
     // Outputs are written once each, straight into fresh (huge-page advised) buffers:
-    // zero-filling ~100 MB first would cost as much as computing it.
+    // zero-filling ~100 MB first would cost as much as computing it. Every output is
+    // contiguous per ray, so each ray gets its own rows.
     let mut points: Vec<f32> = advised_vec(rays * s_n * 3);
     let mut deltas: Vec<f32> = advised_vec(rays * s_n);
     let mut directions: Vec<f32> = advised_vec(rays * 3);
@@ -257,68 +258,76 @@ pub fn ray_samples(
         let scale = [0, 1, 2].map(|a| (2.0 / (v[a + 3] - v[a])) as f32);
         (lo, hi, scale)
     });
-    let pts_ptr = SharedMut(points.as_mut_ptr());
-    let delta_ptr = SharedMut(deltas.as_mut_ptr());
-    let dir_ptr = SharedMut(directions.as_mut_ptr());
-    let scale_ptr = SharedMut(depth_to_distance.as_mut_ptr());
-    let origin_ptr = SharedMut(origins.as_mut_ptr());
-    let valid_ptr = valid.as_mut().map(|v| SharedMut(v.as_mut_ptr()));
-    let grid_ptr = grid.as_mut().map(|g| SharedMut(g.as_mut_ptr()));
+    let valid_rows = rows_mut(
+        valid.as_mut().map(|v| uninit_slots(v, rays * s_n)),
+        s_n,
+        rays,
+    );
+    let grid_rows = rows_mut(
+        grid.as_mut().map(|g| uninit_slots(g, rays * s_n * 3)),
+        s_n * 3,
+        rays,
+    );
 
-    (0..rays).into_par_iter().with_min_len(64).for_each(|ray| {
-        let cam = &cams[ray / (hd * wd)];
-        let (i, j) = ((ray / wd) % hd, ray % wd);
-        let (u, v) = ((j * f) as f64 + half, (i * f) as f64 + half);
-        let m = &cam.pixel_to_cam;
-        let dc = [0, 1, 2].map(|r| m[r * 3] * u + m[r * 3 + 1] * v + m[r * 3 + 2]);
-        let dc = dc.map(|x| x / dc[2]);
-        let r = &cam.rot;
-        let dlid =
-            [0, 1, 2].map(|a| r[a * 3] * dc[0] + r[a * 3 + 1] * dc[1] + r[a * 3 + 2] * dc[2]);
-        let norm = (dlid[0] * dlid[0] + dlid[1] * dlid[1] + dlid[2] * dlid[2]).sqrt();
-        let d32 = dlid.map(|x| x as f32);
-        let norm32 = norm as f32;
-        // SAFETY: every index written below belongs to this ray only, lies within the
-        // capacity of its buffer, and every slot of every buffer is written by some ray.
-        unsafe {
-            scale_ptr.write(ray, norm32);
+    uninit_slots(&mut points, rays * s_n * 3)
+        .par_chunks_mut(s_n * 3)
+        .zip(uninit_slots(&mut deltas, rays * s_n).par_chunks_mut(s_n))
+        .zip(uninit_slots(&mut directions, rays * 3).par_chunks_mut(3))
+        .zip(uninit_slots(&mut depth_to_distance, rays).par_iter_mut())
+        .zip(uninit_slots(&mut origins, rays * 3).par_chunks_mut(3))
+        .zip(valid_rows.into_par_iter().zip(grid_rows))
+        .enumerate()
+        .with_min_len(64)
+        .for_each(|(ray, (((((pts, dlt), dir), scale), orig), (vld, grd)))| {
+            let cam = &cams[ray / (hd * wd)];
+            let (i, j) = ((ray / wd) % hd, ray % wd);
+            let (u, v) = ((j * f) as f64 + half, (i * f) as f64 + half);
+            let m = &cam.pixel_to_cam;
+            let dc = [0, 1, 2].map(|r| m[r * 3] * u + m[r * 3 + 1] * v + m[r * 3 + 2]);
+            let dc = dc.map(|x| x / dc[2]);
+            let r = &cam.rot;
+            let dlid =
+                [0, 1, 2].map(|a| r[a * 3] * dc[0] + r[a * 3 + 1] * dc[1] + r[a * 3 + 2] * dc[2]);
+            let norm = (dlid[0] * dlid[0] + dlid[1] * dlid[1] + dlid[2] * dlid[2]).sqrt();
+            let d32 = dlid.map(|x| x as f32);
+            let norm32 = norm as f32;
+            scale.write(norm32);
             for a in 0..3 {
-                dir_ptr.write(ray * 3 + a, (dlid[a] / norm) as f32);
-                origin_ptr.write(ray * 3 + a, cam.trans[a]);
+                dir[a].write((dlid[a] / norm) as f32);
+                orig[a].write(cam.trans[a]);
             }
+            let (mut vld, mut grd) = (vld, grd);
             for s in 0..s_n {
-                let flat = ray * s_n + s;
                 let z = depths[s];
                 let p = [0, 1, 2].map(|a| cam.trans[a] + z * d32[a]);
                 for a in 0..3 {
-                    pts_ptr.write(flat * 3 + a, p[a]);
+                    pts[s * 3 + a].write(p[a]);
                 }
-                delta_ptr.write(flat, steps[s] * norm32);
+                dlt[s].write(steps[s] * norm32);
                 if let Some((lo, hi, sc)) = volume_f32 {
-                    if let Some(vp) = valid_ptr {
-                        vp.write(flat, (0..3).all(|a| p[a] >= lo[a] && p[a] < hi[a]));
+                    if let Some(vr) = vld.as_deref_mut() {
+                        vr[s].write((0..3).all(|a| p[a] >= lo[a] && p[a] < hi[a]));
                     }
-                    if let Some(gp) = grid_ptr {
+                    if let Some(gr) = grd.as_deref_mut() {
                         for a in 0..3 {
-                            gp.write(flat * 3 + (2 - a), (p[a] - lo[a]) * sc[a] - 1.0);
+                            gr[s * 3 + (2 - a)].write((p[a] - lo[a]) * sc[a] - 1.0);
                         }
                     }
                 }
             }
-        }
-    });
-    // SAFETY: all slots were written above.
+        });
+    // SAFETY: the loop above wrote every slot of every row of every output.
     unsafe {
-        points.set_len(rays * s_n * 3);
-        deltas.set_len(rays * s_n);
-        directions.set_len(rays * 3);
-        depth_to_distance.set_len(rays);
-        origins.set_len(rays * 3);
+        assume_written(&mut points, rays * s_n * 3);
+        assume_written(&mut deltas, rays * s_n);
+        assume_written(&mut directions, rays * 3);
+        assume_written(&mut depth_to_distance, rays);
+        assume_written(&mut origins, rays * 3);
         if let Some(v) = valid.as_mut() {
-            v.set_len(rays * s_n);
+            assume_written(v, rays * s_n);
         }
         if let Some(g) = grid.as_mut() {
-            g.set_len(rays * s_n * 3);
+            assume_written(g, rays * s_n * 3);
         }
     }
 

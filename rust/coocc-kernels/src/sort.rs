@@ -5,25 +5,12 @@
 use rayon::prelude::*;
 
 use crate::alloc::{advised_vec, collect_advised};
+use crate::output::SharedMut;
 
 /// Keys equal to this value are left out of the result (points outside a grid).
 pub const SKIP: u64 = u64::MAX;
 
 const MIN_CHUNK: usize = 1 << 15;
-
-/// A raw pointer that may cross threads; every use writes disjoint positions.
-#[derive(Clone, Copy)]
-pub(crate) struct SharedMut<T>(pub *mut T);
-unsafe impl<T> Send for SharedMut<T> {}
-unsafe impl<T> Sync for SharedMut<T> {}
-impl<T> SharedMut<T> {
-    /// # Safety
-    /// `i` is in bounds and no other thread writes position `i` concurrently.
-    #[inline]
-    pub(crate) unsafe fn write(self, i: usize, value: T) {
-        unsafe { self.0.add(i).write(value) }
-    }
-}
 
 /// The kept indices in `(key, index)` order, and their keys in that order.
 pub struct Sorted {

@@ -7,7 +7,8 @@ use rayon::prelude::*;
 
 use crate::alloc::{advised_vec, filled};
 use crate::error::{require_finite, require_rows, KernelError, Result};
-use crate::sort::{radix_sort_packed, sort_keys, SharedMut, Sorted, SKIP};
+use crate::output::{assume_written, rows_mut, uninit_slots, SharedMut};
+use crate::sort::{radix_sort_packed, sort_keys, Sorted, SKIP};
 
 /// A regular voxel grid over an axis-aligned range.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -355,18 +356,25 @@ pub fn voxelize(
     // Written once in full below (points, then zero padding): no fill pass first.
     let mut padded: Option<Vec<f32>> = options.max_points_per_voxel.map(|p| advised_vec(m * p * f));
 
+    let pad_width = options.max_points_per_voxel.map_or(0, |p| p * f);
+    let max_rows = rows_mut(max.as_deref_mut(), f, m);
+    let pad_rows = rows_mut(
+        padded.as_mut().map(|v| uninit_slots(v, m * pad_width)),
+        pad_width,
+        m,
+    );
+    // Points scatter to their voxels' rows of `point_voxel`; all else is per voxel.
     let pv = SharedMut(point_voxel.as_mut_ptr());
-    let max_ptr = max.as_mut().map(|v| SharedMut(v.as_mut_ptr()));
-    let pad_ptr = padded.as_mut().map(|v| SharedMut(v.as_mut_ptr()));
     coords
         .par_chunks_mut(3)
         .zip(batch_out.par_iter_mut())
         .zip(counts.par_iter_mut())
         .zip(mean.par_chunks_mut(f))
+        .zip(max_rows.into_par_iter().zip(pad_rows))
         .enumerate()
         .for_each_init(
             || (vec![0f64; f], vec![0f32; f]),
-            |(sum, mx), (out_v, (((c, b), count), mean_row))| {
+            |(sum, mx), (out_v, ((((c, b), count), mean_row), (max_row, pad_row)))| {
                 let v = kept_voxels[out_v];
                 let members = &packed[starts[v]..starts[v + 1]];
                 let kept = &members[..members.len().min(cap)];
@@ -380,6 +388,7 @@ pub fn voxelize(
                 *count = kept.len() as i32;
                 sum.fill(0.0);
                 mx.fill(f32::NEG_INFINITY);
+                let mut pad_row = pad_row;
                 for (slot, &packed_point) in kept.iter().enumerate() {
                     let pi = packed_point as u32;
                     let p = &points[pi as usize * f..(pi as usize + 1) * f];
@@ -391,38 +400,31 @@ pub fn voxelize(
                             mx[j] = mx[j].max(p[j]);
                         }
                     }
-                    // SAFETY: each point belongs to exactly one voxel, and each voxel's
-                    // padded rows and max row are written by this iteration only.
-                    unsafe {
-                        pv.write(pi as usize, out_v as i64);
-                        if let Some(pad) = pad_ptr {
-                            let base = (out_v * cap + slot) * f;
-                            for j in 0..f {
-                                pad.write(base + j, p[j]);
-                            }
+                    // SAFETY: each point belongs to exactly one voxel.
+                    unsafe { pv.write(pi as usize, out_v as i64) };
+                    if let Some(row) = pad_row.as_deref_mut() {
+                        for j in 0..f {
+                            row[slot * f + j].write(p[j]);
                         }
                     }
                 }
-                if let Some(pad) = pad_ptr {
-                    // SAFETY: the rows after this voxel's points are its own padding.
-                    for slot in kept.len() * f..cap * f {
-                        unsafe { pad.write(out_v * cap * f + slot, 0.0) };
+                if let Some(row) = pad_row {
+                    for slot in &mut row[kept.len() * f..] {
+                        slot.write(0.0);
                     }
                 }
                 for j in 0..f {
                     mean_row[j] = (sum[j] / kept.len() as f64) as f32;
                 }
-                if let Some(mp) = max_ptr {
-                    for j in 0..f {
-                        unsafe { mp.write(out_v * f + j, mx[j]) };
-                    }
+                if let Some(row) = max_row {
+                    row.copy_from_slice(mx);
                 }
             },
         );
 
-    if let (Some(pad), Some(p)) = (padded.as_mut(), options.max_points_per_voxel) {
-        // SAFETY: every voxel wrote all of its `p * f` slots above.
-        unsafe { pad.set_len(m * p * f) };
+    if let Some(pad) = padded.as_mut() {
+        // SAFETY: every voxel wrote all of its `pad_width` slots above.
+        unsafe { assume_written(pad, m * pad_width) };
     }
     Ok(Voxels {
         num_features: f,

@@ -13,36 +13,60 @@ use coocc_kernels::voxelize::{self as voxel, VoxelGrid, VoxelizeOptions};
 use coocc_kernels::KernelError;
 use numpy::ndarray::{ArrayD, IxDyn};
 use numpy::{Element, IntoPyArray, PyArrayDyn, PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use pyo3::create_exception;
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 
 // jemalloc keeps freed pages for reuse, so the large buffers a kernel allocates on every
 // call do not page-fault afresh each time (glibc returns them to the OS at once).
-#[cfg(not(target_env = "msvc"))]
-#[global_allocator]
-static ALLOCATOR: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
+coocc_kernels::jemalloc_global_allocator!();
 
-/// jemalloc's options, read at its start-up. By default it gives requests over 8 MiB a
-/// dedicated arena whose pages go back to the OS at once, so every large kernel output
-/// would page-fault afresh on each call (measured: ray sampling 3× slower);
-/// `oversize_threshold:0` lets them follow the normal 10 s decay and be reused.
-#[cfg(not(target_env = "msvc"))]
-#[allow(non_upper_case_globals)]
-#[export_name = "_rjem_malloc_conf"]
-pub static malloc_conf: &[u8; 21] = b"oversize_threshold:0\0";
+create_exception!(
+    _native,
+    InvalidArgumentError,
+    PyValueError,
+    "An argument a kernel cannot work with (wrong shape, NaN, inverted range, ...)."
+);
+create_exception!(
+    _native,
+    RequestTooLargeError,
+    PyValueError,
+    "A valid request that would need more memory or index space than a kernel allows."
+);
 
-fn to_py_err(e: KernelError) -> PyErr {
-    PyValueError::new_err(e.to_string())
+/// A kernel error on its way to Python. `From<KernelError> for PyErr` cannot be written
+/// here (both types are foreign to this crate), so the conversion goes through this
+/// local type, as polars' `PyPolarsErr` does.
+struct PyKernelError(KernelError);
+
+impl From<KernelError> for PyKernelError {
+    fn from(e: KernelError) -> Self {
+        Self(e)
+    }
 }
 
-/// Runs `f` with the GIL released; kernel errors become ValueError and a panic (a bug)
-/// becomes RuntimeError instead of aborting the interpreter.
+impl From<PyKernelError> for PyErr {
+    fn from(e: PyKernelError) -> PyErr {
+        let message = e.0.to_string();
+        match e.0 {
+            KernelError::InvalidArgument { .. } => InvalidArgumentError::new_err(message),
+            KernelError::TooLarge { .. } => RequestTooLargeError::new_err(message),
+        }
+    }
+}
+
+fn invalid(message: String) -> PyErr {
+    InvalidArgumentError::new_err(message)
+}
+
+/// Runs `f` with the GIL released; kernel errors become the exception of their kind and
+/// a panic (a bug) becomes RuntimeError instead of aborting the interpreter.
 fn detached<T: Send>(
     py: Python<'_>,
     f: impl FnOnce() -> coocc_kernels::Result<T> + Send,
 ) -> PyResult<T> {
     match py.detach(|| catch_unwind(AssertUnwindSafe(f))) {
-        Ok(result) => result.map_err(to_py_err),
+        Ok(result) => Ok(result.map_err(PyKernelError::from)?),
         Err(panic) => {
             let msg = panic
                 .downcast_ref::<&str>()
@@ -59,7 +83,7 @@ fn detached<T: Send>(
 /// The contiguous buffer of `arr`, or ValueError naming the argument.
 fn slice_of<'a, T: Element>(name: &str, arr: &'a PyReadonlyArrayDyn<'_, T>) -> PyResult<&'a [T]> {
     arr.as_slice().map_err(|_| {
-        PyValueError::new_err(format!(
+        invalid(format!(
             "argument '{name}': array must be C-contiguous (use numpy.ascontiguousarray)"
         ))
     })
@@ -77,7 +101,7 @@ fn require_shape(
             .map(|_| "n".to_string())
             .chain(last.iter().map(|d| d.to_string()))
             .collect();
-        return Err(PyValueError::new_err(format!(
+        return Err(invalid(format!(
             "argument '{name}': expected shape ({}), got {shape:?}",
             want.join(", ")
         )));
@@ -85,28 +109,58 @@ fn require_shape(
     Ok(())
 }
 
-fn array<'py, T: Element>(
-    py: Python<'py>,
-    shape: &[usize],
-    data: Vec<T>,
-) -> PyResult<Bound<'py, PyArrayDyn<T>>> {
+fn array<T: Element>(py: Python<'_>, shape: &[usize], data: Vec<T>) -> PyResult<Py<PyArrayDyn<T>>> {
     let a = ArrayD::from_shape_vec(IxDyn(shape), data)
         .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
-    Ok(a.into_pyarray(py))
+    Ok(a.into_pyarray(py).unbind())
 }
 
-type VoxelizeOut<'py> = (
-    Bound<'py, PyArrayDyn<i64>>,
-    Bound<'py, PyArrayDyn<i32>>,
-    Bound<'py, PyArrayDyn<i32>>,
-    Bound<'py, PyArrayDyn<i32>>,
-    Bound<'py, PyArrayDyn<f32>>,
-    Option<Bound<'py, PyArrayDyn<f32>>>,
-    Option<Bound<'py, PyArrayDyn<f32>>>,
-);
+/// The named results of the kernels: each field is read by name on the Python side,
+/// so two outputs of one shape and dtype cannot be swapped unnoticed.
+#[pyclass(frozen, get_all, module = "coocc._native")]
+struct VoxelizeResult {
+    point_voxel: Py<PyArrayDyn<i64>>,
+    coords: Py<PyArrayDyn<i32>>,
+    batch: Py<PyArrayDyn<i32>>,
+    counts: Py<PyArrayDyn<i32>>,
+    mean: Py<PyArrayDyn<f32>>,
+    max: Option<Py<PyArrayDyn<f32>>>,
+    voxels: Option<Py<PyArrayDyn<f32>>>,
+    grid_shape: (u64, u64, u64),
+}
 
-/// Voxelize `(N, F)` float32 points; returns (point_voxel, coords, batch, counts, mean,
-/// max or None, padded or None).
+#[pyclass(frozen, get_all, module = "coocc._native")]
+struct KnnResult {
+    indices: Py<PyArrayDyn<i64>>,
+    distances: Py<PyArrayDyn<f32>>,
+}
+
+#[pyclass(frozen, get_all, module = "coocc._native")]
+struct RaySamplesResult {
+    depths: Py<PyArrayDyn<f32>>,
+    points: Py<PyArrayDyn<f32>>,
+    deltas: Py<PyArrayDyn<f32>>,
+    directions: Py<PyArrayDyn<f32>>,
+    depth_to_distance: Py<PyArrayDyn<f32>>,
+    origins: Py<PyArrayDyn<f32>>,
+    valid: Option<Py<PyArrayDyn<bool>>>,
+    grid: Option<Py<PyArrayDyn<f32>>>,
+}
+
+#[pyclass(frozen, get_all, module = "coocc._native")]
+struct RaycastResult {
+    distance: Py<PyArrayDyn<f32>>,
+    label: Py<PyArrayDyn<u8>>,
+    voxel: Py<PyArrayDyn<i32>>,
+    face: Py<PyArrayDyn<i8>>,
+}
+
+#[pyclass(frozen, get_all, module = "coocc._native")]
+struct ArgsortResult {
+    indices: Py<PyArrayDyn<i64>>,
+}
+
+/// Voxelize `(N, F)` float32 points.
 #[pyfunction]
 #[pyo3(signature = (points, voxel_size, pc_range, batch=None, max_points=None, max_voxels=None, with_max=false))]
 #[allow(clippy::too_many_arguments)]
@@ -119,9 +173,9 @@ fn voxelize<'py>(
     max_points: Option<usize>,
     max_voxels: Option<usize>,
     with_max: bool,
-) -> PyResult<VoxelizeOut<'py>> {
+) -> PyResult<VoxelizeResult> {
     if points.ndim() != 2 {
-        return Err(PyValueError::new_err(format!(
+        return Err(invalid(format!(
             "argument 'points': expected shape (n, f), got {:?}",
             points.shape()
         )));
@@ -140,22 +194,24 @@ fn voxelize<'py>(
         max_voxels,
         with_max,
     };
-    let v = detached(py, || {
+    let (v, dims) = detached(py, || {
         let grid = VoxelGrid::new(voxel_size, pc_range)?;
-        voxel::voxelize(pts, f, &grid, b, &options)
+        Ok((voxel::voxelize(pts, f, &grid, b, &options)?, grid.dims))
     })?;
     let m = v.counts.len();
-    Ok((
-        array(py, &[v.point_voxel.len()], v.point_voxel)?,
-        array(py, &[m, 3], v.coords)?,
-        array(py, &[m], v.batch)?,
-        array(py, &[m], v.counts)?,
-        array(py, &[m, f], v.mean)?,
-        v.max.map(|x| array(py, &[m, f], x)).transpose()?,
-        v.padded
+    Ok(VoxelizeResult {
+        point_voxel: array(py, &[v.point_voxel.len()], v.point_voxel)?,
+        coords: array(py, &[m, 3], v.coords)?,
+        batch: array(py, &[m], v.batch)?,
+        counts: array(py, &[m], v.counts)?,
+        mean: array(py, &[m, f], v.mean)?,
+        max: v.max.map(|x| array(py, &[m, f], x)).transpose()?,
+        voxels: v
+            .padded
             .map(|x| array(py, &[m, max_points.unwrap_or(0), f], x))
             .transpose()?,
-    ))
+        grid_shape: (dims[0], dims[1], dims[2]),
+    })
 }
 
 fn parse_backend(name: &str) -> PyResult<Backend> {
@@ -165,16 +221,14 @@ fn parse_backend(name: &str) -> PyResult<Backend> {
         "kdtree" => Backend::KdTree,
         "bruteforce" => Backend::BruteForce,
         other => {
-            return Err(PyValueError::new_err(format!(
+            return Err(invalid(format!(
                 "argument 'backend': unknown backend {other:?}; choose 'auto', 'grid', 'kdtree' or 'bruteforce'"
             )))
         }
     })
 }
 
-type KnnOut<'py> = (Bound<'py, PyArrayDyn<i64>>, Bound<'py, PyArrayDyn<f32>>);
-
-/// Exact radius KNN; returns ((Q, k) int64 indices, (Q, k) float32 distances).
+/// Exact radius KNN: (Q, k) int64 indices and (Q, k) float32 distances.
 #[pyfunction]
 #[pyo3(signature = (queries, refs, k, radius, query_batch=None, ref_batch=None, backend="auto", cell_size=None))]
 #[allow(clippy::too_many_arguments)]
@@ -188,7 +242,7 @@ fn knn_radius<'py>(
     ref_batch: Option<PyReadonlyArrayDyn<'py, i64>>,
     backend: &str,
     cell_size: Option<f32>,
-) -> PyResult<KnnOut<'py>> {
+) -> PyResult<KnnResult> {
     let backend = parse_backend(backend)?;
     require_shape("queries", &queries, 2, &[3])?;
     require_shape("refs", &refs, 2, &[3])?;
@@ -213,25 +267,13 @@ fn knn_radius<'py>(
     };
     let out = detached(py, || knn_core::knn_radius(q, r, qb, rb, &params))?;
     let nq = queries.shape()[0];
-    Ok((
-        array(py, &[nq, k], out.indices)?,
-        array(py, &[nq, k], out.distances)?,
-    ))
+    Ok(KnnResult {
+        indices: array(py, &[nq, k], out.indices)?,
+        distances: array(py, &[nq, k], out.distances)?,
+    })
 }
 
-type RaysOut<'py> = (
-    Bound<'py, PyArrayDyn<f32>>,
-    Bound<'py, PyArrayDyn<f32>>,
-    Bound<'py, PyArrayDyn<f32>>,
-    Bound<'py, PyArrayDyn<f32>>,
-    Bound<'py, PyArrayDyn<f32>>,
-    Bound<'py, PyArrayDyn<f32>>,
-    Option<Bound<'py, PyArrayDyn<bool>>>,
-    Option<Bound<'py, PyArrayDyn<f32>>>,
-);
-
-/// Ray samples for `(N, 3, 3)` intrinsics and `(N, 4, 4)` cam_to_lidar; returns
-/// (depths, points, deltas, directions, depth_to_distance, origins, valid, grid).
+/// Ray samples for `(N, 3, 3)` intrinsics and `(N, 4, 4)` cam_to_lidar.
 #[pyfunction]
 #[pyo3(signature = (intrinsics, cam_to_lidar, image_size, downsample, n_samples, near, far, post_transform=None, pc_range=None, with_grid=false))]
 #[allow(clippy::too_many_arguments)]
@@ -247,7 +289,7 @@ fn ray_samples<'py>(
     post_transform: Option<PyReadonlyArrayDyn<'py, f32>>,
     pc_range: Option<[f64; 6]>,
     with_grid: bool,
-) -> PyResult<RaysOut<'py>> {
+) -> PyResult<RaySamplesResult> {
     require_shape("intrinsics", &intrinsics, 3, &[3, 3])?;
     require_shape("cam_to_lidar", &cam_to_lidar, 3, &[4, 4])?;
     let k = slice_of("intrinsics", &intrinsics)?;
@@ -275,42 +317,36 @@ fn ray_samples<'py>(
         out.rays_hw[1],
         out.n_samples,
     ];
-    Ok((
-        array(py, &[s], out.depths)?,
-        array(py, &[n, h, w, s, 3], out.points)?,
-        array(py, &[n, h, w, s], out.deltas)?,
-        array(py, &[n, h, w, 3], out.directions)?,
-        array(py, &[n, h, w], out.depth_to_distance)?,
-        array(py, &[n, h, w, 3], out.origins)?,
-        out.valid.map(|v| array(py, &[n, h, w, s], v)).transpose()?,
-        out.grid
+    Ok(RaySamplesResult {
+        depths: array(py, &[s], out.depths)?,
+        points: array(py, &[n, h, w, s, 3], out.points)?,
+        deltas: array(py, &[n, h, w, s], out.deltas)?,
+        directions: array(py, &[n, h, w, 3], out.directions)?,
+        depth_to_distance: array(py, &[n, h, w], out.depth_to_distance)?,
+        origins: array(py, &[n, h, w, 3], out.origins)?,
+        valid: out.valid.map(|v| array(py, &[n, h, w, s], v)).transpose()?,
+        grid: out
+            .grid
             .map(|g| array(py, &[n, h, w, s, 3], g))
             .transpose()?,
-    ))
+    })
 }
 
-type RaycastOut<'py> = (
-    Bound<'py, PyArrayDyn<f32>>,
-    Bound<'py, PyArrayDyn<u8>>,
-    Bound<'py, PyArrayDyn<i32>>,
-    Bound<'py, PyArrayDyn<i8>>,
-);
-
 /// First solid voxel along each ray of an `(X, Y, Z)` uint8 label volume whose grid
-/// starts at `origin` with `voxel_size`; returns (distance, label, voxel, face).
+/// starts at `grid_origin` with `voxel_size`.
 #[pyfunction]
-#[pyo3(signature = (labels, origin, voxel_size, origins, directions, max_distance=f32::INFINITY))]
+#[pyo3(signature = (labels, grid_origin, voxel_size, origins, directions, max_distance=f32::INFINITY))]
 fn raycast<'py>(
     py: Python<'py>,
     labels: PyReadonlyArrayDyn<'py, u8>,
-    origin: [f64; 3],
+    grid_origin: [f64; 3],
     voxel_size: [f64; 3],
     origins: PyReadonlyArrayDyn<'py, f32>,
     directions: PyReadonlyArrayDyn<'py, f32>,
     max_distance: f32,
-) -> PyResult<RaycastOut<'py>> {
+) -> PyResult<RaycastResult> {
     if labels.ndim() != 3 {
-        return Err(PyValueError::new_err(format!(
+        return Err(invalid(format!(
             "argument 'labels': expected shape (X, Y, Z), got {:?}",
             labels.shape()
         )));
@@ -322,16 +358,16 @@ fn raycast<'py>(
     let o = slice_of("origins", &origins)?;
     let d = slice_of("directions", &directions)?;
     let hits = detached(py, || {
-        let vol = LabelVolume::new(l, dims, origin, voxel_size)?;
+        let vol = LabelVolume::new(l, dims, grid_origin, voxel_size)?;
         raycast_core::raycast(&vol, o, d, max_distance)
     })?;
     let n = origins.shape()[0];
-    Ok((
-        array(py, &[n], hits.distance)?,
-        array(py, &[n], hits.label)?,
-        array(py, &[n, 3], hits.voxel)?,
-        array(py, &[n], hits.face)?,
-    ))
+    Ok(RaycastResult {
+        distance: array(py, &[n], hits.distance)?,
+        label: array(py, &[n], hits.label)?,
+        voxel: array(py, &[n, 3], hits.voxel)?,
+        face: array(py, &[n], hits.face)?,
+    })
 }
 
 /// Per row of a (R, N) float32 array, the column indices (int64) by descending value,
@@ -340,9 +376,9 @@ fn raycast<'py>(
 fn argsort_descending<'py>(
     py: Python<'py>,
     values: PyReadonlyArrayDyn<'py, f32>,
-) -> PyResult<Bound<'py, PyArrayDyn<i64>>> {
+) -> PyResult<ArgsortResult> {
     if values.ndim() != 2 {
-        return Err(PyValueError::new_err(format!(
+        return Err(invalid(format!(
             "argument 'values': expected shape (R, N), got {:?}",
             values.shape()
         )));
@@ -350,7 +386,9 @@ fn argsort_descending<'py>(
     let (rows, cols) = (values.shape()[0], values.shape()[1]);
     let v = slice_of("values", &values)?;
     let order = detached(py, || coocc_kernels::sort::argsort_rows_descending(v, cols))?;
-    array(py, &[rows, cols], order)
+    Ok(ArgsortResult {
+        indices: array(py, &[rows, cols], order)?,
+    })
 }
 
 /// Address of the buffer a kernel would read from `arr` (tests check it is the
@@ -368,6 +406,19 @@ fn num_threads() -> usize {
 
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add(
+        "InvalidArgumentError",
+        m.py().get_type::<InvalidArgumentError>(),
+    )?;
+    m.add(
+        "RequestTooLargeError",
+        m.py().get_type::<RequestTooLargeError>(),
+    )?;
+    m.add_class::<VoxelizeResult>()?;
+    m.add_class::<KnnResult>()?;
+    m.add_class::<RaySamplesResult>()?;
+    m.add_class::<RaycastResult>()?;
+    m.add_class::<ArgsortResult>()?;
     m.add_function(wrap_pyfunction!(voxelize, m)?)?;
     m.add_function(wrap_pyfunction!(knn_radius, m)?)?;
     m.add_function(wrap_pyfunction!(ray_samples, m)?)?;

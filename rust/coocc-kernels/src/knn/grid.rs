@@ -15,7 +15,8 @@ use super::{
 };
 use crate::alloc::{advised_vec, collect_advised};
 use crate::error::{KernelError, Result};
-use crate::sort::{argsort_keys, sort_keys, SharedMut, Sorted};
+use crate::output::SharedMut;
+use crate::sort::{argsort_keys, sort_keys, Sorted};
 
 /// Relative slack when pruning by bounds, covering f32 rounding of distances.
 const SLACK: f64 = 1e-5;

@@ -14,7 +14,7 @@ use rayon::prelude::*;
 
 use crate::alloc::filled;
 use crate::error::{require_finite, require_rows, KernelError, Result};
-use crate::sort::SharedMut;
+use crate::output::SharedMut;
 
 /// Which search structure to use. All give identical results.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
