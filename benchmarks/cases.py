@@ -1,4 +1,4 @@
-"""Inputs of the DESIGN §5 benchmark cases, shared by the benchmarks and the tests.
+"""Inputs of the docs/design.md §5 benchmark cases, shared by the benchmarks and the tests.
 
 Voxel coordinates are produced the way the pipeline produces them (``nonzero`` of an
 occupancy volume, i.e. sorted), optionally shuffled; LiDAR points come in scan order
@@ -97,7 +97,7 @@ def lidar_sweeps(
 
 def nuscenes_like_rig(n_cams: int = 6):
     """(N, 3, 3) intrinsics and (N, 4, 4) cam_to_lidar of the nuScenes-like rig at
-    1600×900 (DESIGN §4): the synthetic sensors' rig, as arrays."""
+    1600×900 (docs/design.md §4): the synthetic sensors' rig, as arrays."""
     from coocc.synth.sensors import nuscenes_rig
 
     cams = nuscenes_rig(1.0)[:n_cams]

@@ -2,8 +2,8 @@
 paper's two nuScenes settings, next to the paper's numbers on one A40 (0.45 s / 10.75 GB
 at R50 256×704, 0.58 s / 11.78 GB at R101 896×1600), in fp32 and under AMP.
 
-Run on a CUDA machine: ``python -m benchmarks.gpu --json bench-results/gpu.json`` (about
-two minutes on an H100), or ``make bench-gpu``, which also runs the ``gpu``-marked tests.
+Run on a CUDA machine: ``python -m benchmarks.gpu --json bench-results/gpu.json``, or
+``make bench-gpu``, which also runs the ``gpu``-marked tests.
 ``--device cpu --presets tiny-synth`` runs the same code path on a CPU.
 """
 
@@ -22,6 +22,7 @@ from rich.table import Table
 from tests.model_batches import random_batch
 
 from coocc.config import load_config
+from coocc.data.batch import to_device
 from coocc.models.coocc import CoOcc
 
 PAPER = {"nusc-r50-256x704": (0.45, 10.75), "nusc-r101-896x1600": (0.58, 11.78)}
@@ -32,11 +33,11 @@ def measure(preset: str, device: torch.device, amp: bool, repeats: int) -> dict[
     torch.manual_seed(0)
     model = CoOcc(cfg).to(device).eval()
     batch = random_batch(cfg, 1, cfg.camera.image_size, n_points=34_000)
-    batch = {k: v.to(device) for k, v in batch.items() if k != "occupancy"}
+    batch = to_device(batch, device)
 
     def run() -> None:
         with torch.no_grad(), torch.autocast(device.type, enabled=amp):
-            model(batch)["logits"].argmax(1)
+            model(batch).logits.argmax(1)
         if device.type == "cuda":
             torch.cuda.synchronize()
 

@@ -1,4 +1,4 @@
-"""coocc.ops against its peers on the DESIGN §5 cases, in one process.
+"""coocc.ops against its peers on the docs/design.md §5 cases, in one process.
 
 Run: ``make bench`` (or ``python -m benchmarks.kernels [--json PATH] [--quick]``).
 Every row is a median wall time; ratios are peer time / coocc time measured in this same
@@ -587,7 +587,7 @@ def print_report(report: Report) -> None:
             row.job, row.case, row.impl, f"{row.median_ms:.2f}", ratio, row.agrees, row.note
         )
     console.print(table)
-    targets = Table(title="targets (issue 2)")
+    targets = Table(title="targets")
     for col in ("target", "measured", "met"):
         targets.add_column(col)
     for t in report.targets:

@@ -45,12 +45,12 @@ _PROBE = textwrap.dedent(
         cfg = load_config("tiny-synth")
         model = CoOcc(cfg).train()
         batch = random_batch(cfg, 2, (128, 224))
-        model(batch)["loss"].backward()  # warm-up
+        model.loss(model(batch), batch)["loss"].backward()  # warm-up
         base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         t = time.perf_counter()
         for _ in range(2):
             model.zero_grad()
-            model(batch)["loss"].backward()
+            model.loss(model(batch), batch)["loss"].backward()
         elapsed = (time.perf_counter() - t) / 2
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     print(json.dumps({"seconds": elapsed, "peak_gb": peak / 1e6, "added_gb": (peak - base) / 1e6}))

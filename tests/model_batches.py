@@ -7,6 +7,7 @@ import torch
 from benchmarks.cases import lidar_sweeps, nuscenes_like_rig
 
 from coocc.config import CoOccConfig
+from coocc.data.batch import Batch
 from coocc.synth.sensors import kitti_camera
 
 
@@ -16,7 +17,7 @@ def random_batch(
     image_hw: tuple[int, int],
     n_points: int = 20_000,
     seed: int = 0,
-) -> dict:
+) -> Batch:
     g = torch.Generator().manual_seed(seed)
     if cfg.grid.dataset == "kitti":
         cam = kitti_camera(1.0)
@@ -40,14 +41,18 @@ def random_batch(
     occ[occ > 3] = 0  # mostly free, as real scenes
     depth = torch.zeros(batch_size, n, h, w)
     depth[:, :, h // 2 :, :: max(1, w // 40)] = 10.0
-    return {
-        "images": torch.randn(batch_size, n, 3, h, w, generator=g),
-        "images_raw": torch.rand(batch_size, n, 3, h, w, generator=g),
-        "intrinsics": torch.from_numpy(np.broadcast_to(k, (batch_size, n, 3, 3)).copy()),
-        "post_transform": torch.from_numpy(np.broadcast_to(post, (batch_size, n, 3, 3)).copy()),
-        "cam_to_lidar": torch.from_numpy(np.broadcast_to(t, (batch_size, n, 4, 4)).copy()),
-        "points": pts.repeat(batch_size, 1),
-        "points_batch": torch.arange(batch_size).repeat_interleave(len(pts)),
-        "depth": depth,
-        "occupancy": occ,
-    }
+    intrinsics = torch.from_numpy(np.broadcast_to(k, (batch_size, n, 3, 3)).copy())
+    post_transform = torch.from_numpy(np.broadcast_to(post, (batch_size, n, 3, 3)).copy())
+    return Batch(
+        images=torch.randn(batch_size, n, 3, h, w, generator=g),
+        images_raw=torch.rand(batch_size, n, 3, h, w, generator=g),
+        intrinsics=intrinsics,
+        post_transform=post_transform,
+        projection=post_transform @ intrinsics,
+        cam_to_lidar=torch.from_numpy(np.broadcast_to(t, (batch_size, n, 4, 4)).copy()),
+        points=pts.repeat(batch_size, 1),
+        points_batch=torch.arange(batch_size).repeat_interleave(len(pts)),
+        depth=depth,
+        occupancy=occ,
+        meta=[{"token": f"random{b}"} for b in range(batch_size)],
+    )

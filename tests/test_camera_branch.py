@@ -19,7 +19,12 @@ def test_camera_branch_forward_backward_every_parameter():
     k, t = nuscenes_like_rig(2)
     scale = torch.diag(torch.tensor([0.08, 0.08, 1.0])).expand(1, 2, 3, 3)  # 1600x900 → 128x72
     branch = CameraBranch(
-        "resnet18", 16, 8, (2.0, 42.0, 2.0), 2.0, (-40.0, -40.0, -4.0, 40.0, 40.0, 4.0)
+        backbone="resnet18",
+        fpn_channels=16,
+        channels=8,
+        depth_bins=(2.0, 42.0, 2.0),
+        voxel_size=2.0,
+        pc_range=(-40.0, -40.0, -4.0, 40.0, 40.0, 4.0),
     )
     images = torch.randn(1, 2, 3, 64, 128)
     vol, logits = branch(images, torch.from_numpy(k)[None], scale, torch.from_numpy(t)[None])

@@ -6,7 +6,8 @@ import torch
 
 from coocc.data import DataFormatError
 from coocc.data.augment import ImageAug
-from coocc.data.datasets import AugConfig, NuScenesOccupancy, SemanticKittiSSC, collate
+from coocc.data.batch import collate
+from coocc.data.datasets import AugConfig, NuScenesOccupancy, SemanticKittiSSC
 from coocc.data.geometry import project_points
 from coocc.synth.presets import preset
 from coocc.synth.sample import make_sample

@@ -5,6 +5,8 @@ import numpy as np
 import pytest
 import torch
 
+from coocc.config import GridConfig
+from coocc.data.labels import IGNORE
 from coocc.evaluation import ColumnModeBaseline, Evaluator, perturb_batch_calibration, range_masks
 
 
@@ -14,7 +16,7 @@ def naive_iou(pred, gt, k, mask):
     for c in range(1, k):
         tp = fp = fn = 0
         for p, g, m in zip(pred.ravel(), gt.ravel(), mask.ravel(), strict=True):
-            if not m or g == 255:
+            if not m or g == IGNORE:
                 continue
             tp += p == c and g == c
             fp += p == c and g != c
@@ -23,7 +25,7 @@ def naive_iou(pred, gt, k, mask):
             ious.append(tp / (tp + fp + fn))
     occ_tp = occ_fp = occ_fn = 0
     for p, g, m in zip(pred.ravel(), gt.ravel(), mask.ravel(), strict=True):
-        if not m or g == 255:
+        if not m or g == IGNORE:
             continue
         occ_tp += p > 0 and g > 0
         occ_fp += p > 0 and g == 0
@@ -49,17 +51,27 @@ def test_evaluator_matches_naive_loops_with_ignore_and_boxes():
     rng = np.random.default_rng(3)
     shape = (12, 10, 4)
     gt = rng.integers(0, 5, (2, *shape)).astype(np.uint8)
-    gt[rng.random(gt.shape) < 0.1] = 255
+    gt[rng.random(gt.shape) < 0.1] = IGNORE
     pred = np.where(rng.random(gt.shape) < 0.6, gt, rng.integers(0, 5, gt.shape)).astype(np.uint8)
-    pred[gt == 255] = rng.integers(0, 5, int((gt == 255).sum()))  # never counted
+    pred[gt == IGNORE] = rng.integers(0, 5, int((gt == IGNORE).sum()))  # never counted
     ev = Evaluator(4, shape, 1.0, (-6, -5, 0, 6, 5, 4))
     ev.update(torch.from_numpy(pred), torch.from_numpy(gt))
     res = ev.results()
     for name, mask in [("all", np.ones(shape, bool)), *ev.masks.items()]:
         m = np.broadcast_to(mask, gt.shape)
         miou, iou = naive_iou(pred, gt, 5, m)
-        assert res[name]["miou"] == pytest.approx(miou) and res[name]["iou"] == pytest.approx(iou)
-    assert res["all"]["voxels"] == int((gt != 255).sum())
+        assert res[name]["miou"] == pytest.approx(miou)
+        assert res[name]["geometry_iou"] == pytest.approx(iou)
+    assert res["all"]["voxels"] == int((gt != IGNORE).sum())
+
+
+def test_evaluator_for_grid_takes_the_config_grid():
+    grid = GridConfig(pc_range=(0.0, -4.0, -1.0, 8.0, 4.0, 1.0), occ_voxel_size=1.0, num_classes=3)
+    ev = Evaluator.for_grid(grid)
+    ref = Evaluator(3, (8, 8, 2), 1.0, grid.pc_range)
+    assert ev.num_classes == 3 and list(ev.masks) == list(ref.masks) == ["2m", "4m", "8m"]
+    for name, mask in ref.masks.items():
+        np.testing.assert_array_equal(ev.masks[name], mask)
 
 
 def test_empty_classes_are_left_out_of_the_mean():
@@ -76,14 +88,14 @@ def test_empty_classes_are_left_out_of_the_mean():
 def test_column_mode_baseline_is_the_per_voxel_mode():
     rng = np.random.default_rng(0)
     grids = [rng.integers(0, 4, (5, 4, 3)).astype(np.uint8) for _ in range(7)]
-    grids[0][0, 0, 0] = 255
+    grids[0][0, 0, 0] = IGNORE
     base = ColumnModeBaseline(3, (5, 4, 3))
     for g in grids:
         base.add(g)
     got = base.prediction()
     stack = np.stack(grids)
     for idx in np.ndindex(5, 4, 3):
-        values = [v for v in stack[(slice(None), *idx)] if v != 255]
+        values = [v for v in stack[(slice(None), *idx)] if v != IGNORE]
         counts = np.bincount(values, minlength=4)
         assert got[idx] == int(np.argmax(counts))  # ties → the lower label
 

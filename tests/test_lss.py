@@ -46,7 +46,14 @@ def test_splat_equals_a_loop():
 
 def test_view_transform_shapes_and_gradients():
     k, t = nuscenes_like_rig(2)
-    lss = LSSViewTransform(16, 8, (2.0, 30.0, 1.0), 16, 1.0, (-30.0, -30.0, -3.0, 30.0, 30.0, 3.0))
+    lss = LSSViewTransform(
+        in_channels=16,
+        channels=8,
+        depth_bins=(2.0, 30.0, 1.0),
+        stride=16,
+        voxel_size=1.0,
+        pc_range=(-30.0, -30.0, -3.0, 30.0, 30.0, 3.0),
+    )
     feats = torch.randn(1, 2, 16, 8, 12, requires_grad=True)
     post = torch.eye(3).expand(1, 2, 3, 3) * torch.tensor([0.1, 0.1, 1.0])[:, None]
     vol, logits = lss(feats, torch.from_numpy(k)[None], post, torch.from_numpy(t)[None])

@@ -5,7 +5,8 @@ import pytest
 import torch
 
 from coocc.config import load_config
-from coocc.data.datasets import AugConfig, NuScenesOccupancy, collate
+from coocc.data.batch import collate
+from coocc.data.datasets import AugConfig, NuScenesOccupancy
 from coocc.models.coocc import CoOcc
 from coocc.synth.presets import preset
 from coocc.synth.sample import make_sample
@@ -38,13 +39,15 @@ def test_tiny_model_trains_every_parameter(batch, overrides):
     model = CoOcc(cfg)
     model.train()
     out = model(batch)
-    assert out["logits"].shape == (2, 17, 200, 200, 16)
-    assert torch.isfinite(out["loss"])
+    losses = model.loss(out, batch)
+    assert out.logits.shape == (2, 17, 200, 200, 16)
+    assert torch.isfinite(losses["loss"])
     if cfg.camera.enabled:
-        assert "loss_depth_net" in out and "loss_render_colour" in out
-    out["loss"].backward()
+        assert "loss_depth_net" in losses and "loss_render_colour" in losses
+    losses["loss"].backward()
     missing = [n for n, p in model.named_parameters() if p.grad is None]
     assert not missing, missing
     model.eval()
     with torch.no_grad():
-        assert set(model(batch)) == {"logits"}
+        inference = model(batch)
+        assert inference.render_colour is None and inference.render_depth is None

@@ -7,11 +7,10 @@ removes; the total is reported alongside.
 
 Images at tiny-synth's own 128×224: at 64×112 the stride-16 camera features are 4×7 cells
 per camera and the far ground classes (other_flat vs terrain beyond 30 m) carry no signal
-to fit. MonoScene's scene-class affinity terms (sem_scal, geo_scal) speed the fit up
-about threefold. Measured (2026-12-13, 2-core VM): mIoU 0.904 and CE + Lovasz 3.74 → 0.16
-at step 425 of 600 (about 15 min); manmade (0.63) and vegetation (0.40) come last: the
-free children of part-wall and part-bush coarse voxels are predicted as the heavily
-weighted class until the sample is memorised.
+to fit. MonoScene's scene-class affinity terms (sem_scal, geo_scal) speed the fit up.
+Manmade and vegetation come last: the free children of part-wall and part-bush coarse
+voxels are predicted as the heavily weighted class until the sample is memorised.
+Measured runs: docs/results/overfit.md.
 """
 
 import numpy as np
@@ -19,7 +18,9 @@ import pytest
 import torch
 
 from coocc.config import load_config
-from coocc.data.datasets import AugConfig, NuScenesOccupancy, collate
+from coocc.data.batch import collate
+from coocc.data.datasets import AugConfig, NuScenesOccupancy
+from coocc.data.labels import IGNORE
 from coocc.losses import inverse_log_frequency
 from coocc.metrics import ConfusionMatrix
 from coocc.models.coocc import CoOcc
@@ -43,7 +44,7 @@ def overfit(tmp_path, max_steps: int, lr: float, overrides=OVERRIDES, check_ever
     ds = NuScenesOccupancy(tmp_path / "index_train.json", sweeps=1, aug=aug)
     batch = collate([ds[0]])
     occ = batch["occupancy"].flatten().long()
-    weights = inverse_log_frequency(torch.bincount(occ[occ != 255], minlength=17))
+    weights = inverse_log_frequency(torch.bincount(occ[occ != IGNORE], minlength=17))
     model = CoOcc(cfg, class_weights=weights)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=0.01)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, lr, total_steps=max_steps, pct_start=0.1)
@@ -51,7 +52,7 @@ def overfit(tmp_path, max_steps: int, lr: float, overrides=OVERRIDES, check_ever
     history = []
     for step in range(1, max_steps + 1):
         model.train()
-        out = model(batch)
+        out = model.loss(model(batch), batch)
         opt.zero_grad()
         out["loss"].backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
@@ -62,7 +63,7 @@ def overfit(tmp_path, max_steps: int, lr: float, overrides=OVERRIDES, check_ever
         if step % check_every == 0 or step == max_steps:
             model.eval()
             with torch.no_grad():
-                pred = model(batch)["logits"].argmax(1)
+                pred = model(batch).logits.argmax(1)
             cm = ConfusionMatrix(16)
             cm.update(pred, batch["occupancy"])
             history.append(

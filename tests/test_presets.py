@@ -15,9 +15,10 @@ def test_preset_forward_backward_every_parameter(name):
     cfg = load_config(name, ["render.n_samples=16"])
     model = CoOcc(cfg).train()
     hw = (64, 208) if cfg.grid.dataset == "kitti" else (64, 176)
-    out = model(random_batch(cfg, 1, hw))
-    assert out["logits"].shape == (1, cfg.grid.num_classes + 1, *cfg.grid.occ_shape)
-    out["loss"].backward()
+    batch = random_batch(cfg, 1, hw)
+    out = model(batch)
+    assert out.logits.shape == (1, cfg.grid.num_classes + 1, *cfg.grid.occ_shape)
+    model.loss(out, batch)["loss"].backward()
     missing = [n for n, p in model.named_parameters() if p.grad is None]
     assert not missing, missing
 
@@ -26,6 +27,6 @@ def test_preset_forward_backward_every_parameter(name):
 def test_tiny_preset_at_batch_two():
     cfg = load_config("tiny-synth")
     model = CoOcc(cfg).train()
-    out = model(random_batch(cfg, 2, (128, 224)))
-    out["loss"].backward()
+    batch = random_batch(cfg, 2, (128, 224))
+    model.loss(model(batch), batch)["loss"].backward()
     assert not [n for n, p in model.named_parameters() if p.grad is None]

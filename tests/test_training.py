@@ -89,7 +89,7 @@ def test_cli_train_eval_predict_viz(data: Path, tmp_path: Path) -> None:
     assert "mIoU" in out.stdout and "driveable_surface" in out.stdout
     res = json.loads(report.read_text())
     for key in ("all", "25m", "50m", "100m"):
-        assert 0.0 <= res["model"][key]["iou"] <= 1.0
+        assert 0.0 <= res["model"][key]["geometry_iou"] <= 1.0
     assert set(res["model"]["all"]["per_class"]) >= {"car", "vegetation"}
     assert res["baseline"]["all"]["voxels"] == 200 * 200 * 16
 

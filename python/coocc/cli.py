@@ -30,18 +30,25 @@ def miscalib_options(what: str) -> Callable[[Callable[..., Any]], Callable[..., 
 
 
 class _Group(click.Group):
-    """Turns coocc's own errors (bad config, data, checkpoint) into a one-line message
-    and exit status 1 instead of a traceback."""
+    """Turns coocc's own errors (bad config, data, checkpoint, device) into a one-line
+    message and exit status 1 instead of a traceback."""
 
     def invoke(self, ctx: click.Context) -> object:
         from coocc.config import ConfigError
         from coocc.data.errors import DataFormatError
+        from coocc.distributed import DeviceError
         from coocc.training.checkpoint import CheckpointError
         from coocc.training.trainer import TrainingStoppedError
 
         try:
             return super().invoke(ctx)
-        except (ConfigError, DataFormatError, CheckpointError, TrainingStoppedError) as e:
+        except (
+            ConfigError,
+            DataFormatError,
+            CheckpointError,
+            DeviceError,
+            TrainingStoppedError,
+        ) as e:
             raise click.ClickException(str(e)) from None
 
 
@@ -178,7 +185,7 @@ def nuscenes_index(
 ) -> None:
     """Build coocc's JSON sample index (versioned, safe) for a nuScenes-layout dataset."""
     from coocc.data.formats.nuscenes_index import save_index
-    from coocc.data.nuscenes_tables import build_index, index_from_infos_pickle
+    from coocc.data.nuscenes_tables import build_index, index_from_infos_pickle, official_split
 
     if from_infos_pickle is not None:
         if not allow_pickle:
@@ -195,7 +202,12 @@ def nuscenes_index(
         if scenes_file is not None:
             scenes = [ln.strip() for ln in scenes_file.read_text().splitlines() if ln.strip()]
         elif split != "all":
-            scenes = official_split(split)
+            try:
+                scenes = official_split(split)
+            except ImportError as e:
+                raise click.UsageError(f"--split: {e}, or pass --scenes-file") from None
+            except ValueError as e:
+                raise click.UsageError(f"--split: {e}") from None
         index = build_index(
             dataroot,
             version,
@@ -261,10 +273,11 @@ def train(
 ) -> None:
     """Train a model (alone, or under torchrun --nproc_per_node=N for DDP)."""
     from coocc.config import load_config
+    from coocc.distributed import resolve_device, teardown
     from coocc.evaluation import class_names, results_table
-    from coocc.training.distributed import teardown
     from coocc.training.trainer import Trainer
 
+    resolve_device(device)  # a device error before anything is read (each rank sets its own)
     cfg = load_config(config, overrides)
     try:
         trainer = Trainer(
@@ -307,57 +320,34 @@ def eval_cmd(
     """Score a checkpoint on a split: per-class IoU, mIoU, geometry IoU, range boxes."""
     import json
 
-    import torch
-
     from coocc.data.build import open_dataset
-    from coocc.data.datasets import collate
-    from coocc.evaluation import Evaluator, class_names, evaluate, results_table
+    from coocc.distributed import resolve_device
+    from coocc.evaluation import class_names, results_table, score_baseline, score_model
     from coocc.predict import load_model
 
-    dev = torch.device("cuda" if device != "cpu" and torch.cuda.is_available() else "cpu")
+    dev = resolve_device(device)
     cfg, model = load_model(ckpt, config=config, device=dev)
     ds = open_dataset(data, split, cfg, train=False)
-    g = cfg.grid
-    names = class_names(g.dataset)
-    evaluator = Evaluator(g.num_classes, g.occ_shape, g.occ_voxel_size, g.pc_range)
-    batches = (collate([ds[i]]) for i in range(len(ds)))
-    evaluate(model, batches, evaluator, dev, amp=cfg.optim.amp,
-             miscalib=(miscalib_rot, miscalib_trans), seed=seed)  # fmt: skip
-    results = {"model": evaluator.results(names=names)}
-    console.print(results_table(results["model"], names, f"{ckpt} on {split} ({len(ds)} samples)"))
+    names = class_names(cfg.grid.dataset)
+    model_results = score_model(
+        model, ds, cfg, dev, miscalib=(miscalib_rot, miscalib_trans), seed=seed
+    )
+    results: dict[str, object] = {"model": model_results}
+    console.print(results_table(model_results, names, f"{ckpt} on {split} ({len(ds)} samples)"))
     if baseline_split:
-        results["baseline"] = score_baseline(data, baseline_split, split, cfg)
-        console.print(results_table(results["baseline"], names, "trivial baseline"))
-        m, b = results["model"]["all"], results["baseline"]["all"]
+        baseline_results = score_baseline(data, baseline_split, split, cfg)
+        results["baseline"] = baseline_results
+        console.print(results_table(baseline_results, names, "trivial baseline"))
+        m, b = model_results["all"], baseline_results["all"]
         console.print(
-            f"model: mIoU {100 * m['miou']:.1f} / IoU {100 * m['iou']:.1f}   trivial baseline: "
-            f"mIoU {100 * b['miou']:.1f} / IoU {100 * b['iou']:.1f}"
+            f"model: mIoU {100 * m['miou']:.1f} / IoU {100 * m['geometry_iou']:.1f}   "
+            f"trivial baseline: mIoU {100 * b['miou']:.1f} / IoU {100 * b['geometry_iou']:.1f}"
         )
     results["miscalibration"] = {"rot_deg": miscalib_rot, "trans_cm": miscalib_trans}
     if json_out is not None:
         json_out.parent.mkdir(parents=True, exist_ok=True)
         json_out.write_text(json.dumps(results, indent=2))
         console.print(f"wrote {json_out}")
-
-
-def score_baseline(data: Path, fit_split: str, eval_split: str, cfg: object) -> dict[str, object]:
-    """The trivial baseline (per-voxel most frequent training label) scored on a split."""
-    from coocc.config import CoOccConfig
-    from coocc.data.build import open_dataset
-    from coocc.evaluation import ColumnModeBaseline, Evaluator, class_names
-
-    assert isinstance(cfg, CoOccConfig)
-    g = cfg.grid
-    fit = open_dataset(data, fit_split, cfg, train=False)
-    baseline = ColumnModeBaseline(g.num_classes, g.occ_shape)
-    for i in range(len(fit)):
-        baseline.add(fit.occupancy(i))
-    guess = baseline.prediction()
-    target = open_dataset(data, eval_split, cfg, train=False)
-    evaluator = Evaluator(g.num_classes, g.occ_shape, g.occ_voxel_size, g.pc_range)
-    for i in range(len(target)):
-        evaluator.update(guess, target.occupancy(i))
-    return evaluator.results(names=class_names(g.dataset))
 
 
 @main.command()
@@ -369,12 +359,11 @@ def score_baseline(data: Path, fit_split: str, eval_split: str, cfg: object) -> 
 @_device
 def predict(ckpt: Path, config: str | None, data: Path, split: str, out: Path, device: str) -> None:
     """Write predictions: OUT/surroundocc/*.npy ([x, y, z, label]) and OUT/dense/*.npy."""
-    import torch
-
     from coocc.data.build import open_dataset
+    from coocc.distributed import resolve_device
     from coocc.predict import load_model, predictions, sample_name, write_prediction
 
-    dev = torch.device("cuda" if device != "cpu" and torch.cuda.is_available() else "cpu")
+    dev = resolve_device(device)
     cfg, model = load_model(ckpt, config=config, device=dev)
     ds = open_dataset(data, split, cfg, train=False)
     with Progress(console=console, transient=True) as progress:
@@ -436,14 +425,13 @@ def viz_prediction(
     ckpt: Path, config: str | None, data: Path, split: str, out: Path, count: int, device: str
 ) -> None:
     """One PNG per sample: GT and prediction (BEV, 3D), inputs and rendered colour/depth."""
-    import torch
-
     from coocc.data.build import open_dataset
     from coocc.data.labels import KITTI_PALETTE, NUSCENES_PALETTE
+    from coocc.distributed import resolve_device
     from coocc.predict import load_model, predictions, sample_name
     from coocc.viz import prediction_figure
 
-    dev = torch.device("cuda" if device != "cpu" and torch.cuda.is_available() else "cpu")
+    dev = resolve_device(device)
     cfg, model = load_model(ckpt, config=config, device=dev)
     ds = open_dataset(data, split, cfg, train=False)
     palette = KITTI_PALETTE if cfg.grid.dataset == "kitti" else NUSCENES_PALETTE
@@ -460,26 +448,6 @@ def viz_prediction(
         path = out / f"{sample_name(sample['meta'])}.png"
         fig.save(path)
         console.print(f"wrote {path}")
-
-
-def official_split(name: str) -> list[str]:
-    """Scene names of an official nuScenes split, from nuscenes-devkit's lists.
-
-    The devkit pins numpy < 2, so it is not a dependency: install it beside coocc with
-    ``pip install --no-deps nuscenes-devkit`` (only its split lists are used), or pass the
-    scene names with --scenes-file.
-    """
-    try:
-        from nuscenes.utils.splits import create_splits_scenes
-    except ImportError:
-        raise click.UsageError(
-            f"--split {name} needs nuscenes-devkit's split lists "
-            "(pip install --no-deps nuscenes-devkit) or --scenes-file"
-        ) from None
-    splits = create_splits_scenes()
-    if name not in splits:
-        raise click.UsageError(f"--split: unknown split {name!r}; choose from {sorted(splits)}")
-    return list(splits[name])
 
 
 if __name__ == "__main__":

@@ -23,6 +23,12 @@ from coocc.ops.voxelize import grid_shape
 Range6 = tuple[float, float, float, float, float, float]
 
 
+def depth_bin_count(depth_bins: tuple[float, float, float]) -> int:
+    """Bins of a (min, max, step) depth range: ``round((max - min) / step)``."""
+    lo, hi, step = depth_bins
+    return round((hi - lo) / step)
+
+
 class ConfigError(ValueError):
     """A configuration that cannot be built: the message says which key and why."""
 
@@ -62,14 +68,12 @@ class CameraConfig(_Section):
     pretrained: str | None = None  # local weights file; nothing is downloaded
     image_size: tuple[int, int] = (256, 704)  # (H, W) network input
     fpn_channels: int = 256
-    feature_stride: int = 16
     depth_bins: tuple[float, float, float] = (2.0, 58.0, 0.5)  # (min, max, step) metres
     channels: int = 128
 
     @property
     def num_depth_bins(self) -> int:
-        lo, hi, step = self.depth_bins
-        return round((hi - lo) / step)
+        return depth_bin_count(self.depth_bins)
 
 
 class LidarConfig(_Section):

@@ -9,6 +9,7 @@ range, shrunk towards the ego at the origin, over the full height.
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -16,10 +17,13 @@ import torch
 from rich.table import Table
 from torch import nn
 
+from coocc.config import CoOccConfig, GridConfig
+from coocc.data.batch import Batch, collate, to_device
+from coocc.data.build import Dataset, open_dataset
 from coocc.data.geometry import perturb_pose
 from coocc.data.labels import IGNORE, KITTI_CLASSES, NUSCENES_CLASSES
+from coocc.distributed import DistInfo, all_sum
 from coocc.metrics import ConfusionMatrix
-from coocc.training.distributed import DistInfo, all_sum
 
 RANGE_FRACTIONS = (0.25, 0.5, 1.0)
 
@@ -58,6 +62,11 @@ class Evaluator:
             k: ConfusionMatrix(num_classes) for k in self.masks
         }
 
+    @classmethod
+    def for_grid(cls, grid: GridConfig) -> Evaluator:
+        """An evaluator of the config's GT grid (classes, shape, voxel size, range)."""
+        return cls(grid.num_classes, grid.occ_shape, grid.occ_voxel_size, grid.pc_range)
+
     def update(
         self, prediction: torch.Tensor | np.ndarray, target: torch.Tensor | np.ndarray
     ) -> None:
@@ -76,7 +85,10 @@ class Evaluator:
             counts = all_sum(cm.counts, info) if info is not None else cm.counts
             reduced = ConfusionMatrix(self.num_classes)
             reduced.counts = counts
-            entry: dict[str, Any] = {"miou": reduced.miou(), "iou": reduced.geometry_iou()}
+            entry: dict[str, Any] = {
+                "miou": reduced.miou(),
+                "geometry_iou": reduced.geometry_iou(),
+            }
             if key == "all":
                 ious = reduced.iou()[1:]
                 labels = names or [str(i) for i in range(1, self.num_classes + 1)]
@@ -90,8 +102,8 @@ class Evaluator:
 
 
 def perturb_batch_calibration(
-    batch: dict[str, Any], rng: np.random.Generator, rot_deg: float, trans_cm: float
-) -> dict[str, Any]:
+    batch: Batch, rng: np.random.Generator, rot_deg: float, trans_cm: float
+) -> Batch:
     """A copy of the batch whose cam_to_lidar has a random rotation / translation error per
     camera (the images stay as they are): the calibration the model is told is wrong."""
     poses = batch["cam_to_lidar"].numpy()
@@ -101,17 +113,10 @@ def perturb_batch_calibration(
     return {**batch, "cam_to_lidar": torch.from_numpy(noisy)}
 
 
-def to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
-    return {
-        k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v)
-        for k, v in batch.items()
-    }
-
-
 @torch.no_grad()
 def evaluate(
     model: nn.Module,
-    batches: Iterable[dict[str, Any]],
+    batches: Iterable[Batch],
     evaluator: Evaluator,
     device: torch.device,
     *,
@@ -120,7 +125,8 @@ def evaluate(
     seed: int = 0,
 ) -> Evaluator:
     """Runs the model in eval mode over the batches, accumulating into ``evaluator``.
-    ``miscalib`` = (rotation deg, translation cm) noise on the calibration at test time."""
+    ``miscalib`` = (rotation deg, translation cm) noise on the calibration at test time.
+    The model is given the whole batch: in eval mode it does not look at the GT."""
     was_training = model.training
     model.eval()
     rng = np.random.default_rng(seed)
@@ -129,18 +135,36 @@ def evaluate(
             if miscalib[0] > 0 or miscalib[1] > 0:
                 batch = perturb_batch_calibration(batch, rng, *miscalib)
             target = batch["occupancy"]
-            inputs = to_device({k: v for k, v in batch.items() if k != "occupancy"}, device)
             with torch.autocast(device.type, enabled=amp and device.type == "cuda"):
-                logits = model(inputs)["logits"]
+                logits = model(to_device(batch, device)).logits
             evaluator.update(logits.argmax(1), target)
     finally:
         model.train(was_training)
     return evaluator
 
 
+def score_model(
+    model: nn.Module,
+    ds: Dataset,
+    cfg: CoOccConfig,
+    device: torch.device,
+    *,
+    miscalib: tuple[float, float] = (0.0, 0.0),
+    seed: int = 0,
+    info: DistInfo | None = None,
+) -> dict[str, Any]:
+    """:meth:`Evaluator.results` of ``model`` over ``ds``, one sample a batch. Under DDP
+    (``info``) each rank takes every ``world_size``-th sample and the counts are summed."""
+    evaluator = Evaluator.for_grid(cfg.grid)
+    rank, world = (info.rank, info.world_size) if info is not None else (0, 1)
+    batches = (collate([ds[i]]) for i in range(rank, len(ds), world))
+    evaluate(model, batches, evaluator, device, amp=cfg.optim.amp, miscalib=miscalib, seed=seed)
+    return evaluator.results(info, class_names(cfg.grid.dataset))
+
+
 class ColumnModeBaseline:
     """The trivial baseline: at every voxel position, the label most frequent there in the
-    training set's GT (255 never counts; ties → the lower label)."""
+    training set's GT (the ignore label never counts; ties → the lower label)."""
 
     def __init__(self, num_classes: int, shape: Sequence[int]) -> None:
         self.k = num_classes + 1
@@ -156,6 +180,23 @@ class ColumnModeBaseline:
         return labels
 
 
+def score_baseline(
+    data: str | Path, fit_split: str, eval_split: str, cfg: CoOccConfig
+) -> dict[str, Any]:
+    """:meth:`Evaluator.results` of the trivial baseline (per-voxel most frequent label of
+    ``fit_split``'s GT) on ``eval_split``."""
+    fit = open_dataset(data, fit_split, cfg, train=False)
+    baseline = ColumnModeBaseline(cfg.grid.num_classes, cfg.grid.occ_shape)
+    for i in range(len(fit)):
+        baseline.add(fit.occupancy(i))
+    guess = baseline.prediction()
+    target = open_dataset(data, eval_split, cfg, train=False)
+    evaluator = Evaluator.for_grid(cfg.grid)
+    for i in range(len(target)):
+        evaluator.update(guess, target.occupancy(i))
+    return evaluator.results(names=class_names(cfg.grid.dataset))
+
+
 def results_table(results: dict[str, Any], names: Sequence[str], title: str) -> Table:
     """The per-class IoU table in the dataset's class order, then the summary rows."""
     table = Table(title=title)
@@ -165,11 +206,12 @@ def results_table(results: dict[str, Any], names: Sequence[str], title: str) -> 
         v = results["all"]["per_class"].get(name)
         table.add_row(name, "—" if v is None else f"{100 * v:.1f}")
     table.add_section()
-    table.add_row("geometry IoU", f"{100 * results['all']['iou']:.1f}")
+    table.add_row("geometry IoU", f"{100 * results['all']['geometry_iou']:.1f}")
     table.add_row("mIoU", f"{100 * results['all']['miou']:.1f}")
     for key, entry in results.items():
         if key != "all":
             table.add_row(
-                f"mIoU / IoU @ {key}", f"{100 * entry['miou']:.1f} / {100 * entry['iou']:.1f}"
+                f"mIoU / IoU @ {key}",
+                f"{100 * entry['miou']:.1f} / {100 * entry['geometry_iou']:.1f}",
             )
     return table

@@ -10,9 +10,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from coocc.data.labels import IGNORE
 from coocc.ops.sort import argsort_descending
-
-IGNORE = 255
 
 
 def _flatten(logits: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -148,8 +147,11 @@ def occupancy_loss(
     lovasz: float = 1.0,
     sem_scal: float = 0.0,
     geo_scal: float = 0.0,
+    check_finite: bool = True,
 ) -> dict[str, torch.Tensor]:
-    """The weighted terms and their sum (``"total"``). Non-finite terms raise."""
+    """The weighted terms and their sum (``"total"``). With ``check_finite``, a
+    non-finite term raises ``FloatingPointError`` naming the terms; without it the
+    caller checks (the trainer does, across ranks)."""
     parts: dict[str, torch.Tensor] = {}
     if ce:
         parts["ce"] = ce * F.cross_entropy(
@@ -162,7 +164,7 @@ def occupancy_loss(
     if geo_scal:
         parts["geo_scal"] = geo_scal * geo_scal_loss(logits, target)
     total = torch.stack(list(parts.values())).sum() if parts else logits.sum() * 0.0
-    if not torch.isfinite(total):
+    if check_finite and not torch.isfinite(total):
         bad = [k for k, v in parts.items() if not torch.isfinite(v)]
         raise FloatingPointError(f"non-finite occupancy loss terms: {bad}")
     parts["total"] = total

@@ -1,4 +1,4 @@
-"""Occupancy metrics from an accumulated confusion matrix (DESIGN §3): label 255 is
+"""Occupancy metrics from an accumulated confusion matrix (docs/design.md §3): label 255 is
 ignored, mIoU averages classes 1..N (free excluded), geometry IoU is occupied (≥ 1) vs free.
 """
 
@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+
+from coocc.data.labels import IGNORE
 
 
 class ConfusionMatrix:
@@ -22,7 +24,7 @@ class ConfusionMatrix:
         t = np.asarray(target.cpu() if isinstance(target, torch.Tensor) else target)
         if p.shape != t.shape:
             raise ValueError(f"argument 'prediction': shape {p.shape} != target {t.shape}")
-        keep = t != 255
+        keep = t != IGNORE
         p, t = p[keep].astype(np.int64), t[keep].astype(np.int64)
         if p.size and (p.max() >= self.k or t.max() >= self.k or p.min() < 0 or t.min() < 0):
             raise ValueError(f"labels outside 0..{self.k - 1}")

@@ -13,12 +13,11 @@ import numpy as np
 import torch
 
 from coocc.config import CoOccConfig, load_config
+from coocc.data.batch import Batch, Sample, collate, to_device
 from coocc.data.build import Dataset
-from coocc.data.datasets import collate
 from coocc.data.formats import occupancy as occ
 from coocc.data.formats._io import save_npy_atomic
-from coocc.evaluation import to_device
-from coocc.models.coocc import CoOcc
+from coocc.models.coocc import CoOcc, Outputs
 from coocc.training import checkpoint as ckpt
 
 
@@ -48,18 +47,18 @@ def sample_name(meta: dict[str, Any]) -> str:
 @torch.no_grad()
 def predictions(
     model: CoOcc, ds: Dataset, device: torch.device, *, with_render: bool = False
-) -> Iterator[tuple[dict[str, Any], dict[str, Any], dict[str, torch.Tensor]]]:
+) -> Iterator[tuple[Sample, Batch, dict[str, torch.Tensor]]]:
     """(sample, batch, outputs) per sample; ``outputs["labels"]`` (X, Y, Z) uint8."""
     model.eval()
     for i in range(len(ds)):
         sample = ds[i]
         batch = collate([sample])
-        inputs = to_device({k: v for k, v in batch.items() if k != "occupancy"}, device)
-        out = model(inputs, with_render=with_render)
-        result = {"labels": out["logits"].argmax(1)[0].to(torch.uint8).cpu()}
-        for k in ("render_colour", "render_depth"):
-            if k in out:
-                result[k] = out[k][0].cpu()
+        out: Outputs = model(to_device(batch, device), with_render=with_render)  # GT unused
+        labels = out.logits.argmax(1)[0].to(torch.uint8).cpu()
+        result: dict[str, torch.Tensor] = {"labels": labels}
+        for k, v in (("render_colour", out.render_colour), ("render_depth", out.render_depth)):
+            if v is not None:
+                result[k] = v[0].cpu()
         yield sample, batch, result
 
 

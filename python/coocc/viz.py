@@ -5,11 +5,11 @@ ray casting the occupancy grid itself."""
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
 
 import numpy as np
 from PIL import Image, ImageDraw
 
+from coocc.data.batch import Sample
 from coocc.data.geometry import project_points
 from coocc.data.labels import IGNORE, NUSCENES_PALETTE
 from coocc.ops import raycast
@@ -112,12 +112,12 @@ def _tile(images: list[np.ndarray], columns: int) -> np.ndarray:
 
 
 def sample_figure(
-    sample: dict[str, Any],
+    sample: Sample,
     voxel_size: float,
     pc_range: Sequence[float],
     palette: np.ndarray = NUSCENES_PALETTE,
 ) -> Image.Image:
-    """One picture of a dataset sample (the dict of :mod:`coocc.data.datasets`)."""
+    """One picture of a dataset sample (:class:`coocc.data.batch.Sample`)."""
     raw = (sample["images_raw"].numpy().transpose(0, 2, 3, 1) * 255).astype(np.uint8)
     pts = sample["points"].numpy()
     key = pts[pts[:, 4] == 0]
@@ -159,7 +159,7 @@ def _resize(image: np.ndarray, size: tuple[int, int], nearest: bool = False) -> 
 
 
 def prediction_figure(
-    sample: dict[str, Any],
+    sample: Sample,
     labels: np.ndarray,
     voxel_size: float,
     pc_range: Sequence[float],

@@ -1,4 +1,4 @@
-"""Datasets: readers and writers of the field's formats (DESIGN §4), label tables."""
+"""Datasets: readers and writers of the field's formats (docs/design.md §4), label tables."""
 
 from coocc.data.errors import DataFormatError
 

@@ -1,18 +1,6 @@
-"""Torch datasets over the on-disk layouts, giving one batch-dict format.
-
-A sample (after :func:`collate`, with a leading batch axis B):
-
-- ``images``: (N, 3, H, W) float32, ImageNet-normalised; ``images_raw``: the same in [0, 1]
-  (targets of the colour loss).
-- ``intrinsics``: (N, 3, 3) K as calibrated; ``post_transform``: (N, 3, 3) the image
-  augmentation (resize/crop/flip) applied after K; ``projection``: (N, 3, 3) the two
-  folded, ``post_transform · K``, the camera matrix of the augmented image;
-  ``cam_to_lidar``: (N, 4, 4).
-- ``points``: (P, 5) float32 x, y, z, intensity, time (s, ≤ 0) of all sweeps in the key
-  frame; after collate ``points_batch``: (ΣP,) int64 sample of each point.
-- ``depth``: (N, H, W) float32 projected key-frame LiDAR depth (camera z), 0 where none.
-- ``occupancy``: (X, Y, Z) uint8 GT (0 free, classes, 255 ignore).
-"""
+"""Torch datasets over the on-disk layouts. Each item is a :class:`coocc.data.batch.Sample`
+(fields, shapes and frames documented there); :func:`coocc.data.batch.collate` batches
+them."""
 
 from __future__ import annotations
 
@@ -26,6 +14,7 @@ from PIL import Image
 from torch.utils.data import Dataset
 
 from coocc.data.augment import bev_flip_matrix, flip_bev, sample_image_aug
+from coocc.data.batch import Sample
 from coocc.data.errors import DataFormatError
 from coocc.data.formats import occupancy as occ
 from coocc.data.formats import semantickitti as kitti
@@ -66,7 +55,7 @@ def _finish(
     aug: AugConfig,
     rng: np.random.Generator | None,
     meta: dict[str, Any],
-) -> dict[str, Any]:
+) -> Sample:
     outs, posts = [], []
     for img in images:
         size = aug.image_size or img.shape[:2]
@@ -88,21 +77,21 @@ def _finish(
         ]
     )
     normalised = (raw - IMAGENET_MEAN) / IMAGENET_STD
-    return {
-        "images": torch.from_numpy(np.ascontiguousarray(normalised.transpose(0, 3, 1, 2))),
-        "images_raw": torch.from_numpy(np.ascontiguousarray(raw.transpose(0, 3, 1, 2))),
-        "intrinsics": torch.from_numpy(intrinsics.astype(np.float32)),
-        "post_transform": torch.from_numpy(post),
-        "projection": torch.from_numpy((post.astype(np.float64) @ intrinsics).astype(np.float32)),
-        "cam_to_lidar": torch.from_numpy(cam_to_lidar.astype(np.float32)),
-        "points": torch.from_numpy(points.astype(np.float32)),
-        "depth": torch.from_numpy(depth),
-        "occupancy": torch.from_numpy(np.ascontiguousarray(occupancy)),
-        "meta": meta,
-    }
+    return Sample(
+        images=torch.from_numpy(np.ascontiguousarray(normalised.transpose(0, 3, 1, 2))),
+        images_raw=torch.from_numpy(np.ascontiguousarray(raw.transpose(0, 3, 1, 2))),
+        intrinsics=torch.from_numpy(intrinsics.astype(np.float32)),
+        post_transform=torch.from_numpy(post),
+        projection=torch.from_numpy((post.astype(np.float64) @ intrinsics).astype(np.float32)),
+        cam_to_lidar=torch.from_numpy(cam_to_lidar.astype(np.float32)),
+        points=torch.from_numpy(points.astype(np.float32)),
+        depth=torch.from_numpy(depth),
+        occupancy=torch.from_numpy(np.ascontiguousarray(occupancy)),
+        meta=meta,
+    )
 
 
-class NuScenesOccupancy(Dataset[dict[str, Any]]):
+class NuScenesOccupancy(Dataset[Sample]):
     """Samples of a nuScenes-layout index (``index_*.json``) with SurroundOcc or
     nuScenes-Occupancy GT."""
 
@@ -140,7 +129,7 @@ class NuScenesOccupancy(Dataset[dict[str, Any]]):
             raise DataFormatError(self.index_path, f"samples[{i}].occ_path", "no GT for sample")
         return occ.read_sparse(self.root / info.occ_path, self.layout)
 
-    def __getitem__(self, i: int) -> dict[str, Any]:
+    def __getitem__(self, i: int) -> Sample:
         info = self.index.samples[i]
         key = occ.read_nuscenes_points(self.root / info.lidar_path)
         key5 = np.concatenate([key[:, :4], np.zeros((len(key), 1), np.float32)], axis=1)
@@ -174,7 +163,7 @@ class NuScenesOccupancy(Dataset[dict[str, Any]]):
         return a.scale_jitter > 0 or a.image_flip or a.bev_flip
 
 
-class SemanticKittiSSC(Dataset[dict[str, Any]]):
+class SemanticKittiSSC(Dataset[Sample]):
     """Frames of SemanticKITTI SSC sequences that have voxel labels (one camera)."""
 
     def __init__(
@@ -212,7 +201,7 @@ class SemanticKittiSSC(Dataset[dict[str, Any]]):
         invalid = kitti.read_bitmask(seq / "voxels" / f"{name}.invalid", "invalid")
         return kitti.read_label(seq / "voxels" / f"{name}.label", invalid)
 
-    def __getitem__(self, i: int) -> dict[str, Any]:
+    def __getitem__(self, i: int) -> Sample:
         seq, name = self.frames[i]
         calib = self.calibs[seq]
         pts = kitti.read_velodyne(seq / "velodyne" / f"{name}.bin")
@@ -247,24 +236,3 @@ def _image_path(seq: Path, name: str) -> Path:
         if p.is_file():
             return p
     return seq / "image_2" / f"{name}.png"
-
-
-def collate(samples: list[dict[str, Any]]) -> dict[str, Any]:
-    """Stacks fixed-size fields; concatenates points with a ``points_batch`` index."""
-    out: dict[str, Any] = {}
-    for key in (
-        "images",
-        "images_raw",
-        "intrinsics",
-        "post_transform",
-        "cam_to_lidar",
-        "depth",
-        "occupancy",
-    ):
-        out[key] = torch.stack([s[key] for s in samples])
-    out["points"] = torch.cat([s["points"] for s in samples])
-    out["points_batch"] = torch.cat(
-        [torch.full((len(s["points"]),), b, dtype=torch.int64) for b, s in enumerate(samples)]
-    )
-    out["meta"] = [s["meta"] for s in samples]
-    return out

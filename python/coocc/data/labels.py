@@ -1,4 +1,4 @@
-"""Label tables of the supported datasets (DESIGN §3-§4): class names, the SemanticKITTI
+"""Label tables of the supported datasets (docs/design.md §3-§4): class names, the SemanticKITTI
 learning map, and the paper's colour palettes."""
 
 from __future__ import annotations
@@ -14,6 +14,9 @@ NUSCENES_CLASSES = (
     "terrain", "manmade", "vegetation",
 )  # fmt: skip
 """Classes 1..16 of the nuScenes occupancy benchmarks, in label order."""
+
+NUSCENES_LABEL: dict[str, int] = {name: i + 1 for i, name in enumerate(NUSCENES_CLASSES)}
+"""nuScenes class name → label id (1..16), derived from `NUSCENES_CLASSES`."""
 
 KITTI_CLASSES = (
     "car", "bicycle", "motorcycle", "truck", "other-vehicle", "person", "bicyclist",

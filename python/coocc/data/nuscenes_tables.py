@@ -83,6 +83,28 @@ class Tables:
         return out
 
 
+def official_split(name: str) -> list[str]:
+    """Scene names of an official nuScenes split (``train``, ``val``, ``mini_val``, ...),
+    from nuscenes-devkit's lists.
+
+    The devkit pins numpy < 2, so it is not a dependency: install it beside coocc with
+    ``pip install --no-deps nuscenes-devkit`` (only its split lists are used), or pass the
+    scene names to :func:`build_index` yourself. Raises ImportError without the devkit and
+    ValueError for a name that is not a split.
+    """
+    try:
+        from nuscenes.utils.splits import create_splits_scenes
+    except ImportError:
+        raise ImportError(
+            f"split {name!r} needs nuscenes-devkit's split lists "
+            "(pip install --no-deps nuscenes-devkit)"
+        ) from None
+    splits = create_splits_scenes()
+    if name not in splits:
+        raise ValueError(f"unknown split {name!r}; choose from {sorted(splits)}")
+    return list(splits[name])
+
+
 def build_index(
     dataroot: str | Path,
     version: str,

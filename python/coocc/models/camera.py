@@ -9,6 +9,7 @@ import torch.nn.functional as F
 import torchvision
 from torch import nn
 
+from coocc.config import CoOccConfig
 from coocc.models.lss import LSSViewTransform
 
 _RESNETS = {
@@ -25,6 +26,8 @@ _WIDTHS = {
 
 class ResNetFPN(nn.Module):
     """ResNet stages C3–C5 merged top-down by an FPN into one map at stride 16 (C4's)."""
+
+    stride = 16
 
     def __init__(self, name: str, out_channels: int, pretrained: str | None = None) -> None:
         super().__init__()
@@ -62,8 +65,11 @@ class ResNetFPN(nn.Module):
 
 
 class CameraBranch(nn.Module):
+    """Images → ResNet+FPN features at stride 16 → LSS volume on the fused grid."""
+
     def __init__(
         self,
+        *,
         backbone: str,
         fpn_channels: int,
         channels: int,
@@ -74,7 +80,27 @@ class CameraBranch(nn.Module):
     ) -> None:
         super().__init__()
         self.encoder = ResNetFPN(backbone, fpn_channels, pretrained)
-        self.view = LSSViewTransform(fpn_channels, channels, depth_bins, 16, voxel_size, pc_range)
+        self.view = LSSViewTransform(
+            in_channels=fpn_channels,
+            channels=channels,
+            depth_bins=depth_bins,
+            stride=ResNetFPN.stride,
+            voxel_size=voxel_size,
+            pc_range=pc_range,
+        )
+
+    @classmethod
+    def from_config(cls, cfg: CoOccConfig) -> CameraBranch:
+        c = cfg.camera
+        return cls(
+            backbone=c.backbone,
+            fpn_channels=c.fpn_channels,
+            channels=c.channels,
+            depth_bins=c.depth_bins,
+            voxel_size=cfg.fused_voxel_size,
+            pc_range=tuple(cfg.grid.pc_range),
+            pretrained=c.pretrained,
+        )
 
     def forward(
         self,

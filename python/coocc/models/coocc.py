@@ -9,76 +9,75 @@ Camera-only and LiDAR-only models skip the fusion and use their one volume.
 
 from __future__ import annotations
 
-from typing import Any
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from coocc.config import CoOccConfig
+from coocc.data.batch import Batch
+from coocc.data.labels import IGNORE
 from coocc.losses import occupancy_loss
 from coocc.models.camera import CameraBranch
-from coocc.models.decoder import OccupancyDecoder
+from coocc.models.decoder import OccupancyDecoder, upsample_nearest
 from coocc.models.fusion import make_fusion
 from coocc.models.lidar import LidarBranch
 from coocc.models.render import RenderHead, render_losses
 from coocc.ops import ray_samples
 
 
+@dataclass(frozen=True)
+class Outputs:
+    """What :meth:`CoOcc.forward` predicts for a batch of B samples, N cameras.
+
+    Attributes:
+        logits: (B, K + 1, X, Y, Z) class logits on the GT grid (class 0 = free).
+        coarse_logits: (B, K + 1, X', Y', Z') logits on the fused grid (X = X'·r).
+        fused: (B, C, X', Y', Z') the fused volume F_IL (the rendering head's input).
+        depth_logits: (B, N, D, H/16, W/16) DepthNet logits; None without cameras.
+        render_colour: (B, N, H/s, W/s, 3) rendered colour, only ``with_render``.
+        render_depth: (B, N, H/s, W/s) rendered depth (m), only ``with_render``.
+    """
+
+    logits: torch.Tensor
+    coarse_logits: torch.Tensor
+    fused: torch.Tensor
+    depth_logits: torch.Tensor | None
+    render_colour: torch.Tensor | None = None
+    render_depth: torch.Tensor | None = None
+
+
 class CoOcc(nn.Module):
     def __init__(self, cfg: CoOccConfig, class_weights: torch.Tensor | None = None) -> None:
         super().__init__()
         self.cfg = cfg
-        rng = tuple(cfg.grid.pc_range)
         ch = cfg.camera.channels if cfg.camera.enabled else cfg.lidar.channels
         if cfg.camera.enabled and cfg.lidar.enabled and cfg.camera.channels != cfg.lidar.channels:
             raise ValueError("camera.channels / lidar.channels: fusion needs equal channels")
-        self.camera = (
-            CameraBranch(
-                cfg.camera.backbone,
-                cfg.camera.fpn_channels,
-                ch,
-                cfg.camera.depth_bins,
-                cfg.fused_voxel_size,
-                rng,
-                cfg.camera.pretrained,
-            )
-            if cfg.camera.enabled
-            else None
-        )
-        self.lidar = (
-            LidarBranch(
-                ch,
-                cfg.lidar.voxel_size,
-                cfg.fused_voxel_size,
-                rng,
-                cfg.lidar.max_points_per_voxel,
-                (cfg.lidar.max_voxels_train, cfg.lidar.max_voxels_test),
-            )
-            if cfg.lidar.enabled
-            else None
-        )
+        self.camera = CameraBranch.from_config(cfg) if cfg.camera.enabled else None
+        self.lidar = LidarBranch.from_config(cfg) if cfg.lidar.enabled else None
         f = cfg.fusion
         self.fusion = (
-            make_fusion(f.kind, ch, f.k, f.radius, f.activation, f.two_way)
+            make_fusion(
+                f.kind, ch, k=f.k, radius=f.radius, activation=f.activation, two_way=f.two_way
+            )
             if cfg.branch == "fused"
             else None
         )
         self.adapt = nn.Conv3d(ch, cfg.decoder.channels, 1)
         self.decoder = OccupancyDecoder(
-            cfg.decoder.channels, cfg.grid.num_classes + 1, cfg.decoder.cascade_ratio
+            cfg.decoder.channels, cfg.grid.num_classes + 1, cascade_ratio=cfg.decoder.cascade_ratio
         )
         self.render = RenderHead(ch, colour=cfg.camera.enabled) if cfg.render.enabled else None
+        self.class_weights: torch.Tensor | None
         self.register_buffer("class_weights", class_weights, persistent=False)
 
-    def forward(self, batch: dict[str, Any], with_render: bool = False) -> dict[str, torch.Tensor]:
-        """A collated batch (:func:`coocc.data.datasets.collate`) → ``logits``
-        (B, num_classes + 1, X, Y, Z) and, in training, the losses (``loss`` is the sum).
-        ``with_render`` (inference) adds the rendering head's ``render_colour``
-        (B, N, H/16, W/16, 3) and ``render_depth`` (B, N, H/16, W/16) metres."""
-        cfg = self.cfg
+    def forward(self, batch: Batch, *, with_render: bool = False) -> Outputs:
+        """A collated batch → :class:`Outputs`. In training mode the decoder also refines
+        the coarse voxels that hold GT occupancy (``batch["occupancy"]``); in eval mode
+        the GT is not read. ``with_render`` adds the rendering head's colour and depth."""
         b = batch["images"].shape[0]
-        out: dict[str, torch.Tensor] = {}
         volumes = []
         depth_logits = None
         if self.camera is not None:
@@ -94,48 +93,54 @@ class CoOcc(nn.Module):
             fused = self.fusion(volumes[0], volumes[1], None, lidar_mask)
         else:
             fused = volumes[0]
-        training = self.training and "occupancy" in batch
-        target = batch["occupancy"].long() if training else None
-        dec = self.decoder(self.adapt(fused), target)
-        out["logits"] = dec["logits"]
-        if target is None:
-            if with_render and self.render is not None:
-                per_cam, (hd, wd) = self._render(fused, batch)
-                n = batch["images_raw"].shape[1]
-                out["render_colour"] = per_cam["colour"].reshape(b, n, hd, wd, 3)
-                out["render_depth"] = per_cam["depth"].reshape(b, n, hd, wd)
-            return out
-        weights = self.class_weights if isinstance(self.class_weights, torch.Tensor) else None
-        losses = occupancy_loss(
-            dec["logits"],
+        refine_target = batch["occupancy"].long() if self.training else None
+        dec = self.decoder(self.adapt(fused), refine_target)
+        colour = depth = None
+        if with_render and self.render is not None:
+            per_cam, (hd, wd) = self._render(fused, batch)
+            n = batch["images_raw"].shape[1]
+            colour = per_cam["colour"].reshape(b, n, hd, wd, 3)
+            depth = per_cam["depth"].reshape(b, n, hd, wd)
+        return Outputs(
+            logits=dec["logits"],
+            coarse_logits=dec["coarse"],
+            fused=fused,
+            depth_logits=depth_logits,
+            render_colour=colour,
+            render_depth=depth,
+        )
+
+    def loss(self, outputs: Outputs, batch: Batch) -> dict[str, torch.Tensor]:
+        """The weighted loss terms (``loss_*``) and their sum (``loss``). Non-finite values
+        are returned as they are: the caller decides what a NaN means."""
+        cfg = self.cfg
+        target = batch["occupancy"].long()
+        weights = self.class_weights
+        terms = occupancy_loss(
+            outputs.logits,
             target,
             class_weights=weights,
             ce=cfg.loss.ce,
             lovasz=cfg.loss.lovasz,
             sem_scal=cfg.loss.sem_scal,
             geo_scal=cfg.loss.geo_scal,
+            check_finite=False,
         )
-        total = losses.pop("total")
-        out.update({f"loss_{k}": v for k, v in losses.items()})
+        total = terms.pop("total")
+        out = {f"loss_{k}": v for k, v in terms.items()}
         # The coarse head predicts the class distribution of its children.
-        r = cfg.decoder.cascade_ratio
-        coarse_up = (
-            dec["coarse"].repeat_interleave(r, 2).repeat_interleave(r, 3).repeat_interleave(r, 4)
-        )
-        out["loss_coarse"] = F.cross_entropy(coarse_up, target, weight=weights, ignore_index=255)
+        coarse_up = upsample_nearest(outputs.coarse_logits, cfg.decoder.cascade_ratio)
+        out["loss_coarse"] = F.cross_entropy(coarse_up, target, weight=weights, ignore_index=IGNORE)
         total = total + out["loss_coarse"]
-        if depth_logits is not None and cfg.loss.depth:
+        if outputs.depth_logits is not None and cfg.loss.depth:
             out["loss_depth_net"] = cfg.loss.depth * self._depth_net_loss(
-                depth_logits, batch["depth"]
+                outputs.depth_logits, batch["depth"]
             )
             total = total + out["loss_depth_net"]
         if self.render is not None:
-            for k, v in self._render_losses(fused, batch).items():
+            for k, v in self._render_losses(outputs.fused, batch).items():
                 out[k] = v
                 total = total + v
-        if not torch.isfinite(total):
-            terms = {k: float(v) for k, v in out.items() if k.startswith("loss")}
-            raise FloatingPointError(f"non-finite loss: {terms}")
         out["loss"] = total
         return out
 
@@ -155,7 +160,7 @@ class CoOcc(nn.Module):
         return F.cross_entropy(flat, bins[valid])
 
     def _render(
-        self, fused: torch.Tensor, batch: dict[str, Any]
+        self, fused: torch.Tensor, batch: Batch
     ) -> tuple[dict[str, torch.Tensor], tuple[int, int]]:
         """Rays of every camera through F_IL → per camera (B·N, Hd·Wd) colour (3) and depth,
         plus opacity (B, rays); and (Hd, Wd)."""
@@ -188,7 +193,7 @@ class CoOcc(nn.Module):
         }
         return per_cam, (hd, wd)
 
-    def _render_losses(self, fused: torch.Tensor, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
+    def _render_losses(self, fused: torch.Tensor, batch: Batch) -> dict[str, torch.Tensor]:
         cfg = self.cfg
         per_cam, (hd, wd) = self._render(fused, batch)
         losses = render_losses(

@@ -7,6 +7,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from coocc.data.labels import IGNORE
+
+
+def upsample_nearest(x: torch.Tensor, ratio: int) -> torch.Tensor:
+    """(B, C, X, Y, Z) → (B, C, X·r, Y·r, Z·r), every voxel copied into its r³ children."""
+    return x.repeat_interleave(ratio, 2).repeat_interleave(ratio, 3).repeat_interleave(ratio, 4)
+
 
 class ResBlock3d(nn.Module):
     def __init__(self, cin: int, cout: int, stride: int = 1) -> None:
@@ -35,7 +42,7 @@ class OccupancyDecoder(nn.Module):
     This keeps the GT-resolution work proportional to the occupied space (the 0.2 m grid
     has 10.5 M voxels)."""
 
-    def __init__(self, channels: int, num_classes: int, cascade_ratio: int,
+    def __init__(self, channels: int, num_classes: int, *, cascade_ratio: int,
                  max_refine: int = 60_000) -> None:  # fmt: skip
         super().__init__()
         self.cascade_ratio = cascade_ratio
@@ -65,10 +72,10 @@ class OccupancyDecoder(nn.Module):
         coarse = self.coarse_head(feat)
         r = self.cascade_ratio
         b, _, cx, cy, cz = coarse.shape
-        fine = coarse.repeat_interleave(r, 2).repeat_interleave(r, 3).repeat_interleave(r, 4)
+        fine = upsample_nearest(coarse, r)
         score = 1.0 - coarse.detach().softmax(dim=1)[:, 0]  # (B, X', Y', Z') occupancy
         if target is not None:
-            occupied = (target > 0) & (target != 255)
+            occupied = (target > 0) & (target != IGNORE)
             gt = occupied.view(b, cx, r, cy, r, cz, r).any(dim=6).any(dim=4).any(dim=2)
             score = score + 2.0 * gt.to(score.dtype)
         flat = score.flatten()

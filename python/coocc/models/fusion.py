@@ -139,6 +139,7 @@ class WeightedFusion(nn.Module):
 def make_fusion(
     kind: str,
     channels: int,
+    *,
     k: int = 2,
     radius: float = 2.0,
     activation: Literal["relu", "sigmoid"] = "relu",

@@ -13,6 +13,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from coocc.config import CoOccConfig
 from coocc.ops import voxelize
 from coocc.ops.voxelize import grid_shape
 
@@ -26,8 +27,12 @@ def conv_block(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
 
 
 class LidarBranch(nn.Module):
+    """Points → per-voxel encodings (``voxel_size``) max-pooled into the fused grid
+    (``fused_voxel_size``) → two 3D conv blocks; ``max_voxels`` = (train, test) cap."""
+
     def __init__(
         self,
+        *,
         channels: int,
         voxel_size: float,
         fused_voxel_size: float,
@@ -48,6 +53,18 @@ class LidarBranch(nn.Module):
             nn.Linear(channels, channels),
         )
         self.encoder = nn.Sequential(conv_block(channels, channels), conv_block(channels, channels))
+
+    @classmethod
+    def from_config(cls, cfg: CoOccConfig) -> LidarBranch:
+        lid = cfg.lidar
+        return cls(
+            channels=lid.channels,
+            voxel_size=lid.voxel_size,
+            fused_voxel_size=cfg.fused_voxel_size,
+            pc_range=tuple(cfg.grid.pc_range),
+            max_points=lid.max_points_per_voxel,
+            max_voxels=(lid.max_voxels_train, lid.max_voxels_test),
+        )
 
     def forward(
         self, points: torch.Tensor, points_batch: torch.Tensor, batch_size: int

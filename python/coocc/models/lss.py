@@ -12,13 +12,14 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from coocc.config import depth_bin_count
 from coocc.ops.voxelize import grid_shape
 
 
 def depth_values(depth_bins: tuple[float, float, float], device: torch.device) -> torch.Tensor:
     """(D,) bin centres of [min, max) in steps: min + (i + 0.5)·step."""
-    lo, hi, step = depth_bins
-    n = round((hi - lo) / step)
+    lo, _, step = depth_bins
+    n = depth_bin_count(depth_bins)
     return lo + (torch.arange(n, device=device, dtype=torch.float32) + 0.5) * step
 
 
@@ -94,6 +95,7 @@ class DepthNet(nn.Module):
 class LSSViewTransform(nn.Module):
     def __init__(
         self,
+        *,
         in_channels: int,
         channels: int,
         depth_bins: tuple[float, float, float],
@@ -104,8 +106,7 @@ class LSSViewTransform(nn.Module):
         super().__init__()
         self.depth_bins, self.stride = depth_bins, stride
         self.voxel_size, self.pc_range = voxel_size, pc_range
-        n = round((depth_bins[1] - depth_bins[0]) / depth_bins[2])
-        self.depthnet = DepthNet(in_channels, n, channels)
+        self.depthnet = DepthNet(in_channels, depth_bin_count(depth_bins), channels)
 
     def forward(
         self,

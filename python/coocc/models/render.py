@@ -8,7 +8,7 @@ Trilinear interpolation is linear, so the heads' first linear layers are applied
 voxel grid *before* sampling (as a 1×1×1 convolution, bias added after sampling):
 exactly the same result as sampling the C-channel volume first, but the sampled tensor
 has 1 + hidden channels instead of C — for 3.76 M samples and C = 128 that is the
-difference between 1.9 GB and a fraction of it (DESIGN §5).
+difference between 1.9 GB and a fraction of it (docs/design.md §5).
 """
 
 from __future__ import annotations

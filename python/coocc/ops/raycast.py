@@ -1,7 +1,7 @@
 """Ray casting through a label volume: ``coocc.ops.raycast`` (synthetic sensors).
 
 The volume is ``(X, Y, Z)`` uint8 labels over the grid of ``pc_range`` and
-``voxel_size`` (DESIGN §3 indexing); label 0 is empty, every other label is solid. Each
+``voxel_size`` (docs/design.md §3 indexing); label 0 is empty, every other label is solid. Each
 ray returns the first solid voxel it enters within ``max_distance`` (Amanatides–Woo
 DDA in float64; ties between axes step the lowest axis first).
 """

@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from coocc.data.geometry import perturb_pose
+from coocc.data.labels import IGNORE
 from coocc.ops.voxelize import grid_shape
 from coocc.synth.scene import SceneGrid, generate_scene_and_markings
 from coocc.synth.sensors import Camera, CameraImage, Lidar, Sweep, render, scan
@@ -39,7 +40,7 @@ class SynthConfig:
     ego_speed: float = 8.0  # m/s along the LiDAR x axis
     miscalib_rot_deg: float = 0.0  # std of the written calibration's rotation error
     miscalib_trans_cm: float = 0.0  # std of the written calibration's translation error
-    ignore_interior: bool = False  # solid voxels with no free face neighbour → 255
+    ignore_interior: bool = False  # solid voxels with no free face neighbour → IGNORE
 
 
 @dataclass(frozen=True)
@@ -73,7 +74,7 @@ def downsample_labels(fine: np.ndarray, factor: int) -> np.ndarray:
 
 
 def mask_interior(labels: np.ndarray) -> np.ndarray:
-    """Solid voxels whose six face neighbours are all solid (or outside the grid) → 255.
+    """Solid voxels whose six face neighbours are all solid (or outside the grid) → IGNORE.
 
     Real occupancy GT is built from accumulated LiDAR and has surfaces only: the inside of
     a building, a tree crown or the ground below the surface is never observed, so it is
@@ -86,7 +87,7 @@ def mask_interior(labels: np.ndarray) -> np.ndarray:
         for step in (-1, 1):
             inner &= np.roll(padded, step, axis=axis)[1:-1, 1:-1, 1:-1]
     out = labels.copy()
-    out[inner] = 255
+    out[inner] = IGNORE
     return out
 
 

@@ -4,8 +4,8 @@ Seeded and varied: a main road through the ego position and, usually, a crossing
 (a junction), sidewalks along them, terrain and other-flat patches beside, buildings and
 other man-made structures behind the sidewalks, trees, parked and driving vehicles of
 every kind on the road, two-wheelers, pedestrians on the sidewalks, barriers and traffic
-cones. Coordinates are the LiDAR frame of DESIGN §3: the sensor at the origin, the
-ground at ``ground_z`` below it.
+cones. Coordinates are the LiDAR frame of docs/design.md §3: the sensor at the origin,
+the ground at ``ground_z`` below it.
 """
 
 from __future__ import annotations
@@ -15,13 +15,25 @@ from typing import TypeAlias
 
 import numpy as np
 
+from coocc.data.labels import NUSCENES_LABEL
 from coocc.ops.voxelize import grid_shape
 
-# nuScenes label ids (DESIGN §4).
-BARRIER, BICYCLE, BUS, CAR, CONSTRUCTION, MOTORCYCLE, PEDESTRIAN, CONE = 1, 2, 3, 4, 5, 6, 7, 8
-TRAILER, TRUCK, DRIVEABLE, OTHER_FLAT, SIDEWALK, TERRAIN, MANMADE, VEGETATION = (
-    9, 10, 11, 12, 13, 14, 15, 16,
-)  # fmt: skip
+BARRIER = NUSCENES_LABEL["barrier"]
+BICYCLE = NUSCENES_LABEL["bicycle"]
+BUS = NUSCENES_LABEL["bus"]
+CAR = NUSCENES_LABEL["car"]
+CONSTRUCTION = NUSCENES_LABEL["construction_vehicle"]
+MOTORCYCLE = NUSCENES_LABEL["motorcycle"]
+PEDESTRIAN = NUSCENES_LABEL["pedestrian"]
+CONE = NUSCENES_LABEL["traffic_cone"]
+TRAILER = NUSCENES_LABEL["trailer"]
+TRUCK = NUSCENES_LABEL["truck"]
+DRIVEABLE = NUSCENES_LABEL["driveable_surface"]
+OTHER_FLAT = NUSCENES_LABEL["other_flat"]
+SIDEWALK = NUSCENES_LABEL["sidewalk"]
+TERRAIN = NUSCENES_LABEL["terrain"]
+MANMADE = NUSCENES_LABEL["manmade"]
+VEGETATION = NUSCENES_LABEL["vegetation"]
 
 Size: TypeAlias = tuple[float, float, float]
 Footprint: TypeAlias = tuple[slice, slice, np.ndarray]
@@ -129,6 +141,239 @@ def generate_scene(seed: int, grid: SceneGrid | None = None) -> np.ndarray:
     return generate_scene_and_markings(seed, grid)[0]
 
 
+@dataclass(frozen=True)
+class _RoadLayout:
+    """The road network in a frame rotated by ``yaw``: u along the main road, v across it."""
+
+    yaw: float
+    road_width: float
+    walk_width: float  # of the sidewalks along both sides of every road
+    has_crossing: bool
+    crossing_at: float  # u of the crossing road's centre line
+    crossing_width: float
+
+    @property
+    def sidewalk_edge(self) -> float:
+        """|v| of the main road's sidewalks' outer edge."""
+        return self.road_width / 2 + self.walk_width
+
+    def to_xy(self, uu: float, vv: float) -> tuple[float, float]:
+        """A road-frame point in LiDAR x, y."""
+        cu, su = np.cos(self.yaw), np.sin(self.yaw)
+        return float(cu * uu - su * vv), float(su * uu + cu * vv)
+
+    def to_uv(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """LiDAR x, y arrays in the road frame."""
+        cu, su = np.cos(self.yaw), np.sin(self.yaw)
+        return cu * x + su * y, -su * x + cu * y
+
+
+def _clear_of_ego(px: float, py: float, margin: float) -> bool:
+    """Whether (px, py) lies farther than ``margin`` from the ego (the origin)."""
+    return bool(np.hypot(px, py) > margin)
+
+
+def _draw_road_layout(rng: np.random.Generator) -> _RoadLayout:
+    """Draws the road network: its heading, road and sidewalk widths, and (usually) a crossing."""
+    yaw = rng.uniform(-np.pi, np.pi)
+    road_width = rng.uniform(7.0, 12.0)
+    walk_width = rng.uniform(2.0, 4.0)
+    has_crossing = rng.random() < 0.8
+    crossing_at = rng.uniform(-25.0, 25.0)
+    crossing_width = rng.uniform(6.0, 10.0)
+    return _RoadLayout(yaw, road_width, walk_width, has_crossing, crossing_at, crossing_width)
+
+
+def _road_masks(layout: _RoadLayout, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The (X, Y) masks of the roads (main road, crossing, junction) and of their sidewalks."""
+    roads = np.abs(v) <= layout.road_width / 2
+    sidewalks = (np.abs(v) <= layout.sidewalk_edge) & ~roads
+    if layout.has_crossing:
+        crossing = np.abs(u - layout.crossing_at) <= layout.crossing_width / 2
+        crossing_walks = (
+            np.abs(u - layout.crossing_at) <= layout.crossing_width / 2 + layout.walk_width
+        )
+        sidewalks |= crossing_walks & ~crossing
+        roads |= crossing
+        sidewalks &= ~roads
+    return roads, sidewalks
+
+
+def _draw_ground(
+    cv: _Canvas,
+    rng: np.random.Generator,
+    x: np.ndarray,
+    y: np.ndarray,
+    roads: np.ndarray,
+    sidewalks: np.ndarray,
+    ground_top: float,
+) -> None:
+    """Draws the ground slab: terrain with other-flat patches, the sidewalks and the roads."""
+    ground = np.full(x.shape, TERRAIN, dtype=np.uint8)
+    for _ in range(rng.integers(3, 8)):  # parking lots, traffic islands, rail beds
+        px, py, pr = rng.uniform(-45, 45), rng.uniform(-45, 45), rng.uniform(3, 9)
+        ground[(x - px) ** 2 + (y - py) ** 2 <= pr**2] = OTHER_FLAT
+    ground[sidewalks] = SIDEWALK
+    ground[roads] = DRIVEABLE
+    gz = cv.z_slice(ground_top - 2 * cv.grid.voxel_size, ground_top)
+    cv.labels[:, :, gz] = ground[:, :, None]
+
+
+def _lane_markings(
+    layout: _RoadLayout, u: np.ndarray, v: np.ndarray, roads: np.ndarray, voxel_size: float
+) -> np.ndarray:
+    """The (X, Y) mask of painted dashed centre lines and solid edge lines, none in the junction."""
+    line = 0.6 * voxel_size
+    dashes = np.mod(u, 9.0) < 3.0
+    markings = (np.abs(v) <= line) & dashes
+    markings |= np.abs(np.abs(v) - (layout.road_width / 2 - 0.4)) <= line
+    if layout.has_crossing:
+        across = np.mod(v, 9.0) < 3.0
+        markings |= (np.abs(u - layout.crossing_at) <= line) & across
+        junction = (np.abs(u - layout.crossing_at) <= layout.crossing_width / 2) & (
+            np.abs(v) <= layout.road_width / 2
+        )
+        markings &= ~junction
+    out: np.ndarray = markings & roads
+    return out
+
+
+def _draw_buildings(
+    cv: _Canvas, rng: np.random.Generator, layout: _RoadLayout, ground_top: float
+) -> None:
+    """Draws rows of buildings and other man-made structures behind both sidewalks."""
+    crossing_reach = layout.crossing_width / 2 + layout.walk_width
+    for sign in (-1, 1):
+        uu = -50.0
+        while uu < 50.0:
+            length = rng.uniform(8, 25)
+            depth = rng.uniform(8, 16)
+            setback = rng.uniform(1.0, 6.0)
+            centre_u = uu + length / 2
+            on_crossing = (
+                layout.has_crossing
+                and abs(centre_u - layout.crossing_at) < crossing_reach + length / 2
+            )
+            if not on_crossing:
+                bx, by = layout.to_xy(centre_u, sign * (layout.sidewalk_edge + setback + depth / 2))
+                height = rng.uniform(4, 20)
+                cv.box(bx, by, layout.yaw, (length, depth, height), ground_top, MANMADE)
+            uu += length + rng.uniform(2, 10)
+
+
+def _draw_trees(
+    cv: _Canvas,
+    rng: np.random.Generator,
+    layout: _RoadLayout,
+    roads: np.ndarray,
+    ground_top: float,
+) -> None:
+    """Draws trees (trunk and crown) along the sidewalks' outer edges and anywhere off the roads."""
+    edge = layout.sidewalk_edge
+    for _ in range(rng.integers(15, 40)):
+        uu, vv = rng.uniform(-48, 48), rng.choice([-1, 1]) * (edge - rng.uniform(0.3, 1.0))
+        tx, ty = (
+            layout.to_xy(uu, vv)
+            if rng.random() < 0.6
+            else (rng.uniform(-48, 48), rng.uniform(-48, 48))
+        )
+        ix = int((tx - cv.lo[0]) / cv.vs)
+        iy = int((ty - cv.lo[1]) / cv.vs)
+        if not (0 <= ix < len(cv.xc) and 0 <= iy < len(cv.yc)) or roads[ix, iy]:
+            continue
+        if not _clear_of_ego(tx, ty, 4.0):
+            continue
+        trunk_h = rng.uniform(1.5, 3.0)
+        cv.box(tx, ty, 0.0, (0.4, 0.4, trunk_h), ground_top, VEGETATION)
+        r = rng.uniform(1.2, 3.0)
+        cv.ellipsoid(tx, ty, ground_top + trunk_h + r * 0.8, (r, r, r * 0.9), VEGETATION)
+
+
+def _draw_bushes(
+    cv: _Canvas,
+    rng: np.random.Generator,
+    roads: np.ndarray,
+    sidewalks: np.ndarray,
+    ground_top: float,
+) -> None:
+    """Draws low vegetation patches scattered over the ground off the roads and sidewalks."""
+    free_ground = ~(roads | sidewalks)
+    bush = free_ground & (rng.random(free_ground.shape) < 0.004)
+    for ix, iy in np.argwhere(bush)[:200]:
+        cv.ellipsoid(cv.xc[ix], cv.yc[iy], ground_top + 0.4, (0.8, 0.8, 0.6), VEGETATION)
+
+
+def _draw_vehicles(
+    cv: _Canvas, rng: np.random.Generator, layout: _RoadLayout, ground_top: float
+) -> None:
+    """Draws road vehicles, every class at least once, in the main road's two lanes."""
+    lanes = [-layout.road_width / 4, layout.road_width / 4]
+    kinds = [CAR, TRUCK, BUS, TRAILER, CONSTRUCTION] + [CAR] * int(rng.integers(4, 12))
+    kinds += list(
+        rng.choice([CAR, TRUCK, BUS, TRAILER, CONSTRUCTION], size=int(rng.integers(0, 5)))
+    )
+    for kind in kinds:
+        for _ in range(200):  # tries for a free spot
+            uu = rng.uniform(-45, 45)
+            vv = rng.choice(lanes) + rng.normal(0, 0.3)
+            px, py = layout.to_xy(uu, vv)
+            heading = layout.yaw + rng.normal(0, 0.05)
+            if _clear_of_ego(px, py, 2.5 + SIZES[kind][0] / 2) and cv.is_free(
+                px, py, heading, SIZES[kind], ground_top, 0.5
+            ):
+                cv.box(px, py, heading, SIZES[kind], ground_top, kind)
+                break
+
+
+def _draw_two_wheelers(
+    cv: _Canvas, rng: np.random.Generator, layout: _RoadLayout, ground_top: float
+) -> None:
+    """Draws motorcycles and bicycles in pairs at the main road's kerbs."""
+    for kind in [MOTORCYCLE, BICYCLE] * int(rng.integers(1, 4)):
+        uu = rng.uniform(-45, 45)
+        px, py = layout.to_xy(uu, rng.choice([-1, 1]) * (layout.road_width / 2 - 0.8))
+        if _clear_of_ego(px, py, 3.0):
+            cv.box(px, py, layout.yaw, SIZES[kind], ground_top, kind)
+
+
+def _draw_pedestrians(
+    cv: _Canvas, rng: np.random.Generator, layout: _RoadLayout, ground_top: float
+) -> None:
+    """Draws pedestrians, randomly turned, on the main road's sidewalks."""
+    for _ in range(int(rng.integers(5, 20))):
+        px, py = layout.to_xy(
+            rng.uniform(-45, 45),
+            rng.choice([-1, 1])
+            * (layout.road_width / 2 + layout.walk_width * rng.uniform(0.2, 0.8)),
+        )
+        cv.box(px, py, rng.uniform(0, np.pi), SIZES[PEDESTRIAN], ground_top, PEDESTRIAN)
+
+
+def _draw_barriers(
+    cv: _Canvas, rng: np.random.Generator, layout: _RoadLayout, ground_top: float
+) -> None:
+    """Draws short rows of barriers along the main road's kerbs."""
+    for _ in range(int(rng.integers(2, 6))):
+        uu, sign = rng.uniform(-40, 40), rng.choice([-1, 1])
+        for k in range(int(rng.integers(2, 5))):
+            px, py = layout.to_xy(uu + k * 2.1, sign * (layout.road_width / 2 - 0.3))
+            if _clear_of_ego(px, py, 3.0):
+                cv.box(px, py, layout.yaw, SIZES[BARRIER], ground_top, BARRIER)
+
+
+def _draw_cones(
+    cv: _Canvas, rng: np.random.Generator, layout: _RoadLayout, ground_top: float
+) -> None:
+    """Draws traffic cones on the main road near its kerbs."""
+    for _ in range(int(rng.integers(4, 12))):
+        px, py = layout.to_xy(
+            rng.uniform(-40, 40),
+            rng.choice([-1, 1]) * (layout.road_width / 2 - rng.uniform(0.3, 1.5)),
+        )
+        if _clear_of_ego(px, py, 3.0):
+            cv.box(px, py, 0.0, SIZES[CONE], ground_top, CONE)
+
+
 def generate_scene_and_markings(
     seed: int, grid: SceneGrid | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -139,123 +384,20 @@ def generate_scene_and_markings(
     cv = _Canvas(grid)
     # The ground surface on a voxel boundary: ground below it, objects from it upward.
     lo_z = grid.pc_range[2]
-    g = lo_z + round((grid.ground_z - lo_z) / grid.voxel_size) * grid.voxel_size
-
-    # Ground: road network in a rotated frame (u along the main road, v across it).
-    yaw = rng.uniform(-np.pi, np.pi)
-    cu, su = np.cos(yaw), np.sin(yaw)
+    ground_top = lo_z + round((grid.ground_z - lo_z) / grid.voxel_size) * grid.voxel_size
+    # Each part draws from `rng`, so this order fixes the scene of a seed: keep it.
+    layout = _draw_road_layout(rng)
     x, y = np.meshgrid(cv.xc, cv.yc, indexing="ij")
-    u, v = cu * x + su * y, -su * x + cu * y
-    road_w = rng.uniform(7.0, 12.0)
-    walk_w = rng.uniform(2.0, 4.0)
-    cross = rng.random() < 0.8
-    cross_at = rng.uniform(-25.0, 25.0)
-    cross_w = rng.uniform(6.0, 10.0)
-    main = np.abs(v) <= road_w / 2
-    side = (np.abs(v) <= road_w / 2 + walk_w) & ~main
-    if cross:
-        crossing = np.abs(u - cross_at) <= cross_w / 2
-        side |= (np.abs(u - cross_at) <= cross_w / 2 + walk_w) & ~crossing
-        main |= crossing
-        side &= ~main
-    ground = np.full(x.shape, TERRAIN, dtype=np.uint8)
-    for _ in range(rng.integers(3, 8)):  # parking lots, traffic islands, rail beds
-        px, py, pr = rng.uniform(-45, 45), rng.uniform(-45, 45), rng.uniform(3, 9)
-        ground[(x - px) ** 2 + (y - py) ** 2 <= pr**2] = OTHER_FLAT
-    ground[side] = SIDEWALK
-    ground[main] = DRIVEABLE
-    gz = cv.z_slice(g - 2 * grid.voxel_size, g)
-    cv.labels[:, :, gz] = ground[:, :, None]
-    free_ground = ~(main | side)
-    line = 0.6 * grid.voxel_size
-    dashes = np.mod(u, 9.0) < 3.0
-    markings = (np.abs(v) <= line) & dashes
-    markings |= np.abs(np.abs(v) - (road_w / 2 - 0.4)) <= line
-    if cross:
-        across = np.mod(v, 9.0) < 3.0
-        markings |= (np.abs(u - cross_at) <= line) & across
-        markings &= ~((np.abs(u - cross_at) <= cross_w / 2) & (np.abs(v) <= road_w / 2))
-    markings &= main
-
-    def to_xy(uu: float, vv: float) -> tuple[float, float]:
-        return float(cu * uu - su * vv), float(su * uu + cu * vv)
-
-    def clear_of_ego(px: float, py: float, margin: float) -> bool:
-        return bool(np.hypot(px, py) > margin)
-
-    # Buildings and other structures behind the sidewalks.
-    edge = road_w / 2 + walk_w
-    for sign in (-1, 1):
-        uu = -50.0
-        while uu < 50.0:
-            length = rng.uniform(8, 25)
-            depth = rng.uniform(8, 16)
-            setback = rng.uniform(1.0, 6.0)
-            if not (cross and abs(uu + length / 2 - cross_at) < cross_w / 2 + walk_w + length / 2):
-                bx, by = to_xy(uu + length / 2, sign * (edge + setback + depth / 2))
-                height = rng.uniform(4, 20)
-                cv.box(bx, by, yaw, (length, depth, height), g, MANMADE)
-            uu += length + rng.uniform(2, 10)
-    # Trees on the terrain strips and sidewalk edges.
-    for _ in range(rng.integers(15, 40)):
-        uu, vv = rng.uniform(-48, 48), rng.choice([-1, 1]) * (edge - rng.uniform(0.3, 1.0))
-        tx, ty = (
-            to_xy(uu, vv) if rng.random() < 0.6 else (rng.uniform(-48, 48), rng.uniform(-48, 48))
-        )
-        ix = int((tx - cv.lo[0]) / cv.vs)
-        iy = int((ty - cv.lo[1]) / cv.vs)
-        if not (0 <= ix < len(cv.xc) and 0 <= iy < len(cv.yc)) or main[ix, iy]:
-            continue
-        if not clear_of_ego(tx, ty, 4.0):
-            continue
-        trunk_h = rng.uniform(1.5, 3.0)
-        cv.box(tx, ty, 0.0, (0.4, 0.4, trunk_h), g, VEGETATION)
-        r = rng.uniform(1.2, 3.0)
-        cv.ellipsoid(tx, ty, g + trunk_h + r * 0.8, (r, r, r * 0.9), VEGETATION)
-    # Low vegetation patches on terrain.
-    bush = free_ground & (rng.random(x.shape) < 0.004)
-    for ix, iy in np.argwhere(bush)[:200]:
-        cv.ellipsoid(cv.xc[ix], cv.yc[iy], g + 0.4, (0.8, 0.8, 0.6), VEGETATION)
-
-    # Vehicles in lanes (every class at least once), two-wheelers at the kerb.
-    lanes = [-road_w / 4, road_w / 4]
-    kinds = [CAR, TRUCK, BUS, TRAILER, CONSTRUCTION] + [CAR] * int(rng.integers(4, 12))
-    kinds += list(
-        rng.choice([CAR, TRUCK, BUS, TRAILER, CONSTRUCTION], size=int(rng.integers(0, 5)))
-    )
-    for kind in kinds:
-        for _ in range(200):  # tries for a free spot
-            uu = rng.uniform(-45, 45)
-            vv = rng.choice(lanes) + rng.normal(0, 0.3)
-            px, py = to_xy(uu, vv)
-            heading = yaw + rng.normal(0, 0.05)
-            if clear_of_ego(px, py, 2.5 + SIZES[kind][0] / 2) and cv.is_free(
-                px, py, heading, SIZES[kind], g, 0.5
-            ):
-                cv.box(px, py, heading, SIZES[kind], g, kind)
-                break
-    for kind in [MOTORCYCLE, BICYCLE] * int(rng.integers(1, 4)):
-        uu = rng.uniform(-45, 45)
-        px, py = to_xy(uu, rng.choice([-1, 1]) * (road_w / 2 - 0.8))
-        if clear_of_ego(px, py, 3.0):
-            cv.box(px, py, yaw, SIZES[kind], g, kind)
-    # Pedestrians on sidewalks, barriers and cones at the roadside.
-    for _ in range(int(rng.integers(5, 20))):
-        px, py = to_xy(
-            rng.uniform(-45, 45),
-            rng.choice([-1, 1]) * (road_w / 2 + walk_w * rng.uniform(0.2, 0.8)),
-        )
-        cv.box(px, py, rng.uniform(0, np.pi), SIZES[PEDESTRIAN], g, PEDESTRIAN)
-    for _ in range(int(rng.integers(2, 6))):
-        uu, sign = rng.uniform(-40, 40), rng.choice([-1, 1])
-        for k in range(int(rng.integers(2, 5))):
-            px, py = to_xy(uu + k * 2.1, sign * (road_w / 2 - 0.3))
-            if clear_of_ego(px, py, 3.0):
-                cv.box(px, py, yaw, SIZES[BARRIER], g, BARRIER)
-    for _ in range(int(rng.integers(4, 12))):
-        px, py = to_xy(
-            rng.uniform(-40, 40), rng.choice([-1, 1]) * (road_w / 2 - rng.uniform(0.3, 1.5))
-        )
-        if clear_of_ego(px, py, 3.0):
-            cv.box(px, py, 0.0, SIZES[CONE], g, CONE)
+    u, v = layout.to_uv(x, y)
+    roads, sidewalks = _road_masks(layout, u, v)
+    _draw_ground(cv, rng, x, y, roads, sidewalks, ground_top)
+    markings = _lane_markings(layout, u, v, roads, grid.voxel_size)
+    _draw_buildings(cv, rng, layout, ground_top)
+    _draw_trees(cv, rng, layout, roads, ground_top)
+    _draw_bushes(cv, rng, roads, sidewalks, ground_top)
+    _draw_vehicles(cv, rng, layout, ground_top)
+    _draw_two_wheelers(cv, rng, layout, ground_top)
+    _draw_pedestrians(cv, rng, layout, ground_top)
+    _draw_barriers(cv, rng, layout, ground_top)
+    _draw_cones(cv, rng, layout, ground_top)
     return cv.labels, markings

@@ -2,7 +2,7 @@
 (:func:`coocc.ops.raycast`): a spinning multi-beam LiDAR and pinhole cameras.
 
 Sensors are rendered with the true calibration; perturbing what is written to disk is
-the writer's business. Frames follow DESIGN §3 (LiDAR/ego frame, OpenCV cameras).
+the writer's business. Frames follow docs/design.md §3 (LiDAR/ego frame, OpenCV cameras).
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ SUN = np.array([0.4, 0.3, 0.866], dtype=np.float32) / np.linalg.norm([0.4, 0.3, 
 
 @dataclass(frozen=True)
 class Lidar:
-    """A spinning LiDAR at the LiDAR-frame origin (DESIGN §4: 32 beams, +10° to −30°)."""
+    """A spinning LiDAR at the LiDAR-frame origin (docs/design.md §4: 32 beams, +10° to −30°)."""
 
     beams: int = 32
     elevation_deg: tuple[float, float] = (10.0, -30.0)
@@ -95,7 +95,7 @@ class CameraImage:
 
 
 def nuscenes_rig(scale: float = 1.0) -> list[Camera]:
-    """Six cameras like nuScenes' (DESIGN §4) at ``scale`` × 1600×900."""
+    """Six cameras like nuScenes' (docs/design.md §4) at ``scale`` × 1600×900."""
     yaws = {
         "CAM_FRONT": 0,
         "CAM_FRONT_LEFT": 55,
@@ -114,7 +114,7 @@ def nuscenes_rig(scale: float = 1.0) -> list[Camera]:
 
 
 def kitti_camera(scale: float = 1.0) -> Camera:
-    """One front camera like KITTI's (DESIGN §4) at ``scale`` × 1241×376."""
+    """One front camera like KITTI's (docs/design.md §4) at ``scale`` × 1241×376."""
     k = np.array(
         [[718.0 * scale, 0, 607.0 * scale], [0, 718.0 * scale, 185.0 * scale], [0, 0, 1]],
         np.float32,

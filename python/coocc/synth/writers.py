@@ -24,11 +24,12 @@ from coocc.data.formats.nuscenes_index import (
     SweepInfo,
     save_index,
 )
+from coocc.data.labels import IGNORE
 from coocc.synth.sample import SynthSample
 
-# nuScenes class → SemanticKITTI class (DESIGN §4 tables).
+# nuScenes class → SemanticKITTI class (docs/design.md §4 tables); IGNORE stays IGNORE.
 NUSC_TO_KITTI = np.array(
-    [0, 14, 2, 5, 1, 5, 3, 6, 18, 5, 4, 9, 10, 11, 17, 13, 15] + [0] * 238 + [255],
+    [0, 14, 2, 5, 1, 5, 3, 6, 18, 5, 4, 9, 10, 11, 17, 13, 15] + [0] * 238 + [IGNORE],
     dtype=np.uint8,
 )
 
@@ -102,7 +103,7 @@ def write_kitti(root: str | Path, samples: list[SynthSample], sequence: str = "0
         kitti.write_velodyne(seq / "velodyne" / f"{name}.bin", pts[:, :4])
         _write_png(seq / "image_2" / f"{name}.png", s.images[0].image)
         classes = NUSC_TO_KITTI[s.occupancy]
-        unknown = classes == 255  # unobserved interiors: SemanticKITTI's invalid voxels
+        unknown = classes == IGNORE  # unobserved interiors: SemanticKITTI's invalid voxels
         kitti.write_label(seq / "voxels" / f"{name}.label", np.where(unknown, 0, classes))
         kitti.write_bitmask(seq / "voxels" / f"{name}.bin", (classes > 0) & ~unknown)
         kitti.write_bitmask(seq / "voxels" / f"{name}.invalid", unknown)

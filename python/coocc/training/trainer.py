@@ -35,13 +35,14 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader
 
 from coocc.config import ConfigError, CoOccConfig, dump_config
+from coocc.data.batch import Batch, collate, to_device
 from coocc.data.build import Dataset, open_dataset
-from coocc.data.datasets import collate
-from coocc.evaluation import Evaluator, class_names, evaluate, to_device
+from coocc.data.labels import IGNORE
+from coocc.distributed import DistInfo, all_sum, any_rank, setup
+from coocc.evaluation import score_model
 from coocc.losses import inverse_log_frequency
 from coocc.models.coocc import CoOcc
 from coocc.training import checkpoint as ckpt
-from coocc.training.distributed import DistInfo, all_sum, broadcast_flag, setup
 from coocc.training.sampler import ResumableSampler
 
 
@@ -55,7 +56,9 @@ def label_counts(ds: Dataset, num_classes: int, info: DistInfo) -> np.ndarray:
     counts = np.zeros(num_classes + 1, np.int64)
     for i in range(info.rank, len(ds), info.world_size):
         occ = ds.occupancy(i)
-        counts += np.bincount(occ[occ != 255].ravel(), minlength=num_classes + 1)[: num_classes + 1]
+        counts += np.bincount(occ[occ != IGNORE].ravel(), minlength=num_classes + 1)[
+            : num_classes + 1
+        ]
     return all_sum(counts, info)
 
 
@@ -84,6 +87,19 @@ def read_jsonl(path: str | Path) -> list[dict[str, Any]]:
     return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
 
 
+class TrainingStep(nn.Module):
+    """The model and its loss as one module, so that under DDP the loss's parameters (the
+    rendering head's) take part in the wrapped forward like every other parameter."""
+
+    def __init__(self, model: CoOcc) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, batch: Batch) -> dict[str, torch.Tensor]:
+        terms: dict[str, torch.Tensor] = self.model.loss(self.model(batch), batch)
+        return terms
+
+
 class Trainer:
     def __init__(
         self,
@@ -103,71 +119,14 @@ class Trainer:
         self.out = Path(out)
         self.console = console or Console(stderr=True)
         self.show_progress = progress and self.info.is_main
-        config_path = self.out / "config.json"
-        if resume:
-            if not (self.out / "last.pt").is_file():
-                raise ckpt.CheckpointError(f"{self.out / 'last.pt'}: nothing to resume")
-            saved = json.loads(config_path.read_text())
-            now = json.loads(dump_config(cfg))
-            diff = sorted(_diff_keys(saved, now))
-            if diff:
-                raise ConfigError(
-                    f"--resume: the config differs from the run's {config_path} at {diff}"
-                )
-        elif (self.out / "last.pt").is_file():
-            raise ConfigError(
-                f"{self.out}: already holds a run (last.pt); pass --resume or a new --out"
-            )
-        if self.info.is_main:
-            self.out.mkdir(parents=True, exist_ok=True)
-            if not resume:
-                config_path.write_text(dump_config(cfg))
-
+        self._prepare_run_dir(resume)
         torch.manual_seed(cfg.train.seed)
         self.train_ds = open_dataset(data, train_split, cfg, train=True)
         self.val_ds = open_dataset(data, val_split, cfg, train=False) if val_split else None
-        weights = self._class_weights(resume)
-        model = CoOcc(cfg, class_weights=weights).to(self.info.device)
-        if self.info.distributed and self.info.device.type == "cuda":
-            model = nn.SyncBatchNorm.convert_sync_batchnorm(model)  # type: ignore[no-untyped-call]
-        self.model = model
-        self.ddp: nn.Module = (
-            DistributedDataParallel(
-                model,
-                device_ids=[self.info.device.index] if self.info.device.type == "cuda" else None,
-                find_unused_parameters=True,
-            )
-            if self.info.distributed
-            else model
-        )
-        o = cfg.optim
-        self.amp = o.amp and self.info.device.type == "cuda"
-        self.optimizer = torch.optim.AdamW(model.parameters(), lr=o.lr, weight_decay=o.weight_decay)
-        self.scheduler = torch.optim.lr_scheduler.MultiStepLR(
-            self.optimizer, milestones=list(o.milestones), gamma=o.gamma
-        )
-        self.scaler = torch.amp.grad_scaler.GradScaler("cuda", enabled=self.amp)
-        per_rank = o.batch_size // self.info.world_size
-        if per_rank * self.info.world_size != o.batch_size:
-            raise ConfigError(
-                f"optim.batch_size: {o.batch_size} is not divisible by {self.info.world_size} ranks"
-            )
-        self.sampler = ResumableSampler(
-            self.train_ds,
-            batch_size=per_rank,
-            num_replicas=self.info.world_size,
-            rank=self.info.rank,
-            seed=cfg.train.seed,
-        )
-        self.loader = DataLoader(
-            self.train_ds,
-            batch_size=per_rank,
-            sampler=self.sampler,
-            collate_fn=collate,
-            num_workers=cfg.data.workers,
-            # Its own generator, so building an iterator never draws from the global RNG.
-            generator=torch.Generator().manual_seed(cfg.train.seed),
-        )
+        self.model = self._build_model(resume)
+        self.network = self._build_network()
+        self._build_optimisation()
+        self._build_loader()
         self.epoch, self.batch_in_epoch, self.step, self.best = 0, 0, 0, -math.inf
         if resume:
             self._restore(ckpt.load(self.out / "last.pt"))
@@ -182,6 +141,82 @@ class Trainer:
         self.tb = self._tensorboard() if self.info.is_main else None
 
     # --- set-up ----------------------------------------------------------------------------
+
+    def _prepare_run_dir(self, resume: bool) -> None:
+        """A new run needs an empty ``out``; a resumed one its ``last.pt`` and the same
+        config (the differing keys are named)."""
+        config_path = self.out / "config.json"
+        if resume:
+            if not (self.out / "last.pt").is_file():
+                raise ckpt.CheckpointError(f"{self.out / 'last.pt'}: nothing to resume")
+            saved = json.loads(config_path.read_text())
+            now = json.loads(dump_config(self.cfg))
+            diff = sorted(_diff_keys(saved, now))
+            if diff:
+                raise ConfigError(
+                    f"--resume: the config differs from the run's {config_path} at {diff}"
+                )
+        elif (self.out / "last.pt").is_file():
+            raise ConfigError(
+                f"{self.out}: already holds a run (last.pt); pass --resume or a new --out"
+            )
+        if self.info.is_main:
+            self.out.mkdir(parents=True, exist_ok=True)
+            if not resume:
+                config_path.write_text(dump_config(self.cfg))
+
+    def _build_model(self, resume: bool) -> CoOcc:
+        model = CoOcc(self.cfg, class_weights=self._class_weights(resume)).to(self.info.device)
+        if self.info.distributed and self.info.device.type == "cuda":
+            model = nn.SyncBatchNorm.convert_sync_batchnorm(model)  # type: ignore[no-untyped-call]
+        return model
+
+    def _build_network(self) -> nn.Module:
+        """What a training step calls: the model with its loss, DDP-wrapped when
+        distributed."""
+        step = TrainingStep(self.model)
+        if not self.info.distributed:
+            return step
+        return DistributedDataParallel(
+            step,
+            device_ids=[self.info.device.index] if self.info.device.type == "cuda" else None,
+            find_unused_parameters=True,
+        )
+
+    def _build_optimisation(self) -> None:
+        o = self.cfg.optim
+        self.amp = o.amp and self.info.device.type == "cuda"
+        self.optimizer = torch.optim.AdamW(
+            self.model.parameters(), lr=o.lr, weight_decay=o.weight_decay
+        )
+        self.scheduler = torch.optim.lr_scheduler.MultiStepLR(
+            self.optimizer, milestones=list(o.milestones), gamma=o.gamma
+        )
+        self.scaler = torch.amp.grad_scaler.GradScaler("cuda", enabled=self.amp)
+
+    def _build_loader(self) -> None:
+        o = self.cfg.optim
+        per_rank = o.batch_size // self.info.world_size
+        if per_rank * self.info.world_size != o.batch_size:
+            raise ConfigError(
+                f"optim.batch_size: {o.batch_size} is not divisible by {self.info.world_size} ranks"
+            )
+        self.sampler = ResumableSampler(
+            self.train_ds,
+            batch_size=per_rank,
+            num_replicas=self.info.world_size,
+            rank=self.info.rank,
+            seed=self.cfg.train.seed,
+        )
+        self.loader = DataLoader(
+            self.train_ds,
+            batch_size=per_rank,
+            sampler=self.sampler,
+            collate_fn=collate,
+            num_workers=self.cfg.data.workers,
+            # Its own generator, so building an iterator never draws from the global RNG.
+            generator=torch.Generator().manual_seed(self.cfg.train.seed),
+        )
 
     def _class_weights(self, resume: bool) -> torch.Tensor | None:
         if self.cfg.loss.class_weights == "none":
@@ -244,7 +279,7 @@ class Trainer:
     def fit(self) -> dict[str, Any]:
         """Trains to the end (or ``train.max_steps`` / ``train.time_limit_s``) and returns the
         last evaluation."""
-        self._started = time.perf_counter()
+        started = time.perf_counter()
         results: dict[str, Any] = {}
         progress = Progress(
             TextColumn("[bold]train[/] epoch {task.fields[epoch]}"),
@@ -263,9 +298,9 @@ class Trainer:
                 loss="—", rate="—",
             )  # fmt: skip
             try:
-                while self.epoch < self.cfg.optim.epochs and not self._done():
-                    self._train_epoch(progress, task)
-                    if self._done() and self.batch_in_epoch:
+                while self.epoch < self.cfg.optim.epochs and not self._done(started):
+                    self._train_epoch(progress, task, started)
+                    if self._done(started) and self.batch_in_epoch:
                         break  # stopped inside an epoch: the end-of-epoch work has not come
                     self.scheduler.step()
                     self.epoch += 1
@@ -290,23 +325,25 @@ class Trainer:
             self.tb.close()
         return results
 
-    def _done(self) -> bool:
+    def _done(self, started: float) -> bool:
+        """Whether ``train.max_steps`` is reached or ``train.time_limit_s`` has passed
+        since ``started`` (``time.perf_counter()`` when :meth:`fit` began)."""
         t = self.cfg.train
         if t.max_steps and self.step >= t.max_steps:
             return True
         # The time limit ends the run as max_steps would (checkpoint, final evaluation);
         # every rank takes rank 0's clock, so they stop at the same step.
-        over = bool(t.time_limit_s) and time.perf_counter() - self._started >= t.time_limit_s
-        return broadcast_flag(over and self.info.is_main, self.info) if t.time_limit_s else False
+        over = bool(t.time_limit_s) and time.perf_counter() - started >= t.time_limit_s
+        return any_rank(over and self.info.is_main, self.info) if t.time_limit_s else False
 
-    def _batches(self) -> Iterator[dict[str, Any]]:
+    def _batches(self) -> Iterator[Batch]:
         self.sampler.set_position(self.epoch, self.batch_in_epoch)
         self.train_ds.set_epoch(self.epoch)
         yield from self.loader
 
-    def _train_epoch(self, progress: Progress, task: Any) -> None:
+    def _train_epoch(self, progress: Progress, task: Any, started: float) -> None:
         o, t = self.cfg.optim, self.cfg.train
-        self.ddp.train()
+        self.network.train()
         sums: dict[str, float] = {}
         micro, samples, started = 0, 0, time.perf_counter()
         n_batches = self.sampler.batches_per_epoch()
@@ -315,18 +352,15 @@ class Trainer:
             index = self.batch_in_epoch + micro  # batches of this epoch done after this one
             boundary = micro % o.accumulate == 0 or index == n_batches
             batch = to_device(batch, self.info.device)
-            sync = nullcontext() if boundary or not self.info.distributed else self.ddp.no_sync()  # type: ignore[operator]
-            bad = None
+            sync = (
+                nullcontext() if boundary or not self.info.distributed else self.network.no_sync()  # type: ignore[operator]
+            )
             with sync:
-                try:
-                    with torch.autocast(self.info.device.type, enabled=self.amp):
-                        out = self.ddp(batch)
-                except FloatingPointError as e:
-                    bad = str(e)
-                    out = None
-                if broadcast_flag(bad is not None, self.info):
-                    self._stop_non_finite(bad)
-                assert out is not None
+                with torch.autocast(self.info.device.type, enabled=self.amp):
+                    out = self.network(batch)
+                finite = bool(torch.isfinite(out["loss"]))
+                if any_rank(not finite, self.info):
+                    self._stop_non_finite(None if finite else _non_finite_terms(out))
                 self.scaler.scale(out["loss"] / o.accumulate).backward()
             for k, v in out.items():
                 if k.startswith("loss"):
@@ -354,7 +388,7 @@ class Trainer:
                 self._log_step(terms, float(grad_norm), rate)
             if t.checkpoint_every and self.step % t.checkpoint_every == 0:
                 self.save()
-            if self._done():
+            if self._done(started):
                 return
 
     def _reduce(self, terms: dict[str, float], index: int) -> dict[str, float]:
@@ -387,29 +421,27 @@ class Trainer:
     def _evaluate(self) -> dict[str, Any]:
         if self.val_ds is None:
             return {}
-        cfg = self.cfg
-        evaluator = Evaluator(
-            cfg.grid.num_classes, cfg.grid.occ_shape, cfg.grid.occ_voxel_size, cfg.grid.pc_range
-        )
-        indices = range(self.info.rank, len(self.val_ds), self.info.world_size)
-        batches = (collate([self.val_ds[i]]) for i in indices)
-        evaluate(self.model, batches, evaluator, self.info.device, amp=self.amp)
-        results = evaluator.results(self.info, class_names(cfg.grid.dataset))
+        results = score_model(self.model, self.val_ds, self.cfg, self.info.device, info=self.info)
         if self.info.is_main:
             miou = results["all"]["miou"]
             if self.log is not None:
                 self.log.write({"step": self.step, "epoch": self.epoch, "eval": results})
             if self.tb is not None:
                 self.tb.add_scalar("val/miou", miou, self.step)
-                self.tb.add_scalar("val/iou", results["all"]["iou"], self.step)
+                self.tb.add_scalar("val/geometry_iou", results["all"]["geometry_iou"], self.step)
             if np.isfinite(miou) and miou > self.best:
                 self.best = miou
                 self.save("best.pt")
             self.console.print(
                 f"epoch {self.epoch} step {self.step}: val mIoU {100 * miou:.1f}, "
-                f"IoU {100 * results['all']['iou']:.1f}"
+                f"geometry IoU {100 * results['all']['geometry_iou']:.1f}"
             )
         return results
+
+
+def _non_finite_terms(terms: dict[str, torch.Tensor]) -> str:
+    values = {k: float(v.detach()) for k, v in terms.items()}
+    return f"non-finite loss: {values}"
 
 
 def _diff_keys(a: Any, b: Any, prefix: str = "") -> list[str]:

@@ -1,4 +1,4 @@
-//! Ad-hoc timing of the grid KNN on the DESIGN §5 cases: `cargo run --release --example profile_knn`.
+//! Ad-hoc timing of the grid KNN on the docs/design.md §5 cases: `cargo run --release --example profile_knn`.
 use coocc_kernels::knn::{knn_radius, Backend, KnnParams};
 use std::time::Instant;
 

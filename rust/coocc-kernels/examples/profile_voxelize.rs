@@ -1,4 +1,4 @@
-//! Ad-hoc timing of voxelization on the DESIGN §5 case (340k points, 0.2 m, 512×512×40):
+//! Ad-hoc timing of voxelization on the docs/design.md §5 case (340k points, 0.2 m, 512×512×40):
 //! `cargo run --release --example profile_voxelize`.
 use coocc_kernels::voxelize::{voxelize, VoxelGrid, VoxelizeOptions};
 use std::time::Instant;

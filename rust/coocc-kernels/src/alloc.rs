@@ -1,5 +1,5 @@
 //! Large buffers. A fresh allocation of tens of MB costs one page fault per 4 KiB on
-//! first touch, which on virtual machines rivals the kernels themselves. On Linux we ask
+//! first touch, which can cost as much as the kernel that fills it. On Linux we ask
 //! for transparent huge pages (`MADV_HUGEPAGE`) before the first write, so that the
 //! same buffer faults in 2 MiB steps.
 

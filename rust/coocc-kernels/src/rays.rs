@@ -1,4 +1,4 @@
-//! Ray-frustum sampling for the volume-rendering regularisation (DESIGN §3).
+//! Ray-frustum sampling for the volume-rendering regularisation (docs/design.md §3).
 //!
 //! One ray per downsampled pixel: downsampled pixel `(i, j)` covers full-resolution
 //! pixels `[j·f, (j+1)·f)`, so its centre is `u = j·f + (f−1)/2` (OpenCV convention:

@@ -92,8 +92,8 @@ pub fn sort_keys(keys: &[u64], key_bound: u64) -> Sorted {
 
 /// Per row of a row-major `(rows, cols)` matrix, the column indices by descending value;
 /// equal values keep ascending index order (what a stable descending sort gives), and
-/// `-0.0 == 0.0`. Values must be finite. Used by the Lovasz-softmax loss, whose per-class
-/// sort of every voxel's error dominates a CPU training step under a comparison sort.
+/// `-0.0 == 0.0`. Values must be finite. Used by the Lovasz-softmax loss, which sorts every
+/// voxel's error once per class.
 pub fn argsort_rows_descending(values: &[f32], cols: usize) -> crate::Result<Vec<i64>> {
     crate::error::require_finite("values", values)?;
     if cols == 0 {

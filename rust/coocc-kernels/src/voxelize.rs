@@ -1,4 +1,4 @@
-//! LiDAR voxelization (dynamic and hard), following DESIGN §3:
+//! LiDAR voxelization (dynamic and hard), following docs/design.md §3:
 //! voxel `(i, j, k)` covers `[lo + idx·vs, lo + (idx+1)·vs)` per axis, indices in
 //! `(x, y, z)` order. Voxels come out sorted by `(batch, x, y, z)`; points inside a voxel
 //! are taken in their input order, so every output is independent of the thread count.

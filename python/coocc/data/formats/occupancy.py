@@ -1,4 +1,4 @@
-"""Sparse occupancy ground truth of the nuScenes benchmarks (DESIGN §4).
+"""Sparse occupancy ground truth of the nuScenes benchmarks (docs/design.md §4).
 
 - SurroundOcc: one ``.npy`` per key frame, int (n, 4) = [x, y, z, label], 0.5 m,
   range [-50, -50, -5, 50, 50, 3], grid 200×200×16.
@@ -6,7 +6,7 @@
   (n, 4) = [z, y, x, label], 0.2 m, range [-51.2, -51.2, -5, 51.2, 51.2, 3], 512×512×40.
 
 In both, label 0 in the file is noise → 255 (ignore); voxels not listed are free (0).
-Dense volumes here are (X, Y, Z) uint8, the order of DESIGN §3.
+Dense volumes here are (X, Y, Z) uint8, the order of docs/design.md §3.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""SemanticKITTI semantic scene completion (DESIGN §4).
+"""SemanticKITTI semantic scene completion (docs/design.md §4).
 
 ``sequences/SS/voxels/NNNNNN.{bin,invalid,occluded}`` are bit-packed uint8, most
 significant bit first, unpacking to 256×256×32 in C order of (x, y, z) (z fastest);

@@ -1,4 +1,4 @@
-//! Exact radius-bounded k-nearest-neighbour search (DESIGN §3, `knn_radius`).
+//! Exact radius-bounded k-nearest-neighbour search (docs/design.md §3, `knn_radius`).
 //!
 //! For each query: the `k` refs with Euclidean distance `<= radius`, sorted by
 //! `(distance, ref index)`; empty slots hold index −1 and distance +inf. With batch ids,

@@ -1,5 +1,8 @@
-"""Process-group helpers: the same training command runs alone or under ``torchrun``
-(NCCL on GPU, gloo on CPU). Rank 0 logs and writes checkpoints."""
+"""Devices and process groups: the same command runs alone or under ``torchrun`` (NCCL on
+GPU, gloo on CPU). Rank 0 logs and writes checkpoints.
+
+A leaf module (numpy and torch only), so that evaluation and training both use it.
+"""
 
 from __future__ import annotations
 
@@ -9,6 +12,26 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import torch.distributed as dist
+
+DEVICES = ("auto", "cpu", "cuda")
+
+
+class DeviceError(ValueError):
+    """A ``device`` argument that cannot be honoured (unknown, or CUDA absent)."""
+
+
+def resolve_device(device: str) -> torch.device:
+    """``auto`` → CUDA when available, else the CPU; ``cpu``; ``cuda`` (an error without
+    CUDA, never a silent fall-back to the CPU)."""
+    if device not in DEVICES:
+        raise DeviceError(f"argument 'device': choose one of {DEVICES}, got {device!r}")
+    if device == "cpu":
+        return torch.device("cpu")
+    if torch.cuda.is_available():
+        return torch.device("cuda")
+    if device == "cuda":
+        raise DeviceError("argument 'device': cuda requested but CUDA is not available")
+    return torch.device("cpu")
 
 
 @dataclass(frozen=True)
@@ -29,15 +52,15 @@ class DistInfo:
 
 def setup(device: str = "auto") -> DistInfo:
     """Reads torchrun's environment (RANK, WORLD_SIZE, LOCAL_RANK) and joins the group;
-    without it, a single process. ``device``: auto | cpu | cuda."""
+    without it, a single process. ``device``: auto | cpu | cuda (:func:`resolve_device`);
+    on CUDA each process takes the GPU of its local rank."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local = int(os.environ.get("LOCAL_RANK", "0"))
-    use_cuda = torch.cuda.is_available() if device == "auto" else device == "cuda"
-    if use_cuda and not torch.cuda.is_available():
-        raise ValueError("argument 'device': cuda requested but CUDA is not available")
-    dev = torch.device("cuda", local) if use_cuda else torch.device("cpu")
+    dev = resolve_device(device)
+    use_cuda = dev.type == "cuda"
     if use_cuda:
+        dev = torch.device("cuda", local)
         torch.cuda.set_device(dev)
     if world > 1 and not dist.is_initialized():
         dist.init_process_group("nccl" if use_cuda else "gloo")
@@ -58,7 +81,7 @@ def all_sum(array: np.ndarray, info: DistInfo) -> np.ndarray:
     return t.cpu().numpy().astype(array.dtype)
 
 
-def broadcast_flag(flag: bool, info: DistInfo) -> bool:
+def any_rank(flag: bool, info: DistInfo) -> bool:
     """True on every rank when any rank says True (a stop request reaches all ranks)."""
     if not info.distributed:
         return flag
