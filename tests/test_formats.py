@@ -56,6 +56,7 @@ def test_learning_map_and_label_round_trip_with_invalid(tmp_path):
 
 def test_velodyne_and_calib_round_trip(tmp_path):
     pts = np.random.default_rng(1).normal(size=(1000, 4)).astype(np.float32)
+    pts[:, 3] = np.abs(pts[:, 3]) / np.abs(pts[:, 3]).max()  # remission lies in [0, 1]
     kitti.write_velodyne(tmp_path / "0.bin", pts)
     np.testing.assert_array_equal(kitti.read_velodyne(tmp_path / "0.bin"), pts)
     p2 = np.array([[718.0, 0, 607.0, 45.4], [0, 718.0, 185.0, -0.1], [0, 0, 1, 0.003]])

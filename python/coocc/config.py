@@ -14,13 +14,19 @@ import math
 import tomllib
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from coocc.ops.voxelize import grid_shape
 
 Range6 = tuple[float, float, float, float, float, float]
+
+# Constrained field types: a value outside them is a ConfigError naming the key.
+Positive = Annotated[int, Field(gt=0)]
+NonNegative = Annotated[int, Field(ge=0)]
+PositiveFloat = Annotated[float, Field(gt=0)]
+NonNegativeFloat = Annotated[float, Field(ge=0)]
 
 
 def depth_bin_count(depth_bins: tuple[float, float, float]) -> int:
@@ -34,7 +40,8 @@ class ConfigError(ValueError):
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # NaN and infinities are refused in every float field (JSON and TOML both allow them).
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, strict=False)
 
     @model_validator(mode="before")
     @classmethod
@@ -54,8 +61,17 @@ class GridConfig(_Section):
 
     dataset: Literal["nuscenes", "kitti"] = "nuscenes"
     pc_range: Range6 = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)
-    occ_voxel_size: float = 0.5
-    num_classes: int = 16  # classes 1..N; 0 is free, 255 ignore
+    occ_voxel_size: PositiveFloat = 0.5
+    num_classes: Annotated[int, Field(ge=1, le=254)] = 16  # 1..N; 0 is free, 255 ignore
+
+    @model_validator(mode="after")
+    def _ordered_range(self) -> GridConfig:
+        lo, hi = self.pc_range[:3], self.pc_range[3:]
+        if any(h <= low for low, h in zip(lo, hi, strict=True)):
+            raise ValueError(
+                f"pc_range: each upper bound must exceed its lower bound, got {self.pc_range}"
+            )
+        return self
 
     @property
     def occ_shape(self) -> tuple[int, int, int]:
@@ -66,10 +82,11 @@ class CameraConfig(_Section):
     enabled: bool = True
     backbone: Literal["resnet18", "resnet50", "resnet101"] = "resnet50"
     pretrained: str | None = None  # local weights file; nothing is downloaded
-    image_size: tuple[int, int] = (256, 704)  # (H, W) network input
-    fpn_channels: int = 256
+    image_size: tuple[Annotated[int, Field(ge=32)], Annotated[int, Field(ge=32)]] = (256, 704)
+    """(H, W) network input; at least 32 pixels each (two stride-16 feature cells)."""
+    fpn_channels: Positive = 256
     depth_bins: tuple[float, float, float] = (2.0, 58.0, 0.5)  # (min, max, step) metres
-    channels: int = 128
+    channels: Positive = 128
 
     @property
     def num_depth_bins(self) -> int:
@@ -78,75 +95,75 @@ class CameraConfig(_Section):
 
 class LidarConfig(_Section):
     enabled: bool = True
-    voxel_size: float = 0.125
-    max_points_per_voxel: int = 10
-    max_voxels_train: int = 90_000
-    max_voxels_test: int = 120_000
-    sweeps: int = 10
-    channels: int = 128
+    voxel_size: PositiveFloat = 0.125
+    max_points_per_voxel: Positive = 10
+    max_voxels_train: Positive = 90_000
+    max_voxels_test: Positive = 120_000
+    sweeps: Positive = 10
+    channels: Positive = 128
 
 
 class FusionConfig(_Section):
     kind: Literal["concat", "weighted", "gsfusion"] = "gsfusion"
-    k: int = 2
-    radius: float = 2.0  # in fused-grid voxels
+    k: Positive = 2
+    radius: PositiveFloat = 2.0  # in fused-grid voxels
     activation: Literal["relu", "sigmoid"] = "relu"
     two_way: bool = False
 
 
 class DecoderConfig(_Section):
-    channels: int = 128
-    cascade_ratio: int = 2  # fused grid = GT grid / cascade_ratio
+    channels: Positive = 128
+    cascade_ratio: Positive = 2  # fused grid = GT grid / cascade_ratio
 
 
 class RenderConfig(_Section):
     enabled: bool = True
-    downsample: int = 16
-    n_samples: int = 112
-    lambda_color: float = 1.0
-    lambda_depth: float = 1.0
-    lambda_opacity: float = 0.0
+    downsample: Positive = 16
+    n_samples: Annotated[int, Field(ge=2)] = 112
+    lambda_color: NonNegativeFloat = 1.0
+    lambda_depth: NonNegativeFloat = 1.0
+    lambda_opacity: NonNegativeFloat = 0.0
 
 
 class LossConfig(_Section):
-    ce: float = 1.0
-    lovasz: float = 1.0
-    sem_scal: float = 0.0
-    geo_scal: float = 0.0
-    depth: float = 1.0
+    ce: NonNegativeFloat = 1.0
+    lovasz: NonNegativeFloat = 1.0
+    sem_scal: NonNegativeFloat = 0.0
+    geo_scal: NonNegativeFloat = 0.0
+    depth: NonNegativeFloat = 1.0
     class_weights: Literal["none", "inverse_log_frequency"] = "inverse_log_frequency"
 
 
 class OptimConfig(_Section):
-    lr: float = 1e-4
-    weight_decay: float = 0.01
-    epochs: int = 24
-    milestones: tuple[int, ...] = (20, 23)
-    gamma: float = 0.1
-    grad_clip: float = 5.0
-    batch_size: int = 1
-    accumulate: int = 1
+    lr: PositiveFloat = 1e-4
+    weight_decay: NonNegativeFloat = 0.01
+    epochs: Positive = 24
+    milestones: tuple[Positive, ...] = (20, 23)
+    gamma: PositiveFloat = 0.1
+    grad_clip: PositiveFloat = 5.0
+    batch_size: Positive = 1
+    accumulate: Positive = 1
     amp: bool = True
 
 
 class DataConfig(_Section):
     """Training-time augmentation and loading (evaluation never augments)."""
 
-    scale_jitter: float = 0.0  # ± fraction of the image resize
+    scale_jitter: Annotated[float, Field(ge=0, lt=1)] = 0.0  # ± fraction of the image resize
     image_flip: bool = False
     bev_flip: bool = False
-    workers: int = 0  # DataLoader worker processes
+    workers: NonNegative = 0  # DataLoader worker processes
 
 
 class TrainConfig(_Section):
     """The run around the optimiser: seeding, logging, evaluation and checkpoint cadence."""
 
-    seed: int = 0
-    max_steps: int = 0  # stop after this many optimiser steps (0: run all epochs)
-    time_limit_s: float = 0.0  # stop after the step that crosses this much training time
-    log_every: int = 1  # optimiser steps between JSONL / TensorBoard records
-    eval_every: int = 1  # epochs between evaluations (0: only at the end)
-    checkpoint_every: int = 0  # optimiser steps between checkpoints (0: once per epoch)
+    seed: NonNegative = 0
+    max_steps: NonNegative = 0  # stop after this many optimiser steps (0: run all epochs)
+    time_limit_s: NonNegativeFloat = 0.0  # stop after the step crossing this training time
+    log_every: Positive = 1  # optimiser steps between JSONL / TensorBoard records
+    eval_every: NonNegative = 1  # epochs between evaluations (0: only at the end)
+    checkpoint_every: NonNegative = 0  # optimiser steps between checkpoints (0: per epoch)
 
 
 class CoOccConfig(_Section):
@@ -198,6 +215,11 @@ class CoOccConfig(_Section):
     def _consistent(self) -> CoOccConfig:
         if not (self.camera.enabled or self.lidar.enabled):
             raise ValueError("camera.enabled / lidar.enabled: at least one branch is needed")
+        if self.branch == "fused" and self.camera.channels != self.lidar.channels:
+            raise ValueError(
+                f"camera.channels / lidar.channels: fusion needs equal channels, got "
+                f"{self.camera.channels} and {self.lidar.channels}"
+            )
         occ, fused = self.grid.occ_shape, self.fused_shape
         if any(o != f * self.decoder.cascade_ratio for o, f in zip(occ, fused, strict=True)):
             raise ValueError(
@@ -274,8 +296,12 @@ def _build(data: dict[str, Any], source: str) -> CoOccConfig:
     except ValidationError as e:
         lines = []
         for err in e.errors():
-            where = ".".join(str(p) for p in err["loc"]) or "config"
-            lines.append(f"{where}: {err['msg'].removeprefix('Value error, ')}")
+            where = ".".join(str(p) for p in err["loc"])
+            msg = err["msg"].removeprefix("Value error, ")
+            key, sep, rest = msg.partition(": ")
+            if where and sep and key.isidentifier():
+                where, msg = f"{where}.{key}", rest  # a section's own check names its key
+            lines.append(f"{where or 'config'}: {msg}")
         raise ConfigError(f"{source}: " + "; ".join(lines)) from None
 
 
@@ -313,8 +339,7 @@ def load_config(source: str | Path, overrides: Iterable[str] = ()) -> CoOccConfi
         path = Path(source)
         if not path.is_file():
             raise ConfigError(f"config {name!r}: not a preset ({', '.join(PRESETS)}) or a file")
-        text = path.read_text()
-        loaded = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
+        loaded = _read_config_file(path)
         base = loaded.pop("preset", None)
         if base is not None and base not in presets:
             raise ConfigError(f"{path}: preset: unknown {base!r}; choose from {list(PRESETS)}")
@@ -326,6 +351,24 @@ def load_config(source: str | Path, overrides: Iterable[str] = ()) -> CoOccConfi
             patch = {k: patch}
         data = _merge(data, patch)
     return _build(data, name)
+
+
+def _read_config_file(path: Path) -> dict[str, Any]:
+    """A TOML or JSON config file as a table; any other content is a ConfigError."""
+    if path.suffix not in (".toml", ".json"):
+        raise ConfigError(
+            f"{path}: a config file is .toml or .json, not {path.suffix or 'no suffix'!r}"
+        )
+    try:
+        text = path.read_text(encoding="utf-8")
+        loaded = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError, json.JSONDecodeError) as e:
+        raise ConfigError(f"{path}: cannot read the config ({e})") from None
+    if not isinstance(loaded, dict):
+        raise ConfigError(
+            f"{path}: the top level must be a table of keys, got {type(loaded).__name__}"
+        )
+    return loaded
 
 
 def dump_config(cfg: CoOccConfig) -> str:

@@ -28,8 +28,13 @@ GT_LAYOUTS = ("surroundocc", "nuscenes-occupancy")
 
 
 def quaternion_matrix(q: Iterable[float]) -> np.ndarray:
-    """(w, x, y, z) unit quaternion → 3×3 rotation."""
-    w, x, y, z = np.asarray(list(q), dtype=np.float64) / np.linalg.norm(list(q))
+    """(w, x, y, z) quaternion (normalised here) → 3×3 rotation. A quaternion that is not
+    four finite numbers with a non-zero norm raises ValueError."""
+    v = np.asarray(list(q), dtype=np.float64)
+    norm = float(np.linalg.norm(v)) if v.shape == (4,) else 0.0
+    if v.shape != (4,) or not np.isfinite(v).all() or not norm > 1e-12:
+        raise ValueError(f"rotation {v.tolist()} is not a usable (w, x, y, z) quaternion")
+    w, x, y, z = v / norm
     return np.array(
         [
             [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
@@ -40,10 +45,19 @@ def quaternion_matrix(q: Iterable[float]) -> np.ndarray:
 
 
 def pose(record: dict[str, Any]) -> np.ndarray:
-    """4×4 from a record with ``rotation`` (w, x, y, z) and ``translation``."""
-    m = np.eye(4)
-    m[:3, :3] = quaternion_matrix(record["rotation"])
-    m[:3, 3] = record["translation"]
+    """4×4 from a record with ``rotation`` (w, x, y, z) and ``translation``; ValueError
+    for a missing, non-finite or degenerate one."""
+    try:
+        rotation, translation = record["rotation"], record["translation"]
+        m = np.eye(4)
+        m[:3, :3] = quaternion_matrix(rotation)
+        m[:3, 3] = np.asarray(translation, dtype=np.float64)
+    except KeyError as e:
+        raise ValueError(f"missing field {e.args[0]!r}") from None
+    except (TypeError, ValueError) as e:
+        raise ValueError(str(e)) from None
+    if not np.isfinite(m).all():
+        raise ValueError(f"translation {translation!r} is not three finite numbers")
     return m
 
 
@@ -53,33 +67,75 @@ class Tables:
     def __init__(self, dataroot: str | Path, version: str) -> None:
         self.dataroot = Path(dataroot)
         folder = self.dataroot / version
+        self.folder = folder
         self.by_token: dict[str, dict[str, dict[str, Any]]] = {}
         for name in TABLES:
             path = folder / f"{name}.json"
             if not path.is_file():
                 raise DataFormatError(path, name, "table not found")
             try:
-                rows = json.loads(path.read_text())
-            except json.JSONDecodeError as e:
+                rows = json.loads(path.read_text(encoding="utf-8"))
+            except (json.JSONDecodeError, UnicodeDecodeError) as e:
                 raise DataFormatError(path, name, f"not JSON ({e})") from None
+            if not isinstance(rows, list) or not all(
+                isinstance(r, dict) and isinstance(r.get("token"), str) for r in rows
+            ):
+                raise DataFormatError(path, name, "expected a list of records with a token")
             self.by_token[name] = {r["token"]: r for r in rows}
         self.sensor_of_calib = {
-            t: self.by_token["sensor"][c["sensor_token"]]
+            t: self.get("sensor", self.field("calibrated_sensor", c, "sensor_token"),
+                        referenced_by=f"calibrated_sensor {t}")
             for t, c in self.by_token["calibrated_sensor"].items()
-        }
+        }  # fmt: skip
         self.data_of_sample: dict[str, dict[str, dict[str, Any]]] = {}
         for sd in self.by_token["sample_data"].values():
             if sd.get("is_key_frame"):
-                channel = self.sensor_of_calib[sd["calibrated_sensor_token"]]["channel"]
-                self.data_of_sample.setdefault(sd["sample_token"], {})[channel] = sd
+                calib = self.field("sample_data", sd, "calibrated_sensor_token")
+                if calib not in self.sensor_of_calib:
+                    self._missing("calibrated_sensor", calib, f"sample_data {sd['token']}")
+                channel = self.sensor_of_calib[calib]["channel"]
+                sample = self.field("sample_data", sd, "sample_token")
+                self.data_of_sample.setdefault(sample, {})[channel] = sd
 
-    def get(self, table: str, token: str) -> dict[str, Any]:
-        return self.by_token[table][token]
+    def _missing(self, table: str, token: str, referenced_by: str) -> None:
+        raise DataFormatError(
+            self.folder / f"{table}.json", table, f"no row {token!r} (named by {referenced_by})"
+        )
+
+    def get(self, table: str, token: str, *, referenced_by: str) -> dict[str, Any]:
+        """The row of ``table`` with ``token``; a DataFormatError naming the table, the
+        token and the record that refers to it when there is none."""
+        row = self.by_token[table].get(token)
+        if row is None:
+            self._missing(table, token, referenced_by)
+        assert row is not None
+        return row
+
+    def field(self, table: str, record: dict[str, Any], name: str) -> Any:
+        """``record[name]``, or a DataFormatError naming the table, record and field."""
+        if name not in record:
+            raise DataFormatError(
+                self.folder / f"{table}.json", f"{table} {record.get('token')!r}.{name}", "missing"
+            )
+        return record[name]
+
+    def pose_of(self, table: str, record: dict[str, Any]) -> np.ndarray:
+        """4×4 of an ego_pose / calibrated_sensor row; bad rotations are named."""
+        try:
+            return pose(record)
+        except ValueError as e:
+            raise DataFormatError(
+                self.folder / f"{table}.json", f"{table} {record.get('token')!r}", str(e)
+            ) from None
 
     def to_global(self, sd: dict[str, Any]) -> np.ndarray:
         """4×4 sensor → global of one sample_data record."""
-        calib = self.get("calibrated_sensor", sd["calibrated_sensor_token"])
-        out: np.ndarray = pose(self.get("ego_pose", sd["ego_pose_token"])) @ pose(calib)
+        who = f"sample_data {sd.get('token')!r}"
+        calib_token = self.field("sample_data", sd, "calibrated_sensor_token")
+        calib = self.get("calibrated_sensor", calib_token, referenced_by=who)
+        ego_token = self.field("sample_data", sd, "ego_pose_token")
+        ego = self.get("ego_pose", ego_token, referenced_by=who)
+        out: np.ndarray = self.pose_of("ego_pose", ego) @ self.pose_of("calibrated_sensor", calib)
         return out
 
 
@@ -124,11 +180,13 @@ def build_index(
     for scene in sorted(t.by_token["scene"].values(), key=lambda s: s["name"]):
         if wanted is not None and scene["name"] not in wanted:
             continue
-        token = scene["first_sample_token"]
+        token = t.field("scene", scene, "first_sample_token")
+        referenced_by = f"scene {scene['token']!r}.first_sample_token"
         while token:
-            sample = t.get("sample", token)
+            sample = t.get("sample", token, referenced_by=referenced_by)
             infos.append(_sample_info(t, scene, sample, gt_layout, occ_root, sweeps))
-            token = sample["next"]
+            token = t.field("sample", sample, "next")
+            referenced_by = f"sample {sample['token']!r}.next"
     if wanted is not None:
         missing = wanted - {s["name"] for s in t.by_token["scene"].values()}
         if missing:
@@ -153,7 +211,7 @@ def _sample_info(
     sweeps = []
     prev, k = lidar["prev"], 0
     while prev and k < n_sweeps - 1:
-        sd = t.get("sample_data", prev)
+        sd = t.get("sample_data", prev, referenced_by="a sweep's prev")
         transform = global_to_lidar @ t.to_global(sd)
         dt = (sd["timestamp"] - lidar["timestamp"]) / 1e6
         sweeps.append(SweepInfo(sd["filename"], transform.tolist(), float(dt)))
@@ -162,11 +220,13 @@ def _sample_info(
     for channel, sd in sorted(data.items()):
         if not channel.startswith("CAM"):
             continue
-        calib = t.get("calibrated_sensor", sd["calibrated_sensor_token"])
+        calib = t.get(
+            "calibrated_sensor", sd["calibrated_sensor_token"], referenced_by=f"{channel} data"
+        )
         cam_to_lidar = global_to_lidar @ t.to_global(sd)
         cams[channel] = CameraInfo(
             sd["filename"],
-            np.asarray(calib["camera_intrinsic"]).tolist(),
+            _intrinsics(t, calib, channel),
             cam_to_lidar.tolist(),
             (int(sd["height"]), int(sd["width"])),
         )
@@ -184,6 +244,23 @@ def _sample_info(
         cams,
         occ_path,
     )
+
+
+def _intrinsics(t: Tables, calib: dict[str, Any], channel: str) -> list[list[float]]:
+    """The 3×3 camera matrix of a calibrated_sensor row, finite and invertible."""
+    raw = t.field("calibrated_sensor", calib, "camera_intrinsic")
+    try:
+        k = np.asarray(raw, dtype=np.float64)
+    except (TypeError, ValueError):
+        k = np.zeros(0)
+    if k.shape != (3, 3) or not np.isfinite(k).all() or abs(np.linalg.det(k)) < 1e-9:
+        raise DataFormatError(
+            t.folder / "calibrated_sensor.json",
+            f"calibrated_sensor {calib['token']!r}.camera_intrinsic ({channel})",
+            f"expected a finite, invertible 3x3 matrix, got {raw!r}"[:300],
+        )
+    out: list[list[float]] = k.tolist()
+    return out
 
 
 def index_from_infos_pickle(

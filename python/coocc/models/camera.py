@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pickle
 from pathlib import Path
 
 import torch
@@ -9,7 +10,7 @@ import torch.nn.functional as F
 import torchvision
 from torch import nn
 
-from coocc.config import CoOccConfig
+from coocc.config import ConfigError, CoOccConfig
 from coocc.models.lss import LSSViewTransform
 
 _RESNETS = {
@@ -22,6 +23,34 @@ _WIDTHS = {
     "resnet50": (512, 1024, 2048),
     "resnet101": (512, 1024, 2048),
 }
+
+
+class PretrainedWeightsError(ConfigError, FileNotFoundError):
+    """``camera.pretrained`` names no file, or one that is not a plain weights file."""
+
+
+def _read_weights(path: Path) -> dict[str, torch.Tensor]:
+    """A state dict saved with ``torch.save``, loaded with ``weights_only=True`` (no code
+    from the file runs); anything else is refused with the reason."""
+    if not path.is_file():
+        raise PretrainedWeightsError(f"camera.pretrained: {path} not found")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # any unreadable file gets one line
+        text = str(e)
+        if isinstance(e, pickle.UnpicklingError) or "weights" in text.lower():
+            # torch's own message suggests weights_only=False: never pass that on.
+            raise PretrainedWeightsError(
+                f"camera.pretrained: {path} holds objects other than tensors; refused, since "
+                "loading it could run code from the file"
+            ) from None
+        reason = text.splitlines()[0][:200] if text else type(e).__name__
+        raise PretrainedWeightsError(
+            f"camera.pretrained: {path} is not a plain weights file ({reason})"
+        ) from None
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise PretrainedWeightsError(f"camera.pretrained: {path} does not hold a state dict")
+    return state
 
 
 class ResNetFPN(nn.Module):
@@ -37,11 +66,7 @@ class ResNetFPN(nn.Module):
             )
         net = _RESNETS[name](weights=None)
         if pretrained is not None:
-            path = Path(pretrained)
-            if not path.is_file():
-                raise FileNotFoundError(f"camera.pretrained: {path} not found")
-            state = torch.load(path, map_location="cpu", weights_only=True)
-            net.load_state_dict(state)  # strict: a wrong file must not half-load
+            net.load_state_dict(_read_weights(Path(pretrained)))  # strict: no half-load
         self.stem = nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool, net.layer1)
         self.c3, self.c4, self.c5 = net.layer2, net.layer3, net.layer4
         w3, w4, w5 = _WIDTHS[name]

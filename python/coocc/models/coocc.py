@@ -53,8 +53,6 @@ class CoOcc(nn.Module):
         super().__init__()
         self.cfg = cfg
         ch = cfg.camera.channels if cfg.camera.enabled else cfg.lidar.channels
-        if cfg.camera.enabled and cfg.lidar.enabled and cfg.camera.channels != cfg.lidar.channels:
-            raise ValueError("camera.channels / lidar.channels: fusion needs equal channels")
         self.camera = CameraBranch.from_config(cfg) if cfg.camera.enabled else None
         self.lidar = LidarBranch.from_config(cfg) if cfg.lidar.enabled else None
         f = cfg.fusion

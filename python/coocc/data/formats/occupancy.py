@@ -11,6 +11,7 @@ Dense volumes here are (X, Y, Z) uint8, the order of docs/design.md §3.
 
 from __future__ import annotations
 
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -42,15 +43,15 @@ NUSC_OCCUPANCY = SparseLayout(
 def read_sparse(path: str | Path, layout: SparseLayout) -> np.ndarray:
     """A sparse GT file → dense (X, Y, Z) uint8 (0 free, 1..16 classes, 255 noise)."""
     p = Path(path)
-    if not p.is_file():
-        raise DataFormatError(p, "occupancy", "file not found")
-    try:
-        rows = np.load(p, allow_pickle=False)
-    except ValueError as e:
-        raise DataFormatError(p, "occupancy", f"not a numpy array file ({e})") from None
-    if rows.ndim != 2 or rows.shape[1] != 4 or not np.issubdtype(rows.dtype, np.number):
+    rows = _load_npy(p, "occupancy")
+    if rows.ndim != 2 or rows.shape[1] != 4:
         raise DataFormatError(p, "occupancy", f"expected (n, 4) numbers, got {rows.shape}")
-    if np.issubdtype(rows.dtype, np.floating) and not np.array_equal(rows, np.round(rows)):
+    integral = np.issubdtype(rows.dtype, np.integer) or rows.dtype == np.bool_
+    if not (integral or np.issubdtype(rows.dtype, np.floating)):
+        raise DataFormatError(p, "occupancy", f"expected integer rows, got dtype {rows.dtype}")
+    if np.issubdtype(rows.dtype, np.floating) and not (
+        np.isfinite(rows).all() and np.array_equal(rows, np.round(rows))
+    ):
         raise DataFormatError(p, "occupancy", "voxel indices and labels must be integers")
     rows = rows.astype(np.int64)
     idx = rows[:, [2, 1, 0]] if layout.zyx else rows[:, :3]
@@ -68,9 +69,33 @@ def read_sparse(path: str | Path, layout: SparseLayout) -> np.ndarray:
             "label",
             f"values {sorted(set(label[bad].tolist()))[:5]} outside 0..{layout.num_classes}",
         )
+    flat = np.ravel_multi_index(tuple(idx.T), layout.grid)
+    if np.unique(flat).size != flat.size:
+        raise DataFormatError(
+            p, "voxel index", f"{flat.size - np.unique(flat).size} voxels are listed twice"
+        )
     dense = np.full(layout.grid, FREE, dtype=np.uint8)
     dense[idx[:, 0], idx[:, 1], idx[:, 2]] = np.where(label == 0, IGNORE, label).astype(np.uint8)
     return dense
+
+
+def _load_npy(path: Path, field: str) -> np.ndarray:
+    """One ``.npy`` array (no pickles); every way of failing is a DataFormatError."""
+    if not path.is_file():
+        raise DataFormatError(path, field, "file not found")
+    try:
+        with path.open("rb") as f:  # closed on every path (np.load leaks it on a bad zip)
+            loaded = np.load(f, allow_pickle=False)
+            if isinstance(loaded, np.lib.npyio.NpzFile):
+                loaded.close()
+                raise DataFormatError(path, field, "an .npz archive; expected one .npy array")
+            return np.asarray(loaded)
+    except DataFormatError:
+        raise
+    except (ValueError, EOFError, OSError, zipfile.BadZipFile) as e:
+        raise DataFormatError(
+            path, field, f"not a readable .npy array ({e or 'empty file'})"
+        ) from None
 
 
 def write_sparse(path: str | Path, dense: np.ndarray, layout: SparseLayout) -> None:
@@ -87,9 +112,38 @@ def write_sparse(path: str | Path, dense: np.ndarray, layout: SparseLayout) -> N
     save_npy_atomic(path, np.concatenate([cols, label[:, None]], axis=1).astype(np.int64))
 
 
-def read_nuscenes_points(path: str | Path, width: int = 5) -> np.ndarray:
-    """A nuScenes LiDAR ``.pcd.bin``: (N, 5) float32 x, y, z, intensity, ring."""
+def read_nuscenes_points(
+    path: str | Path, width: int = 5, *, allow_empty: bool = False
+) -> np.ndarray:
+    """A nuScenes LiDAR ``.pcd.bin``: (N, 5) float32 x, y, z, intensity, ring.
+
+    The format has no header, so a file of another layout whose size happens to fit (a
+    float64 dump, another sensor's scan) is caught by sanity checks: finite coordinates
+    within 1 km, intensity in [0, 255], ring ids whole numbers in [0, 255]. An empty scan
+    is an error unless ``allow_empty``."""
     pts = read_records(path, "points", np.dtype("<f4"), width)
+    check_scan(path, pts, allow_empty=allow_empty)
+    if width >= 5:
+        intensity, ring = pts[:, 3], pts[:, 4]
+        if ((intensity < 0) | (intensity > 255)).any():
+            raise DataFormatError(
+                path, "points", "intensity outside [0, 255]: not a nuScenes float32 x 5 scan"
+            )
+        if ((ring < 0) | (ring > 255) | (ring != np.round(ring))).any():
+            raise DataFormatError(
+                path, "points", "ring ids are not whole numbers in [0, 255]: not a nuScenes "
+                "float32 x 5 scan",
+            )  # fmt: skip
+    return pts
+
+
+def check_scan(path: str | Path, pts: np.ndarray, *, allow_empty: bool = False) -> None:
+    """Shared sanity of a LiDAR scan: not empty (unless allowed), finite, x/y/z in ±1 km."""
+    if not len(pts) and not allow_empty:
+        raise DataFormatError(path, "points", "empty scan (no points)")
     if not np.isfinite(pts).all():
         raise DataFormatError(path, "points", "contains NaN or infinite values")
-    return pts
+    if len(pts) and float(np.abs(pts[:, :3]).max()) > 1000.0:
+        raise DataFormatError(
+            path, "points", "coordinates beyond 1 km: not a float32 scan of this layout"
+        )

@@ -16,6 +16,7 @@ import numpy as np
 
 from coocc.data.errors import DataFormatError
 from coocc.data.formats._io import read_bytes, read_records, write_atomic
+from coocc.data.formats.occupancy import check_scan
 from coocc.data.labels import IGNORE, KITTI_LEARNING_MAP, kitti_learning_lut
 
 GRID = (256, 256, 32)
@@ -88,11 +89,15 @@ def write_label(path: str | Path, classes: np.ndarray) -> None:
     write_atomic(path, lut[flat].astype("<u2").tobytes())
 
 
-def read_velodyne(path: str | Path) -> np.ndarray:
-    """(N, 4) float32 x, y, z, remission."""
+def read_velodyne(path: str | Path, *, allow_empty: bool = False) -> np.ndarray:
+    """(N, 4) float32 x, y, z, remission. Remission lies in [0, 1]: a file of another
+    layout whose size happens to fit (e.g. a nuScenes float32 × 5 scan) is refused."""
     pts = read_records(path, "points", np.dtype("<f4"), 4)
-    if not np.isfinite(pts).all():
-        raise DataFormatError(path, "points", "contains NaN or infinite values")
+    check_scan(path, pts, allow_empty=allow_empty)
+    if ((pts[:, 3] < 0) | (pts[:, 3] > 1)).any():
+        raise DataFormatError(
+            path, "points", "remission outside [0, 1]: not a KITTI float32 x 4 scan"
+        )
     return pts
 
 
