@@ -365,7 +365,7 @@ def predict(ckpt: Path, config: str | None, data: Path, split: str, out: Path, d
 
     dev = resolve_device(device)
     cfg, model = load_model(ckpt, config=config, device=dev)
-    ds = open_dataset(data, split, cfg, train=False)
+    ds = open_dataset(data, split, cfg, train=False, require_gt=False)  # no GT needed
     with Progress(console=console, transient=True) as progress:
         task = progress.add_task("predicting", total=len(ds))
         for sample, _, result in predictions(model, ds, dev):
@@ -394,11 +394,12 @@ def viz_sample(data: Path, sequence: str, out: Path, count: int) -> None:
     from coocc.data.datasets import NuScenesOccupancy, SemanticKittiSSC
     from coocc.data.formats import semantickitti as kitti
     from coocc.data.labels import KITTI_PALETTE, NUSCENES_PALETTE
+    from coocc.predict import output_path
     from coocc.viz import sample_figure
 
     ds: NuScenesOccupancy | SemanticKittiSSC
     if data.is_file():
-        nusc = NuScenesOccupancy(data, sweeps=1)
+        nusc = NuScenesOccupancy(data, sweeps=1, require_gt=False)  # no GT: drawn as "no GT"
         ds = nusc
         vs, rng, palette = nusc.layout.voxel_size, nusc.layout.pc_range, NUSCENES_PALETTE
     else:
@@ -408,7 +409,7 @@ def viz_sample(data: Path, sequence: str, out: Path, count: int) -> None:
     for i in range(min(count, len(ds))):
         sample = ds[i]
         name = sample["meta"].get("token") or sample["meta"].get("frame")
-        path = out / f"{name}.png"
+        path = output_path(out, str(name), ".png")
         sample_figure(sample, vs, rng, palette).save(path)
         console.print(f"wrote {path}")
 
@@ -428,12 +429,12 @@ def viz_prediction(
     from coocc.data.build import open_dataset
     from coocc.data.labels import KITTI_PALETTE, NUSCENES_PALETTE
     from coocc.distributed import resolve_device
-    from coocc.predict import load_model, predictions, sample_name
+    from coocc.predict import load_model, output_path, predictions, sample_name
     from coocc.viz import prediction_figure
 
     dev = resolve_device(device)
     cfg, model = load_model(ckpt, config=config, device=dev)
-    ds = open_dataset(data, split, cfg, train=False)
+    ds = open_dataset(data, split, cfg, train=False, require_gt=False)  # no GT: "no GT" panels
     palette = KITTI_PALETTE if cfg.grid.dataset == "kitti" else NUSCENES_PALETTE
     out.mkdir(parents=True, exist_ok=True)
     for k, (sample, _, result) in enumerate(predictions(model, ds, dev, with_render=True)):
@@ -445,7 +446,7 @@ def viz_prediction(
             sample, result["labels"].numpy(), cfg.grid.occ_voxel_size, cfg.grid.pc_range, palette,
             None if colour is None else colour.numpy(), None if depth is None else depth.numpy(),
         )  # fmt: skip
-        path = out / f"{sample_name(sample['meta'])}.png"
+        path = output_path(out, sample_name(sample["meta"]), ".png")
         fig.save(path)
         console.print(f"wrote {path}")
 

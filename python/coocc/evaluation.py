@@ -154,7 +154,11 @@ def score_model(
     info: DistInfo | None = None,
 ) -> dict[str, Any]:
     """:meth:`Evaluator.results` of ``model`` over ``ds``, one sample a batch. Under DDP
-    (``info``) each rank takes every ``world_size``-th sample and the counts are summed."""
+    (``info``) each rank takes every ``world_size``-th sample and the counts are summed.
+    ``ds`` must require GT (:func:`coocc.data.build.open_dataset`'s default): a sample
+    without it would be skipped, not scored."""
+    if not ds.require_gt:
+        raise ValueError("argument 'ds': opened with require_gt=False; evaluation needs GT")
     evaluator = Evaluator.for_grid(cfg.grid)
     rank, world = (info.rank, info.world_size) if info is not None else (0, 1)
     batches = (collate([ds[i]]) for i in range(rank, len(ds), world))

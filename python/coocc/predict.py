@@ -1,6 +1,9 @@
 """Inference from a checkpoint: load the model a run saved, predict a split, write the
 predictions in the SurroundOcc ``.npy`` layout (``[x, y, z, label]`` rows of the occupied
-voxels) and as dense (X, Y, Z) uint8 arrays."""
+voxels) and as dense (X, Y, Z) uint8 arrays.
+
+Every output file is named after its sample and is checked to stay inside the output
+folder (:func:`output_path`), whatever the dataset's files say."""
 
 from __future__ import annotations
 
@@ -15,8 +18,10 @@ import torch
 from coocc.config import CoOccConfig, load_config
 from coocc.data.batch import Batch, Sample, collate, to_device
 from coocc.data.build import Dataset
+from coocc.data.errors import DataFormatError
 from coocc.data.formats import occupancy as occ
 from coocc.data.formats._io import save_npy_atomic
+from coocc.data.formats.nuscenes_index import SAFE_NAME_RULE, is_safe_name
 from coocc.models.coocc import CoOcc, Outputs
 from coocc.training import checkpoint as ckpt
 
@@ -39,9 +44,29 @@ def load_model(
 
 
 def sample_name(meta: dict[str, Any]) -> str:
+    """The name of a sample's output files: its nuScenes token or SEQUENCE_FRAME."""
     if "token" in meta:
         return str(meta["token"])
     return f"{meta['sequence']}_{meta['frame']}"
+
+
+def output_path(out: str | Path, name: str, suffix: str, folder: str = "") -> Path:
+    """``out/folder/NAME{suffix}``, refusing (:class:`DataFormatError`) a name that is not
+    one safe file name and a path that resolves outside ``out`` (e.g. through a symbolic
+    link inside it). Datasets check their names on load; this is the second check, at the
+    place where the file is written."""
+    root = Path(out)
+    if not is_safe_name(name):
+        raise DataFormatError(
+            root, "sample name", f"{name!r} is not a safe file name ({SAFE_NAME_RULE})"
+        )
+    path = root / folder / f"{name}{suffix}"
+    inside, target = root.resolve(), path.resolve()
+    if not target.is_relative_to(inside):
+        raise DataFormatError(
+            root, f"sample {name!r}", f"the output {path} resolves to {target}, outside {inside}"
+        )
+    return path
 
 
 @torch.no_grad()
@@ -64,7 +89,10 @@ def predictions(
 
 def write_prediction(out: Path, name: str, labels: np.ndarray) -> None:
     """``out/surroundocc/NAME.npy`` (occupied voxels, SurroundOcc layout, only on the
-    0.5 m nuScenes grid) and ``out/dense/NAME.npy`` (X, Y, Z) uint8."""
+    0.5 m nuScenes grid) and ``out/dense/NAME.npy`` (X, Y, Z) uint8; both paths are
+    checked by :func:`output_path` before anything is written."""
+    dense = output_path(out, name, ".npy", "dense")
+    sparse = output_path(out, name, ".npy", "surroundocc")
     if labels.shape == occ.SURROUNDOCC.grid:
-        occ.write_sparse(out / "surroundocc" / f"{name}.npy", labels, occ.SURROUNDOCC)
-    save_npy_atomic(out / "dense" / f"{name}.npy", np.ascontiguousarray(labels, np.uint8))
+        occ.write_sparse(sparse, labels, occ.SURROUNDOCC)
+    save_npy_atomic(dense, np.ascontiguousarray(labels, np.uint8))

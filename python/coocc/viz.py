@@ -100,6 +100,11 @@ def voxel_view(
     return out
 
 
+def _gt_title(occupancy: np.ndarray) -> str:
+    """The GT panels' title: "no GT" for the all-IGNORE volume of a sample without GT."""
+    return "no GT" if bool((occupancy == IGNORE).all()) else "GT"
+
+
 def _tile(images: list[np.ndarray], columns: int) -> np.ndarray:
     h = max(i.shape[0] for i in images)
     w = max(i.shape[1] for i in images)
@@ -141,8 +146,9 @@ def sample_figure(
     fig = Image.fromarray(np.concatenate([top, bottom], axis=0))
     draw = ImageDraw.Draw(fig)
     name = sample["meta"].get("token", sample["meta"].get("frame", ""))
-    draw.text((4, top.shape[0] + 4), f"{name}  BEV (GT)", fill=(255, 255, 255))
-    draw.text((314, top.shape[0] + 4), "3D voxels (GT)", fill=(0, 0, 0))
+    title = _gt_title(occ)
+    draw.text((4, top.shape[0] + 4), f"{name}  BEV ({title})", fill=(255, 255, 255))
+    draw.text((314, top.shape[0] + 4), f"3D voxels ({title})", fill=(0, 0, 0))
     return fig
 
 
@@ -196,7 +202,8 @@ def prediction_figure(
     canvas[top.shape[0] + 16 :, : cams.shape[1]] = cams
     fig = Image.fromarray(canvas)
     draw = ImageDraw.Draw(fig)
-    for k, text in enumerate(("BEV GT", "BEV prediction", "3D GT", "3D prediction")):
+    title = _gt_title(gt)
+    for k, text in enumerate((f"BEV {title}", "BEV prediction", f"3D {title}", "3D prediction")):
         draw.text((k * 400 + 4, 4), text, fill=(255, 255, 255) if k < 2 else (0, 0, 0))
     heads = ["input", "LiDAR depth", "rendered colour", "rendered depth"][:columns]
     for k, text in enumerate(heads):

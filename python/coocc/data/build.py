@@ -25,8 +25,12 @@ KITTI_SPLITS = {
 Dataset = NuScenesOccupancy | SemanticKittiSSC
 
 
-def open_dataset(data: str | Path, split: str, cfg: CoOccConfig, *, train: bool) -> Dataset:
-    """The split's dataset; training applies the config's augmentation, evaluation none."""
+def open_dataset(
+    data: str | Path, split: str, cfg: CoOccConfig, *, train: bool, require_gt: bool = True
+) -> Dataset:
+    """The split's dataset; training applies the config's augmentation, evaluation none.
+    ``require_gt=False`` (prediction, pictures) accepts nuScenes-layout samples without GT
+    (:class:`NuScenesOccupancy`); SemanticKITTI frames always have it."""
     root = Path(data)
     if not root.is_dir():
         raise DataFormatError(root, "data", "directory not found")
@@ -56,7 +60,9 @@ def open_dataset(data: str | Path, split: str, cfg: CoOccConfig, *, train: bool)
             raise DataFormatError(
                 index, "index", f"not found (this directory has {found or 'none'})"
             )
-        ds = NuScenesOccupancy(index, sweeps=cfg.lidar.sweeps, aug=aug, seed=cfg.train.seed)
+        ds = NuScenesOccupancy(
+            index, sweeps=cfg.lidar.sweeps, aug=aug, seed=cfg.train.seed, require_gt=require_gt
+        )
         grid = tuple(ds.layout.grid)
     if len(ds) == 0:
         raise DataFormatError(root, split, "the split has no samples")

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 import torch
@@ -20,6 +20,7 @@ from coocc.data.formats import occupancy as occ
 from coocc.data.formats import semantickitti as kitti
 from coocc.data.formats.nuscenes_index import load_index
 from coocc.data.geometry import depth_map
+from coocc.data.labels import IGNORE
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
@@ -93,7 +94,13 @@ def _finish(
 
 class NuScenesOccupancy(Dataset[Sample]):
     """Samples of a nuScenes-layout index (``index_*.json``) with SurroundOcc or
-    nuScenes-Occupancy GT."""
+    nuScenes-Occupancy GT.
+
+    With ``require_gt`` (the default: training and evaluation) every sample must have an
+    ``occ_path``; one without is a :class:`DataFormatError` here, never an all-free grid.
+    ``require_gt=False`` (prediction, pictures) accepts samples without GT and gives them
+    an all-IGNORE occupancy (the metrics skip IGNORE voxels), never an all-free one.
+    """
 
     def __init__(
         self,
@@ -102,6 +109,7 @@ class NuScenesOccupancy(Dataset[Sample]):
         sweeps: int = 10,
         aug: AugConfig | None = None,
         seed: int = 0,
+        require_gt: bool = True,
     ) -> None:
         self.index_path = Path(index_path)
         self.root = self.index_path.parent
@@ -110,6 +118,11 @@ class NuScenesOccupancy(Dataset[Sample]):
         if self.index.gt_layout not in layouts:
             raise DataFormatError(self.index_path, "gt_layout", f"unknown {self.index.gt_layout!r}")
         self.layout = layouts[self.index.gt_layout]
+        self.require_gt = require_gt
+        if require_gt:
+            missing = [i for i, info in enumerate(self.index.samples) if not info.occ_path]
+            if missing:
+                self._no_gt(missing[0], len(missing) - 1)
         self.sweeps = sweeps
         self.aug = aug or AugConfig()
         self.seed = seed
@@ -123,11 +136,24 @@ class NuScenesOccupancy(Dataset[Sample]):
         self.epoch = epoch
 
     def occupancy(self, i: int) -> np.ndarray:
-        """(X, Y, Z) uint8 GT of sample i alone (no images or points are read)."""
+        """(X, Y, Z) uint8 GT of sample i alone (no images or points are read); all IGNORE
+        for a sample without GT when the dataset does not require it."""
         info = self.index.samples[i]
         if not info.occ_path:
-            raise DataFormatError(self.index_path, f"samples[{i}].occ_path", "no GT for sample")
+            if self.require_gt:
+                self._no_gt(i, 0)
+            return np.full(self.layout.grid, IGNORE, np.uint8)
         return occ.read_sparse(self.root / info.occ_path, self.layout)
+
+    def _no_gt(self, i: int, more: int) -> NoReturn:
+        token = self.index.samples[i].token
+        others = f" (and {more} more sample{'s' if more > 1 else ''})" if more else ""
+        raise DataFormatError(
+            self.index_path,
+            f"samples[{i}].occ_path",
+            f"no ground truth for sample {token}{others}; training and evaluation need it "
+            "(predict and viz do not)",
+        )
 
     def __getitem__(self, i: int) -> Sample:
         info = self.index.samples[i]
@@ -147,11 +173,7 @@ class NuScenesOccupancy(Dataset[Sample]):
         images = [load_image(self.root / info.cameras[n].path) for n in names]
         intr = np.stack([np.asarray(info.cameras[n].intrinsics) for n in names])
         poses = np.stack([np.asarray(info.cameras[n].cam_to_lidar) for n in names])
-        occupancy = (
-            occ.read_sparse(self.root / info.occ_path, self.layout)
-            if info.occ_path
-            else np.zeros(self.layout.grid, np.uint8)
-        )
+        occupancy = self.occupancy(i)
         rng = np.random.default_rng([self.seed, self.epoch, i]) if self._augmenting() else None
         meta = {"token": info.token, "scene": info.scene, "cameras": names}
         return _finish(
@@ -165,6 +187,8 @@ class NuScenesOccupancy(Dataset[Sample]):
 
 class SemanticKittiSSC(Dataset[Sample]):
     """Frames of SemanticKITTI SSC sequences that have voxel labels (one camera)."""
+
+    require_gt = True  # frames are found by their label files: every frame has GT
 
     def __init__(
         self,
