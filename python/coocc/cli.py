@@ -11,6 +11,8 @@ import click
 from rich.console import Console
 from rich.progress import Progress
 
+from coocc.atomic import check_writable
+
 console = Console()
 
 
@@ -30,8 +32,9 @@ def miscalib_options(what: str) -> Callable[[Callable[..., Any]], Callable[..., 
 
 
 class _Group(click.Group):
-    """Turns coocc's own errors (bad config, data, checkpoint, device) into a one-line
-    message and exit status 1 instead of a traceback."""
+    """Turns coocc's own errors (bad config, data, checkpoint, device) and the file
+    system's (full disk, no permission, a file where a folder should be) into a one-line
+    message and exit status 1 instead of a traceback; ``--debug`` shows the traceback."""
 
     def invoke(self, ctx: click.Context) -> object:
         from coocc.config import ConfigError
@@ -49,12 +52,30 @@ class _Group(click.Group):
             DeviceError,
             TrainingStoppedError,
         ) as e:
+            if ctx.params.get("debug"):
+                raise
             raise click.ClickException(str(e)) from None
+        except OSError as e:
+            if ctx.params.get("debug"):
+                raise
+            raise click.ClickException(os_error_line(e)) from None
+
+
+def os_error_line(e: OSError) -> str:
+    """``PATH: reason`` for a file-system error (torch's and numpy's wrap the errno)."""
+    import errno
+
+    path = e.filename if e.filename is not None else "output"
+    reason = e.strerror or str(e).splitlines()[0]
+    if e.errno == errno.ENOSPC or "No space left" in str(e):
+        reason = "no space left on the device"
+    return f"{path}: {reason}"
 
 
 @click.group(cls=_Group)
 @click.version_option(package_name="coocc")
-def main() -> None:
+@click.option("--debug", is_flag=True, help="Show the Python traceback of an error.")
+def main(debug: bool) -> None:
     """coocc: multi-modal (LiDAR + camera) 3D semantic occupancy prediction."""
 
 
@@ -278,6 +299,7 @@ def train(
     from coocc.training.trainer import Trainer
 
     resolve_device(device)  # a device error before anything is read (each rank sets its own)
+    check_writable(out, directory=True)
     cfg = load_config(config, overrides)
     try:
         trainer = Trainer(
@@ -325,6 +347,9 @@ def eval_cmd(
     from coocc.evaluation import class_names, results_table, score_baseline, score_model
     from coocc.predict import load_model
 
+    if json_out is not None:
+        check_writable(json_out, directory=False)  # before the evaluation, not after
+
     dev = resolve_device(device)
     cfg, model = load_model(ckpt, config=config, device=dev)
     ds = open_dataset(data, split, cfg, train=False)
@@ -364,6 +389,7 @@ def predict(ckpt: Path, config: str | None, data: Path, split: str, out: Path, d
     from coocc.predict import load_model, predictions, sample_name, write_prediction
 
     dev = resolve_device(device)
+    check_writable(out, directory=True)
     cfg, model = load_model(ckpt, config=config, device=dev)
     ds = open_dataset(data, split, cfg, train=False, require_gt=False)  # no GT needed
     with Progress(console=console, transient=True) as progress:
@@ -433,6 +459,7 @@ def viz_prediction(
     from coocc.viz import prediction_figure
 
     dev = resolve_device(device)
+    check_writable(out, directory=True)
     cfg, model = load_model(ckpt, config=config, device=dev)
     ds = open_dataset(data, split, cfg, train=False, require_gt=False)  # no GT: "no GT" panels
     palette = KITTI_PALETTE if cfg.grid.dataset == "kitti" else NUSCENES_PALETTE

@@ -5,40 +5,87 @@ crash or kill never leaves a half-written file in place of a good one; read with
 A checkpoint is a dict of tensors, numbers, strings and nested dicts/lists of those:
 ``model``, ``optimizer``, ``scheduler``, ``scaler`` state dicts, ``rng`` (torch CPU and
 CUDA generator states), ``progress`` (epoch, batch within the epoch, global step, best
-score) and ``config`` (the full configuration as JSON).
+score) and ``config`` (the full configuration as JSON). :func:`save_atomic` adds
+``digest``, a SHA-256 over everything else (:func:`digest`), which :func:`load` checks:
+torch does not verify the archive's CRCs, so without it a changed byte inside a tensor
+would load silently.
 """
 
 from __future__ import annotations
 
-import os
-import tempfile
+import hashlib
+import json
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import nn
 
+from coocc.atomic import replace_atomic, temp_files, write_text_atomic
+
+__all__ = ["CheckpointError", "digest", "load", "save_atomic", "temp_files", "write_text_atomic"]
+
+DIGEST_KEY = "digest"
+_DIGEST_PREFIX = "sha256:"
+
 
 class CheckpointError(ValueError):
     """A checkpoint that cannot be used: the message names the file and the reason."""
 
 
+def digest(state: dict[str, Any]) -> str:
+    """``"sha256:HEX"`` over ``state`` without its ``digest`` entry. The state is walked in
+    a fixed order (dict keys sorted); each tensor contributes its name (its path in the
+    state), dtype, shape and bytes, every other value a canonical JSON of it."""
+    h = hashlib.sha256()
+    _feed(h, "", {k: v for k, v in state.items() if k != DIGEST_KEY})
+    return _DIGEST_PREFIX + h.hexdigest()
+
+
+def _feed(h: Any, name: str, obj: Any) -> None:
+    if isinstance(obj, torch.Tensor):
+        t = obj.detach()
+        if t.layout != torch.strided:
+            t = t.to_dense()
+        t = t.cpu().contiguous()
+        h.update(f"tensor {name} {t.dtype} {tuple(t.shape)}\n".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().data)
+    elif isinstance(obj, dict):
+        h.update(f"dict {name} {len(obj)}\n".encode())
+        for k in sorted(obj, key=lambda k: (type(k).__name__, repr(k))):
+            _feed(h, f"{name}/{k!r}", obj[k])
+    elif isinstance(obj, list | tuple):
+        h.update(f"list {name} {len(obj)}\n".encode())
+        for i, v in enumerate(obj):
+            _feed(h, f"{name}[{i}]", v)
+    else:
+        value = json.dumps(obj, sort_keys=True, default=repr)
+        h.update(f"value {name} {value}\n".encode())
+
+
 def save_atomic(state: dict[str, Any], path: str | Path) -> None:
+    """Saves ``state`` with its :func:`digest` under ``"digest"`` (an existing ``digest``
+    entry is replaced; ``state`` itself is not changed)."""
+    full = {**state, DIGEST_KEY: digest(state)}
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(state, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+        replace_atomic(path, lambda f: torch.save(full, f))
+    except RuntimeError as e:  # torch reports a failed write (e.g. a full disk) this way
+        import errno
+        import shutil
+
+        free = shutil.disk_usage(path.parent).free
+        if free < 64 << 20:
+            raise OSError(errno.ENOSPC, "no space left on the device", str(path)) from None
+        raise CheckpointError(
+            f"{path}: writing the checkpoint failed ({str(e).splitlines()[0][:200]}); "
+            "the previous file is kept"
+        ) from None
 
 
 def load(path: str | Path) -> dict[str, Any]:
+    """The checkpoint's dict, its digest checked and removed. A checkpoint without a
+    digest (written before checkpoints carried one) loads without a content check."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: checkpoint not found")
@@ -48,6 +95,12 @@ def load(path: str | Path) -> dict[str, Any]:
         raise CheckpointError(f"{path}: not a readable coocc checkpoint ({e})") from None
     if not isinstance(state, dict) or "model" not in state:
         raise CheckpointError(f"{path}: no 'model' entry; not a coocc checkpoint")
+    if DIGEST_KEY in state:
+        stored = state.pop(DIGEST_KEY)
+        if not isinstance(stored, str) or not stored.startswith(_DIGEST_PREFIX):
+            raise CheckpointError(f"{path}: unknown digest {stored!r}; not a coocc checkpoint")
+        if digest(state) != stored:
+            raise CheckpointError(f"{path}: contents do not match their digest (corrupted)")
     return state
 
 

@@ -9,17 +9,27 @@ uninterrupted run's.
 
 Run directory::
 
+    .lock             held (flock) by the run using the folder: its pid and host
     config.json       the full configuration
     class_counts.json GT label counts of the training split (class weights)
     last.pt best.pt   checkpoints
     metrics.jsonl     one record per logged step and per evaluation
     tb/               TensorBoard event files
+
+One run at a time: the trainer (rank 0) takes an exclusive lock on ``OUT/.lock`` when it
+starts and keeps it until :meth:`Trainer.fit` ends (or :meth:`Trainer.close`, or the
+process exits); a second run on the same folder stops with a message naming the holder.
+``--resume`` may change only :data:`RESUMABLE_KEYS` (they touch neither the model, the
+data nor the optimisation); the new values are written to ``config.json``.
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
 import math
+import os
+import socket
 import time
 from collections.abc import Iterator
 from contextlib import nullcontext
@@ -51,6 +61,72 @@ class TrainingStoppedError(RuntimeError):
     holds the last good state."""
 
 
+class RunDirInUseError(ConfigError):
+    """Another run holds the lock of the run directory; the message names its pid and
+    host."""
+
+
+# Config keys that --resume may change: run length and cadence, not the maths.
+RESUMABLE_KEYS = (
+    "train.max_steps",
+    "train.time_limit_s",
+    "train.log_every",
+    "train.checkpoint_every",
+    "train.eval_every",
+)
+
+# Files the trainer writes atomically; their temp files are removed at start.
+_ATOMIC_FILES = (
+    "last.pt",
+    "best.pt",
+    "config.json",
+    "class_counts.json",
+    "metrics.jsonl",
+    "final_metrics.json",
+)
+
+
+class RunDirLock:
+    """An exclusive ``flock`` on ``OUT/.lock`` (which then holds ``{"pid", "host"}``),
+    taken without waiting. The lock goes with the file descriptor, so a killed run never
+    leaves it held; the file itself stays."""
+
+    def __init__(self, out: Path) -> None:
+        self.path = out / ".lock"
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = _lock_holder(fd)
+            os.close(fd)
+            raise RunDirInUseError(
+                f"{out} is in use by {holder}; wait for that run to end or pass another --out"
+            ) from None
+        except BaseException:
+            os.close(fd)
+            raise
+        os.ftruncate(fd, 0)
+        os.write(fd, json.dumps({"pid": os.getpid(), "host": socket.gethostname()}).encode())
+        self._fd: int | None = fd
+
+    def release(self) -> None:
+        if self._fd is None:
+            return
+        fd, self._fd = self._fd, None
+        try:
+            os.ftruncate(fd, 0)  # no stale holder for a reader that races the next run
+        finally:
+            os.close(fd)  # releases the flock
+
+
+def _lock_holder(fd: int) -> str:
+    try:
+        info = json.loads(os.pread(fd, 4096, 0))
+        return f"pid {int(info['pid'])} (host {info['host']})"
+    except (OSError, ValueError, KeyError, TypeError):
+        return "another process"  # it has locked the file but not yet written to it
+
+
 def label_counts(ds: Dataset, num_classes: int, info: DistInfo) -> np.ndarray:
     """(num_classes + 1,) GT voxel counts of a split (255 left out), shared across ranks."""
     counts = np.zeros(num_classes + 1, np.int64)
@@ -63,18 +139,28 @@ def label_counts(ds: Dataset, num_classes: int, info: DistInfo) -> np.ndarray:
 
 
 class JsonlLog:
-    """metrics.jsonl, appended per record; on resume, records after the checkpoint's step
-    are dropped, so the file reads as one uninterrupted run."""
+    """metrics.jsonl, appended per record. On resume the file is rewritten (atomically)
+    with only its complete, parseable records at or before the checkpoint's step, so it
+    reads as one uninterrupted run; ``dropped`` counts the lines that were incomplete (a
+    kill or a full disk in the middle of an append) or unreadable."""
 
     def __init__(self, path: Path, keep_until_step: int | None) -> None:
         self.path = path
+        self.dropped = 0
         if keep_until_step is not None and path.is_file():
-            kept = [
-                line
-                for line in path.read_text().splitlines()
-                if line.strip() and json.loads(line).get("step", 0) <= keep_until_step
-            ]
-            path.write_text("".join(f"{line}\n" for line in kept))
+            lines = path.read_text(errors="replace").split("\n")
+            if lines[-1]:
+                self.dropped += 1  # the last line has no newline: an append cut short
+            kept = []
+            for line in lines[:-1]:
+                if not line.strip():
+                    continue
+                record = _parse_record(line)
+                if record is None:
+                    self.dropped += 1
+                elif _step_of(record) <= keep_until_step:
+                    kept.append(line)
+            ckpt.write_text_atomic(path, "".join(f"{line}\n" for line in kept))
         elif keep_until_step is None:
             path.write_text("")
 
@@ -83,8 +169,29 @@ class JsonlLog:
             f.write(json.dumps(record) + "\n")
 
 
+def _parse_record(line: str) -> dict[str, Any] | None:
+    try:
+        record = json.loads(line)
+    except ValueError:
+        return None
+    return record if isinstance(record, dict) else None
+
+
+def _step_of(record: dict[str, Any]) -> float:
+    step = record.get("step", 0)
+    return step if isinstance(step, int | float) else math.inf
+
+
 def read_jsonl(path: str | Path) -> list[dict[str, Any]]:
-    return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+    """The records of a metrics.jsonl; a last line still being written (no newline, not
+    yet parseable) is left out."""
+    text = Path(path).read_text()
+    lines = text.split("\n")
+    partial = lines.pop()
+    records = [json.loads(line) for line in lines if line.strip()]
+    if partial.strip() and (record := _parse_record(partial)) is not None:
+        records.append(record)
+    return records
 
 
 class TrainingStep(nn.Module):
@@ -119,6 +226,18 @@ class Trainer:
         self.out = Path(out)
         self.console = console or Console(stderr=True)
         self.show_progress = progress and self.info.is_main
+        self._lock: RunDirLock | None = None
+        self.tb: Any = None
+        try:
+            self._init(data, resume, train_split, val_split)
+        except BaseException:
+            self.close()
+            raise
+
+    def _init(
+        self, data: str | Path, resume: bool, train_split: str, val_split: str | None
+    ) -> None:
+        cfg = self.cfg
         self._prepare_run_dir(resume)
         torch.manual_seed(cfg.train.seed)
         self.train_ds = open_dataset(data, train_split, cfg, train=True)
@@ -138,32 +257,105 @@ class Trainer:
             if self.info.is_main
             else None
         )
+        if self.log is not None and self.log.dropped:
+            self.console.print(
+                f"{self.log.path}: dropped {self.log.dropped} incomplete or unreadable line(s)"
+            )
         self.tb = self._tensorboard() if self.info.is_main else None
+
+    def close(self) -> None:
+        """Closes the TensorBoard writer and releases the run directory (idempotent;
+        :meth:`fit` calls it when it ends)."""
+        if self.tb is not None:
+            self.tb.close()
+            self.tb = None
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
+
+    def __enter__(self) -> Trainer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     # --- set-up ----------------------------------------------------------------------------
 
     def _prepare_run_dir(self, resume: bool) -> None:
-        """A new run needs an empty ``out``; a resumed one its ``last.pt`` and the same
-        config (the differing keys are named)."""
+        """Locks ``out`` (rank 0) and removes the temp files of writes a killed run left.
+        A new run needs an ``out`` without a run; a resumed one its ``last.pt`` and the
+        same config up to :data:`RESUMABLE_KEYS` (the differing keys are named)."""
         config_path = self.out / "config.json"
-        if resume:
-            if not (self.out / "last.pt").is_file():
-                raise ckpt.CheckpointError(f"{self.out / 'last.pt'}: nothing to resume")
-            saved = json.loads(config_path.read_text())
-            now = json.loads(dump_config(self.cfg))
-            diff = sorted(_diff_keys(saved, now))
-            if diff:
+        if resume and not (self.out / "last.pt").is_file():
+            raise ckpt.CheckpointError(f"{self.out / 'last.pt'}: nothing to resume")
+        self._lock_run_dir()
+        if self.info.is_main:
+            self._remove_orphaned_temps()
+        if not resume:
+            if (self.out / "last.pt").is_file():
                 raise ConfigError(
-                    f"--resume: the config differs from the run's {config_path} at {diff}"
+                    f"{self.out}: already holds a run (last.pt); pass --resume or a new --out"
                 )
-        elif (self.out / "last.pt").is_file():
+            if self.info.is_main:
+                ckpt.write_text_atomic(config_path, dump_config(self.cfg))
+            return
+        saved, from_file = self._saved_config(config_path)
+        now = json.loads(dump_config(self.cfg))
+        diff = sorted(_diff_keys(saved, now))
+        refused = [k for k in diff if k not in RESUMABLE_KEYS]
+        if refused:
             raise ConfigError(
-                f"{self.out}: already holds a run (last.pt); pass --resume or a new --out"
+                f"--resume: the config differs from the run's {config_path} at {refused}; "
+                f"only {', '.join(RESUMABLE_KEYS)} may change on --resume"
             )
+        if self.info.is_main and (diff or not from_file):
+            ckpt.write_text_atomic(config_path, dump_config(self.cfg))
+            if diff:
+                changes = ", ".join(
+                    f"{k} {_get_key(saved, k)!r} -> {_get_key(now, k)!r}" for k in diff
+                )
+                self.console.print(f"--resume: changed {changes}; wrote {config_path}")
+
+    def _lock_run_dir(self) -> None:
+        """Rank 0 locks ``out``; if it cannot, every rank stops (the others would wait in
+        the first collective)."""
+        error: RunDirInUseError | None = None
         if self.info.is_main:
             self.out.mkdir(parents=True, exist_ok=True)
-            if not resume:
-                config_path.write_text(dump_config(self.cfg))
+            try:
+                self._lock = RunDirLock(self.out)
+            except RunDirInUseError as e:
+                error = e
+            except OSError as e:  # a file system without flock (some network mounts)
+                self.console.print(
+                    f"{self.out / '.lock'}: cannot lock ({e}); nothing stops a second run "
+                    "from using this folder at the same time"
+                )
+        if any_rank(error is not None, self.info):
+            raise error or RunDirInUseError(f"{self.out}: rank 0 could not lock the run directory")
+
+    def _remove_orphaned_temps(self) -> None:
+        """Temp files of atomic writes that a killed run never renamed (only under the
+        lock: a live run's temp files are its own)."""
+        for name in _ATOMIC_FILES:
+            for tmp in ckpt.temp_files(self.out / name):
+                tmp.unlink(missing_ok=True)
+
+    def _saved_config(self, config_path: Path) -> tuple[Any, bool]:
+        """The run's config.json and True or, when that is missing or unreadable, the
+        config saved in ``last.pt`` and False."""
+        try:
+            return json.loads(config_path.read_text()), True
+        except (OSError, ValueError):
+            state = ckpt.load(self.out / "last.pt")
+            if not isinstance(state.get("config"), str):
+                raise ckpt.CheckpointError(
+                    f"{config_path}: missing or unreadable, and {self.out / 'last.pt'} holds no "
+                    "config"
+                ) from None
+            if self.info.is_main:
+                self.console.print(f"{config_path}: missing or unreadable; using last.pt's")
+            return json.loads(state["config"]), False
 
     def _build_model(self, resume: bool) -> CoOcc:
         model = CoOcc(self.cfg, class_weights=self._class_weights(resume)).to(self.info.device)
@@ -222,12 +414,13 @@ class Trainer:
         if self.cfg.loss.class_weights == "none":
             return None
         path = self.out / "class_counts.json"
-        if resume and path.is_file():
-            counts = np.asarray(json.loads(path.read_text()), np.int64)
-        else:
+        counts = _read_counts(path, self.cfg.grid.num_classes) if resume else None
+        # Unreadable on a resume (any rank): all recount, which gives the same numbers.
+        if any_rank(counts is None, self.info):
             counts = label_counts(self.train_ds, self.cfg.grid.num_classes, self.info)
             if self.info.is_main:
-                path.write_text(json.dumps(counts.tolist()))
+                ckpt.write_text_atomic(path, json.dumps(counts.tolist()))
+        assert counts is not None
         return inverse_log_frequency(torch.from_numpy(counts))
 
     def _tensorboard(self) -> Any:
@@ -278,7 +471,13 @@ class Trainer:
 
     def fit(self) -> dict[str, Any]:
         """Trains to the end (or ``train.max_steps`` / ``train.time_limit_s``) and returns the
-        last evaluation."""
+        last evaluation; the run directory is released when it returns or raises."""
+        try:
+            return self._fit()
+        finally:
+            self.close()
+
+    def _fit(self) -> dict[str, Any]:
         started = time.perf_counter()
         results: dict[str, Any] = {}
         progress = Progress(
@@ -320,9 +519,7 @@ class Trainer:
         self.save()
         results = self._evaluate()
         if self.info.is_main:
-            (self.out / "final_metrics.json").write_text(json.dumps(results, indent=2))
-        if self.tb is not None:
-            self.tb.close()
+            ckpt.write_text_atomic(self.out / "final_metrics.json", json.dumps(results, indent=2))
         return results
 
     def _done(self, started: float) -> bool:
@@ -442,6 +639,21 @@ class Trainer:
 def _non_finite_terms(terms: dict[str, torch.Tensor]) -> str:
     values = {k: float(v.detach()) for k, v in terms.items()}
     return f"non-finite loss: {values}"
+
+
+def _read_counts(path: Path, num_classes: int) -> np.ndarray | None:
+    """class_counts.json, or None if it is missing, unreadable or of the wrong length."""
+    try:
+        counts = np.asarray(json.loads(path.read_text()), np.int64)
+    except (OSError, ValueError, TypeError):
+        return None
+    return counts if counts.shape == (num_classes + 1,) else None
+
+
+def _get_key(config: Any, dotted: str) -> Any:
+    for part in dotted.split("."):
+        config = config.get(part) if isinstance(config, dict) else None
+    return config
 
 
 def _diff_keys(a: Any, b: Any, prefix: str = "") -> list[str]:

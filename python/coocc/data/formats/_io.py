@@ -1,14 +1,15 @@
-"""Small helpers shared by the format modules: checked reads and atomic writes."""
+"""Small helpers shared by the format modules: checked reads, and the atomic writer."""
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from coocc.atomic import write_bytes_atomic as write_atomic
 from coocc.data.errors import DataFormatError
+
+__all__ = ["read_bytes", "read_records", "save_npy_atomic", "write_atomic"]
 
 
 def read_bytes(path: str | Path, field: str) -> bytes:
@@ -28,20 +29,6 @@ def read_records(path: str | Path, field: str, dtype: np.dtype, width: int) -> n
             path, field, f"{len(raw)} bytes is not a whole number of {record}-byte records"
         )
     return np.frombuffer(raw, dtype=dtype).reshape(-1, width).copy()
-
-
-def write_atomic(path: str | Path, data: bytes) -> None:
-    """Writes to a temporary file beside ``path`` and renames it: never half a file."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def save_npy_atomic(path: str | Path, array: np.ndarray) -> None:

@@ -1,0 +1,103 @@
+"""File-system trouble is one line naming the path, found before the work where it can
+be: a file where a folder is needed, an unwritable --json, a full disk while saving."""
+
+from __future__ import annotations
+
+import errno
+import shutil
+from collections import namedtuple
+from pathlib import Path
+
+import pytest
+import torch
+from click.testing import CliRunner
+
+from coocc.atomic import check_writable
+from coocc.cli import main
+from coocc.training import checkpoint as ckpt
+from tests.test_training import FAST, data, sets
+
+__all__ = ["data"]  # the module-scoped synthetic dataset fixture
+
+
+def _one_line_error(res) -> str:
+    assert res.exit_code == 1, res.output
+    assert isinstance(res.exception, SystemExit)  # handled by click, not a crash
+    lines = res.output.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("Error: "), res.output
+    return lines[0]
+
+
+def test_check_writable_names_the_blocking_path(tmp_path: Path) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(NotADirectoryError) as e:
+        check_writable(blocker / "run", directory=True)
+    assert e.value.filename == str(blocker)
+    with pytest.raises(NotADirectoryError):
+        check_writable(blocker, directory=True)
+    with pytest.raises(IsADirectoryError):
+        check_writable(tmp_path, directory=False)
+    check_writable(tmp_path / "new" / "deeper", directory=True)
+    assert not (tmp_path / "new").exists()  # nothing created
+
+
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["train", "--config", "tiny-synth", "--out", "{blocker}/run"],
+        ["eval", "--ckpt", "{tmp}/none.pt", "--json", "{blocker}/eval.json"],
+        ["predict", "--ckpt", "{tmp}/none.pt", "--out", "{blocker}/pred"],
+        ["viz", "prediction", "--ckpt", "{tmp}/none.pt", "--out", "{blocker}/png"],
+    ],
+    ids=["train", "eval-json", "predict", "viz"],
+)
+def test_output_under_a_file_is_refused_before_any_work(command: list[str], tmp_path: Path):
+    blocker = tmp_path / "blocker"
+    blocker.write_text("a file, not a folder")
+    args = [a.format(tmp=tmp_path, blocker=blocker) for a in command]
+    # The checkpoint and data do not exist: the output check comes first.
+    res = CliRunner().invoke(main, [*args, "--data", str(tmp_path / "data")])
+    line = _one_line_error(res)
+    assert str(blocker) in line and "folder" in line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["blocker"]
+
+
+def test_full_disk_while_saving_keeps_the_old_checkpoint(tmp_path: Path, monkeypatch) -> None:
+    path = tmp_path / "last.pt"
+    ckpt.save_atomic({"model": {"w": torch.ones(3)}}, path)
+    good = path.read_bytes()
+
+    def failing_save(obj, f, *args, **kwargs):
+        f.write(b"partial")
+        raise RuntimeError("[enforce fail at inline_container.cc:603] . unexpected pos 64 vs 0")
+
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(torch, "save", failing_save)
+    monkeypatch.setattr(shutil, "disk_usage", lambda _: usage(10, 10, 0))
+    with pytest.raises(OSError) as e:
+        ckpt.save_atomic({"model": {"w": torch.zeros(3)}}, path)
+    assert e.value.errno == errno.ENOSPC and e.value.filename == str(path)
+    assert path.read_bytes() == good and ckpt.temp_files(path) == []
+
+
+def test_full_disk_during_training_is_one_line(data: Path, tmp_path: Path, monkeypatch) -> None:
+    real_save = torch.save
+
+    def save_then_full(obj, f, *args, **kwargs):
+        if isinstance(obj, dict) and "optimizer" in obj:
+            raise RuntimeError("[enforce fail at inline_container.cc:603] . unexpected pos")
+        return real_save(obj, f, *args, **kwargs)
+
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(torch, "save", save_then_full)
+    monkeypatch.setattr(shutil, "disk_usage", lambda _: usage(10, 10, 0))
+    out = tmp_path / "run"
+    res = CliRunner().invoke(
+        main,
+        ["train", "--config", "tiny-synth", *sets(*FAST, "train.max_steps=1"), "--data",
+         str(data), "--out", str(out), "--no-progress", "--val-split", ""],
+    )  # fmt: skip
+    line = _one_line_error(res)
+    assert line == f"Error: {out / 'last.pt'}: no space left on the device"
+    assert not (out / "last.pt").exists() and ckpt.temp_files(out / "last.pt") == []
