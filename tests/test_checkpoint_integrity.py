@@ -210,3 +210,36 @@ def test_resume_without_config_json_uses_the_checkpoints(
     assert "missing or unreadable; using last.pt's" in proc.stderr, proc.stderr
     assert (run / "config.json").read_text() == saved
     assert [r["step"] for r in read_jsonl(run / "metrics.jsonl")] == [1, 2]
+
+
+def test_a_malicious_checkpoint_is_refused_without_torchs_hint(tmp_path: Path) -> None:
+    class Payload:
+        def __reduce__(self) -> tuple[object, tuple[str]]:
+            return (print, ("payload ran",))
+
+    path = tmp_path / "evil.pt"
+    torch.save({"model": {}, "x": Payload()}, path)
+    with pytest.raises(ckpt.CheckpointError) as e:
+        ckpt.load(path)
+    assert str(path) in str(e.value) and "refused" in str(e.value)
+    assert "weights_only" not in str(e.value)
+
+
+def test_non_finite_first_step_says_no_checkpoint_exists(data: Path, tmp_path: Path) -> None:
+    from coocc.config import load_config
+    from coocc.training.trainer import Trainer, TrainingStoppedError
+    from tests.test_training import FAST
+
+    run = tmp_path / "run"
+    trainer = Trainer(
+        load_config("tiny-synth", [*FAST, "train.max_steps=2"]), data, run,
+        val_split=None, progress=False,
+    )  # fmt: skip
+
+    def nan_loss(outputs, batch):
+        return {"loss": outputs.logits.sum() * float("nan")}
+
+    trainer.model.loss = nan_loss  # type: ignore[method-assign]
+    with pytest.raises(TrainingStoppedError, match="no checkpoint was written before it"):
+        trainer.fit()
+    assert not (run / "last.pt").exists()

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import pickle
 from pathlib import Path
 
 import torch
@@ -12,6 +11,7 @@ from torch import nn
 
 from coocc.config import ConfigError, CoOccConfig
 from coocc.models.lss import LSSViewTransform
+from coocc.torch_files import UnreadableTorchFileError, load_plain
 
 _RESNETS = {
     "resnet18": torchvision.models.resnet18,
@@ -35,19 +35,9 @@ def _read_weights(path: Path) -> dict[str, torch.Tensor]:
     if not path.is_file():
         raise PretrainedWeightsError(f"camera.pretrained: {path} not found")
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # any unreadable file gets one line
-        text = str(e)
-        if isinstance(e, pickle.UnpicklingError) or "weights" in text.lower():
-            # torch's own message suggests weights_only=False: never pass that on.
-            raise PretrainedWeightsError(
-                f"camera.pretrained: {path} holds objects other than tensors; refused, since "
-                "loading it could run code from the file"
-            ) from None
-        reason = text.splitlines()[0][:200] if text else type(e).__name__
-        raise PretrainedWeightsError(
-            f"camera.pretrained: {path} is not a plain weights file ({reason})"
-        ) from None
+        state = load_plain(path)
+    except UnreadableTorchFileError as e:
+        raise PretrainedWeightsError(f"camera.pretrained: {path}: {e}") from None
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise PretrainedWeightsError(f"camera.pretrained: {path} does not hold a state dict")
     return state

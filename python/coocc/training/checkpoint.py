@@ -22,6 +22,7 @@ import torch
 from torch import nn
 
 from coocc.atomic import replace_atomic, temp_files, write_text_atomic
+from coocc.torch_files import UnreadableTorchFileError, load_plain
 
 __all__ = ["CheckpointError", "digest", "load", "save_atomic", "temp_files", "write_text_atomic"]
 
@@ -90,9 +91,9 @@ def load(path: str | Path) -> dict[str, Any]:
     if not path.is_file():
         raise CheckpointError(f"{path}: checkpoint not found")
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # torch raises several types for corrupt or unsafe files
-        raise CheckpointError(f"{path}: not a readable coocc checkpoint ({e})") from None
+        state = load_plain(path)
+    except UnreadableTorchFileError as e:
+        raise CheckpointError(f"{path}: not a readable coocc checkpoint: {e}") from None
     if not isinstance(state, dict) or "model" not in state:
         raise CheckpointError(f"{path}: no 'model' entry; not a coocc checkpoint")
     if DIGEST_KEY in state:

@@ -610,9 +610,15 @@ class Trainer:
             self.tb.add_scalar("train/lr", lr, self.step)
 
     def _stop_non_finite(self, message: str | None) -> None:
+        last = self.out / "last.pt"
+        kept = (
+            f"the last good checkpoint is {last}"
+            if last.is_file()
+            else "no checkpoint was written before it"
+        )
         raise TrainingStoppedError(
             f"step {self.step + 1}: {message or 'non-finite loss on another rank'}; stopped "
-            f"without saving, the last good checkpoint is {self.out / 'last.pt'}"
+            f"without saving; {kept}"
         )
 
     def _evaluate(self) -> dict[str, Any]:
