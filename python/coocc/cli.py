@@ -54,11 +54,22 @@ class _Group(click.Group):
         ) as e:
             if ctx.params.get("debug"):
                 raise
-            raise click.ClickException(str(e)) from None
+            raise click.ClickException(error_line(e)) from None
         except OSError as e:
             if ctx.params.get("debug"):
                 raise
             raise click.ClickException(os_error_line(e)) from None
+
+
+def error_line(e: Exception) -> str:
+    """The message of one of coocc's errors. Raised in a DataLoader worker, it arrives
+    wrapped in the worker's traceback: its last line is the original message."""
+    text = str(e)
+    if "Original Traceback" not in text:
+        return text
+    last = [line for line in text.splitlines() if line.strip()][-1]
+    kind, sep, message = last.partition(": ")
+    return message if sep and kind.endswith(("Error", "Exception")) else last
 
 
 def os_error_line(e: OSError) -> str:

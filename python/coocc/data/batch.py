@@ -12,6 +12,8 @@ from typing import Any, TypedDict, cast
 
 import torch
 
+from coocc.data.errors import DataFormatError
+
 
 class Sample(TypedDict):
     """One dataset item (no batch axis). Fields as in :class:`Batch`, except that
@@ -70,8 +72,53 @@ _STACKED = (
 )
 
 
+_PER_CAMERA = frozenset(_STACKED) - {"occupancy"}
+
+
+def _name(meta: dict[str, Any]) -> str:
+    """A sample's identity for a message: its token, or SemanticKITTI sequence_frame."""
+    if "token" in meta:
+        return str(meta["token"])
+    if "sequence" in meta and "frame" in meta:
+        return f"{meta['sequence']}_{meta['frame']}"
+    return "?"
+
+
+def _check_shapes(samples: list[Sample]) -> None:
+    """Every stacked field must have one shape across the batch; otherwise a
+    :class:`DataFormatError` naming the samples (their tokens) and what differs, instead of
+    ``torch.stack``'s message. The file named is the samples' ``meta["source"]`` (the index
+    or the SemanticKITTI sequence folder they came from), ``<batch>`` if they carry none."""
+    for key in _STACKED:
+        shapes = [tuple(cast(dict[str, torch.Tensor], s)[key].shape) for s in samples]
+        if len(set(shapes)) == 1:
+            continue
+        metas = [s["meta"] for s in samples]
+        sources = sorted({str(m["source"]) for m in metas if "source" in m})
+        source = ", ".join(sources) if sources else "<batch>"
+        cameras = key in _PER_CAMERA and len({shape[0] for shape in shapes}) > 1
+        groups: dict[object, list[str]] = {}
+        for shape, meta in zip(shapes, metas, strict=True):
+            groups.setdefault(shape[0] if cameras else shape, []).append(_name(meta))
+        unit = " cameras" if cameras else ""
+        listed = "; ".join(f"{v}{unit} in {', '.join(names)}" for v, names in groups.items())
+        if cameras:
+            raise DataFormatError(
+                source,
+                "cameras",
+                f"a batch needs the same number of cameras in every sample, got {listed} "
+                "(use batch size 1 or an index whose samples share their cameras)",
+            )
+        raise DataFormatError(
+            source, key, f"a batch needs one shape per field across its samples, got {listed}"
+        )
+
+
 def collate(samples: list[Sample]) -> Batch:
-    """Stacks the fixed-size fields; concatenates points with a ``points_batch`` index."""
+    """Stacks the fixed-size fields; concatenates points with a ``points_batch`` index.
+    Samples whose fields differ in shape (another number of cameras, images of another
+    size) are a :class:`DataFormatError` naming them."""
+    _check_shapes(samples)
     stacked = {
         key: torch.stack([cast(dict[str, torch.Tensor], s)[key] for s in samples])
         for key in _STACKED

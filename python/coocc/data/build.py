@@ -9,18 +9,26 @@ dataset whose grid matches the model's.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 from coocc.config import ConfigError, CoOccConfig
 from coocc.data.datasets import AugConfig, NuScenesOccupancy, SemanticKittiSSC
 from coocc.data.errors import DataFormatError
 from coocc.data.formats import semantickitti as kitti
+from coocc.data.formats.occupancy import SparseLayout
+from coocc.data.labels import KITTI_CLASSES
 
 KITTI_SPLITS = {
     "train": ("00", "01", "02", "03", "04", "05", "06", "07", "09", "10"),
     "val": ("08",),
     "test": tuple(f"{i:02d}" for i in range(11, 22)),
 }
+
+KITTI_LAYOUT = SparseLayout(
+    "SemanticKITTI", kitti.GRID, kitti.VOXEL_SIZE, kitti.PC_RANGE, False, len(KITTI_CLASSES)
+)
+"""SemanticKITTI's GT grid, described like the nuScenes layouts (for the config checks)."""
 
 Dataset = NuScenesOccupancy | SemanticKittiSSC
 
@@ -30,10 +38,15 @@ def open_dataset(
 ) -> Dataset:
     """The split's dataset; training applies the config's augmentation, evaluation none.
     ``require_gt=False`` (prediction, pictures) accepts nuScenes-layout samples without GT
-    (:class:`NuScenesOccupancy`); SemanticKITTI frames always have it."""
+    (:class:`NuScenesOccupancy`); SemanticKITTI frames always have it.
+
+    The config must describe the data: ``grid.dataset`` its kind, ``grid.num_classes``,
+    ``grid.occ_voxel_size`` and ``grid.pc_range`` its GT layout; a mismatch is a
+    :class:`ConfigError` naming the key and the data, here rather than mid-step."""
     root = Path(data)
     if not root.is_dir():
         raise DataFormatError(root, "data", "directory not found")
+    _check_kind(root, cfg)
     d = cfg.data
     aug = AugConfig(
         image_size=cfg.camera.image_size,
@@ -52,7 +65,7 @@ def open_dataset(
         if not seqs:
             raise DataFormatError(root / "sequences", split, "no sequence of this split found")
         ds = SemanticKittiSSC(root, seqs, aug=aug, seed=cfg.train.seed)
-        grid: tuple[int, ...] = kitti.GRID
+        check_layout(cfg, KITTI_LAYOUT, root / "sequences")
     else:
         index = root / f"index_{split}.json"
         if not index.is_file():
@@ -63,12 +76,59 @@ def open_dataset(
         ds = NuScenesOccupancy(
             index, sweeps=cfg.lidar.sweeps, aug=aug, seed=cfg.train.seed, require_gt=require_gt
         )
-        grid = tuple(ds.layout.grid)
+        check_layout(cfg, ds.layout, index)
     if len(ds) == 0:
         raise DataFormatError(root, split, "the split has no samples")
-    if grid != cfg.grid.occ_shape:
-        raise ConfigError(
-            f"grid: the data's GT grid {tuple(grid)} differs from the config's "
-            f"{cfg.grid.occ_shape} (grid.pc_range / grid.occ_voxel_size)"
-        )
     return ds
+
+
+def _check_kind(root: Path, cfg: CoOccConfig) -> None:
+    """``grid.dataset`` against what ``root`` holds, where that is unambiguous (a folder
+    with only nuScenes-layout indexes, or only SemanticKITTI sequences)."""
+    indexes = sorted(p.name for p in root.glob("index_*.json"))
+    sequences = (root / "sequences").is_dir()
+    if cfg.grid.dataset == "kitti" and indexes and not sequences:
+        raise ConfigError(
+            f"grid.dataset: 'kitti' but {root} holds nuScenes-layout indexes "
+            f"({', '.join(indexes)}), not SemanticKITTI sequences/ (use a nuScenes config, "
+            "e.g. grid.dataset=nuscenes with its grid)"
+        )
+    if cfg.grid.dataset == "nuscenes" and sequences and not indexes:
+        raise ConfigError(
+            f"grid.dataset: 'nuscenes' but {root} is a SemanticKITTI root (sequences/), "
+            "without a nuScenes-layout index_*.json (use a SemanticKITTI config, e.g. the "
+            "kitti-r50 preset)"
+        )
+
+
+def _shown(values: tuple[float, ...]) -> str:
+    return "[" + ", ".join(f"{v:g}" for v in values) + "]"
+
+
+def check_layout(cfg: CoOccConfig, layout: SparseLayout, source: Path) -> None:
+    """The config's grid must be the GT's: class count, voxel size, range (and so the
+    grid shape). ``source`` (the index or the sequences folder) names the data."""
+    g = cfg.grid
+    held = f"{source} holds {layout.name} GT"
+    if g.num_classes != layout.num_classes:
+        raise ConfigError(
+            f"grid.num_classes: {g.num_classes} but {held} with {layout.num_classes} classes"
+        )
+    if not math.isclose(g.occ_voxel_size, layout.voxel_size, rel_tol=1e-6):
+        raise ConfigError(
+            f"grid.occ_voxel_size: {g.occ_voxel_size:g} but {held} in "
+            f"{layout.voxel_size:g} m voxels (grid {layout.grid})"
+        )
+    if not all(
+        math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-6)
+        for a, b in zip(g.pc_range, layout.pc_range, strict=True)
+    ):
+        raise ConfigError(
+            f"grid.pc_range: {_shown(tuple(g.pc_range))} but {held} over "
+            f"{_shown(tuple(layout.pc_range))}"
+        )
+    if tuple(g.occ_shape) != tuple(layout.grid):
+        raise ConfigError(
+            f"grid: the config's GT grid {g.occ_shape} (grid.pc_range / grid.occ_voxel_size) "
+            f"but {held} on a {layout.grid} grid"
+        )

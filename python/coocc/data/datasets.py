@@ -170,15 +170,38 @@ class NuScenesOccupancy(Dataset[Sample]):
                 )
             )
         names = sorted(info.cameras)
-        images = [load_image(self.root / info.cameras[n].path) for n in names]
+        images = [self._image(i, n) for n in names]
         intr = np.stack([np.asarray(info.cameras[n].intrinsics) for n in names])
         poses = np.stack([np.asarray(info.cameras[n].cam_to_lidar) for n in names])
         occupancy = self.occupancy(i)
         rng = np.random.default_rng([self.seed, self.epoch, i]) if self._augmenting() else None
-        meta = {"token": info.token, "scene": info.scene, "cameras": names}
+        meta = {
+            "token": info.token,
+            "scene": info.scene,
+            "cameras": names,
+            "source": str(self.index_path),
+        }
         return _finish(
             images, intr, poses, np.concatenate(parts), key5, occupancy, self.aug, rng, meta
         )
+
+    def _image(self, i: int, name: str) -> np.ndarray:
+        """Camera ``name`` of sample i, which must have the size its index records: the
+        intrinsics hold for that size, so another one (a resized copy) would project
+        every point to the wrong pixel. (Resizing to the network input happens later, in
+        the augmentation, with the intrinsics adjusted.)"""
+        cam = self.index.samples[i].cameras[name]
+        path = self.root / cam.path
+        image = load_image(path)
+        if image.shape[:2] != tuple(cam.image_size):
+            raise DataFormatError(
+                path,
+                "image",
+                f"size (H, W) = {tuple(image.shape[:2])}, but {self.index_path} "
+                f"samples[{i}].cameras.{name}.image_size is {tuple(cam.image_size)} (the "
+                "intrinsics are for that size)",
+            )
+        return image
 
     def _augmenting(self) -> bool:
         a = self.aug
@@ -231,7 +254,7 @@ class SemanticKittiSSC(Dataset[Sample]):
         pts = kitti.read_velodyne(seq / "velodyne" / f"{name}.bin")
         pts5 = np.concatenate([pts, np.zeros((len(pts), 1), np.float32)], axis=1)
         occupancy = self.occupancy(i)
-        image = load_image(_image_path(seq, name))
+        image = self._image(seq, name, calib)
         a = self.aug
         rng = (
             np.random.default_rng([self.seed, self.epoch, i])
@@ -240,7 +263,7 @@ class SemanticKittiSSC(Dataset[Sample]):
         )
         # The KITTI volume is not symmetric about the sensor: no BEV flips here.
         aug = AugConfig(a.image_size, a.scale_jitter, a.image_flip, bev_flip=False)
-        meta = {"sequence": seq.name, "frame": name, "cameras": ["image_2"]}
+        meta = {"sequence": seq.name, "frame": name, "cameras": ["image_2"], "source": str(seq)}
         return _finish(
             [image],
             calib.intrinsics[None],
@@ -252,6 +275,25 @@ class SemanticKittiSSC(Dataset[Sample]):
             rng,
             meta,
         )
+
+    @staticmethod
+    def _image(seq: Path, name: str, calib: kitti.KittiCalib) -> np.ndarray:
+        """Frame ``name``'s image_2. SemanticKITTI records no image size, so the check
+        is the one the calibration allows: P2's principal point must lie inside the image
+        (an image resized after calibration moves it out, or far off centre)."""
+        path = _image_path(seq, name)
+        image = load_image(path)
+        h, w = image.shape[:2]
+        cx, cy = float(calib.intrinsics[0, 2]), float(calib.intrinsics[1, 2])
+        if not (0 <= cx <= w and 0 <= cy <= h):
+            raise DataFormatError(
+                path,
+                "image",
+                f"size (H, W) = ({h}, {w}), but the principal point of "
+                f"{seq / 'calib.txt'} P2, (cx, cy) = ({cx:g}, {cy:g}), lies outside it "
+                "(calibration of another resolution?)",
+            )
+        return image
 
 
 def _image_path(seq: Path, name: str) -> Path:

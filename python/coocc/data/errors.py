@@ -12,7 +12,11 @@ class DataFormatError(ValueError):
     becomes zeros and the user knows which file to look at.
     """
 
-    def __init__(self, path: str | Path, field: str, problem: str) -> None:
+    def __init__(self, path: str | Path, field: str | None = None, problem: str = "") -> None:
+        if field is None:  # one finished message, as a DataLoader worker re-raises it
+            self.path, self.field = None, None
+            super().__init__(str(path))
+            return
         self.path = Path(path)
         self.field = field
         super().__init__(f"{self.path}: {field}: {problem}")
