@@ -3,6 +3,7 @@ way a GT file can fail to read: a DataFormatError naming the file, never a trace
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -91,3 +92,22 @@ def test_complex_and_duplicate_gt_rows_are_refused(tmp_path: Path) -> None:
     twice = np.array([[1, 2, 3, 4], [1, 2, 3, 9]], np.int64)
     with pytest.raises(DataFormatError, match="listed twice"):
         occ.read_sparse(_gt(tmp_path, "dup.npy", twice), occ.SURROUNDOCC)
+
+
+def test_zero_byte_gt_through_eval_is_one_line_not_aborted(tmp_path: Path) -> None:
+    """A zero-byte .npy once surfaced as click's bare "Aborted!" (an EOFError)."""
+    from click.testing import CliRunner
+
+    from coocc.cli import main
+    from tests.test_output_paths import one_line_error, write_checkpoint, write_dataset
+
+    root = write_dataset(tmp_path / "data")
+    index = json.loads((root / "index_train.json").read_text())
+    gt = root / index["samples"][0]["occ_path"]
+    gt.write_bytes(b"")
+    ckpt = write_checkpoint(tmp_path / "last.pt")
+    res = CliRunner().invoke(
+        main, ["eval", "--ckpt", str(ckpt), "--data", str(root), "--split", "train"]
+    )
+    line = one_line_error(res)
+    assert str(gt) in line and "not a readable .npy" in line and "Aborted" not in res.output
