@@ -148,6 +148,7 @@ CASES: list[tuple[str, Callable[[Doc], None], str, str]] = [
         r"expected an object, got the string 'x\.png'",
     ),
     ("camera-path", _drop(_cam, "path"), CAM + r"\.path", r"missing"),
+    ("camera-intrinsics", _drop(_cam, "intrinsics"), CAM + r"\.intrinsics", r"missing"),
     (
         "intrinsics-string",
         _entry(_cam, "intrinsics", 0, 0, "64.0"),
