@@ -101,3 +101,24 @@ def test_full_disk_during_training_is_one_line(data: Path, tmp_path: Path, monke
     line = _one_line_error(res)
     assert line == f"Error: {out / 'last.pt'}: no space left on the device"
     assert not (out / "last.pt").exists() and ckpt.temp_files(out / "last.pt") == []
+
+
+def test_read_only_output_is_refused_before_any_work(tmp_path: Path, monkeypatch) -> None:
+    # Root may write anywhere, so the permission answer is simulated: what matters is
+    # that the command asks before it works and says where it cannot write.
+    import os
+
+    readonly = tmp_path / "readonly"
+    readonly.mkdir()
+    real_access = os.access
+    monkeypatch.setattr(
+        os, "access", lambda p, mode: False if Path(p) == readonly else real_access(p, mode)
+    )
+    res = CliRunner().invoke(
+        main,
+        ["train", "--config", "tiny-synth", "--data", str(tmp_path / "data"), "--out",
+         str(readonly / "run")],
+    )  # fmt: skip
+    line = _one_line_error(res)
+    assert line == f"Error: {readonly}: no permission to write here"
+    assert list(readonly.iterdir()) == []
