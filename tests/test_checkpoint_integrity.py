@@ -13,8 +13,10 @@ import pytest
 import torch
 from torch import nn
 
+from coocc.atomic import temp_files, write_text_atomic
 from coocc.training import checkpoint as ckpt
-from coocc.training.trainer import RESUMABLE_KEYS, read_jsonl
+from coocc.training.run_dir import read_jsonl
+from coocc.training.trainer import RESUMABLE_KEYS
 from tests.test_training import coocc, data, losses, sets
 
 __all__ = ["data"]  # the module-scoped synthetic dataset fixture
@@ -124,10 +126,10 @@ def test_a_checkpoint_without_a_digest_loads_unchecked(tmp_path: Path) -> None:
 
 def test_write_text_atomic_leaves_no_temp_and_a_readable_mode(tmp_path: Path) -> None:
     path = tmp_path / "config.json"
-    ckpt.write_text_atomic(path, '{"a": 1}')
-    ckpt.write_text_atomic(path, '{"a": 2}')
+    write_text_atomic(path, '{"a": 1}')
+    write_text_atomic(path, '{"a": 2}')
     assert json.loads(path.read_text()) == {"a": 2}
-    assert ckpt.temp_files(path) == [] and list(tmp_path.iterdir()) == [path]
+    assert temp_files(path) == [] and list(tmp_path.iterdir()) == [path]
     assert path.stat().st_mode & 0o044  # not mkstemp's 0600 (under a usual umask)
 
 

@@ -15,13 +15,21 @@ from coocc.distributed import DeviceError, resolve_device
 NO_CUDA = "argument 'device': cuda requested but CUDA is not available"
 
 
-def test_resolve_device_cpu_auto_and_unknown() -> None:
+def test_resolve_device_cpu_and_unknown() -> None:
     assert resolve_device("cpu") == torch.device("cpu")
-    want = "cuda" if torch.cuda.is_available() else "cpu"
-    assert resolve_device("auto").type == want
     with pytest.raises(DeviceError, match=r"argument 'device'.*'tpu'"):
         resolve_device("tpu")
     assert issubclass(DeviceError, ValueError)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_auto_is_the_cpu_without_cuda() -> None:
+    assert resolve_device("auto") == torch.device("cpu")
+
+
+@pytest.mark.gpu
+def test_auto_is_cuda_with_cuda() -> None:
+    assert resolve_device("auto").type == "cuda"
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")

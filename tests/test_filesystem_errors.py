@@ -12,7 +12,7 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from coocc.atomic import check_writable
+from coocc.atomic import check_writable, temp_files
 from coocc.cli import main
 from coocc.training import checkpoint as ckpt
 from tests.test_training import FAST, data, sets
@@ -78,7 +78,7 @@ def test_full_disk_while_saving_keeps_the_old_checkpoint(tmp_path: Path, monkeyp
     with pytest.raises(OSError) as e:
         ckpt.save_atomic({"model": {"w": torch.zeros(3)}}, path)
     assert e.value.errno == errno.ENOSPC and e.value.filename == str(path)
-    assert path.read_bytes() == good and ckpt.temp_files(path) == []
+    assert path.read_bytes() == good and temp_files(path) == []
 
 
 def test_full_disk_during_training_is_one_line(data: Path, tmp_path: Path, monkeypatch) -> None:
@@ -100,7 +100,7 @@ def test_full_disk_during_training_is_one_line(data: Path, tmp_path: Path, monke
     )  # fmt: skip
     line = _one_line_error(res)
     assert line == f"Error: {out / 'last.pt'}: no space left on the device"
-    assert not (out / "last.pt").exists() and ckpt.temp_files(out / "last.pt") == []
+    assert not (out / "last.pt").exists() and temp_files(out / "last.pt") == []
 
 
 def test_read_only_output_is_refused_before_any_work(tmp_path: Path, monkeypatch) -> None:

@@ -12,7 +12,8 @@ from pathlib import Path
 import pytest
 
 from coocc.config import ConfigError, load_config
-from coocc.training.trainer import RunDirInUseError, RunDirLock, Trainer
+from coocc.training.run_dir import RunDirInUseError, RunDirLock
+from coocc.training.trainer import Trainer
 from tests.test_training import FAST, coocc, data, losses, sets
 
 __all__ = ["data"]  # the module-scoped synthetic dataset fixture

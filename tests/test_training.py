@@ -22,7 +22,7 @@ from coocc.synth.presets import preset
 from coocc.synth.sample import make_sample
 from coocc.synth.writers import write_nuscenes
 from coocc.training import checkpoint as ckpt
-from coocc.training.trainer import read_jsonl
+from coocc.training.run_dir import read_jsonl
 
 # A model small enough for a step in a few seconds on two cores.
 FAST = [

@@ -41,7 +41,7 @@ class ConfigError(ValueError):
 
 class _Section(BaseModel):
     # NaN and infinities are refused in every float field (JSON and TOML both allow them).
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, strict=False)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     @model_validator(mode="before")
     @classmethod

@@ -81,9 +81,7 @@ def raycast(
         raise arr.InvalidArgumentError(f"argument 'max_distance': must be > 0, got {max_distance}")
     zero = (d == 0).all(1)
     if bool(zero.any()):
-        ray = (
-            int(zero.nonzero()[0][0]) if isinstance(zero, np.ndarray) else int(zero.nonzero()[0, 0])
-        )
+        ray = int(zero.nonzero()[0][0])  # numpy: a tuple of index arrays; torch: (k, 1)
         raise arr.InvalidArgumentError(f"argument 'directions': ray {ray} has a zero direction")
     return dispatch(
         RayHits,

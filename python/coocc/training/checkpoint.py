@@ -21,10 +21,8 @@ from typing import Any
 import torch
 from torch import nn
 
-from coocc.atomic import replace_atomic, temp_files, write_text_atomic
+from coocc.atomic import replace_atomic
 from coocc.torch_files import UnreadableTorchFileError, load_plain
-
-__all__ = ["CheckpointError", "digest", "load", "save_atomic", "temp_files", "write_text_atomic"]
 
 DIGEST_KEY = "digest"
 _DIGEST_PREFIX = "sha256:"

@@ -25,11 +25,8 @@ data nor the optimisation); the new values are written to ``config.json``.
 
 from __future__ import annotations
 
-import fcntl
 import json
 import math
-import os
-import socket
 import time
 from collections.abc import Iterator
 from contextlib import nullcontext
@@ -44,6 +41,7 @@ from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader
 
+from coocc.atomic import temp_files, write_text_atomic
 from coocc.config import ConfigError, CoOccConfig, dump_config
 from coocc.data.batch import Batch, collate, to_device
 from coocc.data.build import Dataset, open_dataset
@@ -53,17 +51,13 @@ from coocc.evaluation import score_model
 from coocc.losses import inverse_log_frequency
 from coocc.models.coocc import CoOcc
 from coocc.training import checkpoint as ckpt
+from coocc.training.run_dir import JsonlLog, RunDirInUseError, RunDirLock
 from coocc.training.sampler import ResumableSampler
 
 
 class TrainingStoppedError(RuntimeError):
     """Training ended early (non-finite loss); the message says why and which checkpoint
     holds the last good state."""
-
-
-class RunDirInUseError(ConfigError):
-    """Another run holds the lock of the run directory; the message names its pid and
-    host."""
 
 
 # Config keys that --resume may change: run length and cadence, not the maths.
@@ -86,47 +80,6 @@ _ATOMIC_FILES = (
 )
 
 
-class RunDirLock:
-    """An exclusive ``flock`` on ``OUT/.lock`` (which then holds ``{"pid", "host"}``),
-    taken without waiting. The lock goes with the file descriptor, so a killed run never
-    leaves it held; the file itself stays."""
-
-    def __init__(self, out: Path) -> None:
-        self.path = out / ".lock"
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = _lock_holder(fd)
-            os.close(fd)
-            raise RunDirInUseError(
-                f"{out} is in use by {holder}; wait for that run to end or pass another --out"
-            ) from None
-        except BaseException:
-            os.close(fd)
-            raise
-        os.ftruncate(fd, 0)
-        os.write(fd, json.dumps({"pid": os.getpid(), "host": socket.gethostname()}).encode())
-        self._fd: int | None = fd
-
-    def release(self) -> None:
-        if self._fd is None:
-            return
-        fd, self._fd = self._fd, None
-        try:
-            os.ftruncate(fd, 0)  # no stale holder for a reader that races the next run
-        finally:
-            os.close(fd)  # releases the flock
-
-
-def _lock_holder(fd: int) -> str:
-    try:
-        info = json.loads(os.pread(fd, 4096, 0))
-        return f"pid {int(info['pid'])} (host {info['host']})"
-    except (OSError, ValueError, KeyError, TypeError):
-        return "another process"  # it has locked the file but not yet written to it
-
-
 def label_counts(ds: Dataset, num_classes: int, info: DistInfo) -> np.ndarray:
     """(num_classes + 1,) GT voxel counts of a split (255 left out), shared across ranks."""
     counts = np.zeros(num_classes + 1, np.int64)
@@ -136,62 +89,6 @@ def label_counts(ds: Dataset, num_classes: int, info: DistInfo) -> np.ndarray:
             : num_classes + 1
         ]
     return all_sum(counts, info)
-
-
-class JsonlLog:
-    """metrics.jsonl, appended per record. On resume the file is rewritten (atomically)
-    with only its complete, parseable records at or before the checkpoint's step, so it
-    reads as one uninterrupted run; ``dropped`` counts the lines that were incomplete (a
-    kill or a full disk in the middle of an append) or unreadable."""
-
-    def __init__(self, path: Path, keep_until_step: int | None) -> None:
-        self.path = path
-        self.dropped = 0
-        if keep_until_step is not None and path.is_file():
-            lines = path.read_text(errors="replace").split("\n")
-            if lines[-1]:
-                self.dropped += 1  # the last line has no newline: an append cut short
-            kept = []
-            for line in lines[:-1]:
-                if not line.strip():
-                    continue
-                record = _parse_record(line)
-                if record is None:
-                    self.dropped += 1
-                elif _step_of(record) <= keep_until_step:
-                    kept.append(line)
-            ckpt.write_text_atomic(path, "".join(f"{line}\n" for line in kept))
-        elif keep_until_step is None:
-            path.write_text("")
-
-    def write(self, record: dict[str, Any]) -> None:
-        with self.path.open("a") as f:
-            f.write(json.dumps(record) + "\n")
-
-
-def _parse_record(line: str) -> dict[str, Any] | None:
-    try:
-        record = json.loads(line)
-    except ValueError:
-        return None
-    return record if isinstance(record, dict) else None
-
-
-def _step_of(record: dict[str, Any]) -> float:
-    step = record.get("step", 0)
-    return step if isinstance(step, int | float) else math.inf
-
-
-def read_jsonl(path: str | Path) -> list[dict[str, Any]]:
-    """The records of a metrics.jsonl; a last line still being written (no newline, not
-    yet parseable) is left out."""
-    text = Path(path).read_text()
-    lines = text.split("\n")
-    partial = lines.pop()
-    records = [json.loads(line) for line in lines if line.strip()]
-    if partial.strip() and (record := _parse_record(partial)) is not None:
-        records.append(record)
-    return records
 
 
 class TrainingStep(nn.Module):
@@ -297,7 +194,7 @@ class Trainer:
                     f"{self.out}: already holds a run (last.pt); pass --resume or a new --out"
                 )
             if self.info.is_main:
-                ckpt.write_text_atomic(config_path, dump_config(self.cfg))
+                write_text_atomic(config_path, dump_config(self.cfg))
             return
         saved, from_file = self._saved_config(config_path)
         now = json.loads(dump_config(self.cfg))
@@ -309,7 +206,7 @@ class Trainer:
                 f"only {', '.join(RESUMABLE_KEYS)} may change on --resume"
             )
         if self.info.is_main and (diff or not from_file):
-            ckpt.write_text_atomic(config_path, dump_config(self.cfg))
+            write_text_atomic(config_path, dump_config(self.cfg))
             if diff:
                 changes = ", ".join(
                     f"{k} {_get_key(saved, k)!r} -> {_get_key(now, k)!r}" for k in diff
@@ -338,7 +235,7 @@ class Trainer:
         """Temp files of atomic writes that a killed run never renamed (only under the
         lock: a live run's temp files are its own)."""
         for name in _ATOMIC_FILES:
-            for tmp in ckpt.temp_files(self.out / name):
+            for tmp in temp_files(self.out / name):
                 tmp.unlink(missing_ok=True)
 
     def _saved_config(self, config_path: Path) -> tuple[Any, bool]:
@@ -419,7 +316,7 @@ class Trainer:
         if any_rank(counts is None, self.info):
             counts = label_counts(self.train_ds, self.cfg.grid.num_classes, self.info)
             if self.info.is_main:
-                ckpt.write_text_atomic(path, json.dumps(counts.tolist()))
+                write_text_atomic(path, json.dumps(counts.tolist()))
         assert counts is not None
         return inverse_log_frequency(torch.from_numpy(counts))
 
@@ -519,7 +416,7 @@ class Trainer:
         self.save()
         results = self._evaluate()
         if self.info.is_main:
-            ckpt.write_text_atomic(self.out / "final_metrics.json", json.dumps(results, indent=2))
+            write_text_atomic(self.out / "final_metrics.json", json.dumps(results, indent=2))
         return results
 
     def _done(self, started: float) -> bool:
@@ -542,7 +439,7 @@ class Trainer:
         o, t = self.cfg.optim, self.cfg.train
         self.network.train()
         sums: dict[str, float] = {}
-        micro, samples, started = 0, 0, time.perf_counter()
+        micro, samples, epoch_clock = 0, 0, time.perf_counter()
         n_batches = self.sampler.batches_per_epoch()
         for batch in self._batches():
             micro += 1
@@ -578,7 +475,7 @@ class Trainer:
             self._rng_at_boundary = ckpt.rng_state()
             terms = self._reduce({k: v / max(1, o.accumulate) for k, v in sums.items()}, index)
             sums = {}
-            rate = samples / max(1e-9, time.perf_counter() - started)
+            rate = samples / max(1e-9, time.perf_counter() - epoch_clock)
             progress.update(task, advance=1, epoch=self.epoch, loss=f"{terms['loss']:.3f}",
                             rate=f"{rate:.2f}")  # fmt: skip
             if self.step % t.log_every == 0:
