@@ -95,6 +95,27 @@ def lidar_sweeps(
     return pts.astype(np.float32)
 
 
+def random_points(
+    n_points: int = 340_000,
+    box: tuple[float, ...] = (-60.0, -60.0, -6.0, 60.0, 60.0, 4.0),
+    seed: int = 0,
+) -> np.ndarray:
+    """(n_points, 5) float32 points drawn uniformly over ``box`` (larger than the
+    benchmark's range, so some fall outside), with random intensity and sweep time: the
+    worst case for locality, as no two consecutive points are near each other."""
+    rng = np.random.default_rng(seed)
+    lo, hi = np.array(box[:3]), np.array(box[3:])
+    xyz = lo + (hi - lo) * rng.random((n_points, 3))
+    extra = np.stack([rng.random(n_points), -0.05 * rng.integers(0, 10, n_points)], axis=1)
+    return np.concatenate([xyz, extra], axis=1).astype(np.float32)
+
+
+def azimuth_sorted(points: np.ndarray) -> np.ndarray:
+    """``points`` in order of azimuth (stable), as a spinning sensor emits them."""
+    order = np.argsort(np.arctan2(points[:, 1], points[:, 0]), kind="stable")
+    return np.ascontiguousarray(points[order])
+
+
 def nuscenes_like_rig(n_cams: int = 6):
     """(N, 3, 3) intrinsics and (N, 4, 4) cam_to_lidar of the nuScenes-like rig at
     1600×900 (docs/design.md §4): the synthetic sensors' rig, as arrays."""

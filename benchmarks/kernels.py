@@ -25,9 +25,10 @@ from rich.console import Console
 from rich.table import Table
 
 from benchmarks import cases
+from benchmarks.lss import bench_lss
 from benchmarks.sparse import bench_sparse
 from coocc import _native
-from coocc.ops import knn_radius, ray_samples, raycast, voxelize
+from coocc.ops import Voxelizer, knn_radius, ray_samples, raycast, voxelize
 
 console = Console(width=None if sys.stdout.isatty() else 180)
 
@@ -225,6 +226,20 @@ def bench_knn_case(report: Report, case: cases.KnnCase, repeat: int) -> None:
             f"{len(shuffled.indices)} queries",
         )
     )
+    # The shuffled sets against pykdtree on the same sets: coocc sorts them first.
+    pyk_sh_dist = pykdtree_knn(qs, rs, k, rad)
+    t_pyk_sh = median_ms(lambda: pykdtree_knn(qs, rs, k, rad), max(1, repeat // 2))
+    pyk_sh = report.add(
+        Row(
+            "knn_radius",
+            case.name,
+            "pykdtree build+query (shuffled input order)",
+            t_pyk_sh,
+            t_pyk_sh / t_sh,
+            same_distances(pyk_sh_dist, shuffled.distances, exact=False),
+            "ratio vs coocc on the shuffled order",
+        )
+    )
     tq, tr = torch.from_numpy(q), torch.from_numpy(r)
     add(
         "coocc torch twin (CPU)",
@@ -266,6 +281,13 @@ def bench_knn_case(report: Report, case: cases.KnnCase, repeat: int) -> None:
             "target": f"knn {case.name}: >= 5x pykdtree",
             "value": pyk.ratio,
             "met": bool(pyk.ratio and pyk.ratio >= 5),
+        }
+    )
+    report.targets.append(
+        {
+            "target": f"knn {case.name}, shuffled order: >= 5x pykdtree",
+            "value": pyk_sh.ratio,
+            "met": bool(pyk_sh.ratio and pyk_sh.ratio >= 5),
         }
     )
 
@@ -321,11 +343,30 @@ def bench_knn_kdtree(report: Report, repeat: int, quick: bool) -> None:
     )
 
 
+VOXEL_RANGE = [-51.2, -51.2, -5.0, 51.2, 51.2, 3.0]
+VOXEL_SIZE, VOXEL_DIMS = 0.2, (512, 512, 40)
+
+
 def bench_voxelize(report: Report, repeat: int, quick: bool) -> None:
-    pts = cases.lidar_sweeps(100_000 if quick else 340_000)
-    rng = [-51.2, -51.2, -5.0, 51.2, 51.2, 3.0]
-    vs, dims = 0.2, (512, 512, 40)
-    name = f"{len(pts) // 1000}k LiDAR points (10 sweeps), 0.2 m, 512x512x40"
+    n = 100_000 if quick else 340_000
+    pts = cases.lidar_sweeps(n)
+    scattered = cases.random_points(n)
+    # Each point order against torch: the pipeline's, none at all, and a sensor's sweep.
+    orders = [
+        ("pipeline order (10 sweeps)", pts, True),
+        ("uniform random order, box beyond the range", scattered, False),
+        ("uniform random, sorted by azimuth", cases.azimuth_sorted(scattered), False),
+    ]
+    for label, points, with_twin in orders:
+        bench_voxelize_dynamic(report, repeat, points, label, with_twin=with_twin)
+    bench_voxelize_hard(report, repeat, pts)
+
+
+def bench_voxelize_dynamic(
+    report: Report, repeat: int, pts: np.ndarray, order: str, *, with_twin: bool
+) -> None:
+    rng, vs, dims = VOXEL_RANGE, VOXEL_SIZE, VOXEL_DIMS
+    name = f"{len(pts) // 1000}k points, {order}, 0.2 m, 512x512x40"
     dyn = voxelize(pts, vs, rng)
     t_dyn = median_ms(lambda: voxelize(pts, vs, rng), repeat)
     report.add(
@@ -336,7 +377,7 @@ def bench_voxelize(report: Report, repeat: int, quick: bool) -> None:
             t_dyn,
             1.0,
             "reference",
-            f"{len(dyn.counts)} voxels",
+            f"{len(dyn.counts)} voxels, {int((dyn.point_voxel >= 0).sum())} points inside",
         )
     )
     tp = torch.from_numpy(pts)
@@ -353,35 +394,67 @@ def bench_voxelize(report: Report, repeat: int, quick: bool) -> None:
     tu = report.add(
         Row("voxelize dynamic mean", name, "torch unique+index_add", t_t, t_t / t_dyn, agree)
     )
-    tw = voxelize(tp, vs, rng, engine="torch")
-    t_tw = median_ms(lambda: voxelize(tp, vs, rng, engine="torch"), max(1, repeat // 2))
-    report.add(
-        Row(
-            "voxelize dynamic mean",
-            name,
-            "coocc torch twin (CPU)",
-            t_tw,
-            t_tw / t_dyn,
-            "identical"
-            if np.array_equal(tw.coords.numpy(), dyn.coords)
-            and np.array_equal(tw.mean.numpy(), dyn.mean)
-            else "differ",
+    if with_twin:
+        tw = voxelize(tp, vs, rng, engine="torch")
+        t_tw = median_ms(lambda: voxelize(tp, vs, rng, engine="torch"), max(1, repeat // 2))
+        report.add(
+            Row(
+                "voxelize dynamic mean",
+                name,
+                "coocc torch twin (CPU)",
+                t_tw,
+                t_tw / t_dyn,
+                "identical"
+                if np.array_equal(tw.coords.numpy(), dyn.coords)
+                and np.array_equal(tw.mean.numpy(), dyn.mean)
+                else "differ",
+            )
         )
-    )
     report.targets.append(
-        {"target": "voxelize >= 4x torch unique+index_add", "value": tu.ratio, "met": tu.ratio >= 4}
+        {
+            "target": f"voxelize dynamic ({order}) >= 4x torch unique+index_add",
+            "value": tu.ratio,
+            "met": tu.ratio >= 4,
+        }
     )
 
+
+def same_voxels(a: Any, b: Any) -> bool:
+    """Every output of two coocc voxelizations is identical."""
+    fields = ("point_voxel", "coords", "batch", "counts", "mean", "voxels")
+    return all(np.array_equal(getattr(a, f), getattr(b, f)) for f in fields)
+
+
+def bench_voxelize_hard(report: Report, repeat: int, pts: np.ndarray) -> None:
+    rng, vs = VOXEL_RANGE, VOXEL_SIZE
+    name = f"{len(pts) // 1000}k LiDAR points (10 sweeps), 0.2 m, 512x512x40"
+    job = "voxelize hard (10 pts, 120k voxels)"
     mp, mv = 10, 120_000
     hard = voxelize(pts, vs, rng, max_points=mp, max_voxels=mv)
     t_h = median_ms(lambda: voxelize(pts, vs, rng, max_points=mp, max_voxels=mv), repeat)
-    report.add(Row("voxelize hard (10 pts, 120k voxels)", name, "coocc", t_h, 1.0, "reference"))
+    report.add(Row(job, name, "coocc voxelize (one-shot)", t_h, 1.0, "reference"))
+    vox = Voxelizer(vs, rng, max_points=mp, max_voxels=mv)
+    reused = vox(pts)
+    same = same_voxels(reused, hard)
+    del reused  # let the timed calls reuse its buffers
+    t_r = median_ms(lambda: vox(pts), repeat)
+    report.add(
+        Row(
+            job,
+            name,
+            "coocc Voxelizer (buffers reused)",
+            t_r,
+            t_r / t_h,
+            "identical" if same else "differ",
+        )
+    )
+    tp = torch.from_numpy(pts)
     try:
         gen = spconv_generator(vs, rng, pts.shape[1], mp, mv)
     except ImportError:
         report.add(
             Row(
-                "voxelize hard (10 pts, 120k voxels)",
+                job,
                 name,
                 "spconv PointToVoxel (CPU)",
                 float("nan"),
@@ -391,26 +464,38 @@ def bench_voxelize(report: Report, repeat: int, quick: bool) -> None:
             )
         )
         return
-    vox, idx_zyx, num = gen(tp)
+    vox_sp, idx_zyx, num = gen(tp)
     sp_coords = idx_zyx.numpy()[:, ::-1].astype(np.int32)
-    sp_mean = (vox.sum(1) / num[:, None]).numpy()
+    sp_mean = (vox_sp.sum(1) / num[:, None]).numpy()
     order = np.lexsort(sp_coords.T[::-1])
-    same = np.array_equal(sp_coords[order], hard.coords) and np.allclose(
+    agree = np.array_equal(sp_coords[order], hard.coords) and np.allclose(
         sp_mean[order], hard.mean, atol=1e-5
     )
     t_sp = median_ms(lambda: gen(tp), repeat)
-    sp = report.add(
+    report.add(
         Row(
-            "voxelize hard (10 pts, 120k voxels)",
+            job,
             name,
             "spconv PointToVoxel (CPU)",
             t_sp,
             t_sp / t_h,
-            "same voxels, means 1e-5" if same else "differ",
+            "same voxels, means 1e-5" if agree else "differ",
+            f"{t_sp / t_r:.2f}x the reused Voxelizer",
         )
     )
     report.targets.append(
-        {"target": "voxelize >= 6x spconv PointToVoxel", "value": sp.ratio, "met": sp.ratio >= 6}
+        {
+            "target": "voxelize hard, reused Voxelizer >= 6x spconv PointToVoxel",
+            "value": t_sp / t_r,
+            "met": t_sp / t_r >= 6,
+        }
+    )
+    report.targets.append(
+        {
+            "target": "voxelize hard, one-shot voxelize >= 6x spconv PointToVoxel",
+            "value": t_sp / t_h,
+            "met": t_sp / t_h >= 6,
+        }
     )
 
 
@@ -604,7 +689,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="small cases only (smoke test)")
     parser.add_argument(
         "--only",
-        choices=["knn", "kdtree", "voxelize", "rays", "raycast", "synth", "threads", "sparse"],
+        choices=[
+            "knn",
+            "kdtree",
+            "voxelize",
+            "rays",
+            "raycast",
+            "synth",
+            "threads",
+            "sparse",
+            "lss",
+        ],
         action="append",
     )
     args = parser.parse_args(argv)
@@ -619,6 +714,7 @@ def main(argv: list[str] | None = None) -> int:
         "synth": bench_synth,
         "threads": bench_threads,
         "sparse": bench_sparse,
+        "lss": bench_lss,
     }
     for name, job in jobs.items():
         if args.only and name not in args.only:

@@ -10,15 +10,12 @@ fits (its memory is computed, not allocated, when it does not).
 
 from __future__ import annotations
 
-import json
-import subprocess
-import sys
 from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
-from benchmarks import cases
+from benchmarks import cases, memory
 from coocc.ops import kernel_map, voxelize
 from coocc.sparse import SparseConv3d, SparseTensor, SubMConv3d
 
@@ -37,31 +34,18 @@ def lidar_sites(n_points: int) -> tuple[np.ndarray, tuple[int, int, int]]:
 
 
 _MEMORY_PROBE = """
-import json, resource, sys, numpy as np, torch
+import sys, torch
+from benchmarks.memory import report, reset_peak
 from benchmarks.sparse import lidar_sites
 from coocc.sparse import SparseConv3d, SparseTensor, SubMConv3d
 n, cin, cout, stride = map(int, sys.argv[1:])
 sites, shape = lidar_sites(n)
 feats = torch.randn(len(sites), cin, requires_grad=True)
 conv = SubMConv3d(cin, cout, 3) if stride == 1 else SparseConv3d(cin, cout, 3, stride=2, padding=1)
-def rss():
-    return int(open("/proc/self/statm").read().split()[1]) * 4096
-before = rss()
+before = reset_peak()
 conv(SparseTensor(feats, torch.from_numpy(sites), shape, 1)).features.sum().backward()
-peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-print(json.dumps({"mb": (peak - before) / 2**20}))
+report(before)
 """
-
-
-def _peak_mb(n_points: int, cin: int, cout: int, stride: int) -> float:
-    """Peak resident memory added by one forward+backward, in a fresh process (MB)."""
-    out = subprocess.run(
-        [sys.executable, "-c", _MEMORY_PROBE, str(n_points), str(cin), str(cout), str(stride)],
-        capture_output=True,
-        text=True,
-        check=True,
-    )
-    return float(json.loads(out.stdout.strip().splitlines()[-1])["mb"])
 
 
 def bench_sparse(report: Report, repeat: int, quick: bool) -> None:
@@ -192,7 +176,7 @@ def _bench_conv(
     report.add(
         Row(f"sparse {label} fwd", name, "spconv (CPU, forward only)", t_sp_f, t_sp_f / t_ours_f)
     )
-    mem_sparse = _peak_mb(n_points, cin, cout, stride)
+    mem_sparse = memory.probe(_MEMORY_PROBE, *map(str, (n_points, cin, cout, stride)))
     dense_mb = 4 * (cin + cout) * float(np.prod(shape)) * 2 / 2**20  # in, out and their grads
     report.add(
         Row(

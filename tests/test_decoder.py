@@ -1,8 +1,10 @@
 """The cascade decoder: refined children where occupancy is likely, parents elsewhere."""
 
 import torch
+import torch.nn.functional as F
 
-from coocc.models.decoder import OccupancyDecoder
+from coocc.data.labels import IGNORE
+from coocc.models.decoder import OccupancyDecoder, children_ce, upsample_nearest
 
 
 def test_cascade_refines_only_the_chosen_voxels():
@@ -33,3 +35,37 @@ def test_gradients_reach_the_refine_head():
     out["logits"].square().mean().backward()
     assert all(p.grad is not None for p in dec.refine.parameters())
     assert x.grad.abs().sum() > 0
+
+
+def test_upsample_nearest_copies_each_voxel_into_its_children():
+    x = torch.randn(2, 3, 4, 5, 6)
+    want = x.repeat_interleave(2, 2).repeat_interleave(2, 3).repeat_interleave(2, 4)
+    assert torch.equal(upsample_nearest(x, 2), want)
+
+
+def test_children_ce_equals_the_cross_entropy_of_the_upsampled_logits():
+    torch.manual_seed(0)
+    coarse = torch.randn(2, 5, 3, 4, 2, dtype=torch.float64)
+    target = torch.randint(0, 5, (2, 6, 8, 4))
+    target[target == 4] = IGNORE
+    for weight in (None, torch.rand(5, dtype=torch.float64) + 0.1):
+        a, b = coarse.clone().requires_grad_(), coarse.clone().requires_grad_()
+        got = children_ce(a, target, 2, weight)
+        want = F.cross_entropy(upsample_nearest(b, 2), target, weight=weight, ignore_index=IGNORE)
+        torch.testing.assert_close(got, want)
+        got.backward()
+        want.backward()
+        torch.testing.assert_close(a.grad, b.grad)
+
+
+def test_trilinear_upsampling_is_grid_sample_at_the_children_centres():
+    # The decoder reads its children's features from the upsampled volume; the former
+    # per-batch grid_sample at the children's centres (border padding) is the reference.
+    torch.manual_seed(1)
+    feat = torch.randn(2, 3, 4, 5, 3, dtype=torch.float64)
+    up = F.interpolate(feat, size=(8, 10, 6), mode="trilinear", align_corners=False)
+    idx = torch.stack(torch.meshgrid(*(torch.arange(n) for n in (8, 10, 6)), indexing="ij"), -1)
+    norm = (idx.to(torch.float64) + 0.5) / torch.tensor([8.0, 10.0, 6.0]) * 2 - 1
+    grid = norm.flip(-1).reshape(1, 1, 1, -1, 3).expand(2, -1, -1, -1, -1)
+    sampled = F.grid_sample(feat, grid, mode="bilinear", padding_mode="border", align_corners=False)
+    torch.testing.assert_close(up.reshape(2, 3, -1), sampled.reshape(2, 3, -1))

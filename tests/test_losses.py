@@ -135,3 +135,44 @@ def test_total_loss_ignores_255_and_rejects_nan():
     assert float(a) == pytest.approx(float(b))  # ... does not matter
     with pytest.raises(FloatingPointError, match="non-finite"):
         occupancy_loss(torch.full_like(logits, float("nan")), target, class_weights=None)
+
+
+def _autograd_lovasz(probs: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    """Lovasz-softmax through a differentiable sort (gathers, cumulative sums): the
+    formulation the weights replace."""
+    c = probs.shape[1]
+    p = probs.movedim(1, -1).reshape(-1, c)
+    t = labels.reshape(-1)
+    fg = torch.nn.functional.one_hot(t, c).T.to(p.dtype)
+    errors = (fg - p.T).abs()
+    perm = torch.sort(errors.detach(), dim=1, descending=True, stable=True).indices
+    e, f = errors.gather(1, perm), fg.gather(1, perm)
+    gts = f.sum(1, keepdim=True)
+    jac = 1 - (gts - f.cumsum(1)) / (gts + (1 - f).cumsum(1))
+    grad = torch.cat([jac[:, :1], jac[:, 1:] - jac[:, :-1]], 1)
+    return (e * grad).sum(1)[gts[:, 0] > 0].mean()
+
+
+def test_lovasz_weights_give_the_loss_and_gradient_of_the_differentiable_sort():
+    torch.manual_seed(3)
+    for dtype in (torch.float32, torch.float64):
+        logits = torch.randn(1, 5, 6, 7, 8, dtype=dtype)
+        labels = torch.randint(0, 5, (1, 6, 7, 8))
+        a, b = logits.clone().requires_grad_(), logits.clone().requires_grad_()
+        got = lovasz_softmax(torch.softmax(a, 1), labels)
+        want = _autograd_lovasz(torch.softmax(b, 1), labels)
+        torch.testing.assert_close(got, want)
+        got.backward()
+        want.backward()
+        torch.testing.assert_close(a.grad, b.grad)
+
+
+def test_the_shared_softmax_gives_each_term_its_own_value():
+    torch.manual_seed(4)
+    logits = torch.randn(2, 4, 3, 5, 2)
+    target = torch.randint(0, 4, (2, 3, 5, 2))
+    target[0, 1] = 255
+    parts = occupancy_loss(logits, target, class_weights=None, sem_scal=1.0, geo_scal=1.0)
+    torch.testing.assert_close(parts["lovasz"], lovasz_softmax(torch.softmax(logits, 1), target))
+    torch.testing.assert_close(parts["sem_scal"], sem_scal_loss(logits, target))
+    torch.testing.assert_close(parts["geo_scal"], geo_scal_loss(logits, target))

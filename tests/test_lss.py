@@ -33,14 +33,15 @@ def test_frustum_points_project_back_to_their_pixel_at_their_depth():
 def test_splat_equals_a_loop():
     g = torch.Generator().manual_seed(0)
     pts = torch.rand(2, 1, 4, 3, 3, 3, generator=g) * 12 - 6  # some outside [-5, 5)
-    feats = torch.randn(2, 1, 4, 3, 3, 5, generator=g)
-    vol = splat(feats, pts, 1.0, (-5.0, -5.0, -5.0, 5.0, 5.0, 5.0))
+    prob = torch.rand(2, 4, 3, 3, generator=g)
+    context = torch.randn(2, 5, 3, 3, generator=g)
+    vol = splat(prob, context, pts, 1.0, (-5.0, -5.0, -5.0, 5.0, 5.0, 5.0))
     expect = torch.zeros(2, 5, 10, 10, 10)
     for b in range(2):
-        for p, f in zip(pts[b].reshape(-1, 3), feats[b].reshape(-1, 5), strict=True):
-            i = torch.floor(p + 5).long()
+        for d, h, w in np.ndindex(4, 3, 3):
+            i = torch.floor(pts[b, 0, d, h, w] + 5).long()
             if ((i >= 0) & (i < 10)).all():
-                expect[b, :, i[0], i[1], i[2]] += f
+                expect[b, :, i[0], i[1], i[2]] += prob[b, d, h, w] * context[b, :, h, w]
     torch.testing.assert_close(vol, expect)
 
 

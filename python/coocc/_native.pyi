@@ -1,7 +1,7 @@
 """Typed stubs of the Rust extension module (kept honest by mypy.stubtest in the tests)."""
 
 from collections.abc import Sequence
-from typing import final
+from typing import Any, final
 
 import numpy as np
 import numpy.typing as npt
@@ -11,14 +11,22 @@ __all__ = [
     "InvalidArgumentError",
     "KernelMapResult",
     "KnnResult",
+    "LovaszResult",
+    "PoolGradResult",
+    "PoolPlanResult",
     "RaySamplesResult",
     "RaycastResult",
     "RequestTooLargeError",
     "VoxelizeResult",
+    "Voxelizer",
     "__version__",
     "argsort_descending",
     "buffer_address",
+    "frustum_pool",
+    "frustum_pool_backward",
+    "frustum_pool_plan",
     "knn_radius",
+    "lovasz_weights",
     "num_threads",
     "ray_samples",
     "raycast",
@@ -92,6 +100,22 @@ class ArgsortResult:
     @property
     def indices(self) -> npt.NDArray[np.int64]: ...
 
+@final
+class Voxelizer:
+    def __new__(
+        cls,
+        voxel_size: Sequence[float],
+        pc_range: Sequence[float],
+        max_points: int | None = None,
+        max_voxels: int | None = None,
+        with_max: bool = False,
+    ) -> Voxelizer: ...
+    @property
+    def grid_shape(self) -> tuple[int, int, int]: ...
+    def __call__(
+        self, points: npt.NDArray[np.float32], batch: npt.NDArray[np.int64] | None = None
+    ) -> VoxelizeResult: ...
+
 def voxelize(
     points: npt.NDArray[np.float32],
     voxel_size: Sequence[float],
@@ -145,6 +169,14 @@ class KernelMapResult:
     @property
     def starts(self) -> npt.NDArray[np.int64]: ...
 
+@final
+class LovaszResult:
+    @property
+    def weights(self) -> npt.NDArray[np.float32]: ...
+
+def lovasz_weights(
+    errors: npt.NDArray[np.float32], labels: npt.NDArray[np.int64]
+) -> LovaszResult: ...
 def argsort_descending(values: npt.NDArray[np.float32]) -> ArgsortResult: ...
 def sparse_kernel_map(
     coords: npt.NDArray[np.int32],
@@ -156,5 +188,38 @@ def sparse_kernel_map(
     dilation: Sequence[int],
     subm: bool,
 ) -> KernelMapResult: ...
+
+@final
+class PoolPlanResult:
+    @property
+    def order(self) -> npt.NDArray[np.int64]: ...
+    @property
+    def starts(self) -> npt.NDArray[np.int64]: ...
+    @property
+    def voxels(self) -> npt.NDArray[np.int64]: ...
+
+@final
+class PoolGradResult:
+    @property
+    def depth(self) -> npt.NDArray[np.floating[Any]]: ...
+    @property
+    def feat(self) -> npt.NDArray[np.floating[Any]]: ...
+
+def frustum_pool_plan(point_voxel: npt.NDArray[np.int64], n_voxels: int) -> PoolPlanResult: ...
+def frustum_pool(
+    depth: npt.NDArray[np.floating[Any]],
+    feat: npt.NDArray[np.floating[Any]],
+    order: npt.NDArray[np.int64],
+    starts: npt.NDArray[np.int64],
+    voxels: npt.NDArray[np.int64],
+    n_voxels: int,
+    batches: int,
+) -> npt.NDArray[np.floating[Any]]: ...
+def frustum_pool_backward(
+    grad: npt.NDArray[np.floating[Any]],
+    depth: npt.NDArray[np.floating[Any]],
+    feat: npt.NDArray[np.floating[Any]],
+    point_voxel: npt.NDArray[np.int64],
+) -> PoolGradResult: ...
 def buffer_address(arr: npt.NDArray[np.float32]) -> int: ...
 def num_threads() -> int: ...

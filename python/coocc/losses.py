@@ -11,26 +11,50 @@ import torch
 import torch.nn.functional as F
 
 from coocc.data.labels import IGNORE
-from coocc.ops.sort import argsort_descending
+from coocc.ops.lovasz import lovasz_weights, lovasz_weights_torch
 
 
 def _flatten(logits: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(B, C, ...) and (B, ...) → (N, C) and (N,), ignored entries dropped."""
+    """(B, C, ...) and (B, ...) → (N, C) and (N,), ignored entries dropped. Without
+    ignored entries no rows are selected (a selection's backward scatters a full copy)."""
     c = logits.shape[1]
     flat = logits.movedim(1, -1).reshape(-1, c)
     t = target.reshape(-1)
     keep = t != IGNORE
-    return flat[keep], t[keep]
+    if bool(keep.all()):
+        return flat, t
+    rows = keep.nonzero().squeeze(1)
+    return flat.index_select(0, rows), t[rows]
 
 
-def _descending_order(errors: torch.Tensor) -> torch.Tensor:
-    """Stable descending argsort of each row: the radix kernel for finite float32 (the
-    training case); torch's stable sort for other dtypes, and for NaN, which then reaches
-    the loss's non-finite check instead of failing inside the sort."""
+@torch.no_grad()
+def _weights(errors: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """:func:`coocc.ops.lovasz_weights` of (C, N) errors: the kernel for finite float32
+    (the training case), the torch computation for other dtypes and for NaN, which then
+    reaches the loss's non-finite check instead of failing inside the kernel."""
     if errors.dtype == torch.float32 and bool(torch.isfinite(errors).all()):
-        order: torch.Tensor = argsort_descending(errors)
-        return order
-    return torch.sort(errors, dim=1, descending=True, stable=True).indices
+        return lovasz_weights(errors.contiguous(), t.contiguous())
+    return lovasz_weights_torch(errors, t).weights
+
+
+def _lovasz_flat(
+    p: torch.Tensor, t: torch.Tensor, *, classes: str = "present", ignore_free: bool = False
+) -> torch.Tensor:
+    """:func:`lovasz_softmax` of (N, C) probabilities and (N,) labels (none ignored)."""
+    if p.shape[0] == 0:
+        return p.sum() * 0.0
+    c = p.shape[1]
+    fg = F.one_hot(t, c).T.to(p.dtype)  # (C, N)
+    errors = (fg - p.T).abs()
+    per_class = (errors * _weights(errors.detach(), t)).sum(1)  # (C,)
+    keep = torch.ones(c, dtype=torch.bool, device=p.device)
+    if classes == "present":
+        keep &= fg.sum(1) > 0
+    if ignore_free:
+        keep[0] = False
+    if not bool(keep.any()):
+        return p.sum() * 0.0
+    return per_class[keep].mean()
 
 
 def lovasz_softmax(
@@ -42,10 +66,10 @@ def lovasz_softmax(
 ) -> torch.Tensor:
     """Lovasz-softmax loss, averaged over the classes present in the target (or all).
 
-    All classes are sorted in one call on a (C, N) error matrix (the radix argsort of
-    :mod:`coocc.ops.sort`; no per-class slicing, whose backward would materialise a full
-    (N, C) gradient each time). The order is a stable descending sort, so ties cannot
-    make the loss depend on the engine or the thread count.
+    The loss is Σ errors · :func:`coocc.ops.lovasz_weights` over a (C, N) error matrix:
+    the weights are the loss's gradient in the errors, so autograd sees one product and
+    the sort stays out of it. The order is a stable descending sort, so
+    ties cannot make the loss depend on the engine or the thread count.
 
     Args:
         probs: (B, C, ...) class probabilities (softmax of the logits).
@@ -53,28 +77,7 @@ def lovasz_softmax(
         ignore_free: leave class 0 out of the average.
     """
     p, t = _flatten(probs, target)
-    if p.shape[0] == 0:
-        return probs.sum() * 0.0
-    c = p.shape[1]
-    fg = F.one_hot(t, c).T.to(p.dtype)  # (C, N)
-    errors = (fg - p.T).abs().contiguous()
-    perm = _descending_order(errors.detach())
-    errors_sorted = errors.gather(1, perm)
-    fg_sorted = fg.gather(1, perm)
-    gts = fg_sorted.sum(1, keepdim=True)
-    intersection = gts - fg_sorted.cumsum(1)
-    union = gts + (1.0 - fg_sorted).cumsum(1)
-    jaccard = 1.0 - intersection / union
-    grad = torch.cat([jaccard[:, :1], jaccard[:, 1:] - jaccard[:, :-1]], dim=1)
-    per_class = (errors_sorted * grad).sum(1)  # (C,)
-    keep = torch.ones(c, dtype=torch.bool, device=p.device)
-    if classes == "present":
-        keep &= gts[:, 0] > 0
-    if ignore_free:
-        keep[0] = False
-    if not bool(keep.any()):
-        return probs.sum() * 0.0
-    return per_class[keep].mean()
+    return _lovasz_flat(p, t, classes=classes, ignore_free=ignore_free)
 
 
 def _bce_to_one(x: torch.Tensor) -> torch.Tensor:
@@ -82,15 +85,8 @@ def _bce_to_one(x: torch.Tensor) -> torch.Tensor:
     return F.binary_cross_entropy(x.clamp(0.0, 1.0), torch.ones_like(x))
 
 
-def sem_scal_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Per-class precision, recall and specificity of the soft prediction, each pushed to 1
-    (MonoScene); averaged over the classes present in the target.
-
-    All classes at once, from per-class sums: Σ p, the true-class mass Σ p·[t = c]
-    (a scatter-add, not an (N, C) one-hot product), and specificity's
-    Σ (1 − p)(1 − [t = c]) = N − Σ p − n_c + Σ p·[t = c].
-    """
-    p, t = _flatten(torch.softmax(logits, dim=1), target)
+def _sem_scal_flat(p: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """:func:`sem_scal_loss` of (N, C) probabilities and (N,) labels (none ignored)."""
     c = p.shape[1]
     n = p.shape[0]
     mass = p.sum(0)  # (C,)
@@ -100,7 +96,7 @@ def sem_scal_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     )
     present = count > 0
     if not bool(present.any()):
-        return logits.sum() * 0.0
+        return p.sum() * 0.0
     ones = torch.ones_like(mass)
     precision = F.binary_cross_entropy(
         (hit / mass.clamp_min(torch.finfo(p.dtype).tiny)).clamp(0, 1), ones, reduction="none"
@@ -118,9 +114,20 @@ def sem_scal_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return terms[present].sum() / present.sum()
 
 
-def geo_scal_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Precision, recall and specificity of occupied (label ≥ 1) vs free (MonoScene)."""
-    p, t = _flatten(torch.softmax(logits, dim=1), target)
+def sem_scal_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Per-class precision, recall and specificity of the soft prediction, each pushed to 1
+    (MonoScene); averaged over the classes present in the target.
+
+    All classes at once, from per-class sums: Σ p, the true-class mass Σ p·[t = c]
+    (a scatter-add, not an (N, C) one-hot product), and specificity's
+    Σ (1 − p)(1 − [t = c]) = N − Σ p − n_c + Σ p·[t = c].
+    """
+    flat, t = _flatten(logits, target)
+    return _sem_scal_flat(torch.softmax(flat, dim=1), t)
+
+
+def _geo_scal_flat(p: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """:func:`geo_scal_loss` of (N, C) probabilities and (N,) labels (none ignored)."""
     occupied = 1.0 - p[:, 0]
     occ_t = (t > 0).to(p.dtype)
     nominator = (occupied * occ_t).sum()
@@ -129,6 +136,12 @@ def geo_scal_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     recall = nominator / (occ_t.sum() + eps)
     specificity = ((1 - occupied) * (1 - occ_t)).sum() / ((1 - occ_t).sum() + eps)
     return _bce_to_one(precision) + _bce_to_one(recall) + _bce_to_one(specificity)
+
+
+def geo_scal_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Precision, recall and specificity of occupied (label ≥ 1) vs free (MonoScene)."""
+    flat, t = _flatten(logits, target)
+    return _geo_scal_flat(torch.softmax(flat, dim=1), t)
 
 
 def occupancy_loss(
@@ -144,18 +157,22 @@ def occupancy_loss(
 ) -> dict[str, torch.Tensor]:
     """The weighted terms and their sum (``"total"``). With ``check_finite``, a
     non-finite term raises ``FloatingPointError`` naming the terms; without it the
-    caller checks (the trainer does, across ranks)."""
+    caller checks (the trainer does, across ranks). The probability terms share one
+    flattening and one softmax."""
     parts: dict[str, torch.Tensor] = {}
     if ce:
         parts["ce"] = ce * F.cross_entropy(
             logits, target, weight=class_weights, ignore_index=IGNORE
         )
-    if lovasz:
-        parts["lovasz"] = lovasz * lovasz_softmax(torch.softmax(logits, dim=1), target)
-    if sem_scal:
-        parts["sem_scal"] = sem_scal * sem_scal_loss(logits, target)
-    if geo_scal:
-        parts["geo_scal"] = geo_scal * geo_scal_loss(logits, target)
+    if lovasz or sem_scal or geo_scal:
+        flat, t = _flatten(logits, target)
+        p = torch.softmax(flat, dim=1)
+        if lovasz:
+            parts["lovasz"] = lovasz * _lovasz_flat(p, t)
+        if sem_scal:
+            parts["sem_scal"] = sem_scal * _sem_scal_flat(p, t)
+        if geo_scal:
+            parts["geo_scal"] = geo_scal * _geo_scal_flat(p, t)
     total = torch.stack(list(parts.values())).sum() if parts else logits.sum() * 0.0
     if check_finite and not torch.isfinite(total):
         bad = [k for k, v in parts.items() if not torch.isfinite(v)]

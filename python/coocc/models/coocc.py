@@ -20,7 +20,7 @@ from coocc.data.batch import Batch
 from coocc.data.labels import IGNORE
 from coocc.losses import block_mode_target, normalise_terms, occupancy_loss
 from coocc.models.camera import CameraBranch, CameraOutputs
-from coocc.models.decoder import OccupancyDecoder, upsample_nearest
+from coocc.models.decoder import OccupancyDecoder, children_ce
 from coocc.models.fusion import make_fusion
 from coocc.models.lidar import LidarBranch
 from coocc.models.lidar_sparse import SparseLidarBranch
@@ -197,9 +197,8 @@ class CoOcc(nn.Module):
             groups.append(self._occupancy_terms(outputs.logits, target, weights, ""))
             if cfg.loss.coarse:
                 # The coarse head predicts the class distribution of its children.
-                coarse_up = upsample_nearest(outputs.coarse_logits, cfg.decoder.cascade_ratio)
-                groups.append({"loss_coarse": F.cross_entropy(
-                    coarse_up, target, weight=weights, ignore_index=IGNORE
+                groups.append({"loss_coarse": children_ce(
+                    outputs.coarse_logits, target, cfg.decoder.cascade_ratio, weights
                 )})  # fmt: skip
         else:
             if cfg.loss.coarse or outputs.point_logits is None:

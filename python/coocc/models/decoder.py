@@ -12,8 +12,35 @@ from coocc.models.blocks import ResBlock3d
 
 
 def upsample_nearest(x: torch.Tensor, ratio: int) -> torch.Tensor:
-    """(B, C, X, Y, Z) → (B, C, X·r, Y·r, Z·r), every voxel copied into its r³ children."""
-    return x.repeat_interleave(ratio, 2).repeat_interleave(ratio, 3).repeat_interleave(ratio, 4)
+    """(B, C, X, Y, Z) → (B, C, X·r, Y·r, Z·r), every voxel copied into its r³ children
+    (one copy, of the broadcast view)."""
+    b, c, *dims = x.shape
+    r = ratio
+    spread = x[:, :, :, None, :, None, :, None].expand(b, c, dims[0], r, dims[1], r, dims[2], r)
+    return spread.reshape(b, c, dims[0] * r, dims[1] * r, dims[2] * r)
+
+
+def children_ce(
+    coarse: torch.Tensor, target: torch.Tensor, ratio: int, weight: torch.Tensor | None
+) -> torch.Tensor:
+    """``F.cross_entropy(upsample_nearest(coarse, r), target, weight, ignore_index=IGNORE)``
+    without the upsampled logits: every child scores its parent's log-probabilities, so
+    the sum over children is a sum over parents of their children's label counts.
+
+    Args:
+        coarse: (B, K, X', Y', Z') logits; target: (B, X'·r, Y'·r, Z'·r) labels in 0..K-1
+            or IGNORE; weight: (K,) class weights or None.
+    """
+    b, k, cx, cy, cz = coarse.shape
+    r = ratio
+    blocks = target.view(b, cx, r, cy, r, cz, r).permute(0, 1, 3, 5, 2, 4, 6).reshape(-1, r**3)
+    labels = torch.where(blocks == IGNORE, k, blocks)  # ignored children: a spare column
+    counts = torch.zeros(blocks.shape[0], k + 1, dtype=coarse.dtype, device=coarse.device)
+    counts = counts.scatter_add_(1, labels, torch.ones_like(labels, dtype=coarse.dtype))[:, :k]
+    if weight is not None:
+        counts = counts * weight.to(coarse.dtype)
+    logp = F.log_softmax(coarse.movedim(1, -1).reshape(-1, k), dim=1)
+    return -(counts * logp).sum() / counts.sum()
 
 
 class OccupancyDecoder(nn.Module):
@@ -54,8 +81,11 @@ class OccupancyDecoder(nn.Module):
         feat = self.merge(s1 + up)
         coarse = self.coarse_head(feat)
         r = self.cascade_ratio
-        b, _, cx, cy, cz = coarse.shape
-        fine = upsample_nearest(coarse, r)
+        b, k, cx, cy, cz = coarse.shape
+        # Channels-last fine logits: the refined rows are written in place, and the losses
+        # read (voxels, K) rows of the result without a transposing copy.
+        last = coarse.permute(0, 2, 3, 4, 1)[:, :, None, :, None, :, None]
+        fine = last.expand(b, cx, r, cy, r, cz, r, k).reshape(b, cx * r, cy * r, cz * r, k)
         score = 1.0 - coarse.detach().softmax(dim=1)[:, 0]  # (B, X', Y', Z') occupancy
         if target is not None:
             occupied = (target > 0) & (target != IGNORE)
@@ -65,43 +95,29 @@ class OccupancyDecoder(nn.Module):
         candidates = int((flat > 0.5).sum())
         n = candidates if self.max_refine is None else min(self.max_refine, candidates)
         if n == 0:
-            return {"coarse": coarse, "logits": fine, "features": feat}
+            return {"coarse": coarse, "logits": fine.permute(0, 4, 1, 2, 3), "features": feat}
         chosen = torch.topk(flat, n).indices
         bi = chosen // (cx * cy * cz)
         rem = chosen % (cx * cy * cz)
         ix, iy, iz = rem // (cy * cz), (rem // cz) % cy, rem % cz
-        # Children (r³ per chosen voxel) and their centres in normalised grid coordinates.
+        # Children (r³ per chosen voxel) and their fine-grid indices.
         o = torch.arange(r, device=x.device)
         ox, oy, oz = torch.meshgrid(o, o, o, indexing="ij")
         ch = torch.stack([ox, oy, oz], -1).reshape(-1, 3)  # (r³, 3)
         fx = ix[:, None] * r + ch[None, :, 0]
         fy = iy[:, None] * r + ch[None, :, 1]
         fz = iz[:, None] * r + ch[None, :, 2]
-        dims = torch.tensor([cx * r, cy * r, cz * r], device=x.device, dtype=x.dtype)
-        centre = torch.stack([fx, fy, fz], -1).to(x.dtype) + 0.5
-        norm = centre / dims * 2 - 1  # (n, r³, 3) x, y, z in [-1, 1]
-        grid = norm.flip(-1)  # grid_sample reads (z, y, x) for (B, C, X, Y, Z)
-        feats = []
-        for batch_id in range(b):
-            sel = bi == batch_id
-            g = grid[sel].reshape(1, 1, 1, -1, 3)
-            sampled = F.grid_sample(feat[batch_id : batch_id + 1], g, mode="bilinear",
-                                    padding_mode="border", align_corners=False)  # fmt: skip
-            feats.append((sel, sampled.reshape(feat.shape[1], -1).T))
-        c = feat.shape[1]
-        per_child = torch.zeros(n * r**3, c, device=x.device, dtype=feat.dtype)
-        for sel, f in feats:
-            rows = torch.nonzero(sel).squeeze(1)
-            idx = (rows[:, None] * r**3 + torch.arange(r**3, device=x.device)).reshape(-1)
-            per_child = per_child.index_copy(0, idx, f)
+        # The trilinear sample at every fine voxel centre (border-clamped) is the
+        # trilinear upsampling of the volume: one fixed-stencil pass for all batches, and
+        # a backward without the scatter of a free-form grid_sample.
+        at_centres = F.interpolate(
+            feat, size=(cx * r, cy * r, cz * r), mode="trilinear", align_corners=False
+        ).permute(0, 2, 3, 4, 1)
+        bb = bi.repeat_interleave(r**3)
+        per_child = at_centres[bb, fx.reshape(-1), fy.reshape(-1), fz.reshape(-1)]
         parent = coarse[bi, :, ix, iy, iz]  # (n, K)
         offset = (ch.to(x.dtype) + 0.5) / r - 0.5  # (r³, 3)
         inp = torch.cat([per_child, parent.repeat_interleave(r**3, 0), offset.repeat(n, 1)], 1)
         logits_children = self.refine(inp)  # (n·r³, K)
-        bb = bi.repeat_interleave(r**3)
-        fine = (
-            fine.permute(0, 2, 3, 4, 1)
-            .index_put((bb, fx.reshape(-1), fy.reshape(-1), fz.reshape(-1)), logits_children)
-            .permute(0, 4, 1, 2, 3)
-        )
-        return {"coarse": coarse, "logits": fine, "features": feat}
+        fine.index_put_((bb, fx.reshape(-1), fy.reshape(-1), fz.reshape(-1)), logits_children)
+        return {"coarse": coarse, "logits": fine.permute(0, 4, 1, 2, 3), "features": feat}

@@ -4,7 +4,8 @@
 For every feature-map pixel (stride s) and depth bin d, the frustum point is the pixel
 centre lifted to camera depth d through ``(post · K)⁻¹`` and moved to the LiDAR frame by
 ``cam_to_lidar``; its feature is depth_prob(d) × context. Points are pooled (summed) into
-the voxels they fall in with one ``index_add`` — no Python loop over points.
+the voxels they fall in by :func:`coocc.ops.frustum_pool`, which never forms the
+(points × C) tensor of those products.
 
 The depth distribution and the context come from a DepthNet: ``simple`` (:class:`DepthNet`,
 a 3×3 and a 1×1 conv) or ``bevdepth`` (:class:`BEVDepthNet`, which also reads each
@@ -18,6 +19,7 @@ from torch import nn
 from torchvision.ops import DeformConv2d
 
 from coocc.config import ConfigError, depth_bin_count
+from coocc.ops.pool import frustum_pool, frustum_pool_plan
 from coocc.ops.voxelize import grid_shape
 
 
@@ -55,27 +57,41 @@ def frustum_points(
     return pts.to(torch.float32)
 
 
-def splat(
-    features: torch.Tensor, points: torch.Tensor, voxel_size: float, pc_range: tuple[float, ...]
-) -> torch.Tensor:
-    """Sum-pool (B, N, D, Hf, Wf, C) point features at (B, N, D, Hf, Wf, 3) points into a
-    (B, C, X, Y, Z) volume; points outside the range are dropped."""
-    b = features.shape[0]
-    c = features.shape[-1]
+def frustum_voxels(
+    points: torch.Tensor, voxel_size: float, pc_range: tuple[float, ...]
+) -> tuple[torch.Tensor, tuple[int, int, int]]:
+    """(B, N, D, Hf, Wf, 3) LiDAR-frame frustum points → (B·N·D·Hf·Wf,) int64 flat voxel
+    ``((b·X + i)·Y + j)·Z + k`` of each point (-1 outside the range), and (X, Y, Z)."""
+    b = points.shape[0]
     dims = grid_shape([voxel_size] * 3, pc_range)
     lo = torch.tensor(pc_range[:3], device=points.device, dtype=torch.float32)
-    idx = torch.floor((points - lo) / voxel_size).to(torch.int64)
-    inside = ((idx >= 0) & (idx < torch.tensor(dims, device=idx.device))).all(dim=-1)
-    batch = torch.arange(b, device=idx.device).view(b, *([1] * (idx.dim() - 2)))
-    batch = batch.expand(idx.shape[:-1])
-    flat = ((batch * dims[0] + idx[..., 0]) * dims[1] + idx[..., 1]) * dims[2] + idx[..., 2]
-    flat = flat[inside]
-    vals = features[inside]
-    out = torch.zeros(
-        b * dims[0] * dims[1] * dims[2], c, device=features.device, dtype=features.dtype
-    )
-    out.index_add_(0, flat, vals)
-    return out.view(b, *dims, c).permute(0, 4, 1, 2, 3).contiguous()
+    # In place where possible: at the paper's setting there are millions of points.
+    cell = (points - lo).div_(voxel_size).floor_()
+    top = torch.tensor(dims, device=points.device, dtype=torch.float32)
+    inside = ((cell >= 0) & (cell < top)).all(dim=-1)
+    x, y, z = (cell[..., a].to(torch.int64) for a in range(3))
+    del cell
+    batch = torch.arange(b, device=points.device).view(b, *([1] * (points.dim() - 2)))
+    flat = x.add_(batch * dims[0]).mul_(dims[1]).add_(y).mul_(dims[2]).add_(z)
+    return flat.masked_fill_(~inside, -1).reshape(-1), dims
+
+
+def splat(
+    prob: torch.Tensor,
+    context: torch.Tensor,
+    points: torch.Tensor,
+    voxel_size: float,
+    pc_range: tuple[float, ...],
+) -> torch.Tensor:
+    """Sum-pools the lifted frustum into a (B, C, X, Y, Z) volume: frustum point
+    (b, n, d, h, w) at ``points`` (B, N, D, Hf, Wf, 3) carries prob (B·N, D, Hf, Wf) ×
+    context (B·N, C, Hf, Wf); points outside the range are dropped. The (points × C)
+    products are never formed (:func:`coocc.ops.frustum_pool`)."""
+    b = points.shape[0]
+    point_voxel, dims = frustum_voxels(points, voxel_size, pc_range)
+    plan = frustum_pool_plan(point_voxel, b * dims[0] * dims[1] * dims[2])
+    pooled = frustum_pool(prob, context.permute(0, 2, 3, 1), plan, batch_size=b)
+    return pooled.view(b, -1, *dims)
 
 
 class DepthNet(nn.Module):
@@ -301,10 +317,7 @@ class LSSViewTransform(nn.Module):
             logits, context = self.depthnet(feats.flatten(0, 1), cams.flatten(0, 1))
         else:
             logits, context = self.depthnet(feats.flatten(0, 1))
-        prob = logits.softmax(dim=1)
-        lifted = prob[:, :, None] * context[:, None]  # (M, D, C, Hf, Wf)
-        lifted = lifted.view(b, n, *lifted.shape[1:]).permute(0, 1, 2, 4, 5, 3)
         depths = depth_values(self.depth_bins, feats.device)
         pts = frustum_points(intrinsics, post, cam_to_lidar, (hf, wf), self.stride, depths)
-        volume = splat(lifted, pts, self.voxel_size, self.pc_range)
+        volume = splat(logits.softmax(dim=1), context, pts, self.voxel_size, self.pc_range)
         return volume, logits.view(b, n, *logits.shape[1:])

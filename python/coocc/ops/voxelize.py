@@ -3,7 +3,8 @@
 Voxel ``(i, j, k)`` covers ``[lo + idx·vs, lo + (idx+1)·vs)`` per axis, computed as
 ``floor((p − lo) / vs)`` in float32 like the field's voxelizers; indices are ``(x, y, z)``.
 Voxels come out sorted by ``(batch, x, y, z)``, points inside a voxel in input order,
-so results do not depend on the number of threads.
+so results do not depend on the number of threads. :class:`Voxelizer` is the reusable
+form for one grid and one set of caps: the same results, without the per-call buffers.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from dataclasses import dataclass
 from typing import Generic
 
 import numpy as np
+import numpy.typing as npt
 import torch
 
 from coocc import _native
@@ -101,15 +103,7 @@ def voxelize(
     vs = arr.check_floats("voxel_size", voxel_size, 3)
     grid_shape(vs, pc_range)
     rng = arr.check_range("pc_range", pc_range)
-    pts = arr.check_array("points", points, np.float32, (None, None), finite=True)
-    if pts.shape[1] < 3:
-        raise arr.InvalidArgumentError(
-            f"argument 'points': need at least 3 columns (x, y, z), got {pts.shape}"
-        )
-    ids = None
-    if batch is not None:
-        ids = arr.check_batch_ids("batch", batch, pts.shape[0])
-        arr.same_kind("batch", "points", ids, pts)
+    pts, ids = _check_points(points, batch)
     if max_points is not None:
         max_points = arr.check_positive_int("max_points", max_points)
     if max_voxels is not None:
@@ -126,6 +120,98 @@ def voxelize(
         max_voxels=max_voxels,
         with_max=with_max,
     )
+
+
+def _check_points(points: object, batch: object | None) -> tuple[arr.Array, arr.Array | None]:
+    """The (N, F >= 3) float32 points and optional (N,) int64 batch ids, checked."""
+    pts = arr.check_array("points", points, np.float32, (None, None), finite=True)
+    if pts.shape[1] < 3:
+        raise arr.InvalidArgumentError(
+            f"argument 'points': need at least 3 columns (x, y, z), got {pts.shape}"
+        )
+    ids = None
+    if batch is not None:
+        ids = arr.check_batch_ids("batch", batch, pts.shape[0])
+        arr.same_kind("batch", "points", ids, pts)
+    return pts, ids
+
+
+class Voxelizer:
+    """:func:`voxelize` for one grid and one set of caps, keeping its buffers between
+    calls (like spconv's ``PointToVoxel``): the native sort's scratch always, and the
+    output arrays of an earlier call once nothing refers to them any more. Every call
+    returns exactly what :func:`voxelize` returns for the same arguments, in arrays the
+    caller owns; a result kept alive simply makes the next call use other buffers (two
+    sets are kept, so a loop that holds the previous result while computing the next
+    still reuses memory). One instance serves one thread at a time.
+
+    Args:
+        voxel_size: (3,) voxel edge per axis, or one number for cubes.
+        pc_range: [x_lo, y_lo, z_lo, x_hi, y_hi, z_hi].
+        max_points: hard mode: keep the first ``max_points`` points of each voxel and
+            return the padded (M, max_points, F) array.
+        max_voxels: keep the ``max_voxels`` voxels whose first point comes earliest.
+        with_max: also return the per-voxel maximum of each feature.
+    """
+
+    def __init__(
+        self,
+        voxel_size: Sequence[float] | float,
+        pc_range: Sequence[float],
+        *,
+        max_points: int | None = None,
+        max_voxels: int | None = None,
+        with_max: bool = False,
+    ) -> None:
+        self.voxel_size = arr.check_floats("voxel_size", voxel_size, 3)
+        self.grid_shape = grid_shape(self.voxel_size, pc_range)
+        self.pc_range = arr.check_range("pc_range", pc_range)
+        self.max_points = (
+            None if max_points is None else arr.check_positive_int("max_points", max_points)
+        )
+        self.max_voxels = (
+            None if max_voxels is None else arr.check_positive_int("max_voxels", max_voxels)
+        )
+        self.with_max = bool(with_max)
+        self._native = _native.Voxelizer(
+            self.voxel_size, self.pc_range, self.max_points, self.max_voxels, self.with_max
+        )
+
+    def __call__(
+        self, points: ArrayT, *, batch: ArrayT | None = None, engine: str = "auto"
+    ) -> Voxels[ArrayT]:
+        """Voxelizes ``points`` (N, F) float32 (F >= 3, x, y, z first) with optional
+        ``batch`` (N,) int64 ids >= 0; ``engine`` as in :func:`voxelize` (the torch twin,
+        for tensors on another device, keeps no buffers)."""
+        pts, ids = _check_points(points, batch)
+        return dispatch(
+            Voxels,
+            engine,
+            {"points": pts, "batch": ids},
+            native=self._run_native,
+            twin=_voxelize_torch,
+            voxel_size=self.voxel_size,
+            pc_range=self.pc_range,
+            max_points=self.max_points,
+            max_voxels=self.max_voxels,
+            with_max=self.with_max,
+        )
+
+    def _run_native(
+        self,
+        points: npt.NDArray[np.float32],
+        batch: npt.NDArray[np.int64] | None,
+        **_params: object,
+    ) -> _native.VoxelizeResult:
+        # The grid and caps were fixed when the native voxelizer was made.
+        return self._native(points, batch)
+
+    def __repr__(self) -> str:
+        return (
+            f"Voxelizer(voxel_size={self.voxel_size}, pc_range={self.pc_range}, "
+            f"max_points={self.max_points}, max_voxels={self.max_voxels}, "
+            f"with_max={self.with_max})"
+        )
 
 
 def _voxelize_torch(

@@ -1,6 +1,6 @@
 //! Ad-hoc timing of voxelization on the docs/design.md §5 case (340k points, 0.2 m, 512×512×40):
 //! `cargo run --release --example profile_voxelize`.
-use coocc_kernels::voxelize::{voxelize, VoxelGrid, VoxelizeOptions};
+use coocc_kernels::voxelize::{voxelize, VoxelGrid, VoxelizeOptions, Voxelizer, Voxels};
 use std::time::Instant;
 
 // The allocator and options the Python module uses.
@@ -77,5 +77,14 @@ fn main() {
             best = best.min(t.elapsed().as_secs_f64() * 1e3);
         }
         println!("{name}: {best:.2} ms");
+        let mut vox = Voxelizer::new(grid, opts).unwrap();
+        let mut out = Voxels::default();
+        let mut best = f64::INFINITY;
+        for _ in 0..7 {
+            let t = Instant::now();
+            vox.run_into(&pts, 5, None, &mut out).unwrap();
+            best = best.min(t.elapsed().as_secs_f64() * 1e3);
+        }
+        println!("{name}, reused Voxelizer: {best:.2} ms");
     }
 }

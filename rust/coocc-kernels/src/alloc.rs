@@ -34,17 +34,24 @@ pub fn advised_vec<T>(len: usize) -> Vec<T> {
     v
 }
 
-/// `len` copies of `value`, written in parallel into an advised buffer.
+/// `len` copies of `value`, written in parallel into an advised buffer (on the calling
+/// thread when short: a fill is so cheap per element that it pays for a wake-up only
+/// from a few hundred thousand elements on).
 pub fn filled<T: Copy + Send + Sync>(len: usize, value: T) -> Vec<T> {
     let mut v = advised_vec(len);
-    rayon::iter::repeat_n(value, len).collect_into_vec(&mut v);
+    rayon::iter::repeat_n(value, len)
+        .with_min_len(crate::par::min_len(len / 16, 1 << 12))
+        .collect_into_vec(&mut v);
     v
 }
 
-/// Collects an indexed parallel iterator into an advised buffer.
+/// Collects an indexed parallel iterator into an advised buffer (on the calling thread
+/// when short).
 pub fn collect_advised<T: Send, I: IndexedParallelIterator<Item = T>>(it: I) -> Vec<T> {
-    let mut v = advised_vec(it.len());
-    it.collect_into_vec(&mut v);
+    let len = it.len();
+    let mut v = advised_vec(len);
+    it.with_min_len(crate::par::min_len(len, 1))
+        .collect_into_vec(&mut v);
     v
 }
 

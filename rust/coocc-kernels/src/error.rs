@@ -47,6 +47,7 @@ pub(crate) fn require_finite(name: &'static str, values: &[f32]) -> Result<()> {
     // Branch-free scan in chunks (vectorises); locate the culprit only on failure.
     let ok = values
         .par_chunks(1 << 14)
+        .with_min_len(crate::par::min_len(values.len(), 1))
         .all(|c| c.iter().fold(true, |acc, v| acc & v.is_finite()));
     if ok {
         return Ok(());

@@ -7,7 +7,10 @@
 pub mod alloc;
 pub mod error;
 pub mod knn;
+pub mod lovasz;
 mod output;
+mod par;
+pub mod pool;
 pub mod raycast;
 pub mod rays;
 pub mod sort;

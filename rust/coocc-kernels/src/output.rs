@@ -30,6 +30,29 @@ pub(crate) fn uninit_slots<T>(v: &mut Vec<T>, len: usize) -> &mut [MaybeUninit<T
     &mut v.spare_capacity_mut()[..len]
 }
 
+/// `len` slots of `v` to be written once each before `v.set_len(len)`: `v` is emptied,
+/// and its allocation kept when it holds `len` (a reused output), else replaced by an
+/// advised one. `T` is plain data, so emptying drops nothing.
+pub(crate) fn reuse_slots<T: Copy>(v: &mut Vec<T>, len: usize) -> &mut [MaybeUninit<T>] {
+    v.clear();
+    reserve_reused(v, len);
+    &mut v.spare_capacity_mut()[..len]
+}
+
+/// Makes room for `len` elements in an empty `v`. A buffer that is being reused grows
+/// with an eighth to spare, so that inputs of varying size (LiDAR frames) do not
+/// reallocate on every larger call; a fresh one gets exactly `len`.
+pub(crate) fn reserve_reused<T>(v: &mut Vec<T>, len: usize) {
+    if v.capacity() < len {
+        let cap = if v.capacity() == 0 {
+            len
+        } else {
+            len + len / 8
+        };
+        *v = crate::alloc::advised_vec(cap);
+    }
+}
+
 /// Marks the `len` slots handed out by [`uninit_slots`] as initialised.
 ///
 /// # Safety

@@ -5,7 +5,7 @@
 use rayon::prelude::*;
 
 use crate::alloc::{advised_vec, collect_advised};
-use crate::output::SharedMut;
+use crate::output::{assume_written, reserve_reused, uninit_slots, SharedMut};
 
 /// Keys equal to this value are left out of the result (points outside a grid).
 pub const SKIP: u64 = u64::MAX;
@@ -51,43 +51,171 @@ pub fn sort_keys(keys: &[u64], key_bound: u64) -> Sorted {
         let keys = collect_advised(pairs.par_iter().map(|p| p.0));
         return Sorted { order, keys };
     }
-    let chunk = MIN_CHUNK.max(keys.len().div_ceil(rayon::current_num_threads().max(1)));
-    // Keep the valid keys, packed as (key << 32 | index), in index order.
-    let kept: Vec<usize> = keys
-        .par_chunks(chunk)
-        .map(|c| c.iter().filter(|&&k| k != SKIP).count())
-        .collect();
-    let total: usize = kept.iter().sum();
-    let mut packed: Vec<u64> = advised_vec(total);
-    {
-        let out = SharedMut(packed.as_mut_ptr());
-        let starts: Vec<usize> = kept
-            .iter()
-            .scan(0, |acc, &n| {
-                let s = *acc;
-                *acc += n;
-                Some(s)
-            })
-            .collect();
-        keys.par_chunks(chunk)
-            .zip(starts.into_par_iter())
-            .enumerate()
-            .for_each(|(ci, (c, mut pos))| {
-                for (j, &k) in c.iter().enumerate() {
-                    if k != SKIP {
-                        // SAFETY: chunk ci owns positions starts[ci]..starts[ci] + kept[ci].
-                        unsafe { out.write(pos, (k << 32) | (ci * chunk + j) as u64) };
-                        pos += 1;
-                    }
+    let n = keys.len();
+    let chunk = chunk_len(n);
+    let digits = Digits::for_bound(key_bound);
+    let buckets = digits.buckets();
+    let chunks = n.div_ceil(chunk);
+    // Each chunk packs its valid keys as (key << 32 | index) at the start of its own
+    // range, counting first digits as it goes: the sort's first pass reads them there.
+    let mut packed: Vec<u64> = advised_vec(n);
+    // SAFETY: plain data; only the first `kept[c]` slots of each chunk are read, and
+    // those are written below.
+    unsafe { packed.set_len(n) };
+    let mut hist = vec![0u32; chunks * buckets];
+    let mut kept = vec![0usize; chunks];
+    keys.par_chunks(chunk)
+        .zip(packed.par_chunks_mut(chunk))
+        .zip(hist.par_chunks_mut(buckets))
+        .zip(kept.par_iter_mut())
+        .enumerate()
+        .for_each(|(ci, (((ks, out), h), count))| {
+            let mut w = 0;
+            for (j, &k) in ks.iter().enumerate() {
+                if k != SKIP {
+                    let v = (k << 32) | (ci * chunk + j) as u64;
+                    out[w] = v;
+                    h[digits.first(v)] += 1;
+                    w += 1;
                 }
-            });
-        // SAFETY: all `total` slots were written.
-        unsafe { packed.set_len(total) };
+            }
+            *count = w;
+        });
+    let mut spare = Vec::new();
+    radix_sort_chunks(&mut packed, &mut spare, chunk, &kept, &hist, digits);
+    drop(spare);
+    let total = packed.len();
+    let mut order: Vec<u32> = advised_vec(total);
+    let mut sorted_keys: Vec<u64> = advised_vec(total);
+    // One pass splits the packed values into both outputs.
+    packed
+        .par_chunks(MIN_CHUNK)
+        .zip(uninit_slots(&mut order, total).par_chunks_mut(MIN_CHUNK))
+        .zip(uninit_slots(&mut sorted_keys, total).par_chunks_mut(MIN_CHUNK))
+        .for_each(|((src, o), k)| {
+            for ((&v, o), k) in src.iter().zip(o).zip(k) {
+                o.write(v as u32);
+                k.write(v >> 32);
+            }
+        });
+    // SAFETY: the chunks above cover all `total` slots of both.
+    unsafe {
+        assume_written(&mut order, total);
+        assume_written(&mut sorted_keys, total);
     }
-    radix_sort_packed(&mut packed, key_bound);
-    let order = collect_advised(packed.par_iter().map(|&v| v as u32));
-    let keys = collect_advised(packed.par_iter().map(|&v| v >> 32));
-    Sorted { order, keys }
+    Sorted {
+        order,
+        keys: sorted_keys,
+    }
+}
+
+/// Elements per chunk of a parallel radix pass over `n` values: one chunk per thread,
+/// and never so small that the per-chunk histograms outweigh the chunk.
+pub(crate) fn chunk_len(n: usize) -> usize {
+    MIN_CHUNK.max(n.div_ceil(rayon::current_num_threads().max(1)))
+}
+
+/// How the bits of keys below a bound split into LSD passes of at most [`RADIX_BITS`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct Digits {
+    pub(crate) passes: u32,
+    pub(crate) bits: u32,
+}
+
+impl Digits {
+    /// For keys `< key_bound` (at most 2^32), packed above a 32-bit payload.
+    pub(crate) fn for_bound(key_bound: u64) -> Self {
+        let key_bits = (64 - key_bound.saturating_sub(1).leading_zeros()).max(1);
+        let passes = key_bits.div_ceil(RADIX_BITS);
+        Self {
+            passes,
+            bits: key_bits.div_ceil(passes),
+        }
+    }
+
+    pub(crate) fn buckets(self) -> usize {
+        1 << self.bits
+    }
+
+    /// The first (least significant) digit of a packed `(key << 32) | payload` value.
+    #[inline(always)]
+    pub(crate) fn first(self, v: u64) -> usize {
+        ((v >> 32) as usize) & (self.buckets() - 1)
+    }
+}
+
+/// Stable LSD radix sort of packed `(key << 32) | payload` values that a parallel pass
+/// left in chunks: chunk `c` holds its `kept[c]` values at `buf[c * chunk..]`, and
+/// `hist[c * buckets..][d]` counts those whose first digit ([`Digits::first`]) is `d`.
+/// The first pass scatters straight from the chunks (the producer counted for it), so
+/// values it dropped are never copied. On return `buf` holds exactly the `Σ kept`
+/// values in (key, chunk, position) order; `spare` is scratch, reused when big enough.
+pub(crate) fn radix_sort_chunks(
+    buf: &mut Vec<u64>,
+    spare: &mut Vec<u64>,
+    chunk: usize,
+    kept: &[usize],
+    hist: &[u32],
+    digits: Digits,
+) {
+    let total: usize = kept.iter().sum();
+    assert!(
+        total < u32::MAX as usize,
+        "radix_sort_chunks: too many values"
+    );
+    let buckets = digits.buckets();
+    scratch_len(spare, total);
+    {
+        let sources: Vec<&[u64]> = kept
+            .iter()
+            .enumerate()
+            .map(|(c, &k)| &buf[c * chunk..c * chunk + k])
+            .collect();
+        scatter(
+            &sources,
+            hist,
+            buckets,
+            &mut spare[..total],
+            32,
+            digits.bits,
+        );
+    }
+    let pass_chunk = chunk_len(total);
+    let mut in_spare = true;
+    for pass in 1..digits.passes {
+        let shift = 32 + pass * digits.bits;
+        if in_spare {
+            radix_pass(
+                &spare[..total],
+                &mut buf[..total],
+                shift,
+                digits.bits,
+                pass_chunk,
+            );
+        } else {
+            radix_pass(
+                &buf[..total],
+                &mut spare[..total],
+                shift,
+                digits.bits,
+                pass_chunk,
+            );
+        }
+        in_spare = !in_spare;
+    }
+    if in_spare {
+        std::mem::swap(buf, spare);
+    }
+    buf.truncate(total);
+}
+
+/// Gives `v` length `len` without initialising new slots (it must have been written
+/// before it is read), reusing its allocation when it is big enough.
+pub(crate) fn scratch_len(v: &mut Vec<u64>, len: usize) {
+    v.clear();
+    reserve_reused(v, len);
+    // SAFETY: u64 is plain data; callers write every slot they later read.
+    unsafe { v.set_len(len) };
 }
 
 /// Per row of a row-major `(rows, cols)` matrix, the column indices by descending value;
@@ -139,16 +267,13 @@ pub fn radix_sort_packed(packed: &mut Vec<u64>, key_bound: u64) {
     if total < 2 || key_bound <= 1 {
         return;
     }
-    let key_bits = 64 - (key_bound - 1).leading_zeros();
-    let chunk = MIN_CHUNK.max(total.div_ceil(rayon::current_num_threads().max(1)));
-    let passes = key_bits.div_ceil(RADIX_BITS).max(1);
-    let digit_bits = key_bits.div_ceil(passes);
-    let mut scratch: Vec<u64> = advised_vec(total);
-    // SAFETY: every slot is written by the first scatter before it is read.
-    unsafe { scratch.set_len(total) };
-    for pass in 0..passes {
-        let shift = 32 + pass * digit_bits;
-        radix_pass(packed, &mut scratch, shift, digit_bits, chunk);
+    let digits = Digits::for_bound(key_bound);
+    let chunk = chunk_len(total);
+    let mut scratch: Vec<u64> = Vec::new();
+    scratch_len(&mut scratch, total);
+    for pass in 0..digits.passes {
+        let shift = 32 + pass * digits.bits;
+        radix_pass(packed, &mut scratch, shift, digits.bits, chunk);
         std::mem::swap(packed, &mut scratch);
     }
 }
@@ -160,32 +285,48 @@ const RADIX_BITS: u32 = 12;
 fn radix_pass(src: &[u64], dst: &mut [u64], shift: u32, bits: u32, chunk: usize) {
     let buckets = 1usize << bits;
     let mask = (buckets - 1) as u64;
-    let histograms: Vec<Vec<usize>> = src
-        .par_chunks(chunk)
-        .map(|c| {
-            let mut h = vec![0usize; buckets];
+    let mut hist = vec![0u32; src.len().div_ceil(chunk) * buckets];
+    src.par_chunks(chunk)
+        .zip(hist.par_chunks_mut(buckets))
+        .for_each(|(c, h)| {
             for &v in c {
                 h[((v >> shift) & mask) as usize] += 1;
             }
-            h
-        })
-        .collect();
-    // Digit-major, chunk-minor offsets keep the pass stable.
-    let mut offsets = vec![vec![0usize; buckets]; histograms.len()];
+        });
+    let sources: Vec<&[u64]> = src.chunks(chunk).collect();
+    scatter(&sources, &hist, buckets, dst, shift, bits);
+}
+
+/// Scatters each source, in order, by the digit at `shift` into `dst`, given the
+/// sources' digit histograms (`hist[s * buckets..][d]`). Offsets run digit-major and
+/// source-minor, so the pass is stable and its result independent of the sources'
+/// sizes (and so of the thread count).
+fn scatter(
+    sources: &[&[u64]],
+    hist: &[u32],
+    buckets: usize,
+    dst: &mut [u64],
+    shift: u32,
+    bits: u32,
+) {
+    let mask = (1u64 << bits) - 1;
+    let mut offsets = vec![0usize; sources.len() * buckets];
     let mut running = 0usize;
     for d in 0..buckets {
-        for (c, h) in histograms.iter().enumerate() {
-            offsets[c][d] = running;
-            running += h[d];
+        for s in 0..sources.len() {
+            offsets[s * buckets + d] = running;
+            running += hist[s * buckets + d] as usize;
         }
     }
+    debug_assert_eq!(running, dst.len());
     let out = SharedMut(dst.as_mut_ptr());
-    src.par_chunks(chunk)
-        .zip(offsets.into_par_iter())
-        .for_each(|(c, mut off)| {
-            for &v in c {
+    sources
+        .par_iter()
+        .zip(offsets.par_chunks_mut(buckets))
+        .for_each(|(src, off)| {
+            for &v in src.iter() {
                 let d = ((v >> shift) & mask) as usize;
-                // SAFETY: the offset ranges of (digit, chunk) pairs are disjoint.
+                // SAFETY: the offset ranges of (digit, source) pairs are disjoint.
                 unsafe { out.write(off[d], v) };
                 off[d] += 1;
             }

@@ -2,13 +2,31 @@
 //! voxel `(i, j, k)` covers `[lo + idx·vs, lo + (idx+1)·vs)` per axis, indices in
 //! `(x, y, z)` order. Voxels come out sorted by `(batch, x, y, z)`; points inside a voxel
 //! are taken in their input order, so every output is independent of the thread count.
+//!
+//! One call makes four passes over the data, each parallel over chunks:
+//! 1. per point: the voxel key, packed with the point index, kept only for points inside
+//!    the grid (and counted by the radix sort's first digit on the way);
+//! 2. a stable LSD radix sort of those packed values on the key bits the grid needs;
+//! 3. per chunk of the sorted values: how many voxels start there (with a voxel cap, two
+//!    more light passes find the cap's first-point threshold and the kept voxels);
+//! 4. per chunk: the voxels' rows of every output, written once each, in order, and the
+//!    voxel of every point inside (points outside got theirs in pass 1).
+//!
+//! [`Voxelizer`] keeps every buffer of a call (its scratch and, through
+//! [`Voxelizer::run_into`], the outputs) for the next one.
+
+use std::mem::MaybeUninit;
 
 use rayon::prelude::*;
 
-use crate::alloc::{advised_vec, filled};
 use crate::error::{require_finite, require_rows, KernelError, Result};
-use crate::output::{assume_written, rows_mut, uninit_slots, SharedMut};
-use crate::sort::{radix_sort_packed, sort_keys, Sorted, SKIP};
+use crate::output::{reuse_slots, SharedMut};
+use crate::par;
+use crate::sort::{chunk_len, radix_sort_chunks, scratch_len, sort_keys, Digits, Sorted, SKIP};
+
+/// Rows of points whose voxel indices are computed together, so that the compiler
+/// vectorises the divisions and comparisons.
+const BLOCK: usize = 64;
 
 /// A regular voxel grid over an axis-aligned range.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -107,63 +125,61 @@ impl VoxelGrid {
         inside.then_some(out)
     }
 
-    /// The `(batch, x, y, z)` key of every point, [`SKIP`] outside the grid: the same
-    /// arithmetic as [`Self::index_of`], arranged in blocks of columns so that the
-    /// compiler vectorises the divisions and comparisons.
-    pub fn keys(&self, points: &[f32], num_features: usize, batch: Option<&[i64]>) -> Vec<u64> {
-        self.keys_with(points, num_features, batch, |_, key| key)
+    /// Voxel indices of the up to [`BLOCK`] rows of `rows` (`f` columns each), and which
+    /// rows are inside the grid: [`Self::index_of`]'s arithmetic, arranged by column.
+    /// Non-finite coordinates come out as outside.
+    #[inline(always)]
+    fn block_indices(&self, rows: &[f32], f: usize) -> ([[i32; BLOCK]; 3], [bool; BLOCK]) {
+        let mut idx = [[0i32; BLOCK]; 3];
+        let mut inside = [true; BLOCK];
+        let mut cols = [[0f32; BLOCK]; 3];
+        for (j, row) in rows.chunks_exact(f).enumerate() {
+            cols[0][j] = row[0];
+            cols[1][j] = row[1];
+            cols[2][j] = row[2];
+        }
+        for a in 0..3 {
+            let (lo, size, dim) = (self.lo32[a], self.size32[a], self.dims64[a] as f32);
+            for j in 0..BLOCK {
+                let f = ((cols[a][j] - lo) / size).floor();
+                inside[j] &= f >= 0.0 && f < dim;
+                // Clamped into [0, dim) first (NaN becomes 0), so the unchecked conversion
+                // (one vector instruction) is exact; outside points are masked anyway.
+                let clamped = f.max(0.0).min(dim - 1.0);
+                // SAFETY: `clamped` is finite and within [0, 2^24).
+                idx[a][j] = unsafe { clamped.to_int_unchecked::<i32>() };
+            }
+        }
+        (idx, inside)
     }
 
-    /// [`Self::keys`], each passed through `emit(point index, key)` on the way out.
-    fn keys_with<T: Copy + Default + Send>(
-        &self,
-        points: &[f32],
-        num_features: usize,
-        batch: Option<&[i64]>,
-        emit: impl Fn(usize, u64) -> T + Sync,
-    ) -> Vec<T> {
-        const BLOCK: usize = 64;
-        let cells = self.num_cells();
+    /// The `(batch, x, y, z)` key of the voxel with indices `idx` in batch `b`.
+    #[inline(always)]
+    fn key(&self, b: u64, idx: [i32; 3]) -> u64 {
         let [_, dy, dz] = self.dims;
-        let mut keys: Vec<T> = advised_vec(points.len() / num_features);
-        // SAFETY: T is plain data and every slot is written below (the chunks cover
-        // the whole vector) before anything reads it.
-        unsafe { keys.set_len(points.len() / num_features) };
+        let [x, y, z] = idx.map(|v| v as u64);
+        b * self.num_cells() + (x * dy + y) * dz + z
+    }
+
+    /// The `(batch, x, y, z)` key of every point, [`SKIP`] outside the grid.
+    pub fn keys(&self, points: &[f32], num_features: usize, batch: Option<&[i64]>) -> Vec<u64> {
+        let f = num_features;
+        let n = points.len() / f;
+        let mut keys = vec![0u64; n];
         keys.par_chunks_mut(BLOCK)
-            .zip(points.par_chunks(BLOCK * num_features))
+            .zip(points.par_chunks(BLOCK * f))
             .enumerate()
+            .with_min_len(par::min_len(n, 16))
             .for_each(|(blk, (out, rows))| {
-                let n = out.len();
-                let mut idx = [[0i32; BLOCK]; 3];
-                let mut inside = [true; BLOCK];
-                let mut cols = [[0f32; BLOCK]; 3];
-                for (j, row) in rows.chunks_exact(num_features).enumerate() {
-                    cols[0][j] = row[0];
-                    cols[1][j] = row[1];
-                    cols[2][j] = row[2];
-                }
-                for a in 0..3 {
-                    let (lo, size, dim) = (self.lo32[a], self.size32[a], self.dims64[a] as f32);
-                    for j in 0..BLOCK {
-                        let f = ((cols[a][j] - lo) / size).floor();
-                        inside[j] &= f >= 0.0 && f < dim;
-                        // Clamped into [0, dim) first, so the unchecked conversion (one
-                        // vector instruction) is exact; outside points are masked anyway.
-                        let clamped = f.max(0.0).min(dim - 1.0);
-                        // SAFETY: `clamped` is finite and within [0, 2^24).
-                        idx[a][j] = unsafe { clamped.to_int_unchecked::<i32>() };
-                    }
-                }
-                for j in 0..n {
+                let (idx, inside) = self.block_indices(rows, f);
+                for (j, k) in out.iter_mut().enumerate() {
                     let i = blk * BLOCK + j;
-                    let key = if inside[j] {
+                    *k = if inside[j] {
                         let b = batch.map_or(0, |b| b[i] as u64);
-                        let [x, y, z] = [0, 1, 2].map(|a| idx[a][j] as u64);
-                        b * cells + (x * dy + y) * dz + z
+                        self.key(b, [idx[0][j], idx[1][j], idx[2][j]])
                     } else {
                         SKIP
                     };
-                    out[j] = emit(i, key);
                 }
             });
         keys
@@ -198,7 +214,7 @@ pub struct VoxelizeOptions {
 }
 
 /// Result of [`voxelize`]. `M` voxels, `N` points, `F` features.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct Voxels {
     pub num_features: usize,
     /// `(N,)` voxel of each point, −1 outside the range or dropped by a cap.
@@ -217,51 +233,9 @@ pub struct Voxels {
     pub padded: Option<Vec<f32>>,
 }
 
-/// The points inside the grid as `(rank << 32) | point index`, sorted: ranks order
-/// voxels by `(batch, x, y, z)` and points of one voxel stay in input order.
-///
-/// When every key fits in 32 bits (always, without a large batch) the key itself is the
-/// rank: keys and indices are packed in the same pass that computes them, and a parallel
-/// LSD radix sort orders them; points outside the grid carry the key `key_bound` and
-/// sort to the end, where they are cut off. Wider keys go through [`sort_keys`] and are
-/// replaced by their rank among the distinct keys.
-fn group_points(
-    grid: &VoxelGrid,
-    points: &[f32],
-    f: usize,
-    batch: Option<&[i64]>,
-    key_bound: u64,
-) -> Vec<u64> {
-    if key_bound < u32::MAX as u64 {
-        let mut packed = grid.keys_with(points, f, batch, |i, key| {
-            let key = if key == SKIP { key_bound } else { key };
-            (key << 32) | i as u64
-        });
-        radix_sort_packed(&mut packed, key_bound + 1);
-        let inside = packed.partition_point(|&v| (v >> 32) < key_bound);
-        packed.truncate(inside);
-        return packed;
-    }
-    let keys = grid.keys(points, f, batch);
-    let Sorted {
-        order,
-        keys: sorted,
-    } = sort_keys(&keys, key_bound);
-    let mut rank = 0u64;
-    (0..order.len())
-        .map(|pos| {
-            if pos > 0 && sorted[pos] != sorted[pos - 1] {
-                rank += 1;
-            }
-            (rank << 32) | order[pos] as u64
-        })
-        .collect()
-}
-
-/// Groups `points` (`(N, F)` row-major, xyz first) into voxels of `grid`.
-// Feature loops index several parallel rows at once; indices read clearest.
-#[allow(clippy::needless_range_loop)]
-/// `batch` optionally gives a non-negative batch id per point.
+/// Groups `points` (`(N, F)` row-major, xyz first) into voxels of `grid`; `batch`
+/// optionally gives a non-negative batch id per point. The one-shot form of
+/// [`Voxelizer`], with the same result.
 pub fn voxelize(
     points: &[f32],
     num_features: usize,
@@ -269,173 +243,665 @@ pub fn voxelize(
     batch: Option<&[i64]>,
     options: &VoxelizeOptions,
 ) -> Result<Voxels> {
-    if num_features < 3 {
+    Voxelizer::new(*grid, *options)?.run(points, num_features, batch)
+}
+
+/// Voxelization of one grid and one set of options, keeping its buffers between calls:
+/// the sort's scratch here, the outputs in the [`Voxels`] passed to [`Self::run_into`]
+/// (the field's `PointToVoxel` keeps both too). A call whose buffers are big enough
+/// allocates nothing and touches no fresh page. Results equal [`voxelize`]'s exactly.
+#[derive(Debug, Clone)]
+pub struct Voxelizer {
+    grid: VoxelGrid,
+    options: VoxelizeOptions,
+    scratch: Scratch,
+}
+
+/// The buffers of one call that are not outputs.
+#[derive(Debug, Clone, Default)]
+struct Scratch {
+    /// Packed `(key << 32) | point` values: per chunk of points at first, then all the
+    /// points inside the grid in sorted order.
+    packed: Vec<u64>,
+    /// The radix sort's other buffer.
+    spare: Vec<u64>,
+    /// Per chunk of points: first-digit histogram and number of points inside.
+    hist: Vec<u32>,
+    kept: Vec<usize>,
+    /// With a voxel cap: 1 at the first point of every voxel, 0 elsewhere (`(N,)`).
+    firsts: Vec<u8>,
+}
+
+impl Voxelizer {
+    pub fn new(grid: VoxelGrid, options: VoxelizeOptions) -> Result<Self> {
+        if options.max_points_per_voxel == Some(0) {
+            return Err(KernelError::invalid("max_points", "must be >= 1"));
+        }
+        if options.max_voxels == Some(0) {
+            return Err(KernelError::invalid("max_voxels", "must be >= 1"));
+        }
+        Ok(Self {
+            grid,
+            options,
+            scratch: Scratch::default(),
+        })
+    }
+
+    pub fn grid(&self) -> &VoxelGrid {
+        &self.grid
+    }
+
+    pub fn options(&self) -> &VoxelizeOptions {
+        &self.options
+    }
+
+    /// Voxelizes into fresh outputs.
+    pub fn run(
+        &mut self,
+        points: &[f32],
+        num_features: usize,
+        batch: Option<&[i64]>,
+    ) -> Result<Voxels> {
+        let mut out = Voxels::default();
+        self.run_into(points, num_features, batch, &mut out)?;
+        Ok(out)
+    }
+
+    /// Voxelizes `points` (`(N, F)` row-major, xyz first; `batch` an optional
+    /// non-negative id per point) into `out`, whose vectors are reused: their contents
+    /// are replaced, and their allocations kept when big enough. On error `out` is left
+    /// valid but unspecified.
+    pub fn run_into(
+        &mut self,
+        points: &[f32],
+        num_features: usize,
+        batch: Option<&[i64]>,
+        out: &mut Voxels,
+    ) -> Result<()> {
+        let f = num_features;
+        if f < 3 {
+            return Err(KernelError::invalid(
+                "points",
+                format!("need at least 3 columns (x, y, z), got {f}"),
+            ));
+        }
+        let n = require_rows("points", points.len(), f)?;
+        if n >= u32::MAX as usize {
+            return Err(KernelError::too_large(
+                "points",
+                format!("{n} points exceeds 2^32 - 1"),
+            ));
+        }
+        // Non-finite points are reported before anything about the other arguments.
+        let after_points = |e: KernelError| require_finite("points", points).and(Err(e));
+        let num_batches = match batch {
+            None => 1,
+            Some(b) => batch_count(b, n).or_else(after_points)?,
+        };
+        let key_bound = self
+            .grid
+            .num_cells()
+            .checked_mul(num_batches)
+            .filter(|&kb| kb < SKIP)
+            .ok_or_else(|| {
+                KernelError::too_large("pc_range", "batch × grid cells overflows 64-bit keys")
+            })
+            .or_else(after_points)?;
+        par::in_pool(|| self.run_checked(points, f, batch, key_bound, out))
+    }
+
+    fn run_checked(
+        &mut self,
+        points: &[f32],
+        f: usize,
+        batch: Option<&[i64]>,
+        key_bound: u64,
+        out: &mut Voxels,
+    ) -> Result<()> {
+        let n = points.len() / f;
+        let grid = &self.grid;
+        let sc = &mut self.scratch;
+        let capped = self.options.max_voxels.is_some();
+        if capped {
+            sc.firsts.clear();
+            sc.firsts.resize(n, 0);
+        }
+        let point_voxel = reuse_slots(&mut out.point_voxel, n);
+        // Passes 1 and 2: the points inside, sorted by (key, index) into `sc.packed`.
+        if key_bound < u32::MAX as u64 {
+            group_narrow(grid, sc, points, f, batch, key_bound, point_voxel)?;
+        } else {
+            group_wide(grid, sc, points, f, batch, key_bound, point_voxel)?;
+        }
+        let pv = SharedMut(point_voxel.as_mut_ptr() as *mut i64);
+        let sorted = &sc.packed[..];
+        let n_in = sorted.len();
+        let threads = rayon::current_num_threads().max(1);
+        let pchunk = (1usize << 14).max(n_in.div_ceil(4 * threads));
+        let pchunks = n_in.div_ceil(pchunk);
+
+        // Pass 3: voxels starting in each chunk (a voxel belongs to the chunk of its first
+        // sorted position), and with a cap the flag at each voxel's first point.
+        let flags = capped.then_some(SharedMut(sc.firsts.as_mut_ptr()));
+        let mut starts: Vec<usize> = Vec::with_capacity(pchunks);
+        (0..pchunks)
+            .into_par_iter()
+            .map(|c| {
+                let (lo, hi) = (c * pchunk, ((c + 1) * pchunk).min(n_in));
+                let mut count = 0;
+                for p in lo..hi {
+                    if p == 0 || sorted[p] >> 32 != sorted[p - 1] >> 32 {
+                        count += 1;
+                        if let Some(fl) = flags {
+                            // SAFETY: a point is the first of at most one voxel.
+                            unsafe { fl.write(sorted[p] as u32 as usize, 1) };
+                        }
+                    }
+                }
+                count
+            })
+            .collect_into_vec(&mut starts);
+        let all_voxels: usize = starts.iter().sum();
+
+        // Voxel cap: keep the voxels whose first point is among the `cap` earliest.
+        let (threshold, rows) = match self.options.max_voxels {
+            Some(cap) if cap < all_voxels => {
+                let t = nth_set(&sc.firsts, cap);
+                let mut rows = Vec::with_capacity(pchunks);
+                (0..pchunks)
+                    .into_par_iter()
+                    .map(|c| {
+                        let (lo, hi) = (c * pchunk, ((c + 1) * pchunk).min(n_in));
+                        (lo..hi)
+                            .filter(|&p| {
+                                (p == 0 || sorted[p] >> 32 != sorted[p - 1] >> 32)
+                                    && sorted[p] as u32 as usize <= t
+                            })
+                            .count()
+                    })
+                    .collect_into_vec(&mut rows);
+                (t, rows)
+            }
+            _ => (usize::MAX, starts),
+        };
+        let m: usize = rows.iter().sum();
+        let width = self.options.max_points_per_voxel.map_or(0, |p| p * f);
+
+        let mut max_buf = if self.options.with_max {
+            Some(out.max.take().unwrap_or_default())
+        } else {
+            None
+        };
+        let mut pad_buf = if width > 0 {
+            Some(out.padded.take().unwrap_or_default())
+        } else {
+            None
+        };
+        out.max = None;
+        out.padded = None;
+        {
+            let mut rest = RowsOut {
+                coords: reuse_slots(&mut out.coords, m * 3),
+                batch: reuse_slots(&mut out.batch, m),
+                counts: reuse_slots(&mut out.counts, m),
+                mean: reuse_slots(&mut out.mean, m * f),
+                max: max_buf.as_mut().map(|v| reuse_slots(v, m * f)),
+                padded: pad_buf.as_mut().map(|v| reuse_slots(v, m * width)),
+            };
+            let mut parts = Vec::with_capacity(pchunks);
+            let mut row0 = 0;
+            for (c, &r) in rows.iter().enumerate() {
+                parts.push((c, row0, rest.split_off(r, f, width)));
+                row0 += r;
+            }
+            // Pass 4: every voxel's rows, and `point_voxel` of every point inside.
+            let ctx = Reduce {
+                grid,
+                points,
+                f,
+                batch,
+                sorted,
+                pchunk,
+                threshold,
+                cap: self.options.max_points_per_voxel.unwrap_or(usize::MAX),
+                width,
+                with_max: self.options.with_max,
+                pv,
+            };
+            parts.into_par_iter().for_each(|(c, row0, rows)| match f {
+                3 => ctx.chunk::<Fixed<3>>(c, row0, rows),
+                4 => ctx.chunk::<Fixed<4>>(c, row0, rows),
+                5 => ctx.chunk::<Fixed<5>>(c, row0, rows),
+                6 => ctx.chunk::<Fixed<6>>(c, row0, rows),
+                _ => ctx.chunk::<Dynamic>(c, row0, rows),
+            });
+        }
+        // SAFETY: passes 1 and 4 wrote every point's slot (outside points in the first,
+        // the others in the second), and every chunk asserted that it wrote all its rows.
+        unsafe {
+            out.point_voxel.set_len(n);
+            out.coords.set_len(m * 3);
+            out.batch.set_len(m);
+            out.counts.set_len(m);
+            out.mean.set_len(m * f);
+            if let Some(v) = max_buf.as_mut() {
+                v.set_len(m * f);
+            }
+            if let Some(v) = pad_buf.as_mut() {
+                v.set_len(m * width);
+            }
+        }
+        out.max = max_buf;
+        out.padded = pad_buf;
+        out.num_features = f;
+        Ok(())
+    }
+}
+
+/// Number of batch elements (max id + 1) of valid ids, in one pass.
+fn batch_count(b: &[i64], n: usize) -> Result<u64> {
+    if b.len() != n {
         return Err(KernelError::invalid(
-            "points",
-            format!("need at least 3 columns (x, y, z), got {num_features}"),
+            "batch",
+            format!("length {} does not match the {n} points", b.len()),
         ));
     }
-    let n = require_rows("points", points.len(), num_features)?;
-    require_finite("points", points)?;
-    if options.max_points_per_voxel == Some(0) {
-        return Err(KernelError::invalid("max_points", "must be >= 1"));
-    }
-    if options.max_voxels == Some(0) {
-        return Err(KernelError::invalid("max_voxels", "must be >= 1"));
-    }
-    if n >= u32::MAX as usize {
-        return Err(KernelError::too_large(
-            "points",
-            format!("{n} points exceeds 2^32 - 1"),
+    let (lo, hi) = b
+        .par_chunks(1 << 14)
+        .with_min_len(par::min_len(n, 1))
+        .map(|c| {
+            c.iter()
+                .fold((i64::MAX, i64::MIN), |(l, h), &v| (l.min(v), h.max(v)))
+        })
+        .reduce(|| (i64::MAX, i64::MIN), |a, b| (a.0.min(b.0), a.1.max(b.1)));
+    if lo < 0 {
+        let bad = b.iter().find(|&&v| v < 0).copied().unwrap_or(lo);
+        return Err(KernelError::invalid(
+            "batch",
+            format!("ids must be >= 0, got {bad}"),
         ));
     }
-    let num_batches = match batch {
-        None => 1u64,
-        Some(b) => {
-            if b.len() != n {
-                return Err(KernelError::invalid(
-                    "batch",
-                    format!("length {} does not match the {n} points", b.len()),
-                ));
-            }
-            if let Some(bad) = b.par_iter().find_first(|&&v| v < 0) {
-                return Err(KernelError::invalid(
-                    "batch",
-                    format!("ids must be >= 0, got {bad}"),
-                ));
-            }
-            b.par_iter().copied().max().map_or(1, |m| m as u64 + 1)
-        }
-    };
-    let cells = grid.num_cells();
-    let key_bound = cells
-        .checked_mul(num_batches)
-        .filter(|&kb| kb < SKIP)
-        .ok_or_else(|| {
-            KernelError::too_large("pc_range", "batch × grid cells overflows 64-bit keys")
-        })?;
+    Ok(if n == 0 { 1 } else { hi as u64 + 1 })
+}
 
-    let packed = group_points(grid, points, num_features, batch, key_bound);
-    // The point index at a sorted position.
-    let order = |pos: usize| packed[pos] as u32;
-
-    // Segment boundaries of equal keys in sorted order.
-    let mut starts: Vec<usize> = packed
-        .par_iter()
+/// Passes 1 and 2 for keys below 2^32 (every grid without a large batch): one pass packs
+/// the points inside as `(key << 32) | index`, each chunk at the start of its own range,
+/// writes −1 for the points outside, checks finiteness and counts the first radix digit;
+/// the radix sort then runs on the key bits the grid needs, over the points inside only.
+fn group_narrow(
+    grid: &VoxelGrid,
+    sc: &mut Scratch,
+    points: &[f32],
+    f: usize,
+    batch: Option<&[i64]>,
+    key_bound: u64,
+    point_voxel: &mut [MaybeUninit<i64>],
+) -> Result<()> {
+    let n = points.len() / f;
+    let chunk = chunk_len(n);
+    let chunks = n.div_ceil(chunk);
+    let digits = Digits::for_bound(key_bound);
+    let buckets = digits.buckets();
+    scratch_len(&mut sc.packed, n);
+    sc.hist.clear();
+    sc.hist.resize(chunks * buckets, 0);
+    sc.kept.clear();
+    sc.kept.resize(chunks, 0);
+    let mut finite = vec![true; chunks];
+    points
+        .par_chunks(chunk * f)
+        .zip(sc.packed.par_chunks_mut(chunk))
+        .zip(point_voxel.par_chunks_mut(chunk))
+        .zip(sc.hist.par_chunks_mut(buckets))
+        .zip(sc.kept.par_iter_mut().zip(finite.par_iter_mut()))
         .enumerate()
-        .with_min_len(1 << 14)
-        .filter(|&(pos, &v)| pos == 0 || (v >> 32) != (packed[pos - 1] >> 32))
-        .map(|(pos, _)| pos)
-        .collect();
-    let all_voxels = starts.len();
-    starts.push(packed.len());
-
-    // Voxel cap: keep the voxels whose first point index is smallest.
-    let kept_voxels: Vec<usize> = match options.max_voxels {
-        Some(cap) if cap < all_voxels => {
-            let mut firsts: Vec<u32> = (0..all_voxels).map(|v| order(starts[v])).collect();
-            let (_, nth, _) = firsts.select_nth_unstable(cap - 1);
-            let threshold = *nth;
-            (0..all_voxels)
-                .filter(|&v| order(starts[v]) <= threshold)
-                .collect()
-        }
-        _ => (0..all_voxels).collect(),
-    };
-    let m = kept_voxels.len();
-    let cap = options.max_points_per_voxel.unwrap_or(usize::MAX);
-    let with_max = options.with_max;
-    let f = num_features;
-
-    let mut point_voxel = filled(n, -1i64);
-    let mut coords = filled(m * 3, 0i32);
-    let mut batch_out = filled(m, 0i32);
-    let mut counts = filled(m, 0i32);
-    let mut mean = filled(m * f, 0f32);
-    let mut max = options.with_max.then(|| filled(m * f, 0f32));
-    // Written once in full below (points, then zero padding): no fill pass first.
-    let mut padded: Option<Vec<f32>> = options.max_points_per_voxel.map(|p| advised_vec(m * p * f));
-
-    let pad_width = options.max_points_per_voxel.map_or(0, |p| p * f);
-    let max_rows = rows_mut(max.as_deref_mut(), f, m);
-    let pad_rows = rows_mut(
-        padded.as_mut().map(|v| uninit_slots(v, m * pad_width)),
-        pad_width,
-        m,
+        .for_each(|(ci, ((((rows, packed), pv), h), (kept, ok)))| {
+            let mut w = 0;
+            for (bi, block) in rows.chunks(BLOCK * f).enumerate() {
+                // Branch-free, so it vectorises; a NaN row is outside below anyway.
+                *ok &= block.iter().fold(true, |acc, v| acc & v.is_finite());
+                let (idx, inside) = grid.block_indices(block, f);
+                for j in 0..block.len() / f {
+                    let local = bi * BLOCK + j;
+                    if inside[j] {
+                        let i = ci * chunk + local;
+                        let b = batch.map_or(0, |b| b[i] as u64);
+                        let v = (grid.key(b, [idx[0][j], idx[1][j], idx[2][j]]) << 32) | i as u64;
+                        packed[w] = v;
+                        h[digits.first(v)] += 1;
+                        w += 1;
+                    } else {
+                        pv[local].write(-1);
+                    }
+                }
+            }
+            *kept = w;
+        });
+    if finite.contains(&false) {
+        require_finite("points", points)?;
+    }
+    radix_sort_chunks(
+        &mut sc.packed,
+        &mut sc.spare,
+        chunk,
+        &sc.kept,
+        &sc.hist,
+        digits,
     );
-    // Points scatter to their voxels' rows of `point_voxel`; all else is per voxel.
-    let pv = SharedMut(point_voxel.as_mut_ptr());
-    coords
-        .par_chunks_mut(3)
-        .zip(batch_out.par_iter_mut())
-        .zip(counts.par_iter_mut())
-        .zip(mean.par_chunks_mut(f))
-        .zip(max_rows.into_par_iter().zip(pad_rows))
-        .enumerate()
-        .for_each_init(
-            || (vec![0f64; f], vec![0f32; f]),
-            |(sum, mx), (out_v, ((((c, b), count), mean_row), (max_row, pad_row)))| {
-                let v = kept_voxels[out_v];
-                let members = &packed[starts[v]..starts[v + 1]];
-                let kept = &members[..members.len().min(cap)];
-                // Decode from the first point rather than dividing the key (u64 division is slow).
-                let first = kept[0] as u32 as usize;
-                let [x, y, z] = grid.index_of_inside(&points[first * f..first * f + 3]);
-                *b = batch.map_or(0, |b| b[first] as i32);
-                c[0] = x as i32;
-                c[1] = y as i32;
-                c[2] = z as i32;
-                *count = kept.len() as i32;
-                sum.fill(0.0);
-                mx.fill(f32::NEG_INFINITY);
-                let mut pad_row = pad_row;
-                for (slot, &packed_point) in kept.iter().enumerate() {
-                    let pi = packed_point as u32;
-                    let p = &points[pi as usize * f..(pi as usize + 1) * f];
-                    for j in 0..f {
-                        sum[j] += p[j] as f64;
-                    }
-                    if with_max {
-                        for j in 0..f {
-                            mx[j] = mx[j].max(p[j]);
-                        }
-                    }
-                    // SAFETY: each point belongs to exactly one voxel.
-                    unsafe { pv.write(pi as usize, out_v as i64) };
-                    if let Some(row) = pad_row.as_deref_mut() {
-                        for j in 0..f {
-                            row[slot * f + j].write(p[j]);
-                        }
-                    }
-                }
-                if let Some(row) = pad_row {
-                    for slot in &mut row[kept.len() * f..] {
-                        slot.write(0.0);
-                    }
-                }
-                for j in 0..f {
-                    mean_row[j] = (sum[j] / kept.len() as f64) as f32;
-                }
-                if let Some(row) = max_row {
-                    row.copy_from_slice(mx);
-                }
-            },
-        );
+    Ok(())
+}
 
-    if let Some(pad) = padded.as_mut() {
-        // SAFETY: every voxel wrote all of its `pad_width` slots above.
-        unsafe { assume_written(pad, m * pad_width) };
+/// Passes 1 and 2 for keys of 32 bits or more (a large batch): a comparison sort of the
+/// keys, each replaced by its rank among the distinct keys so that it fits 32 bits.
+fn group_wide(
+    grid: &VoxelGrid,
+    sc: &mut Scratch,
+    points: &[f32],
+    f: usize,
+    batch: Option<&[i64]>,
+    key_bound: u64,
+    point_voxel: &mut [MaybeUninit<i64>],
+) -> Result<()> {
+    require_finite("points", points)?;
+    let keys = grid.keys(points, f, batch);
+    keys.par_chunks(1 << 14)
+        .zip(point_voxel.par_chunks_mut(1 << 14))
+        .with_min_len(par::min_len(keys.len(), 1))
+        .for_each(|(k, pv)| {
+            for (k, pv) in k.iter().zip(pv) {
+                if *k == SKIP {
+                    pv.write(-1);
+                }
+            }
+        });
+    let Sorted {
+        order,
+        keys: sorted,
+    } = sort_keys(&keys, key_bound);
+    sc.packed.clear();
+    let mut rank = 0u64;
+    sc.packed.extend((0..order.len()).map(|pos| {
+        if pos > 0 && sorted[pos] != sorted[pos - 1] {
+            rank += 1;
+        }
+        (rank << 32) | order[pos] as u64
+    }));
+    Ok(())
+}
+
+/// The index of the `nth` (from 1) nonzero byte of `flags`, which has at least `nth`.
+fn nth_set(flags: &[u8], nth: usize) -> usize {
+    const CHUNK: usize = 1 << 16;
+    let mut counts = Vec::new();
+    flags
+        .par_chunks(CHUNK)
+        .with_min_len(par::min_len(flags.len(), 1))
+        .map(|c| c.iter().filter(|&&b| b != 0).count())
+        .collect_into_vec(&mut counts);
+    let mut before = 0;
+    for (ci, &k) in counts.iter().enumerate() {
+        if before + k >= nth {
+            let mut need = nth - before;
+            for (j, &b) in flags[ci * CHUNK..].iter().enumerate() {
+                if b != 0 {
+                    need -= 1;
+                    if need == 0 {
+                        return ci * CHUNK + j;
+                    }
+                }
+            }
+        }
+        before += k;
     }
-    Ok(Voxels {
-        num_features: f,
-        point_voxel,
-        coords,
-        batch: batch_out,
-        counts,
-        mean,
-        max,
-        padded,
-    })
+    unreachable!("nth_set: fewer than {nth} flags")
+}
+
+/// The output rows of a run of voxels, not yet written.
+struct RowsOut<'a> {
+    coords: &'a mut [MaybeUninit<i32>],
+    batch: &'a mut [MaybeUninit<i32>],
+    counts: &'a mut [MaybeUninit<i32>],
+    mean: &'a mut [MaybeUninit<f32>],
+    max: Option<&'a mut [MaybeUninit<f32>]>,
+    padded: Option<&'a mut [MaybeUninit<f32>]>,
+}
+
+impl<'a> RowsOut<'a> {
+    /// The first `rows` rows, leaving the rest in `self`.
+    fn split_off(&mut self, rows: usize, f: usize, width: usize) -> RowsOut<'a> {
+        fn head<'a, T>(rest: &mut &'a mut [T], len: usize) -> &'a mut [T] {
+            let (h, t) = std::mem::take(rest).split_at_mut(len);
+            *rest = t;
+            h
+        }
+        RowsOut {
+            coords: head(&mut self.coords, rows * 3),
+            batch: head(&mut self.batch, rows),
+            counts: head(&mut self.counts, rows),
+            mean: head(&mut self.mean, rows * f),
+            max: self.max.as_mut().map(|r| head(r, rows * f)),
+            padded: self.padded.as_mut().map(|r| head(r, rows * width)),
+        }
+    }
+}
+
+/// Per-voxel sums (f64, in member order) and maxima of the features.
+trait Accumulator {
+    fn new(f: usize) -> Self;
+    fn clear(&mut self);
+    fn add(&mut self, p: &[f32]);
+    fn add_max(&mut self, p: &[f32]);
+    fn mean_into(&self, n: usize, out: &mut [MaybeUninit<f32>]);
+    fn max_into(&self, out: &mut [MaybeUninit<f32>]);
+}
+
+/// The common feature counts, with the accumulators in registers.
+struct Fixed<const F: usize> {
+    sum: [f64; F],
+    max: [f32; F],
+}
+
+impl<const F: usize> Accumulator for Fixed<F> {
+    fn new(_: usize) -> Self {
+        Self {
+            sum: [0.0; F],
+            max: [f32::NEG_INFINITY; F],
+        }
+    }
+    #[inline(always)]
+    fn clear(&mut self) {
+        *self = Self::new(F);
+    }
+    #[inline(always)]
+    fn add(&mut self, p: &[f32]) {
+        for (s, &v) in self.sum.iter_mut().zip(&p[..F]) {
+            *s += v as f64;
+        }
+    }
+    #[inline(always)]
+    fn add_max(&mut self, p: &[f32]) {
+        for (m, &v) in self.max.iter_mut().zip(&p[..F]) {
+            *m = m.max(v);
+        }
+    }
+    #[inline(always)]
+    fn mean_into(&self, n: usize, out: &mut [MaybeUninit<f32>]) {
+        for (o, &s) in out[..F].iter_mut().zip(&self.sum) {
+            o.write((s / n as f64) as f32);
+        }
+    }
+    #[inline(always)]
+    fn max_into(&self, out: &mut [MaybeUninit<f32>]) {
+        for (o, &m) in out[..F].iter_mut().zip(&self.max) {
+            o.write(m);
+        }
+    }
+}
+
+/// Any number of features.
+struct Dynamic {
+    sum: Vec<f64>,
+    max: Vec<f32>,
+}
+
+impl Accumulator for Dynamic {
+    fn new(f: usize) -> Self {
+        Self {
+            sum: vec![0.0; f],
+            max: vec![f32::NEG_INFINITY; f],
+        }
+    }
+    fn clear(&mut self) {
+        self.sum.fill(0.0);
+        self.max.fill(f32::NEG_INFINITY);
+    }
+    fn add(&mut self, p: &[f32]) {
+        for (s, &v) in self.sum.iter_mut().zip(p) {
+            *s += v as f64;
+        }
+    }
+    fn add_max(&mut self, p: &[f32]) {
+        for (m, &v) in self.max.iter_mut().zip(p) {
+            *m = m.max(v);
+        }
+    }
+    fn mean_into(&self, n: usize, out: &mut [MaybeUninit<f32>]) {
+        for (o, &s) in out.iter_mut().zip(&self.sum) {
+            o.write((s / n as f64) as f32);
+        }
+    }
+    fn max_into(&self, out: &mut [MaybeUninit<f32>]) {
+        for (o, &m) in out.iter_mut().zip(&self.max) {
+            o.write(m);
+        }
+    }
+}
+
+/// How far ahead (in sorted positions) pass 4 asks for the points it will read.
+const PREFETCH_AHEAD: usize = 16;
+
+/// A hint that `p` is about to be accessed (a no-op off x86-64).
+#[inline(always)]
+fn prefetch<T>(p: *const T) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        // SAFETY: a prefetch never faults and has no visible effect, whatever the address.
+        unsafe { _mm_prefetch::<_MM_HINT_T0>(p as *const i8) }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = p;
+}
+
+/// What pass 4 reads, shared by its chunks.
+struct Reduce<'a> {
+    grid: &'a VoxelGrid,
+    points: &'a [f32],
+    f: usize,
+    batch: Option<&'a [i64]>,
+    /// The points inside, `(key << 32) | index` in sorted order.
+    sorted: &'a [u64],
+    pchunk: usize,
+    /// Voxels whose first point index exceeds this are dropped.
+    threshold: usize,
+    /// Points kept per voxel.
+    cap: usize,
+    /// Slots per padded row (`max_points × F`), 0 without padding.
+    width: usize,
+    with_max: bool,
+    pv: SharedMut<i64>,
+}
+
+impl Reduce<'_> {
+    /// Writes the rows of the voxels that start in sorted chunk `c` (rows `row0..`), and
+    /// `point_voxel` of all their points. Points are read in sorted order, which is
+    /// random in memory for points in random order: they are prefetched ahead.
+    fn chunk<A: Accumulator>(&self, c: usize, row0: usize, mut out: RowsOut<'_>) {
+        let (f, w, sorted) = (self.f, self.width, self.sorted);
+        let n_in = sorted.len();
+        let (lo, hi) = (c * self.pchunk, ((c + 1) * self.pchunk).min(n_in));
+        let key = |p: usize| sorted[p] >> 32;
+        let point = |v: u64| v as u32 as usize;
+        let mut acc = A::new(f);
+        let mut p = lo;
+        if lo > 0 {
+            // The voxel running into this chunk belongs to the previous one.
+            let prev = key(lo - 1);
+            while p < hi && key(p) == prev {
+                p += 1;
+            }
+        }
+        let mut r = 0;
+        while p < hi {
+            let s = p;
+            let k = key(s);
+            let mut e = s + 1;
+            while e < n_in && key(e) == k {
+                e += 1;
+            }
+            p = e;
+            let first = point(sorted[s]);
+            if first > self.threshold {
+                for &v in &sorted[s..e] {
+                    // SAFETY: each point is in one voxel, handled by one chunk.
+                    unsafe { self.pv.write(point(v), -1) };
+                }
+                continue;
+            }
+            let kept = (e - s).min(self.cap);
+            let row = (row0 + r) as i64;
+            acc.clear();
+            let mut pad = out
+                .padded
+                .as_deref_mut()
+                .map(|pd| &mut pd[r * w..(r + 1) * w]);
+            for (slot, pos) in (s..s + kept).enumerate() {
+                if let Some(&ahead) = sorted.get(pos + PREFETCH_AHEAD) {
+                    let i = point(ahead);
+                    prefetch(self.points[i * f..].as_ptr());
+                    prefetch(self.pv.0.wrapping_add(i));
+                }
+                let i = point(sorted[pos]);
+                let pt = &self.points[i * f..(i + 1) * f];
+                acc.add(pt);
+                if self.with_max {
+                    acc.add_max(pt);
+                }
+                // SAFETY: as above.
+                unsafe { self.pv.write(i, row) };
+                if let Some(pad) = pad.as_deref_mut() {
+                    for (o, &v) in pad[slot * f..(slot + 1) * f].iter_mut().zip(pt) {
+                        o.write(v);
+                    }
+                }
+            }
+            for &v in &sorted[s + kept..e] {
+                // SAFETY: as above.
+                unsafe { self.pv.write(point(v), -1) };
+            }
+            if let Some(pad) = pad {
+                for o in &mut pad[kept * f..] {
+                    o.write(0.0);
+                }
+            }
+            // Decoded from the first point rather than by dividing the key.
+            let [x, y, z] = self
+                .grid
+                .index_of_inside(&self.points[first * f..first * f + 3]);
+            out.coords[r * 3].write(x as i32);
+            out.coords[r * 3 + 1].write(y as i32);
+            out.coords[r * 3 + 2].write(z as i32);
+            out.batch[r].write(self.batch.map_or(0, |b| b[first] as i32));
+            out.counts[r].write(kept as i32);
+            acc.mean_into(kept, &mut out.mean[r * f..(r + 1) * f]);
+            if let Some(mx) = out.max.as_deref_mut() {
+                acc.max_into(&mut mx[r * f..(r + 1) * f]);
+            }
+            r += 1;
+        }
+        // Pass 3 counted the same voxels; the outputs' lengths rely on it.
+        assert_eq!(r, out.counts.len(), "voxelize: chunk {c} row count");
+    }
 }
 
 #[cfg(test)]
@@ -553,6 +1019,207 @@ mod tests {
                 .unwrap_err()
                 .argument(),
             "pc_range"
+        );
+    }
+
+    /// The obvious grouping with batch ids and both caps: a BTreeMap over
+    /// `(batch, x, y, z)`, voxels kept by the order of their first point.
+    fn naive_batched(
+        points: &[f32],
+        f: usize,
+        grid: &VoxelGrid,
+        batch: Option<&[i64]>,
+        opts: &VoxelizeOptions,
+    ) -> Voxels {
+        let cap = opts.max_points_per_voxel.unwrap_or(usize::MAX);
+        let n = points.len() / f;
+        let mut map: std::collections::BTreeMap<(i64, [u64; 3]), Vec<usize>> = Default::default();
+        for i in 0..n {
+            if let Some(idx) = grid.index_of(&points[i * f..i * f + 3]) {
+                map.entry((batch.map_or(0, |b| b[i]), idx))
+                    .or_default()
+                    .push(i);
+            }
+        }
+        let mut firsts: Vec<usize> = map.values().map(|m| m[0]).collect();
+        firsts.sort_unstable();
+        let limit = opts.max_voxels.map_or(usize::MAX, |c| {
+            firsts
+                .get(c.saturating_sub(1))
+                .copied()
+                .unwrap_or(usize::MAX)
+        });
+        let mut out = Voxels {
+            num_features: f,
+            point_voxel: vec![-1; n],
+            max: opts.with_max.then(Vec::new),
+            padded: opts.max_points_per_voxel.map(|_| Vec::new()),
+            ..Voxels::default()
+        };
+        for ((b, idx), members) in map {
+            if members[0] > limit {
+                continue;
+            }
+            let kept = &members[..members.len().min(cap)];
+            let v = out.counts.len() as i64;
+            out.coords.extend(idx.map(|c| c as i32));
+            out.batch.push(b as i32);
+            out.counts.push(kept.len() as i32);
+            for j in 0..f {
+                let s: f64 = kept.iter().map(|&i| points[i * f + j] as f64).sum();
+                out.mean.push((s / kept.len() as f64) as f32);
+                if let Some(mx) = out.max.as_mut() {
+                    mx.push(
+                        kept.iter()
+                            .map(|&i| points[i * f + j])
+                            .fold(f32::NEG_INFINITY, f32::max),
+                    );
+                }
+            }
+            if let (Some(pad), Some(mp)) = (out.padded.as_mut(), opts.max_points_per_voxel) {
+                for slot in 0..mp {
+                    match kept.get(slot) {
+                        Some(&i) => pad.extend_from_slice(&points[i * f..(i + 1) * f]),
+                        None => pad.extend(std::iter::repeat_n(0.0, f)),
+                    }
+                }
+            }
+            for &i in kept {
+                out.point_voxel[i] = v;
+            }
+        }
+        out
+    }
+
+    fn all_options() -> Vec<VoxelizeOptions> {
+        let mut v = vec![];
+        for max_points in [None, Some(1), Some(3)] {
+            for max_voxels in [None, Some(1), Some(40), Some(1 << 30)] {
+                v.push(VoxelizeOptions {
+                    max_points_per_voxel: max_points,
+                    max_voxels,
+                    with_max: max_voxels.is_none(),
+                });
+            }
+        }
+        v
+    }
+
+    #[test]
+    fn every_mode_matches_naive_with_batches_and_feature_counts() {
+        let grid = VoxelGrid::new([0.5, 0.5, 0.25], [-5.0, -5.0, -2.0, 5.0, 5.0, 2.0]).unwrap();
+        for f in [3, 4, 5, 6, 9] {
+            let pts = lcg_points(3000, f, f as u64);
+            let batch: Vec<i64> = (0..3000).map(|i| (i * 7 % 3) as i64).collect();
+            for opts in all_options() {
+                for b in [None, Some(&batch[..])] {
+                    let got = voxelize(&pts, f, &grid, b, &opts).unwrap();
+                    assert_eq!(
+                        got,
+                        naive_batched(&pts, f, &grid, b, &opts),
+                        "f={f} {opts:?}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn keys_of_32_bits_or_more_take_the_wide_path_with_the_same_result() {
+        let grid = VoxelGrid::new([0.5, 0.5, 0.25], [-5.0, -5.0, -2.0, 5.0, 5.0, 2.0]).unwrap();
+        let pts = lcg_points(2000, 4, 3);
+        // 6400 cells × 700 001 batches > 2^32: keys are ranked, not radix sorted.
+        let wide: Vec<i64> = (0..2000).map(|i| [0, 700_000, 5][i % 3]).collect();
+        let narrow: Vec<i64> = (0..2000).map(|i| [0, 2, 1][i % 3]).collect();
+        for opts in all_options() {
+            let a = voxelize(&pts, 4, &grid, Some(&wide), &opts).unwrap();
+            assert_eq!(a, naive_batched(&pts, 4, &grid, Some(&wide), &opts));
+            // Same grouping and order as ids 0 < 5 < 700 000 relabelled 0 < 1 < 2.
+            let b = voxelize(&pts, 4, &grid, Some(&narrow), &opts).unwrap();
+            assert_eq!(a.point_voxel, b.point_voxel);
+            assert_eq!(
+                (&a.coords, &a.mean, &a.padded),
+                (&b.coords, &b.mean, &b.padded)
+            );
+        }
+    }
+
+    #[test]
+    fn a_reused_voxelizer_equals_the_one_shot_call() {
+        let grid = VoxelGrid::new([0.25, 0.25, 0.5], [-5.0, -5.0, -2.0, 5.0, 5.0, 2.0]).unwrap();
+        for opts in all_options() {
+            let mut vox = Voxelizer::new(grid, opts).unwrap();
+            let mut out = Voxels::default();
+            // Growing, shrinking, empty and batched inputs through the same buffers.
+            for (i, n) in [5000usize, 300, 0, 70_000, 1, 12_000]
+                .into_iter()
+                .enumerate()
+            {
+                let f = [4, 5, 3][i % 3];
+                let pts = lcg_points(n, f, 11 + i as u64);
+                let batch: Vec<i64> = (0..n).map(|j| (j % 2) as i64).collect();
+                let b = (i % 2 == 1).then_some(&batch[..]);
+                vox.run_into(&pts, f, b, &mut out).unwrap();
+                assert_eq!(
+                    out,
+                    voxelize(&pts, f, &grid, b, &opts).unwrap(),
+                    "{opts:?} n={n}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn results_do_not_depend_on_the_thread_count() {
+        let grid = VoxelGrid::new([0.1, 0.1, 0.2], [-5.0, -5.0, -2.0, 5.0, 5.0, 2.0]).unwrap();
+        // Enough points for several chunks in every pass, in random order.
+        let pts = lcg_points(150_000, 5, 9);
+        let batch: Vec<i64> = (0..150_000).map(|j| (j % 3) as i64).collect();
+        for opts in all_options() {
+            let run = |threads: usize| {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap();
+                pool.install(|| voxelize(&pts, 5, &grid, Some(&batch), &opts).unwrap())
+            };
+            let one = run(1);
+            assert_eq!(one, run(3), "{opts:?}");
+            assert_eq!(one, naive_batched(&pts, 5, &grid, Some(&batch), &opts));
+        }
+    }
+
+    #[test]
+    fn arguments_are_checked_in_order() {
+        let grid = VoxelGrid::new([1.0; 3], [0.0, 0.0, 0.0, 4.0, 4.0, 4.0]).unwrap();
+        let opts = VoxelizeOptions::default();
+        let bad_points = [f32::NAN, 0.0, 0.0];
+        // A non-finite point is reported before a bad batch id.
+        let err = voxelize(&bad_points, 3, &grid, Some(&[-1]), &opts).unwrap_err();
+        assert_eq!(err.argument(), "points");
+        let err = voxelize(&[0.0; 3], 3, &grid, Some(&[-1]), &opts).unwrap_err();
+        assert_eq!(err.argument(), "batch");
+        let err = voxelize(&[0.0; 3], 3, &grid, Some(&[0, 1]), &opts).unwrap_err();
+        assert_eq!(err.argument(), "batch");
+        let err = voxelize(&[0.0; 3], 3, &grid, Some(&[i64::MAX]), &opts).unwrap_err();
+        assert_eq!(err.argument(), "pc_range");
+        let zero = VoxelizeOptions {
+            max_points_per_voxel: Some(0),
+            ..opts
+        };
+        assert_eq!(
+            Voxelizer::new(grid, zero).unwrap_err().argument(),
+            "max_points"
+        );
+        assert_eq!(
+            voxelize(&[0.0; 4], 4, &grid, None, &opts).unwrap().counts,
+            vec![1]
+        );
+        assert_eq!(
+            voxelize(&[0.0; 4], 2, &grid, None, &opts)
+                .unwrap_err()
+                .argument(),
+            "points"
         );
     }
 }

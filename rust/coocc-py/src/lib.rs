@@ -7,6 +7,7 @@
 use std::panic::{catch_unwind, AssertUnwindSafe};
 
 use coocc_kernels::knn::{self as knn_core, Backend, KnnParams};
+use coocc_kernels::pool::{self as pool_core, FrustumShape, PlanView, PoolFloat};
 use coocc_kernels::raycast::{self as raycast_core, LabelVolume};
 use coocc_kernels::rays::{self as rays_core, RayConfig};
 use coocc_kernels::sparse::{self, ConvGeometry};
@@ -162,6 +163,11 @@ struct ArgsortResult {
 }
 
 #[pyclass(frozen, get_all, module = "coocc._native")]
+struct LovaszResult {
+    weights: Py<PyArrayDyn<f32>>,
+}
+
+#[pyclass(frozen, get_all, module = "coocc._native")]
 struct KernelMapResult {
     out_coords: Py<PyArrayDyn<i32>>,
     out_shape: (usize, usize, usize),
@@ -223,6 +229,154 @@ fn voxelize<'py>(
         grid_shape: (dims[0], dims[1], dims[2]),
     })
 }
+
+// --- Reusable voxelization (`coocc.ops.Voxelizer`) ------------------------------------
+
+use numpy::ndarray::ArrayViewMutD;
+use numpy::PyArray;
+
+/// Output sets a voxelizer keeps: with two, a loop that still holds the previous result
+/// while it computes the next one reuses buffers on every call.
+const KEPT_OUTPUT_SETS: usize = 2;
+
+/// The outputs of one `Voxelizer` call, lent to numpy as the base object of that result's
+/// arrays (views and tensors made from them keep those alive, and so this). While any of
+/// them is alive the buffers are left alone; once only the voxelizer refers to the set, a
+/// later call writes its next result into the same memory.
+#[pyclass(module = "coocc._native")]
+struct VoxelBuffers {
+    voxels: voxel::Voxels,
+}
+
+/// Voxelization of one grid with fixed caps that keeps its buffers between calls.
+#[pyclass(name = "Voxelizer", module = "coocc._native")]
+struct PyVoxelizer {
+    core: voxel::Voxelizer,
+    sets: Vec<Py<VoxelBuffers>>,
+}
+
+/// `data` as a numpy array of `shape` whose base object is `base`, without a copy.
+fn lend<T: Element>(
+    base: &Bound<'_, PyAny>,
+    shape: &[usize],
+    data: &mut [T],
+) -> PyResult<Py<PyArrayDyn<T>>> {
+    let view = ArrayViewMutD::from_shape(IxDyn(shape), data)
+        .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+    // SAFETY: `base` owns `data` and the array keeps `base` alive; the data is written
+    // again only when no array refers to `base` any more (see `VoxelBuffers`).
+    Ok(unsafe { PyArray::borrow_from_array(&view, base.clone()) }.unbind())
+}
+
+/// Whether `obj` is free: nothing but the reference passed in refers to it.
+fn only_reference<T>(_py: Python<'_>, obj: &Py<T>) -> bool {
+    // SAFETY: `obj` is alive, and holding `Python` means the GIL is held.
+    unsafe { pyo3::ffi::Py_REFCNT(obj.as_ptr()) == 1 }
+}
+
+#[pymethods]
+impl PyVoxelizer {
+    #[new]
+    #[pyo3(signature = (voxel_size, pc_range, max_points=None, max_voxels=None, with_max=false))]
+    fn new(
+        voxel_size: [f64; 3],
+        pc_range: [f64; 6],
+        max_points: Option<usize>,
+        max_voxels: Option<usize>,
+        with_max: bool,
+    ) -> PyResult<Self> {
+        let options = VoxelizeOptions {
+            max_points_per_voxel: max_points,
+            max_voxels,
+            with_max,
+        };
+        let grid = VoxelGrid::new(voxel_size, pc_range).map_err(PyKernelError::from)?;
+        let core = voxel::Voxelizer::new(grid, options).map_err(PyKernelError::from)?;
+        Ok(Self {
+            core,
+            sets: Vec::new(),
+        })
+    }
+
+    #[getter]
+    fn grid_shape(&self) -> (u64, u64, u64) {
+        let d = self.core.grid().dims;
+        (d[0], d[1], d[2])
+    }
+
+    /// Voxelize `(N, F)` float32 points; the result equals `voxelize`'s with the same
+    /// grid and caps.
+    #[pyo3(signature = (points, batch=None))]
+    fn __call__<'py>(
+        &mut self,
+        py: Python<'py>,
+        points: PyReadonlyArrayDyn<'py, f32>,
+        batch: Option<PyReadonlyArrayDyn<'py, i64>>,
+    ) -> PyResult<VoxelizeResult> {
+        if points.ndim() != 2 {
+            return Err(invalid(format!(
+                "argument 'points': expected shape (n, f), got {:?}",
+                points.shape()
+            )));
+        }
+        let f = points.shape()[1];
+        let pts = slice_of("points", &points)?;
+        let b = match &batch {
+            Some(b) => {
+                require_shape("batch", b, 1, &[])?;
+                Some(slice_of("batch", b)?)
+            }
+            None => None,
+        };
+        let set = match self.sets.iter().position(|s| only_reference(py, s)) {
+            Some(i) => self.sets[i].clone_ref(py),
+            None => {
+                if self.sets.len() >= KEPT_OUTPUT_SETS {
+                    self.sets.remove(0);
+                }
+                let s = Py::new(
+                    py,
+                    VoxelBuffers {
+                        voxels: voxel::Voxels::default(),
+                    },
+                )?;
+                self.sets.push(s.clone_ref(py));
+                s
+            }
+        };
+        let mut out = std::mem::take(&mut set.borrow_mut(py).voxels);
+        let core = &mut self.core;
+        let result = detached(py, || core.run_into(pts, f, b, &mut out));
+        let mut guard = set.borrow_mut(py);
+        guard.voxels = out;
+        result?;
+        let base = set.bind(py).clone().into_any();
+        let v = &mut guard.voxels;
+        let m = v.counts.len();
+        let mp = self.core.options().max_points_per_voxel.unwrap_or(0);
+        let dims = self.core.grid().dims;
+        Ok(VoxelizeResult {
+            point_voxel: lend(&base, &[v.point_voxel.len()], &mut v.point_voxel)?,
+            coords: lend(&base, &[m, 3], &mut v.coords)?,
+            batch: lend(&base, &[m], &mut v.batch)?,
+            counts: lend(&base, &[m], &mut v.counts)?,
+            mean: lend(&base, &[m, f], &mut v.mean)?,
+            max: v
+                .max
+                .as_mut()
+                .map(|x| lend(&base, &[m, f], x))
+                .transpose()?,
+            voxels: v
+                .padded
+                .as_mut()
+                .map(|x| lend(&base, &[m, mp, f], x))
+                .transpose()?,
+            grid_shape: (dims[0], dims[1], dims[2]),
+        })
+    }
+}
+
+// --- end of reusable voxelization ------------------------------------------------------
 
 fn parse_backend(name: &str) -> PyResult<Backend> {
     Ok(match name {
@@ -401,6 +555,28 @@ fn argsort_descending<'py>(
     })
 }
 
+/// Lovasz-softmax weights of `(C, N)` float32 errors and `(N,)` int64 labels in `0..C`.
+#[pyfunction]
+fn lovasz_weights<'py>(
+    py: Python<'py>,
+    errors: PyReadonlyArrayDyn<'py, f32>,
+    labels: PyReadonlyArrayDyn<'py, i64>,
+) -> PyResult<LovaszResult> {
+    if errors.ndim() != 2 || labels.ndim() != 1 || errors.shape()[1] != labels.shape()[0] {
+        return Err(invalid(format!(
+            "arguments 'errors', 'labels': expected shapes (C, N) and (N,), got {:?} and {:?}",
+            errors.shape(),
+            labels.shape()
+        )));
+    }
+    let classes = errors.shape()[0];
+    let (e, t) = (slice_of("errors", &errors)?, slice_of("labels", &labels)?);
+    let w = detached(py, || coocc_kernels::lovasz::lovasz_weights(e, t, classes))?;
+    Ok(LovaszResult {
+        weights: array(py, errors.shape(), w)?,
+    })
+}
+
 /// The kernel map of a sparse 3D convolution over `(N, 4)` int32 `(b, x, y, z)` sites.
 #[pyfunction]
 #[pyo3(signature = (coords, batch_size, spatial_shape, kernel_size, stride, padding, dilation, subm))]
@@ -437,6 +613,145 @@ fn sparse_kernel_map<'py>(
     })
 }
 
+#[pyclass(frozen, get_all, module = "coocc._native")]
+struct PoolPlanResult {
+    order: Py<PyArrayDyn<i64>>,
+    starts: Py<PyArrayDyn<i64>>,
+    voxels: Py<PyArrayDyn<i64>>,
+}
+
+#[pyclass(frozen, get_all, module = "coocc._native")]
+struct PoolGradResult {
+    depth: Py<PyAny>,
+    feat: Py<PyAny>,
+}
+
+/// A float array of either precision (the pooling runs in both).
+#[derive(FromPyObject)]
+enum Floats<'py> {
+    F32(PyReadonlyArrayDyn<'py, f32>),
+    F64(PyReadonlyArrayDyn<'py, f64>),
+}
+
+/// The frustum layout of `(M, D, HW)` depth and `(M, HW, C)` features, checked.
+fn frustum_shape(depth: &[usize], feat: &[usize]) -> PyResult<FrustumShape> {
+    if depth.len() != 3 || feat.len() != 3 || depth[0] != feat[0] || depth[2] != feat[1] {
+        return Err(invalid(format!(
+            "arguments 'depth', 'feat': expected shapes (M, D, HW) and (M, HW, C), got \
+             {depth:?} and {feat:?}"
+        )));
+    }
+    Ok(FrustumShape {
+        images: depth[0],
+        bins: depth[1],
+        pixels: depth[2],
+        channels: feat[2],
+    })
+}
+
+/// Sorts frustum points by voxel (`-1`: outside) into runs of one voxel each.
+#[pyfunction]
+fn frustum_pool_plan<'py>(
+    py: Python<'py>,
+    point_voxel: PyReadonlyArrayDyn<'py, i64>,
+    n_voxels: usize,
+) -> PyResult<PoolPlanResult> {
+    let v = slice_of("point_voxel", &point_voxel)?;
+    let p = detached(py, || pool_core::plan(v, n_voxels))?;
+    Ok(PoolPlanResult {
+        order: array(py, &[p.order.len()], p.order)?,
+        starts: array(py, &[p.starts.len()], p.starts)?,
+        voxels: array(py, &[p.voxels.len()], p.voxels)?,
+    })
+}
+
+fn pool_forward_typed<'py, T: PoolFloat + Element>(
+    py: Python<'py>,
+    depth: &PyReadonlyArrayDyn<'py, T>,
+    feat: &PyReadonlyArrayDyn<'py, T>,
+    plan: PlanView<'_>,
+    n_voxels: usize,
+    batches: usize,
+) -> PyResult<Py<PyAny>> {
+    let shape = frustum_shape(depth.shape(), feat.shape())?;
+    let (d, f) = (slice_of("depth", depth)?, slice_of("feat", feat)?);
+    let out = detached(py, || {
+        pool_core::forward(d, f, shape, plan, n_voxels, batches)
+    })?;
+    let cells = n_voxels / batches.max(1);
+    Ok(array(py, &[batches, shape.channels, cells], out)?.into_any())
+}
+
+/// `(batches, C, n_voxels / batches)`: the sum over each voxel's frustum points of
+/// depth × feature, channel-first.
+#[pyfunction]
+#[allow(clippy::too_many_arguments)]
+fn frustum_pool<'py>(
+    py: Python<'py>,
+    depth: Floats<'py>,
+    feat: Floats<'py>,
+    order: PyReadonlyArrayDyn<'py, i64>,
+    starts: PyReadonlyArrayDyn<'py, i64>,
+    voxels: PyReadonlyArrayDyn<'py, i64>,
+    n_voxels: usize,
+    batches: usize,
+) -> PyResult<Py<PyAny>> {
+    let plan = PlanView {
+        order: slice_of("order", &order)?,
+        starts: slice_of("starts", &starts)?,
+        voxels: slice_of("voxels", &voxels)?,
+    };
+    match (&depth, &feat) {
+        (Floats::F32(d), Floats::F32(f)) => pool_forward_typed(py, d, f, plan, n_voxels, batches),
+        (Floats::F64(d), Floats::F64(f)) => pool_forward_typed(py, d, f, plan, n_voxels, batches),
+        _ => Err(invalid(
+            "arguments 'depth', 'feat': must have the same dtype".into(),
+        )),
+    }
+}
+
+fn pool_backward_typed<'py, T: PoolFloat + Element>(
+    py: Python<'py>,
+    grad: &PyReadonlyArrayDyn<'py, T>,
+    depth: &PyReadonlyArrayDyn<'py, T>,
+    feat: &PyReadonlyArrayDyn<'py, T>,
+    point_voxel: &[i64],
+) -> PyResult<PoolGradResult> {
+    let shape = frustum_shape(depth.shape(), feat.shape())?;
+    let batches = grad.shape().first().copied().unwrap_or(0);
+    let (g, d, f) = (
+        slice_of("grad", grad)?,
+        slice_of("depth", depth)?,
+        slice_of("feat", feat)?,
+    );
+    let (gd, gf) = detached(py, || {
+        pool_core::backward(g, d, f, shape, point_voxel, batches)
+    })?;
+    Ok(PoolGradResult {
+        depth: array(py, depth.shape(), gd)?.into_any(),
+        feat: array(py, feat.shape(), gf)?.into_any(),
+    })
+}
+
+/// The gradients of [`frustum_pool`] for the `(batches, C, cells)` output gradient `grad`.
+#[pyfunction]
+fn frustum_pool_backward<'py>(
+    py: Python<'py>,
+    grad: Floats<'py>,
+    depth: Floats<'py>,
+    feat: Floats<'py>,
+    point_voxel: PyReadonlyArrayDyn<'py, i64>,
+) -> PyResult<PoolGradResult> {
+    let v = slice_of("point_voxel", &point_voxel)?;
+    match (&grad, &depth, &feat) {
+        (Floats::F32(g), Floats::F32(d), Floats::F32(f)) => pool_backward_typed(py, g, d, f, v),
+        (Floats::F64(g), Floats::F64(d), Floats::F64(f)) => pool_backward_typed(py, g, d, f, v),
+        _ => Err(invalid(
+            "arguments 'grad', 'depth', 'feat': must have the same dtype".into(),
+        )),
+    }
+}
+
 /// Address of the buffer a kernel would read from `arr` (tests check it is the
 /// caller's memory, i.e. that no copy was made on the way in).
 #[pyfunction]
@@ -461,17 +776,25 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
         m.py().get_type::<RequestTooLargeError>(),
     )?;
     m.add_class::<VoxelizeResult>()?;
+    m.add_class::<PyVoxelizer>()?;
     m.add_class::<KnnResult>()?;
     m.add_class::<RaySamplesResult>()?;
     m.add_class::<RaycastResult>()?;
     m.add_class::<ArgsortResult>()?;
     m.add_class::<KernelMapResult>()?;
+    m.add_class::<LovaszResult>()?;
+    m.add_class::<PoolPlanResult>()?;
+    m.add_class::<PoolGradResult>()?;
     m.add_function(wrap_pyfunction!(voxelize, m)?)?;
     m.add_function(wrap_pyfunction!(knn_radius, m)?)?;
     m.add_function(wrap_pyfunction!(ray_samples, m)?)?;
     m.add_function(wrap_pyfunction!(raycast, m)?)?;
     m.add_function(wrap_pyfunction!(argsort_descending, m)?)?;
     m.add_function(wrap_pyfunction!(sparse_kernel_map, m)?)?;
+    m.add_function(wrap_pyfunction!(lovasz_weights, m)?)?;
+    m.add_function(wrap_pyfunction!(frustum_pool_plan, m)?)?;
+    m.add_function(wrap_pyfunction!(frustum_pool, m)?)?;
+    m.add_function(wrap_pyfunction!(frustum_pool_backward, m)?)?;
     m.add_function(wrap_pyfunction!(buffer_address, m)?)?;
     m.add_function(wrap_pyfunction!(num_threads, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;

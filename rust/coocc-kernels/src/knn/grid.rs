@@ -15,7 +15,8 @@ use super::{
 };
 use crate::alloc::{advised_vec, collect_advised};
 use crate::error::{KernelError, Result};
-use crate::output::SharedMut;
+use crate::output::{assume_written, uninit_slots, SharedMut};
+use crate::par;
 use crate::sort::{argsort_keys, sort_keys, Sorted};
 
 /// Relative slack when pruning by bounds, covering f32 rounding of distances.
@@ -77,42 +78,40 @@ struct Grid<'a> {
     at_centres: bool,
 }
 
-/// Per-axis minimum and maximum of the points, in f64.
-fn bounds(points: &[[f32; 3]]) -> ([f64; 3], [f64; 3]) {
-    points
-        .par_iter()
-        .fold(
-            || ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]),
-            |(mut lo, mut hi), p| {
-                // Plain comparisons: inputs are finite, so min/max need no NaN handling.
-                for a in 0..3 {
-                    let v = p[a] as f64;
-                    if v < lo[a] {
-                        lo[a] = v;
-                    }
-                    if v > hi[a] {
-                        hi[a] = v;
-                    }
-                }
-                (lo, hi)
-            },
-        )
-        .reduce(
-            || ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]),
-            |(l1, h1), (l2, h2)| {
-                (
-                    std::array::from_fn(|a| l1[a].min(l2[a])),
-                    std::array::from_fn(|a| h1[a].max(h2[a])),
-                )
-            },
-        )
+/// `key(i)` for every `i < n`, and from the same pass whether the keys are
+/// non-decreasing and whether every flag `key(i).1` is set.
+fn keys_of(n: usize, key: impl Fn(usize) -> (u64, bool) + Sync) -> (Vec<u64>, bool, bool) {
+    const CHUNK: usize = 4096;
+    let mut keys: Vec<u64> = advised_vec(n);
+    let mut parts: Vec<(bool, bool, u64, u64)> = Vec::new();
+    uninit_slots(&mut keys, n)
+        .par_chunks_mut(CHUNK)
+        .enumerate()
+        .with_min_len(par::min_len(n, 1))
+        .map(|(ci, out)| {
+            let (mut flags, mut sorted, mut prev) = (true, true, 0u64);
+            for (j, slot) in out.iter_mut().enumerate() {
+                let (k, flag) = key(ci * CHUNK + j);
+                flags &= flag;
+                sorted &= prev <= k;
+                prev = k;
+                slot.write(k);
+            }
+            (flags, sorted, key(ci * CHUNK).0, prev)
+        })
+        .collect_into_vec(&mut parts);
+    // SAFETY: the chunks cover all `n` slots.
+    unsafe { assume_written(&mut keys, n) };
+    let flags = parts.iter().all(|p| p.0);
+    let sorted = parts.iter().all(|p| p.1) && parts.windows(2).all(|w| w[0].3 <= w[1].2);
+    (keys, sorted, flags)
 }
 
 impl<'a> Grid<'a> {
     /// `pad` empty cells are added around the refs' box, so that queries inside it can
     /// visit every offset without bounds checks.
     fn build(p: &Problem<'a>, cell: f64, batches: u64, pad: i64) -> Result<Self> {
-        let (lo, hi) = bounds(p.refs);
+        let (lo, hi) = p.ref_bounds;
         // Refs on integer coordinates sit at cell centres when cell == 1.
         let margin = cell / 2.0 + pad as f64 * cell;
         let origin = [lo[0] - margin, lo[1] - margin, lo[2] - margin];
@@ -132,28 +131,17 @@ impl<'a> Grid<'a> {
                     format!("the refs span {dims:?} cells of size {cell}; use the kdtree backend"),
                 )
             })?;
-        // Cell keys, and (in the same pass) whether every ref sits on its cell's centre.
-        const CHUNK: usize = 4096;
-        let mut keys: Vec<u64> = advised_vec(p.refs.len());
-        // SAFETY: every slot is written by the chunks below before it is read.
-        unsafe { keys.set_len(p.refs.len()) };
-        let at_centres = keys
-            .par_chunks_mut(CHUNK)
-            .zip(p.refs.par_chunks(CHUNK))
-            .enumerate()
-            .map(|(ci, (out, refs))| {
-                let mut centred = true;
-                for (j, (k, r)) in out.iter_mut().zip(refs).enumerate() {
-                    let b = p.ref_batch.map_or(0, |b| b[ci * CHUNK + j] as u64);
-                    let t = [0, 1, 2].map(|a| (r[a] as f64 - origin[a]) * inv_cell);
-                    let c = t.map(|v| v.floor());
-                    centred &= (0..3).all(|a| t[a] - c[a] == 0.5);
-                    *k = key_of(b, c.map(|v| v as i64 as u64), &dims);
-                }
-                centred
-            })
-            .reduce(|| true, |a, b| a && b);
-        let (points, index, sorted_keys) = if is_sorted(&keys) {
+        // Cell keys, and from the same pass whether they are sorted and whether every ref
+        // sits on its cell's centre.
+        let (keys, sorted, at_centres) = keys_of(p.refs.len(), |i| {
+            let r = &p.refs[i];
+            let b = p.ref_batch.map_or(0, |b| b[i] as u64);
+            let t = [0, 1, 2].map(|a| (r[a] as f64 - origin[a]) * inv_cell);
+            let c = t.map(|v| v.floor());
+            let centred = (0..3).all(|a| t[a] - c[a] == 0.5);
+            (key_of(b, c.map(|v| v as i64 as u64), &dims), centred)
+        });
+        let (points, index, sorted_keys) = if sorted {
             (Cow::Borrowed(p.refs), None, keys)
         } else {
             let Sorted {
@@ -206,7 +194,7 @@ fn dense_starts(sorted_keys: &[u64], key_bound: usize) -> Vec<u32> {
     sorted_keys
         .par_iter()
         .enumerate()
-        .with_min_len(4096)
+        .with_min_len(par::min_len(n, 4096))
         .for_each(|(pos, &k)| {
             let from = if pos == 0 {
                 0
@@ -222,7 +210,7 @@ fn dense_starts(sorted_keys: &[u64], key_bound: usize) -> Vec<u32> {
     // SAFETY: the tail [last, key_bound] is written only here.
     (last..key_bound + 1)
         .into_par_iter()
-        .with_min_len(1 << 16)
+        .with_min_len(par::min_len(key_bound + 1 - last, 1 << 16))
         .for_each(|key| unsafe { out.write(key, n as u32) });
     // SAFETY: every slot 0..=key_bound was written exactly once above.
     unsafe { start.set_len(key_bound + 1) };
@@ -299,12 +287,6 @@ fn max_offset(offsets: &[([i64; 3], f64)]) -> i64 {
         .flat_map(|(o, _)| o.iter().map(|v| v.abs()))
         .max()
         .unwrap_or(0)
-}
-
-/// Whether the keys are already in non-decreasing order (the common case: voxel
-/// coordinates come out of `nonzero` or `voxelize` sorted).
-fn is_sorted(keys: &[u64]) -> bool {
-    keys.par_windows(2).with_min_len(4096).all(|w| w[0] <= w[1])
 }
 
 /// Grid search; `cell_size` defaults to `radius / 2` and must be at least `radius / 8`.
@@ -405,14 +387,15 @@ fn scan<T: CellTable>(
         }
     };
 
-    // Visit queries in cell order so that neighbouring queries share cache lines.
-    let query_cells: Vec<u64> = collect_advised(p.queries.par_iter().enumerate().map(|(q, x)| {
+    // Visit queries in cell order so that neighbouring queries share cache lines (the
+    // common case, voxel coordinates from `nonzero` or `voxelize`, is that order).
+    let (query_cells, sorted, _) = keys_of(p.queries.len(), |q| {
         let b = p.query_batch.map_or(0, |b| b[q] as u64).min(batches);
-        let c = cell_of(x, &grid.origin, grid.inv_cell);
+        let c = cell_of(&p.queries[q], &grid.origin, grid.inv_cell);
         let cc = [0, 1, 2].map(|a| c[a].clamp(0, grid.dims[a] - 1) as u64);
-        key_of(b, cc, &grid.dims)
-    }));
-    if is_sorted(&query_cells) {
+        (key_of(b, cc, &grid.dims), true)
+    });
+    if sorted {
         drop(query_cells);
         return for_each_query(p.queries.len(), p.k, p.radius, run);
     }
@@ -490,6 +473,36 @@ mod tests {
             assert_eq!(&out.indices[3..6], &[1, 4, 7], "{backend:?}");
             assert_eq!(&out.distances[3..6], &[1.0, 1.0, 1.0]);
             assert_eq!(&out.indices[6..], &[-1, -1, -1]);
+        }
+    }
+
+    #[test]
+    fn large_inputs_in_any_order_and_thread_count_match_the_kdtree() {
+        // Big enough that every pass splits, sorted (the pipeline's order) and not.
+        let mut refs = points(80_000, 60.0, true, 3);
+        let queries = points(20_000, 60.0, true, 4);
+        let mut rows: Vec<[f32; 3]> = refs.chunks(3).map(|c| [c[0], c[1], c[2]]).collect();
+        rows.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        let sorted: Vec<f32> = rows.concat();
+        for refs in [std::mem::take(&mut refs), sorted] {
+            let p = problem(&queries, &refs, None, None, 2, 2.0).unwrap();
+            let expect = super::super::kdtree::search(&p);
+            for threads in [1, 3] {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap();
+                let got = pool.install(|| {
+                    knn_radius(
+                        &queries,
+                        &refs,
+                        None,
+                        None,
+                        &KnnParams::new(2, 2.0, Backend::Grid),
+                    )
+                });
+                assert_eq!(got.unwrap(), expect, "threads={threads}");
+            }
         }
     }
 

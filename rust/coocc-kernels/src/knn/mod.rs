@@ -15,6 +15,7 @@ use rayon::prelude::*;
 use crate::alloc::filled;
 use crate::error::{require_finite, require_rows, KernelError, Result};
 use crate::output::SharedMut;
+use crate::par;
 
 /// Which search structure to use. All give identical results.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -46,6 +47,12 @@ pub struct Problem<'a> {
     pub ref_batch: Option<&'a [i64]>,
     pub k: usize,
     pub radius: f32,
+    /// What the read that validated the inputs also found: the number of batch
+    /// elements, the refs' per-axis bounds, and whether every coordinate of both is
+    /// within 1e-3 of an integer.
+    pub(crate) batches: usize,
+    pub(crate) ref_bounds: ([f64; 3], [f64; 3]),
+    pub(crate) near_integer: bool,
 }
 
 /// The one definition of distance: f32, summed in x, y, z order, then sqrt.
@@ -263,33 +270,88 @@ impl BatchGroups {
 
 fn as_points<'a>(name: &'static str, flat: &'a [f32]) -> Result<&'a [[f32; 3]]> {
     let n = require_rows(name, flat.len(), 3)?;
-    require_finite(name, flat)?;
     // SAFETY: [f32; 3] has the layout of three consecutive f32 and alignment of f32.
     Ok(unsafe { std::slice::from_raw_parts(flat.as_ptr() as *const [f32; 3], n) })
 }
 
-fn check_batch(name: &'static str, ids: Option<&[i64]>, n: usize) -> Result<()> {
-    if let Some(b) = ids {
-        if b.len() != n {
-            return Err(KernelError::invalid(
-                name,
-                format!("length {} does not match the {n} points", b.len()),
-            ));
-        }
-        if let Some(bad) = b.par_iter().find_first(|&&v| v < 0) {
-            return Err(KernelError::invalid(
-                name,
-                format!("ids must be >= 0, got {bad}"),
-            ));
+/// Everything the search needs to know about a point array, from one read of it.
+#[derive(Debug, Clone, Copy)]
+struct PointStats {
+    finite: bool,
+    near_integer: bool,
+    lo: [f64; 3],
+    hi: [f64; 3],
+}
+
+impl PointStats {
+    const EMPTY: Self = Self {
+        finite: true,
+        near_integer: true,
+        lo: [f64::INFINITY; 3],
+        hi: [f64::NEG_INFINITY; 3],
+    };
+
+    fn merge(self, o: Self) -> Self {
+        Self {
+            finite: self.finite & o.finite,
+            near_integer: self.near_integer & o.near_integer,
+            lo: std::array::from_fn(|a| self.lo[a].min(o.lo[a])),
+            hi: std::array::from_fn(|a| self.hi[a].max(o.hi[a])),
         }
     }
-    Ok(())
+}
+
+/// Finiteness, integrality and bounds of `points` in one pass: they were three passes
+/// (three parallel regions) over the same memory.
+fn point_stats(points: &[[f32; 3]]) -> PointStats {
+    points
+        .par_chunks(1 << 12)
+        .with_min_len(par::min_len(points.len(), 1))
+        .map(|c| {
+            c.iter().fold(PointStats::EMPTY, |mut s, p| {
+                for (a, &v) in p.iter().enumerate() {
+                    // `&=` rather than `&&` keeps the loop free of branches.
+                    s.finite &= v.is_finite();
+                    s.near_integer &= (v - v.round_ties_even()).abs() <= 1e-3;
+                    s.lo[a] = s.lo[a].min(v as f64);
+                    s.hi[a] = s.hi[a].max(v as f64);
+                }
+                s
+            })
+        })
+        .reduce(|| PointStats::EMPTY, PointStats::merge)
+}
+
+/// Checks batch ids and returns their maximum (−1 without ids), in one pass.
+fn check_batch(name: &'static str, ids: Option<&[i64]>, n: usize) -> Result<i64> {
+    let Some(b) = ids else { return Ok(-1) };
+    if b.len() != n {
+        return Err(KernelError::invalid(
+            name,
+            format!("length {} does not match the {n} points", b.len()),
+        ));
+    }
+    let (lo, hi) = b
+        .par_chunks(1 << 14)
+        .with_min_len(par::min_len(n, 1))
+        .map(|c| {
+            c.iter()
+                .fold((0i64, -1i64), |(l, h), &v| (l.min(v), h.max(v)))
+        })
+        .reduce(|| (0, -1), |x, y| (x.0.min(y.0), x.1.max(y.1)));
+    if lo < 0 {
+        let bad = b.iter().find(|&&v| v < 0).copied().unwrap_or(lo);
+        return Err(KernelError::invalid(
+            name,
+            format!("ids must be >= 0, got {bad}"),
+        ));
+    }
+    Ok(hi)
 }
 
 /// Number of batch elements implied by the ids (max + 1 over both arrays).
 pub(crate) fn num_batches(p: &Problem) -> usize {
-    let m = |b: Option<&[i64]>| b.and_then(|b| b.par_iter().copied().max()).unwrap_or(0);
-    (m(p.query_batch).max(m(p.ref_batch)) + 1) as usize
+    p.batches
 }
 
 /// Checks the arguments of [`knn_radius`] and views the flat coordinates as points.
@@ -312,6 +374,13 @@ pub fn problem<'a>(
     }
     let queries = as_points("queries", queries)?;
     let refs = as_points("refs", refs)?;
+    let (q, r) = rayon::join(|| point_stats(queries), || point_stats(refs));
+    if !q.finite {
+        require_finite("queries", queries.as_flattened())?;
+    }
+    if !r.finite {
+        require_finite("refs", refs.as_flattened())?;
+    }
     if refs.len() >= u32::MAX as usize {
         return Err(KernelError::too_large("refs", "more than 2^32 - 1 refs"));
     }
@@ -330,8 +399,8 @@ pub fn problem<'a>(
         }
         _ => {}
     }
-    check_batch("query_batch", query_batch, queries.len())?;
-    check_batch("ref_batch", ref_batch, refs.len())?;
+    let max_query_batch = check_batch("query_batch", query_batch, queries.len())?;
+    let max_ref_batch = check_batch("ref_batch", ref_batch, refs.len())?;
     Ok(Problem {
         queries,
         refs,
@@ -339,15 +408,9 @@ pub fn problem<'a>(
         ref_batch,
         k,
         radius,
-    })
-}
-
-/// Whether every coordinate is within 1e-3 of an integer (voxel coordinates).
-fn near_integer(points: &[[f32; 3]]) -> bool {
-    points.par_chunks(1 << 12).all(|c| {
-        c.iter().flatten().fold(true, |acc, v| {
-            acc & ((v - v.round_ties_even()).abs() <= 1e-3)
-        })
+        batches: (max_query_batch.max(max_ref_batch).max(0) + 1) as usize,
+        ref_bounds: (r.lo, r.hi),
+        near_integer: q.near_integer && r.near_integer,
     })
 }
 
@@ -380,6 +443,16 @@ pub fn knn_radius(
     ref_batch: Option<&[i64]>,
     params: &KnnParams,
 ) -> Result<Neighbours> {
+    par::in_pool(|| knn_radius_in_pool(queries, refs, query_batch, ref_batch, params))
+}
+
+fn knn_radius_in_pool(
+    queries: &[f32],
+    refs: &[f32],
+    query_batch: Option<&[i64]>,
+    ref_batch: Option<&[i64]>,
+    params: &KnnParams,
+) -> Result<Neighbours> {
     let KnnParams {
         k,
         radius,
@@ -389,7 +462,7 @@ pub fn knn_radius(
     let p = problem(queries, refs, query_batch, ref_batch, k, radius)?;
     let backend = match backend {
         Backend::Auto => {
-            if radius <= 8.0 && near_integer(p.refs) && near_integer(p.queries) {
+            if radius <= 8.0 && p.near_integer {
                 Backend::Grid
             } else {
                 Backend::KdTree
