@@ -9,7 +9,7 @@ export PATH := $(abspath $(VENV))/bin:$(PATH)
 DEV_STAMP := $(VENV)/.dev-installed
 BENCH_STAMP := $(VENV)/.bench-installed
 
-.PHONY: all venv native test test-slow bench bench-model bench-gpu bench-rust lint format demo clean
+.PHONY: all venv native test test-slow bench bench-model bench-step bench-gpu bench-rust profile lint format demo clean
 
 all: native
 
@@ -40,6 +40,16 @@ bench: native $(BENCH_STAMP)
 
 bench-model: native
 	$(PY) -m benchmarks.model --json bench-results/model.json
+
+# The demo's training step: glibc defaults vs coocc's malloc tunables, idle vs one competing
+# process (BASELINE=dir adds an earlier build's python/ folder side by side).
+bench-step: native
+	$(PY) -m benchmarks.step --json bench-results/step.json $(if $(BASELINE),--baseline $(BASELINE))
+
+# One profiled training step of the demo config and of tiny-synth (docs/results/profile.md).
+profile: native
+	$(PY) -m benchmarks.profile --config configs/demo.toml --config tiny-synth \
+	  --md bench-results/profile.md
 
 # On a CUDA machine: the gpu-marked parity tests, then inference latency and peak memory.
 bench-gpu: native

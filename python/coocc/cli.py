@@ -90,6 +90,15 @@ def main(debug: bool) -> None:
     """coocc: multi-modal (LiDAR + camera) 3D semantic occupancy prediction."""
 
 
+def entry() -> None:
+    """The ``coocc`` command: :func:`main` in a process with coocc's malloc tunables
+    (:mod:`coocc.runtime`; re-executed once, before torch is imported)."""
+    from coocc.runtime import reexec_with_tuned_malloc
+
+    reexec_with_tuned_malloc()
+    main()
+
+
 @main.command()
 @click.option(
     "--preset",

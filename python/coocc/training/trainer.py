@@ -50,6 +50,7 @@ from coocc.data.labels import IGNORE
 from coocc.distributed import DistInfo, all_sum, any_rank, setup
 from coocc.evaluation import score_model
 from coocc.models.coocc import CoOcc
+from coocc.runtime import intra_op_threads
 from coocc.training import checkpoint as ckpt
 from coocc.training.run_dir import JsonlLog, RunDirInUseError, RunDirLock
 from coocc.training.sampler import ResumableSampler
@@ -330,12 +331,16 @@ class Trainer:
             rank=self.info.rank,
             seed=self.cfg.train.seed,
         )
+        workers = self.cfg.data.workers
+        if workers and self.info.device.type == "cpu":
+            # Each worker runs one torch thread; the step gets the cores that are left.
+            torch.set_num_threads(intra_op_threads(workers))
         self.loader = DataLoader(
             self.train_ds,
             batch_size=self.micro_batch,
             sampler=self.sampler,
             collate_fn=collate,
-            num_workers=self.cfg.data.workers,
+            num_workers=workers,
             # Its own generator, so building an iterator never draws from the global RNG.
             generator=torch.Generator().manual_seed(self.cfg.train.seed),
         )
