@@ -175,9 +175,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--md", type=Path, help="also write the tables (markdown) here")
     args = parser.parse_args(argv)
     # Profile the process the ``coocc`` command runs in (COOCC_MALLOC=system: glibc's).
-    from coocc.runtime import reexec_with_tuned_malloc
-
-    reexec_with_tuned_malloc()
+    try:
+        from coocc.runtime import reexec_with_tuned_malloc
+    except ImportError:  # an earlier coocc on PYTHONPATH, profiled as it ran
+        pass
+    else:
+        reexec_with_tuned_malloc()
     ensure_demo_data(DEMO_DATA)
     results = [profile_config(c, args.steps) for c in args.config or ["configs/demo.toml"]]
     text = markdown(results)

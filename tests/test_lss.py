@@ -64,3 +64,31 @@ def test_view_transform_shapes_and_gradients():
     assert feats.grad.abs().sum() > 0
     for name, p in lss.named_parameters():
         assert p.grad is not None, name
+
+
+def test_a_fixed_rig_reuses_its_pooling_plan_and_a_new_one_replans():
+    k, t = nuscenes_like_rig(2)
+    lss = LSSViewTransform(
+        in_channels=8,
+        channels=4,
+        depth_bins=(2.0, 30.0, 2.0),
+        stride=16,
+        voxel_size=1.0,
+        pc_range=(-30.0, -30.0, -3.0, 30.0, 30.0, 3.0),
+    ).eval()
+    feats = torch.randn(1, 2, 8, 4, 6)
+    ki, ti = torch.from_numpy(k)[None], torch.from_numpy(t)[None]
+    post = torch.eye(3).expand(1, 2, 3, 3) * torch.tensor([0.05, 0.05, 1.0])[:, None]
+    with torch.no_grad():
+        first, _ = lss(feats, ki, post, ti)
+        plan = lss._last_plan[2]
+        again, _ = lss(feats, ki, post.clone(), ti)
+        assert lss._last_plan[2] is plan and torch.equal(first, again)
+        moved = post.clone()
+        moved[..., 0, 2] = 10.0  # a crop: other pixels, other voxels
+        shifted, _ = lss(feats, ki, moved, ti)
+        assert lss._last_plan[2] is not plan and not torch.equal(first, shifted)
+        pts = frustum_points(ki, moved, ti, (4, 6), 16, depth_values((2.0, 30.0, 2.0), "cpu"))
+        logits, context = lss.depthnet(feats.flatten(0, 1))
+        want = splat(logits.softmax(1), context, pts, 1.0, lss.pc_range)
+        torch.testing.assert_close(shifted, want)

@@ -19,7 +19,7 @@ from torch import nn
 from torchvision.ops import DeformConv2d
 
 from coocc.config import ConfigError, depth_bin_count
-from coocc.ops.pool import frustum_pool, frustum_pool_plan
+from coocc.ops.pool import PoolPlan, frustum_pool, frustum_pool_plan
 from coocc.ops.voxelize import grid_shape
 
 
@@ -76,6 +76,28 @@ def frustum_voxels(
     return flat.masked_fill_(~inside, -1).reshape(-1), dims
 
 
+def frustum_plan(
+    points: torch.Tensor, voxel_size: float, pc_range: tuple[float, ...]
+) -> tuple[PoolPlan[torch.Tensor], tuple[int, int, int]]:
+    """(B, N, D, Hf, Wf, 3) frustum points → their pooling plan into B (X, Y, Z) grids."""
+    b = points.shape[0]
+    point_voxel, dims = frustum_voxels(points, voxel_size, pc_range)
+    return frustum_pool_plan(point_voxel, b * dims[0] * dims[1] * dims[2]), dims
+
+
+def pool_volume(
+    prob: torch.Tensor,
+    context: torch.Tensor,
+    plan: PoolPlan[torch.Tensor],
+    dims: tuple[int, int, int],
+) -> torch.Tensor:
+    """prob (B·N, D, Hf, Wf) × context (B·N, C, Hf, Wf) summed into the (B, C, X, Y, Z)
+    volume by ``plan``, without forming the (points × C) products."""
+    b = plan.n_voxels // (dims[0] * dims[1] * dims[2])
+    pooled = frustum_pool(prob, context.permute(0, 2, 3, 1), plan, batch_size=b)
+    return pooled.view(b, -1, *dims)
+
+
 def splat(
     prob: torch.Tensor,
     context: torch.Tensor,
@@ -85,13 +107,9 @@ def splat(
 ) -> torch.Tensor:
     """Sum-pools the lifted frustum into a (B, C, X, Y, Z) volume: frustum point
     (b, n, d, h, w) at ``points`` (B, N, D, Hf, Wf, 3) carries prob (B·N, D, Hf, Wf) ×
-    context (B·N, C, Hf, Wf); points outside the range are dropped. The (points × C)
-    products are never formed (:func:`coocc.ops.frustum_pool`)."""
-    b = points.shape[0]
-    point_voxel, dims = frustum_voxels(points, voxel_size, pc_range)
-    plan = frustum_pool_plan(point_voxel, b * dims[0] * dims[1] * dims[2])
-    pooled = frustum_pool(prob, context.permute(0, 2, 3, 1), plan, batch_size=b)
-    return pooled.view(b, -1, *dims)
+    context (B·N, C, Hf, Wf); points outside the range are dropped."""
+    plan, dims = frustum_plan(points, voxel_size, pc_range)
+    return pool_volume(prob, context, plan, dims)
 
 
 class DepthNet(nn.Module):
@@ -294,6 +312,15 @@ class LSSViewTransform(nn.Module):
         super().__init__()
         self.depth_bins, self.stride = depth_bins, stride
         self.voxel_size, self.pc_range = voxel_size, pc_range
+        self._last_plan: (
+            tuple[
+                tuple[int, int],
+                tuple[torch.Tensor, ...],
+                PoolPlan[torch.Tensor],
+                tuple[int, int, int],
+            ]
+            | None
+        ) = None
         d = depth_bin_count(depth_bins)
         self.depthnet: DepthNet | BEVDepthNet
         if depthnet == "simple":
@@ -317,7 +344,32 @@ class LSSViewTransform(nn.Module):
             logits, context = self.depthnet(feats.flatten(0, 1), cams.flatten(0, 1))
         else:
             logits, context = self.depthnet(feats.flatten(0, 1))
-        depths = depth_values(self.depth_bins, feats.device)
-        pts = frustum_points(intrinsics, post, cam_to_lidar, (hf, wf), self.stride, depths)
-        volume = splat(logits.softmax(dim=1), context, pts, self.voxel_size, self.pc_range)
+        plan, dims = self._plan(intrinsics, post, cam_to_lidar, (hf, wf))
+        volume = pool_volume(logits.softmax(dim=1), context, plan, dims)
         return volume, logits.view(b, n, *logits.shape[1:])
+
+    def _plan(
+        self,
+        intrinsics: torch.Tensor,
+        post: torch.Tensor,
+        cam_to_lidar: torch.Tensor,
+        feature_hw: tuple[int, int],
+    ) -> tuple[PoolPlan[torch.Tensor], tuple[int, int, int]]:
+        """The pooling plan of this rig; the last one is kept, so a fixed rig (evaluation,
+        a video without augmentation) computes its float64 geometry and sort once."""
+        rig = (intrinsics, post, cam_to_lidar)
+        last = self._last_plan
+        if (
+            last is not None
+            and last[0] == feature_hw
+            and all(
+                a.shape == r.shape and a.device == r.device and torch.equal(a, r)
+                for a, r in zip(last[1], rig, strict=True)
+            )
+        ):
+            return last[2], last[3]
+        depths = depth_values(self.depth_bins, intrinsics.device)
+        pts = frustum_points(intrinsics, post, cam_to_lidar, feature_hw, self.stride, depths)
+        plan, dims = frustum_plan(pts, self.voxel_size, self.pc_range)
+        self._last_plan = (feature_hw, tuple(r.detach().clone() for r in rig), plan, dims)
+        return plan, dims
