@@ -37,6 +37,7 @@ test-slow: native
 
 bench: native $(BENCH_STAMP)
 	$(PY) -m benchmarks.kernels --json bench-results/kernels.json
+	$(PY) -m benchmarks.step --json bench-results/step.json $(if $(BASELINE),--baseline $(BASELINE))
 
 bench-model: native
 	$(PY) -m benchmarks.model --json bench-results/model.json
