@@ -4,7 +4,8 @@ import torch
 import torch.nn.functional as F
 
 from coocc.data.labels import IGNORE
-from coocc.models.decoder import OccupancyDecoder, children_ce, upsample_nearest
+from coocc.losses import children_ce
+from coocc.models.decoder import OccupancyDecoder, upsample_nearest
 
 
 def test_cascade_refines_only_the_chosen_voxels():

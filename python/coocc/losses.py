@@ -219,20 +219,50 @@ def block_mode_target(target: torch.Tensor, ratio: int) -> torch.Tensor:
     if t.numel() and (int(t.min()) < 0 or int(t.max()) > IGNORE):
         raise ValueError(f"argument 'target': labels must be in 0..{IGNORE}")
     x, y, z = (n // ratio for n in dims)
-    blocks = (
-        t.reshape(b, x, ratio, y, ratio, z, ratio)
-        .permute(0, 1, 3, 5, 2, 4, 6)
-        .reshape(-1, ratio**3)
-    )
-    # Per-block label counts; ignored children go to a spare last column that never wins.
-    # At least labels 0 and 1 get a column, so ``labelled`` below is never empty.
+    # Ignored children go to the spare last column, which never wins. At least labels 0
+    # and 1 get a column, so ``labelled`` below is never empty.
     n_labels = max(int(torch.where(t == IGNORE, 0, t).max()) + 1 if t.numel() else 0, 2)
-    idx = torch.where(blocks == IGNORE, n_labels, blocks)
-    counts = torch.zeros(blocks.shape[0], n_labels + 1, dtype=torch.int32, device=t.device)
-    counts.scatter_add_(1, idx, torch.ones_like(idx, dtype=torch.int32))
+    counts = _block_label_counts(t, ratio, n_labels, torch.int32)
     labelled = counts[:, 1:n_labels]
     # argmax returns the first maximum: the lowest label on ties.
     mode = labelled.argmax(dim=1) + 1
     fallback = torch.where(counts[:, 0] > 0, 0, IGNORE)
     out = torch.where(labelled.sum(dim=1) > 0, mode, fallback)
     return out.reshape(b, x, y, z).to(target.dtype)
+
+
+def _block_label_counts(
+    target: torch.Tensor, ratio: int, n_labels: int, dtype: torch.dtype
+) -> torch.Tensor:
+    """(B, X, Y, Z) labels in 0..n_labels-1 or IGNORE → (B·X/r·Y/r·Z/r, n_labels + 1)
+    counts of each r³ block's child labels, blocks in (b, x, y, z) order; the last column
+    counts the ignored children."""
+    b, *dims = target.shape
+    x, y, z = (n // ratio for n in dims)
+    blocks = (
+        target.reshape(b, x, ratio, y, ratio, z, ratio)
+        .permute(0, 1, 3, 5, 2, 4, 6)
+        .reshape(-1, ratio**3)
+    )
+    idx = torch.where(blocks == IGNORE, n_labels, blocks)
+    counts = torch.zeros(blocks.shape[0], n_labels + 1, dtype=dtype, device=target.device)
+    return counts.scatter_add_(1, idx, torch.ones_like(idx, dtype=dtype))
+
+
+def children_ce(
+    coarse: torch.Tensor, target: torch.Tensor, ratio: int, weight: torch.Tensor | None
+) -> torch.Tensor:
+    """``F.cross_entropy(upsample_nearest(coarse, r), target, weight, ignore_index=IGNORE)``
+    without the upsampled logits: every child scores its parent's log-probabilities, so
+    the sum over children is a sum over parents of their children's label counts.
+
+    Args:
+        coarse: (B, K, X', Y', Z') logits; target: (B, X'·r, Y'·r, Z'·r) labels in 0..K-1
+            or IGNORE; weight: (K,) class weights or None.
+    """
+    k = coarse.shape[1]
+    counts = _block_label_counts(target, ratio, k, coarse.dtype)[:, :k]
+    if weight is not None:
+        counts = counts * weight.to(coarse.dtype)
+    logp = F.log_softmax(coarse.movedim(1, -1).reshape(-1, k), dim=1)
+    return -(counts * logp).sum() / counts.sum()

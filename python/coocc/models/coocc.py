@@ -18,9 +18,9 @@ from torch import nn
 from coocc.config import CoOccConfig
 from coocc.data.batch import Batch
 from coocc.data.labels import IGNORE
-from coocc.losses import block_mode_target, normalise_terms, occupancy_loss
+from coocc.losses import block_mode_target, children_ce, normalise_terms, occupancy_loss
 from coocc.models.camera import CameraBranch, CameraOutputs
-from coocc.models.decoder import OccupancyDecoder, children_ce
+from coocc.models.decoder import OccupancyDecoder
 from coocc.models.fusion import make_fusion
 from coocc.models.lidar import LidarBranch
 from coocc.models.lidar_sparse import SparseLidarBranch

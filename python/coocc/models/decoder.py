@@ -20,29 +20,6 @@ def upsample_nearest(x: torch.Tensor, ratio: int) -> torch.Tensor:
     return spread.reshape(b, c, dims[0] * r, dims[1] * r, dims[2] * r)
 
 
-def children_ce(
-    coarse: torch.Tensor, target: torch.Tensor, ratio: int, weight: torch.Tensor | None
-) -> torch.Tensor:
-    """``F.cross_entropy(upsample_nearest(coarse, r), target, weight, ignore_index=IGNORE)``
-    without the upsampled logits: every child scores its parent's log-probabilities, so
-    the sum over children is a sum over parents of their children's label counts.
-
-    Args:
-        coarse: (B, K, X', Y', Z') logits; target: (B, X'·r, Y'·r, Z'·r) labels in 0..K-1
-            or IGNORE; weight: (K,) class weights or None.
-    """
-    b, k, cx, cy, cz = coarse.shape
-    r = ratio
-    blocks = target.view(b, cx, r, cy, r, cz, r).permute(0, 1, 3, 5, 2, 4, 6).reshape(-1, r**3)
-    labels = torch.where(blocks == IGNORE, k, blocks)  # ignored children: a spare column
-    counts = torch.zeros(blocks.shape[0], k + 1, dtype=coarse.dtype, device=coarse.device)
-    counts = counts.scatter_add_(1, labels, torch.ones_like(labels, dtype=coarse.dtype))[:, :k]
-    if weight is not None:
-        counts = counts * weight.to(coarse.dtype)
-    logp = F.log_softmax(coarse.movedim(1, -1).reshape(-1, k), dim=1)
-    return -(counts * logp).sum() / counts.sum()
-
-
 class OccupancyDecoder(nn.Module):
     """Encoder-decoder on the fused grid, a coarse head there, and cascade refinement: the
     coarse voxels most likely occupied (and, in training, those holding GT occupancy) are

@@ -160,7 +160,10 @@ class _FrustumPool(torch.autograd.Function):
         ctx.plan, ctx.twin = plan, twin
         m, d, h, w = depth.shape
         if twin:
-            rows = _pooling_matrix(depth, plan) @ feat.view(m * h * w, -1)
+            voxel, pixel = _points(depth, plan)
+            matrix = _pooling_matrix(depth, plan, voxel, pixel)
+            ctx.twin_state = (matrix, voxel, pixel)  # backward reuses them
+            rows = matrix @ feat.view(m * h * w, -1)
             return rows.view(batch_size, -1, rows.shape[1]).transpose(1, 2).contiguous()
         raw = _native.frustum_pool(
             depth.detach().view(m, d, h * w).numpy(),
@@ -183,7 +186,7 @@ class _FrustumPool(torch.autograd.Function):
         m, d, h, w = depth.shape
         if ctx.twin:
             rows = grad.transpose(1, 2).reshape(-1, grad.shape[1])
-            return (*_twin_backward(rows, depth, feat, plan), None, None, None)
+            return (*_twin_backward(rows, depth, feat, plan, *ctx.twin_state), None, None, None)
         raw = _native.frustum_pool_backward(
             grad.numpy(),
             depth.detach().view(m, d, h * w).numpy(),
@@ -208,10 +211,12 @@ def _points(depth: torch.Tensor, plan: PoolPlan[torch.Tensor]) -> tuple[torch.Te
     return voxel, pixel
 
 
-def _pooling_matrix(depth: torch.Tensor, plan: PoolPlan[torch.Tensor]) -> torch.Tensor:
-    """The sparse (n_voxels × M·H·W) matrix of the depth weights (duplicates summed)."""
+def _pooling_matrix(
+    depth: torch.Tensor, plan: PoolPlan[torch.Tensor], voxel: torch.Tensor, pixel: torch.Tensor
+) -> torch.Tensor:
+    """The sparse (n_voxels × M·H·W) matrix of the depth weights at the points' (voxel,
+    pixel) of :func:`_points` (duplicates summed)."""
     m, _, h, w = depth.shape
-    voxel, pixel = _points(depth, plan)
     # In range by construction of the plan; opting out explicitly keeps torch quiet.
     with torch.sparse.check_sparse_tensor_invariants(enable=False):  # type: ignore[no-untyped-call]
         matrix = torch.sparse_coo_tensor(
@@ -221,13 +226,19 @@ def _pooling_matrix(depth: torch.Tensor, plan: PoolPlan[torch.Tensor]) -> torch.
 
 
 def _twin_backward(
-    grad: torch.Tensor, depth: torch.Tensor, feat: torch.Tensor, plan: PoolPlan[torch.Tensor]
+    grad: torch.Tensor,
+    depth: torch.Tensor,
+    feat: torch.Tensor,
+    plan: PoolPlan[torch.Tensor],
+    matrix: torch.Tensor,
+    voxel: torch.Tensor,
+    pixel: torch.Tensor,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """(n_voxels, C) gradient rows → the gradients of depth and feat."""
+    """(n_voxels, C) gradient rows → the gradients of depth and feat, from the forward's
+    pooling matrix and point (voxel, pixel) pairs."""
     m, _, h, w = depth.shape
-    grad_feat = (_pooling_matrix(depth, plan).t() @ grad).view_as(feat)
+    grad_feat = (matrix.t() @ grad).view_as(feat)
     rows = feat.view(m * h * w, -1)
-    voxel, pixel = _points(depth, plan)
     grad_depth = torch.zeros(depth.numel(), dtype=depth.dtype, device=depth.device)
     for s in range(0, len(voxel), _TWIN_CHUNK):
         v, p = voxel[s : s + _TWIN_CHUNK], pixel[s : s + _TWIN_CHUNK]

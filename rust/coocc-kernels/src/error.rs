@@ -69,3 +69,31 @@ pub(crate) fn require_rows(name: &'static str, len: usize, width: usize) -> Resu
     }
     Ok(len / width)
 }
+
+/// Checks that `ids` has `n` entries, all >= 0, and returns their maximum (-1 when
+/// empty), in one parallel pass.
+pub(crate) fn require_batch_ids(name: &'static str, ids: &[i64], n: usize) -> Result<i64> {
+    use rayon::prelude::*;
+    if ids.len() != n {
+        return Err(KernelError::invalid(
+            name,
+            format!("length {} does not match the {n} points", ids.len()),
+        ));
+    }
+    let (lo, hi) = ids
+        .par_chunks(1 << 14)
+        .with_min_len(crate::par::min_len(n, 1))
+        .map(|c| {
+            c.iter()
+                .fold((0i64, -1i64), |(l, h), &v| (l.min(v), h.max(v)))
+        })
+        .reduce(|| (0, -1), |x, y| (x.0.min(y.0), x.1.max(y.1)));
+    if lo < 0 {
+        let bad = ids.iter().find(|&&v| v < 0).copied().unwrap_or(lo);
+        return Err(KernelError::invalid(
+            name,
+            format!("ids must be >= 0, got {bad}"),
+        ));
+    }
+    Ok(hi)
+}

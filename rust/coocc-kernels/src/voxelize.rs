@@ -19,7 +19,7 @@ use std::mem::MaybeUninit;
 
 use rayon::prelude::*;
 
-use crate::error::{require_finite, require_rows, KernelError, Result};
+use crate::error::{require_batch_ids, require_finite, require_rows, KernelError, Result};
 use crate::output::{reuse_slots, SharedMut};
 use crate::par;
 use crate::sort::{chunk_len, radix_sort_chunks, scratch_len, sort_keys, Digits, Sorted, SKIP};
@@ -498,30 +498,9 @@ impl Voxelizer {
     }
 }
 
-/// Number of batch elements (max id + 1) of valid ids, in one pass.
+/// Number of batch elements (max id + 1, at least 1) of valid ids.
 fn batch_count(b: &[i64], n: usize) -> Result<u64> {
-    if b.len() != n {
-        return Err(KernelError::invalid(
-            "batch",
-            format!("length {} does not match the {n} points", b.len()),
-        ));
-    }
-    let (lo, hi) = b
-        .par_chunks(1 << 14)
-        .with_min_len(par::min_len(n, 1))
-        .map(|c| {
-            c.iter()
-                .fold((i64::MAX, i64::MIN), |(l, h), &v| (l.min(v), h.max(v)))
-        })
-        .reduce(|| (i64::MAX, i64::MIN), |a, b| (a.0.min(b.0), a.1.max(b.1)));
-    if lo < 0 {
-        let bad = b.iter().find(|&&v| v < 0).copied().unwrap_or(lo);
-        return Err(KernelError::invalid(
-            "batch",
-            format!("ids must be >= 0, got {bad}"),
-        ));
-    }
-    Ok(if n == 0 { 1 } else { hi as u64 + 1 })
+    Ok(require_batch_ids("batch", b, n)?.max(0) as u64 + 1)
 }
 
 /// Passes 1 and 2 for keys below 2^32 (every grid without a large batch): one pass packs

@@ -176,6 +176,32 @@ struct KernelMapResult {
     starts: Py<PyArrayDyn<i64>>,
 }
 
+/// Flat `(N, F)` points, their row width F and the optional `(N,)` batch ids.
+type PointsAndBatch<'a> = (&'a [f32], usize, Option<&'a [i64]>);
+
+/// The `(N, F)` points of a voxelization as a flat slice with its row width, and the
+/// optional `(N,)` batch ids.
+fn points_and_batch<'a>(
+    points: &'a PyReadonlyArrayDyn<'_, f32>,
+    batch: Option<&'a PyReadonlyArrayDyn<'_, i64>>,
+) -> PyResult<PointsAndBatch<'a>> {
+    if points.ndim() != 2 {
+        return Err(invalid(format!(
+            "argument 'points': expected shape (n, f), got {:?}",
+            points.shape()
+        )));
+    }
+    let pts = slice_of("points", points)?;
+    let b = match batch {
+        Some(b) => {
+            require_shape("batch", b, 1, &[])?;
+            Some(slice_of("batch", b)?)
+        }
+        None => None,
+    };
+    Ok((pts, points.shape()[1], b))
+}
+
 /// Voxelize `(N, F)` float32 points.
 #[pyfunction]
 #[pyo3(signature = (points, voxel_size, pc_range, batch=None, max_points=None, max_voxels=None, with_max=false))]
@@ -190,21 +216,7 @@ fn voxelize<'py>(
     max_voxels: Option<usize>,
     with_max: bool,
 ) -> PyResult<VoxelizeResult> {
-    if points.ndim() != 2 {
-        return Err(invalid(format!(
-            "argument 'points': expected shape (n, f), got {:?}",
-            points.shape()
-        )));
-    }
-    let f = points.shape()[1];
-    let pts = slice_of("points", &points)?;
-    let b = match &batch {
-        Some(b) => {
-            require_shape("batch", b, 1, &[])?;
-            Some(slice_of("batch", b)?)
-        }
-        None => None,
-    };
+    let (pts, f, b) = points_and_batch(&points, batch.as_ref())?;
     let options = VoxelizeOptions {
         max_points_per_voxel: max_points,
         max_voxels,
@@ -313,21 +325,7 @@ impl PyVoxelizer {
         points: PyReadonlyArrayDyn<'py, f32>,
         batch: Option<PyReadonlyArrayDyn<'py, i64>>,
     ) -> PyResult<VoxelizeResult> {
-        if points.ndim() != 2 {
-            return Err(invalid(format!(
-                "argument 'points': expected shape (n, f), got {:?}",
-                points.shape()
-            )));
-        }
-        let f = points.shape()[1];
-        let pts = slice_of("points", &points)?;
-        let b = match &batch {
-            Some(b) => {
-                require_shape("batch", b, 1, &[])?;
-                Some(slice_of("batch", b)?)
-            }
-            None => None,
-        };
+        let (pts, f, b) = points_and_batch(&points, batch.as_ref())?;
         let set = match self.sets.iter().position(|s| only_reference(py, s)) {
             Some(i) => self.sets[i].clone_ref(py),
             None => {

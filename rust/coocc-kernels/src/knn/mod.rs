@@ -13,7 +13,7 @@ pub mod kdtree;
 use rayon::prelude::*;
 
 use crate::alloc::filled;
-use crate::error::{require_finite, require_rows, KernelError, Result};
+use crate::error::{require_batch_ids, require_finite, require_rows, KernelError, Result};
 use crate::output::SharedMut;
 use crate::par;
 
@@ -322,31 +322,9 @@ fn point_stats(points: &[[f32; 3]]) -> PointStats {
         .reduce(|| PointStats::EMPTY, PointStats::merge)
 }
 
-/// Checks batch ids and returns their maximum (−1 without ids), in one pass.
+/// Checks batch ids and returns their maximum (−1 without ids).
 fn check_batch(name: &'static str, ids: Option<&[i64]>, n: usize) -> Result<i64> {
-    let Some(b) = ids else { return Ok(-1) };
-    if b.len() != n {
-        return Err(KernelError::invalid(
-            name,
-            format!("length {} does not match the {n} points", b.len()),
-        ));
-    }
-    let (lo, hi) = b
-        .par_chunks(1 << 14)
-        .with_min_len(par::min_len(n, 1))
-        .map(|c| {
-            c.iter()
-                .fold((0i64, -1i64), |(l, h), &v| (l.min(v), h.max(v)))
-        })
-        .reduce(|| (0, -1), |x, y| (x.0.min(y.0), x.1.max(y.1)));
-    if lo < 0 {
-        let bad = b.iter().find(|&&v| v < 0).copied().unwrap_or(lo);
-        return Err(KernelError::invalid(
-            name,
-            format!("ids must be >= 0, got {bad}"),
-        ));
-    }
-    Ok(hi)
+    ids.map_or(Ok(-1), |b| require_batch_ids(name, b, n))
 }
 
 /// Number of batch elements implied by the ids (max + 1 over both arrays).
