@@ -9,7 +9,7 @@ export PATH := $(abspath $(VENV))/bin:$(PATH)
 DEV_STAMP := $(VENV)/.dev-installed
 BENCH_STAMP := $(VENV)/.bench-installed
 
-.PHONY: all venv native test test-slow bench bench-model bench-step bench-gpu bench-rust profile lint format demo clean
+.PHONY: all venv native test test-slow bench bench-model bench-step bench-gpu bench-rust profile lint format demo experiments clean
 
 all: native
 
@@ -90,6 +90,30 @@ demo: native
 	coocc viz prediction --ckpt $(DEMO_RUN)/last.pt --data $(DEMO_DATA) --split val \
 	  --out $(DEMO_RUN)/viz --count 3; \
 	echo "demo finished in $$(( $$(date +%s) - start )) s; results in $(DEMO_RUN)/eval.json"
+
+# The experiment suite (README "Experiments"): the demo's data and model at 4 epochs, three
+# seeds, every table into docs/results/experiments/ (runs kept in runs/experiments, so an
+# interrupted suite resumes where it stopped). TABLES=... runs a subset.
+EXP_SETS ?= --set optim.epochs=4 --set 'optim.milestones=[3]'
+EXP_OUT ?= docs/results/experiments
+EXP_RUNS ?= runs/experiments
+EXP_SEEDS ?= 3
+TABLES ?= modalities components fusion robustness ranges efficiency
+experiments: native
+	@set -e; \
+	if [ ! -f $(DEMO_DATA)/index_val.json ]; then \
+	  coocc synth --out $(DEMO_DATA) --samples 40 --seed 1000 --split train; \
+	  coocc synth --out $(DEMO_DATA) --samples 8 --seed 5000 --split val; \
+	fi; \
+	if [ ! -f $(DEMO_DATA)-miscalib/index_train.json ]; then \
+	  coocc synth --out $(DEMO_DATA)-miscalib --samples 40 --seed 1000 --split train \
+	    --miscalib-rot 1 --miscalib-trans 5; \
+	fi; \
+	for table in $(TABLES); do \
+	  coocc experiment $$table --config configs/demo.toml --data $(DEMO_DATA) \
+	    --data-miscalib $(DEMO_DATA)-miscalib --runs $(EXP_RUNS) --out $(EXP_OUT)/$$table \
+	    --seeds $(EXP_SEEDS) $(EXP_SETS); \
+	done
 
 clean:
 	rm -rf target $(VENV) bench-results runs

@@ -1,37 +1,15 @@
-"""Peak resident memory that one piece of work adds, measured in a fresh process.
-
-``ru_maxrss`` survives ``execve`` on Linux (a child started by a large benchmark process
-reports the parent's peak), so a probe resets the high-water mark itself
-(``/proc/self/clear_refs``) once its inputs exist, and reads ``VmHWM`` afterwards.
-"""
+"""Peak resident memory that one piece of work adds, measured in a fresh process: the
+probe resets the high-water mark itself (:mod:`coocc.peak_memory`) once its inputs exist."""
 
 from __future__ import annotations
 
 import json
-import re
 import subprocess
 import sys
-from pathlib import Path
 
-_STATUS = Path("/proc/self/status")
+from coocc.peak_memory import peak_mb, reset_peak
 
-
-def _status_mb(field: str) -> float:
-    match = re.search(rf"^{field}:\s+(\d+) kB", _STATUS.read_text(), re.MULTILINE)
-    if match is None:
-        raise RuntimeError(f"/proc/self/status has no {field} (memory probes need Linux)")
-    return int(match.group(1)) / 1024
-
-
-def reset_peak() -> float:
-    """Resets the peak to the current resident memory and returns it (MB)."""
-    Path("/proc/self/clear_refs").write_text("5")
-    return _status_mb("VmRSS")
-
-
-def peak_mb() -> float:
-    """The peak resident memory since the last :func:`reset_peak` (MB)."""
-    return _status_mb("VmHWM")
+__all__ = ["probe", "report", "reset_peak"]
 
 
 def report(before: float) -> None:

@@ -88,3 +88,14 @@ def test_lower_layers_do_not_import_training_or_cli(lower):
         if t.startswith(("coocc.training", "coocc.cli"))
     }
     assert not upward, sorted(upward)
+
+
+def test_only_the_command_line_imports_the_experiments():
+    importers = {
+        m
+        for m in MODULES
+        if not m.startswith("coocc.experiments")
+        and "coocc.experiments"
+        in {t if not t.startswith("coocc.experiments.") else "coocc.experiments" for t in GRAPH[m]}
+    }
+    assert importers == {"coocc.cli"}, sorted(importers)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -12,6 +13,8 @@ from rich.console import Console
 from rich.progress import Progress
 
 from coocc.atomic import check_writable
+from coocc.data.errors import error_line
+from coocc.experiments import TABLE_NAMES
 
 console = Console()
 
@@ -59,17 +62,6 @@ class _Group(click.Group):
             if ctx.params.get("debug"):
                 raise
             raise click.ClickException(os_error_line(e)) from None
-
-
-def error_line(e: Exception) -> str:
-    """The message of one of coocc's errors. Raised in a DataLoader worker, it arrives
-    wrapped in the worker's traceback: its last line is the original message."""
-    text = str(e)
-    if "Original Traceback" not in text:
-        return text
-    last = [line for line in text.splitlines() if line.strip()][-1]
-    kind, sep, message = last.partition(": ")
-    return message if sep and kind.endswith(("Error", "Exception")) else last
 
 
 def os_error_line(e: OSError) -> str:
@@ -427,6 +419,111 @@ def eval_cmd(
         json_out.parent.mkdir(parents=True, exist_ok=True)
         json_out.write_text(json.dumps(results, indent=2))
         console.print(f"wrote {json_out}")
+
+
+@main.command()
+@click.argument("table", type=click.Choice(TABLE_NAMES))
+@_config
+@_data
+@click.option(
+    "--out",
+    type=click.Path(file_okay=False, path_type=Path),
+    required=True,
+    help="Where results.json, table.md and the plots go.",
+)
+@click.option(
+    "--runs",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=None,
+    help="The run store (default: OUT/runs); tables sharing one share their models.",
+)
+@click.option("--seeds", type=click.IntRange(1), default=3, show_default=True)
+@click.option("--budget-steps", type=click.IntRange(1), default=None, help="Steps per run.")
+@click.option(
+    "--budget-minutes", type=click.FloatRange(0, min_open=True), default=None,
+    help="Training minutes per run.",
+)  # fmt: skip
+@_overrides
+@click.option(
+    "--data-miscalib",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Training data whose written calibration is perturbed (robustness' second arm).",
+)
+@click.option("--train-split", default="train", show_default=True)
+@click.option("--val-split", default="val", show_default=True)
+@_device
+def experiment(
+    table: str,
+    config: str,
+    data: Path,
+    out: Path,
+    runs: Path | None,
+    seeds: int,
+    budget_steps: int | None,
+    budget_minutes: float | None,
+    overrides: tuple[str, ...],
+    data_miscalib: Path | None,
+    train_split: str,
+    val_split: str,
+    device: str,
+) -> None:
+    """Run one of the paper's tables: every row × seed trained and scored (finished runs
+    are kept, so an interrupted experiment resumes), then OUT/results.json, OUT/table.md
+    and plots."""
+    import shlex
+
+    from coocc.config import load_config
+    from coocc.distributed import resolve_device
+
+    if budget_steps is not None and budget_minutes is not None:
+        raise click.UsageError("--budget-steps / --budget-minutes: give one budget, not both")
+    resolve_device(device)
+    check_writable(out, directory=True)
+    load_config(config, overrides)  # a bad base config or --set fails before any run
+    argv = ["coocc", "experiment", table, "--config", config, "--data", str(data),
+            "--out", str(out)]  # fmt: skip
+    argv += [] if runs is None else ["--runs", str(runs)]
+    argv += ["--seeds", str(seeds)] if table != "efficiency" else []
+    argv += [] if budget_steps is None else ["--budget-steps", str(budget_steps)]
+    argv += [] if budget_minutes is None else ["--budget-minutes", f"{budget_minutes:g}"]
+    argv += [] if data_miscalib is None else ["--data-miscalib", str(data_miscalib)]
+    for item in overrides:
+        argv += ["--set", item]
+    command = shlex.join(argv)
+    if table == "efficiency":
+        from coocc.atomic import write_text_atomic
+        from coocc.experiments.efficiency import efficiency_markdown, run_efficiency
+        from coocc.experiments.tables import EFFICIENCY_PRESETS
+
+        rows = run_efficiency(
+            [*EFFICIENCY_PRESETS, config], data, val_split, device, overrides, console
+        )
+        out.mkdir(parents=True, exist_ok=True)
+        payload = {"table": "efficiency", "command": command, "rows": rows}
+        write_text_atomic(out / "results.json", json.dumps(payload, indent=2))
+        write_text_atomic(out / "table.md", efficiency_markdown(rows, command))
+        console.print(f"wrote {out / 'table.md'}")
+        return
+    from coocc.experiments.report import Report
+    from coocc.experiments.runner import Experiment, TableRunner
+    from coocc.experiments.tables import TABLES
+
+    x = Experiment(
+        base=config, data=data, out=out, runs=runs or out / "runs", seeds=seeds,
+        budget_steps=budget_steps, budget_minutes=budget_minutes, sets=overrides,
+        data_miscalib=data_miscalib, train_split=train_split, val_split=val_split,
+        device=device,
+    )  # fmt: skip
+    records, baseline = TableRunner(x, TABLES[table], console).run()
+    written = Report(x, TABLES[table], records, baseline, command).write(out)
+    failed = [r for r in records if r.error]
+    console.print(f"wrote {', '.join(str(p) for p in written)}")
+    if failed:
+        raise click.ClickException(
+            f"{len(failed)} of {len(records)} run(s) failed (listed in {out / 'table.md'}); "
+            "run the command again to retry them"
+        )
 
 
 @main.command()

@@ -22,6 +22,7 @@ from coocc.config import CoOccConfig, GridConfig
 from coocc.data.batch import Batch, collate, to_device
 from coocc.data.build import Dataset, open_dataset
 from coocc.data.datasets import IMAGENET_MEAN
+from coocc.data.degrade import Degradation
 from coocc.data.geometry import perturb_pose
 from coocc.data.labels import IGNORE, KITTI_CLASSES, NUSCENES_CLASSES
 from coocc.distributed import DistInfo, all_sum
@@ -210,20 +211,26 @@ def evaluate(
     miscalib: tuple[float, float] = (0.0, 0.0),
     seed: int = 0,
     ablate: str | None = None,
+    degrade: Degradation | None = None,
 ) -> Evaluator:
     """Runs the model in eval mode over the batches, accumulating into ``evaluator``.
     ``miscalib`` = (rotation deg, translation cm) noise on the calibration at test time;
-    ``ablate`` one of :data:`ABLATIONS` applied to every batch (:func:`ablate_batch`).
+    ``ablate`` one of :data:`ABLATIONS` applied to every batch (:func:`ablate_batch`);
+    ``degrade`` a sensor degradation (:mod:`coocc.data.degrade`), its noise drawn from a
+    generator of its own so the calibration noise is the same with and without it.
     The model is given the whole batch: in eval mode it does not look at the GT."""
     was_training = model.training
     model.eval()
     rng = np.random.default_rng(seed)
+    degrade_rng = np.random.default_rng([seed, 1])
     try:
         for batch in batches:
             if miscalib[0] > 0 or miscalib[1] > 0:
                 batch = perturb_batch_calibration(batch, rng, *miscalib)
             if ablate is not None:
                 batch = ablate_batch(batch, ablate, seed)
+            if degrade is not None:
+                batch = degrade.apply(batch, degrade_rng)
             target = batch["occupancy"]
             with torch.autocast(device.type, enabled=amp and device.type == "cuda"):
                 logits = model(to_device(batch, device)).logits
@@ -242,13 +249,15 @@ def score_model(
     miscalib: tuple[float, float] = (0.0, 0.0),
     seed: int = 0,
     ablate: str | None = None,
+    degrade: Degradation | None = None,
     info: DistInfo | None = None,
 ) -> dict[str, Any]:
     """:meth:`Evaluator.results` of ``model`` over ``ds``, one sample a batch. Under DDP
     (``info``) each rank takes every ``world_size``-th sample and the counts are summed.
     ``ds`` must require GT (:func:`coocc.data.build.open_dataset`'s default): a sample
     without it would be skipped, not scored. ``ablate``: one of :data:`ABLATIONS`, checked
-    against the model's branches first (:func:`check_ablation`)."""
+    against the model's branches first (:func:`check_ablation`); ``degrade``: a sensor
+    degradation (:func:`evaluate`)."""
     if not ds.require_gt:
         raise ValueError("argument 'ds': opened with require_gt=False; evaluation needs GT")
     if ablate is not None:
@@ -258,7 +267,7 @@ def score_model(
     batches = (collate([ds[i]]) for i in range(rank, len(ds), world))
     evaluate(
         model, batches, evaluator, device,
-        amp=cfg.optim.amp, miscalib=miscalib, seed=seed, ablate=ablate,
+        amp=cfg.optim.amp, miscalib=miscalib, seed=seed, ablate=ablate, degrade=degrade,
     )  # fmt: skip
     return evaluator.results(info, class_names(cfg.grid.dataset))
 

@@ -1,4 +1,5 @@
-"""The one error of the data layer: a file that is not what its format says."""
+"""The one error of the data layer, a file that is not what its format says, and the
+one-line message of an error however it arrived (a DataLoader worker wraps it)."""
 
 from __future__ import annotations
 
@@ -20,3 +21,14 @@ class DataFormatError(ValueError):
         self.path = Path(path)
         self.field = field
         super().__init__(f"{self.path}: {field}: {problem}")
+
+
+def error_line(e: Exception) -> str:
+    """The message of one of coocc's errors. Raised in a DataLoader worker, it arrives
+    wrapped in the worker's traceback: its last line is the original message."""
+    text = str(e)
+    if "Original Traceback" not in text:
+        return text
+    last = [line for line in text.splitlines() if line.strip()][-1]
+    kind, sep, message = last.partition(": ")
+    return message if sep and kind.endswith(("Error", "Exception")) else last

@@ -96,7 +96,7 @@ class NeighbourGate(nn.Module):
         return omega * have.any(dim=1, keepdim=True).to(omega.dtype)
 
 
-def _scatter(values: torch.Tensor, idx: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+def scatter_voxels(values: torch.Tensor, idx: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
     """(Q, C) values at (Q, 4) voxel indices → a (B, C, X, Y, Z) volume, zeros elsewhere."""
     vol = torch.zeros_like(like.movedim(1, -1))
     vol = vol.index_put(tuple(idx.T), values)
@@ -149,10 +149,10 @@ class GSFusion(nn.Module):
         voxels (default: any non-zero channel) → (B, C, X, Y, Z)."""
         cam_idx = torch.nonzero(occupied(camera) if camera_mask is None else camera_mask)
         lid_idx = torch.nonzero(occupied(lidar) if lidar_mask is None else lidar_mask)
-        omega = _scatter(self.lidar_gate(camera, lid_idx, cam_idx), lid_idx, lidar)
+        omega = scatter_voxels(self.lidar_gate(camera, lid_idx, cam_idx), lid_idx, lidar)
         parts = [camera, lidar, lidar * omega]
         if self.two_way:
-            omega_c = _scatter(self.camera_gate(lidar, cam_idx, lid_idx), cam_idx, camera)
+            omega_c = scatter_voxels(self.camera_gate(lidar, cam_idx, lid_idx), cam_idx, camera)
             parts.append(camera * omega_c)
         out: torch.Tensor = self.reduce(torch.cat(parts, dim=1))
         return out

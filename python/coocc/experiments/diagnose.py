@@ -1,0 +1,145 @@
+"""What a fusion model does with its two volumes, measured on the evaluation data: the
+diagnosis behind the fusion and modalities tables.
+
+For every fused model (forward hooks, eval mode, clean input):
+
+- ``camera_nonempty`` / ``lidar_nonempty``: fraction of fused-grid voxels whose camera
+  (F_I) or LiDAR (F_L) feature is non-zero. GSFusion searches neighbours among the
+  non-empty camera voxels: when F_I is dense, every LiDAR voxel finds k neighbours at
+  distance ≤ 1 voxel and the radius is never the limit.
+- ``input_share``: each input's share of the fusion's first layer output, the RMS of
+  that layer applied to one input block alone (its weight columns) over all voxels,
+  normalised to sum 1: how much of the fused volume comes from the camera, the LiDAR and
+  (GSFusion) the gated LiDAR F_L·ω. For VisFuser, the mean visibility weight w on the
+  camera side instead.
+- GSFusion's gate: ``neighbours`` (fraction of LiDAR voxels with 0..k camera neighbours in
+  the radius), ``omega_zero`` (fraction of ω entries exactly 0, closed by the ReLU or by a
+  missing neighbour), ``omega_mean`` and ``omega_p90``.
+"""
+
+from __future__ import annotations
+
+import statistics
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from coocc.config import CoOccConfig
+from coocc.data.batch import collate, to_device
+from coocc.data.build import Dataset
+from coocc.models.fusion import ConvFuser, GSFusion, VisFuser, occupied, scatter_voxels
+
+
+def _block_rms(conv: nn.Conv3d, parts: list[torch.Tensor]) -> list[float]:
+    """RMS of ``conv`` (no bias) applied to each input block alone."""
+    out, start = [], 0
+    for part in parts:
+        c = part.shape[1]
+        weight = conv.weight[:, start : start + c]
+        y = F.conv3d(part, weight, padding=conv.padding)
+        out.append(float(y.pow(2).mean().sqrt()))
+        start += c
+    return out
+
+
+def _shares(values: list[float]) -> list[float]:
+    total = sum(values)
+    return [v / total if total > 0 else float("nan") for v in values]
+
+
+class _Probe:
+    """Collects each batch's statistics from hooks on ``fusion`` (and its gates)."""
+
+    def __init__(self, fusion: nn.Module) -> None:
+        self.rows: list[dict[str, Any]] = []
+        self._gates: dict[str, tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}
+        self._handles = [fusion.register_forward_hook(self._on_fusion)]
+        if isinstance(fusion, GSFusion):
+            gates = {"lidar": fusion.lidar_gate}
+            if fusion.two_way:
+                gates["camera"] = fusion.camera_gate
+            for name, gate in gates.items():
+                self._handles.append(gate.register_forward_hook(self._gate_hook(name)))
+
+    def close(self) -> None:
+        for h in self._handles:
+            h.remove()
+
+    def _gate_hook(self, name: str) -> Any:
+        def hook(gate: nn.Module, args: tuple[Any, ...], omega: torch.Tensor) -> None:
+            _, query_idx, source_idx = args
+            nb = gate.neighbours(query_idx, source_idx)  # type: ignore[operator]
+            self._gates[name] = (omega, query_idx, nb)
+
+        return hook
+
+    def _on_fusion(self, fusion: nn.Module, args: tuple[Any, ...], out: torch.Tensor) -> None:
+        camera, lidar = args[0], args[1]
+        lidar_mask = args[3] if len(args) > 3 and args[3] is not None else occupied(lidar)
+        row: dict[str, Any] = {
+            "camera_nonempty": float(occupied(camera).float().mean()),
+            "lidar_nonempty": float(lidar_mask.float().mean()),
+        }
+        if isinstance(fusion, GSFusion):
+            omega, query_idx, nb = self._gates["lidar"]
+            parts = [camera, lidar, lidar * scatter_voxels(omega, query_idx, lidar)]
+            names = ["camera", "lidar", "gated lidar"]
+            if "camera" in self._gates:
+                omega_c, cam_idx, _ = self._gates["camera"]
+                parts.append(camera * scatter_voxels(omega_c, cam_idx, camera))
+                names.append("gated camera")
+            first = fusion.reduce[0]
+            assert isinstance(first, nn.Conv3d)
+            row["input_share"] = dict(zip(names, _shares(_block_rms(first, parts)), strict=True))
+            counts = (nb >= 0).sum(dim=1)
+            row["neighbours"] = [
+                float((counts == j).float().mean()) for j in range(nb.shape[1] + 1)
+            ]
+            row["omega_zero"] = float((omega == 0).float().mean())
+            row["omega_mean"] = float(omega.mean())
+            row["omega_p90"] = float(torch.quantile(omega.flatten()[:1_000_000].float(), 0.9))
+        elif isinstance(fusion, ConvFuser):
+            conv = fusion.fuse[0]
+            assert isinstance(conv, nn.Conv3d)
+            shares = _shares(_block_rms(conv, [camera, lidar]))
+            row["input_share"] = dict(zip(["camera", "lidar"], shares, strict=True))
+        elif isinstance(fusion, VisFuser):
+            w = fusion.visibility(fusion.img_enc(camera), fusion.pts_enc(lidar))
+            row["input_share"] = {"camera": float(w.mean()), "lidar": float(1 - w.mean())}
+        self.rows.append(row)
+
+
+@torch.no_grad()
+def fusion_statistics(
+    model: nn.Module, ds: Dataset, cfg: CoOccConfig, device: torch.device, samples: int = 4
+) -> dict[str, Any]:
+    """The module docstring's statistics, averaged over the first ``samples`` samples;
+    {} for a single-modality model."""
+    fusion = getattr(model, "fusion", None)
+    if fusion is None or cfg.branch != "fused":
+        return {}
+    model.eval()
+    probe = _Probe(fusion)
+    try:
+        for i in range(min(samples, len(ds))):
+            model(to_device(collate([ds[i]]), device))
+    finally:
+        probe.close()
+    return average_dicts(probe.rows)
+
+
+def average_dicts(items: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Key-wise means of like-shaped dicts of floats, lists of floats and such dicts."""
+    out: dict[str, Any] = {}
+    for key, first in items[0].items() if items else ():
+        values = [d[key] for d in items if key in d]
+        if isinstance(first, dict):
+            out[key] = average_dicts(values)
+        elif isinstance(first, list):
+            out[key] = [statistics.fmean(v) for v in zip(*values, strict=True)]
+        else:
+            out[key] = statistics.fmean(values)
+    return out

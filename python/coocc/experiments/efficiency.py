@@ -1,0 +1,124 @@
+"""Table V: inference latency and peak memory per preset (image size and backbone), one
+real sample of the experiment's data at batch 1, next to the paper's numbers on one A40.
+
+On CUDA: fp32 and AMP, ``torch.cuda.max_memory_allocated`` after a reset, timing
+synchronised, three warm-up passes, the median of ten. On CPU: fp32 only (CPU autocast
+is not the paper's setting), the resident-memory high-water mark the forward adds
+(``/proc/self/status`` VmHWM after a reset), one warm-up pass, the median of three.
+Weights are random (timing and memory do not depend on them).
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+from rich.console import Console
+
+from coocc.config import load_config
+from coocc.data.batch import collate, to_device
+from coocc.data.build import open_dataset
+from coocc.distributed import resolve_device
+from coocc.models.coocc import CoOcc
+from coocc.peak_memory import peak_mb, reset_peak
+
+PAPER_A40 = {"nusc-r50-256x704": (0.45, 10.75), "nusc-r101-896x1600": (0.58, 11.78)}
+"""Table V: (seconds, GB) per image at inference on one A40."""
+
+
+def measure(
+    source: str, data: Path, split: str, device: torch.device, amp: bool, sets: tuple[str, ...]
+) -> dict[str, Any]:
+    """Latency (s) and peak memory (GB) of one forward of ``source``'s model."""
+    cfg = load_config(source, [*sets, "camera.pretrained=null"])
+    torch.manual_seed(0)
+    model = CoOcc(cfg, load_pretrained=False).to(device).eval()
+    ds = open_dataset(data, split, cfg, train=False)
+    batch = to_device(collate([ds[0]]), device)
+    cuda = device.type == "cuda"
+    warmup, repeats = (3, 10) if cuda else (1, 3)
+
+    def forward() -> None:
+        with torch.no_grad(), torch.autocast(device.type, enabled=amp):
+            model(batch).logits.argmax(1)
+        if cuda:
+            torch.cuda.synchronize()
+
+    for _ in range(warmup):
+        forward()
+    if cuda:
+        torch.cuda.reset_peak_memory_stats()
+    else:
+        before = reset_peak()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        forward()
+        times.append(time.perf_counter() - t)
+    peak = torch.cuda.max_memory_allocated() / 1e9 if cuda else (peak_mb() - before) / 1e3
+    return {
+        "config": source,
+        "backbone": cfg.camera.backbone if cfg.camera.enabled else None,
+        "image_size": list(cfg.camera.image_size),
+        "parameters_m": sum(p.numel() for p in model.parameters()) / 1e6,
+        "precision": "amp" if amp else "fp32",
+        "device": torch.cuda.get_device_name(device) if cuda else "cpu",
+        "seconds": statistics.median(times),
+        "peak_gb": peak,
+        "memory": "cuda max_memory_allocated" if cuda else "resident high-water mark added",
+        "points": int(batch["points"].shape[0]),
+    }
+
+
+def run_efficiency(
+    sources: list[str],
+    data: Path,
+    split: str,
+    device: str,
+    sets: tuple[str, ...],
+    console: Console,
+) -> list[dict[str, Any]]:
+    dev = resolve_device(device)
+    precisions = (False, True) if dev.type == "cuda" else (False,)
+    rows = []
+    for i, source in enumerate(sources, 1):
+        for amp in precisions:
+            console.print(
+                f"[{i}/{len(sources)}] efficiency · {source} · {'amp' if amp else 'fp32'}"
+            )
+            rows.append(measure(source, data, split, dev, amp, sets))
+    return rows
+
+
+def efficiency_markdown(rows: list[dict[str, Any]], command: str) -> str:
+    cpu = any(r["device"] == "cpu" for r in rows)
+    lines = [
+        "# Efficiency (Table V): inference latency and peak memory, batch 1",
+        "",
+        f"`{command}`",
+        "",
+        "One real sample of the experiment's data (six cameras resized to the preset's "
+        "image size; the data's sweeps), random weights. "
+        + (
+            "**Measured on CPU**: fp32 only, peak = the resident memory the forward adds, "
+            "not comparable with the paper's GPU memory; run on a CUDA machine for fp32 "
+            "and AMP GPU numbers."
+            if cpu else "CUDA: max_memory_allocated, synchronised timing."
+        ),
+        "",
+        "| config | backbone | image | params (M) | device | precision | latency (s) | "
+        "peak (GB) | paper (A40) s / GB |",
+        "|---|---|---|---:|---|---|---:|---:|---|",
+    ]  # fmt: skip
+    for r in rows:
+        paper = PAPER_A40.get(r["config"])
+        h, w = r["image_size"]
+        lines.append(
+            f"| {r['config']} | {r['backbone'] or '—'} | {h}×{w} | {r['parameters_m']:.1f} | "
+            f"{r['device']} | {r['precision']} | {r['seconds']:.3f} | {r['peak_gb']:.2f} | "
+            f"{f'{paper[0]} / {paper[1]}' if paper else '—'} |"
+        )
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,499 @@
+"""A table's outputs from its run records: ``results.json`` (every run's metrics and
+config), ``table.md`` in the paper's layout (mean ± std over seeds, then every seed's
+value) and PNG plots.
+
+Values are percentages. A Δ between two rows is called measurable only when it exceeds
+twice its standard error, √(s_a²/n_a + s_b²/n_b) over the seeds; otherwise the table says
+"no measurable difference".
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import statistics
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from coocc.atomic import write_bytes_atomic, write_text_atomic
+from coocc.experiments.diagnose import average_dicts
+from coocc.experiments.runner import Experiment, RunRecord
+from coocc.experiments.tables import (
+    ROT_LEVELS,
+    TRANS_LEVELS,
+    Condition,
+    Table,
+    miscalib,
+)
+
+
+@dataclass(frozen=True)
+class Stat:
+    """One metric of one row over its seeds (percent)."""
+
+    values: tuple[float, ...]
+
+    @property
+    def n(self) -> int:
+        return len(self.values)
+
+    @property
+    def mean(self) -> float:
+        return statistics.fmean(self.values) if self.values else math.nan
+
+    @property
+    def std(self) -> float:
+        return statistics.stdev(self.values) if self.n >= 2 else math.nan
+
+    def __str__(self) -> str:
+        if not self.values:
+            return "—"
+        return f"{self.mean:.1f}" + (f" ± {self.std:.1f}" if self.n >= 2 else "")
+
+    def delta(self, other: Stat) -> str:
+        """``+1.2 (measurable)`` or ``+0.3 (no measurable difference)`` vs ``other``."""
+        if not self.values or not other.values:
+            return "—"
+        d = self.mean - other.mean
+        text = f"{'−' if d < 0 else '+'}{abs(d):.1f}"
+        if self.n < 2 or other.n < 2:
+            return text
+        se = math.sqrt(self.std**2 / self.n + other.std**2 / other.n)
+        return text + (" (measurable)" if abs(d) > 2 * se else " (no measurable difference)")
+
+
+def metric(record: RunRecord, condition: str, key: str = "miou", box: str = "all") -> float | None:
+    """A run's metric in percent under ``condition``, or None (not run, failed, n/a)."""
+    entry = record.evals.get(condition, {}).get(box)
+    if not isinstance(entry, dict) or entry.get(key) is None:
+        return None
+    value = float(entry[key])
+    return None if math.isnan(value) else 100 * value
+
+
+class Report:
+    """The table's records grouped by row, in the table's row order."""
+
+    def __init__(
+        self,
+        experiment: Experiment,
+        table: Table,
+        records: Sequence[RunRecord],
+        baseline: dict[str, Any] | None,
+        command: str,
+    ) -> None:
+        self.x, self.table, self.records, self.baseline = experiment, table, records, baseline
+        self.command = command
+        self.by_row = {r.label: [x for x in records if x.row == r.label] for r in table.rows}
+
+    def stat(self, row: str, condition: str = "clean", key: str = "miou", box: str = "all") -> Stat:
+        vals = [metric(r, condition, key, box) for r in self.by_row[row]]
+        return Stat(tuple(v for v in vals if v is not None))
+
+    def pair(self, row: str, condition: str = "clean", box: str = "all") -> str:
+        """``mIoU / geometry IoU`` cell, each mean ± std."""
+        iou = self.stat(row, condition, "geometry_iou", box)
+        return f"{self.stat(row, condition, box=box)} / {iou}"
+
+    def applies(self, row: str, condition: Condition) -> bool:
+        """False when the row's model lacks the branch the condition changes."""
+        for r in self.by_row[row]:
+            if r.config is not None:
+                needs = condition.needs
+                return needs is None or bool(r.config[needs]["enabled"])
+        return True
+
+    def baseline_value(self, key: str = "miou", box: str = "all") -> str:
+        if self.baseline is None:
+            return "—"
+        return f"{100 * self.baseline[box][key]:.1f}"
+
+    # --- outputs -----------------------------------------------------------------------
+
+    def write(self, out: Path) -> list[Path]:
+        out.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(out / "results.json", json.dumps(self.as_json(), indent=2))
+        write_text_atomic(out / "table.md", self.markdown())
+        written = [out / "results.json", out / "table.md"]
+        for name, png in self.plots().items():
+            write_bytes_atomic(out / name, png)
+            written.append(out / name)
+        return written
+
+    def as_json(self) -> dict[str, Any]:
+        x = self.x
+        return {
+            "table": self.table.name, "title": self.table.title, "command": self.command,
+            "base": x.base, "sets": list(x.sets), "data": str(x.data),
+            "data_miscalib": None if x.data_miscalib is None else str(x.data_miscalib),
+            "seeds": list(range(x.seeds)), "budget_steps": x.budget_steps,
+            "budget_minutes": x.budget_minutes, "val_split": x.val_split,
+            "conditions": [c.name for c in self.table.conditions],
+            "baseline": self.baseline, "runs": [r.as_json() for r in self.records],
+        }  # fmt: skip
+
+    def markdown(self) -> str:
+        t, x = self.table, self.x
+        budget = (
+            f"{x.budget_steps} steps" if x.budget_steps is not None
+            else f"{x.budget_minutes} min" if x.budget_minutes is not None
+            else "the config's epochs"
+        )  # fmt: skip
+        lines = [
+            f"# {t.title}",
+            "",
+            f"`{self.command}`",
+            "",
+            f"Base config `{x.base}`{' with ' + ' '.join(x.sets) if x.sets else ''}; "
+            f"trained on `{x.data}` ({x.train_split}), scored on its `{x.val_split}` split; "
+            f"budget {budget}; seeds {', '.join(map(str, range(x.seeds)))}. Values in %, "
+            "mean ± std over the seeds (sample std); a Δ is measurable only beyond twice its "
+            "standard error.",
+            "",
+        ]
+        lines += getattr(self, f"_md_{t.name}", self._md_generic)()
+        if t.diagnose:
+            lines += [
+                "",
+                "## What the fused models do with their inputs",
+                "",
+                *self._md_diagnosis(),
+            ]
+        lines += ["", "## Every seed", "", *self._md_seeds()]
+        errors = [r for r in self.records if r.error]
+        if errors:
+            lines += ["", "## Errors", ""]
+            lines += [f"- {r.row} · seed {r.seed}: {r.error}" for r in errors]
+        return "\n".join(lines) + "\n"
+
+    def _md_generic(self) -> list[str]:
+        t = self.table
+        head = ["row", "mIoU", "geometry IoU"]
+        if t.compare:
+            head.append(f"Δ mIoU vs {'the row above' if t.compare == 'previous' else t.compare}")
+        if t.paper:
+            head.append("paper mIoU")
+        lines = _md_row(head), _md_rule(len(head))
+        out = list(lines)
+        labels = [r.label for r in t.rows]
+        for i, label in enumerate(labels):
+            cells = [label, str(self.stat(label)), str(self.stat(label, key="geometry_iou"))]
+            if t.compare:
+                ref = labels[i - 1] if t.compare == "previous" else t.compare
+                cells.append(
+                    "—" if (t.compare == "previous" and i == 0) or ref == label
+                    else self.stat(label).delta(self.stat(ref))
+                )  # fmt: skip
+            if t.paper:
+                cells.append(t.paper.get(label, "—"))
+            out.append(_md_row(cells))
+        base = ["trivial baseline", self.baseline_value(), self.baseline_value("geometry_iou")]
+        out.append(_md_row(base + [""] * (len(head) - 3)))
+        return out
+
+    def _md_modalities(self) -> list[str]:
+        ablations = [c for c in self.table.conditions if c.ablate]
+        head = ["row", "mIoU", "geometry IoU"] + [
+            f"{_ABLATION_NAMES[c.ablate or '']}: mIoU / IoU" for c in ablations
+        ]
+        if self.table.paper:
+            head.append("paper mIoU")
+        out = [_md_row(head), _md_rule(len(head))]
+        for row in self.table.rows:
+            cells = [row.label, str(self.stat(row.label)),
+                     str(self.stat(row.label, key="geometry_iou"))]  # fmt: skip
+            for c in ablations:
+                cells.append(self.pair(row.label, c.name) if self.applies(row.label, c) else "n/a")
+            if self.table.paper:
+                cells.append(self.table.paper.get(row.label, "—"))
+            out.append(_md_row(cells))
+        base = ["trivial baseline", self.baseline_value(), self.baseline_value("geometry_iou")]
+        out.append(_md_row(base + [""] * (len(head) - 3)))
+        out += ["", "Loss terms over the last quarter of training (mean over seeds; share of "
+                "the summed terms):", ""]  # fmt: skip
+        out += self._md_losses()
+        out += ["", "Per-class IoU (clean input, mean over seeds):", ""]
+        out += self._md_per_class()
+        return out
+
+    def _md_losses(self) -> list[str]:
+        terms: dict[str, dict[str, float]] = {}
+        for label, runs in self.by_row.items():
+            sums: dict[str, list[float]] = {}
+            for r in runs:
+                for k, v in ((r.train or {}).get("loss_terms") or {}).items():
+                    if k != "loss":
+                        sums.setdefault(k, []).append(v)
+            terms[label] = {k: statistics.fmean(v) for k, v in sums.items()}
+        keys = sorted({k for v in terms.values() for k in v})
+        if not keys:
+            return ["(no finished run)"]
+        out = [_md_row(["row", *keys]), _md_rule(len(keys) + 1)]
+        for label, vals in terms.items():
+            total = sum(vals.values()) or math.nan
+            out.append(_md_row([label] + [
+                f"{vals[k]:.3f} ({100 * vals[k] / total:.0f} %)" if k in vals else "—" for k in keys
+            ]))  # fmt: skip
+        return out
+
+    def _md_per_class(self) -> list[str]:
+        names: list[str] = []
+        for r in self.records:
+            per_class = r.evals.get("clean", {}).get("all", {}).get("per_class")
+            if per_class:
+                names = list(per_class)
+                break
+        if not names:
+            return ["(no finished run)"]
+        out = [_md_row(["class", *self.by_row, "trivial baseline"]),
+               _md_rule(len(self.by_row) + 2)]  # fmt: skip
+        for name in names:
+            cells = [name]
+            for runs in self.by_row.values():
+                vals = [
+                    v for r in runs
+                    if (v := r.evals.get("clean", {}).get("all", {}).get("per_class", {}).get(name))
+                    is not None
+                ]  # fmt: skip
+                cells.append(f"{100 * statistics.fmean(vals):.1f}" if vals else "—")
+            b = (self.baseline or {}).get("all", {}).get("per_class", {}).get(name)
+            cells.append("—" if b is None else f"{100 * b:.1f}")
+            out.append(_md_row(cells))
+        return out
+
+    def _md_ranges(self) -> list[str]:
+        boxes = [k for k in self._boxes()]
+        head = ["row"] + [f"{b}: mIoU / IoU" for b in boxes]
+        out = [_md_row(head), _md_rule(len(head))]
+        for row in self.table.rows:
+            out.append(_md_row([row.label] + [self.pair(row.label, box=b) for b in boxes]))
+        base = [f"{self.baseline_value(box=b)} / {self.baseline_value('geometry_iou', b)}"
+                for b in boxes]  # fmt: skip
+        out.append(_md_row(["trivial baseline", *base]))
+        return out
+
+    def _boxes(self) -> list[str]:
+        for r in self.records:
+            entry = r.evals.get("clean")
+            if entry:
+                return [k for k in entry if k != "all"]
+        return ["25m", "50m", "100m"]
+
+    def _md_robustness(self) -> list[str]:
+        out: list[str] = []
+        for key, name in (("miou", "mIoU"), ("geometry_iou", "geometry IoU")):
+            for title, conditions in self._robustness_groups():
+                out += ["", f"### {name}: {title}", ""]
+                head = ["row"] + [c.name for c in conditions]
+                out += [_md_row(head), _md_rule(len(head))]
+                for row in self.table.rows:
+                    out.append(_md_row([row.label] + [
+                        str(self.stat(row.label, c.name, key)) if self.applies(row.label, c)
+                        else "n/a" for c in conditions
+                    ]))  # fmt: skip
+        return out
+
+    def _robustness_groups(self) -> list[tuple[str, list[Condition]]]:
+        by_name = {c.name: c for c in self.table.conditions}
+        clean = [by_name["clean"]]
+
+        def pick(names: list[str]) -> list[Condition]:
+            return clean + [by_name[n] for n in names if n in by_name]
+
+        return [
+            ("rotation error (°)", pick([miscalib(r, 0).name for r in ROT_LEVELS])),
+            ("translation error (cm)", pick([miscalib(0, t).name for t in TRANS_LEVELS])),
+            ("rotation and translation",
+             pick([miscalib(r, t).name for r, t in zip(ROT_LEVELS, TRANS_LEVELS, strict=True)])),
+            ("sensor degradations",
+             pick([c.name for c in self.table.conditions if c.degrade is not None])),
+        ]  # fmt: skip
+
+    def _md_diagnosis(self) -> list[str]:
+        """coocc.experiments.diagnose's statistics, mean over seeds, per fused row."""
+        out = [
+            "On the first 4 evaluation samples (clean input), mean over seeds: non-empty "
+            "fraction of the fused grid per volume; each input's share of the fusion's first "
+            "layer (RMS of that layer on the input alone, normalised; VisFuser: its mean "
+            "visibility weight); GSFusion's LiDAR voxels with 0..k camera neighbours and its "
+            "gate ω (fraction exactly 0, mean, 90th percentile).",
+            "",
+        ]
+        head = ["row", "camera / LiDAR non-empty", "input share", "neighbours 0..k", "ω = 0",
+                "ω mean", "ω p90"]  # fmt: skip
+        out += [_md_row(head), _md_rule(len(head))]
+        for label, runs in self.by_row.items():
+            diags = [r.diagnosis for r in runs if r.diagnosis]
+            if not diags:
+                continue
+            avg = average_dicts(diags)
+            share = avg.get("input_share", {})
+            cells = [
+                label,
+                f"{100 * avg['camera_nonempty']:.0f} % / {100 * avg['lidar_nonempty']:.1f} %",
+                ", ".join(f"{k} {100 * v:.0f} %" for k, v in share.items()) or "—",
+                " / ".join(f"{100 * v:.0f} %" for v in avg.get("neighbours", [])) or "—",
+            ]
+            zero = avg.get("omega_zero")
+            cells.append("—" if zero is None else f"{100 * zero:.0f} %")
+            for key in ("omega_mean", "omega_p90"):
+                cells.append(f"{avg[key]:.3f}" if key in avg else "—")
+            out.append(_md_row(cells))
+        return out
+
+    def _md_seeds(self) -> list[str]:
+        seeds = list(range(self.x.seeds))
+        head = ["row"] + [f"seed {s}: mIoU / IoU" for s in seeds]
+        out = [_md_row(head), _md_rule(len(head))]
+        for label, runs in self.by_row.items():
+            cells = [label]
+            for s in seeds:
+                r = next((r for r in runs if r.seed == s), None)
+                miou = None if r is None else metric(r, "clean")
+                iou = None if r is None else metric(r, "clean", "geometry_iou")
+                if miou is None or iou is None:
+                    cells.append("error" if r is not None and r.error else "—")
+                else:
+                    cells.append(f"{miou:.2f} / {iou:.2f}")
+            out.append(_md_row(cells))
+        return out
+
+    # --- plots -------------------------------------------------------------------------
+
+    def plots(self) -> dict[str, bytes]:
+        if not any(r.evals for r in self.records):
+            return {}
+        if self.table.name == "robustness":
+            return {
+                "calibration.png": self._plot_calibration(),
+                "sensors.png": self._plot_sensors(),
+            }
+        out = {"miou.png": self._plot_bars()}
+        if self.table.name == "modalities":
+            out["per_class.png"] = self._plot_per_class()
+        return out
+
+    def _plot_bars(self) -> bytes:
+        fig, axes = _figure(1, 2, (10, 3.6))
+        labels = list(self.by_row)
+        for ax, (key, name) in zip(axes, _METRICS, strict=False):
+            stats = [self.stat(label, key=key) for label in labels]
+            means = [s.mean for s in stats]
+            errs = [0.0 if math.isnan(s.std) else s.std for s in stats]
+            ax.bar(range(len(labels)), means, yerr=errs, capsize=4, color="#4C72B0")
+            if self.baseline is not None:
+                ax.axhline(100 * self.baseline["all"][key], color="#C44E52", ls="--",
+                           label="trivial baseline")  # fmt: skip
+                ax.legend(loc="lower right", fontsize=8)
+            ax.set_xticks(range(len(labels)), labels, rotation=20, ha="right", fontsize=8)
+            ax.set_ylabel(name)
+        fig.suptitle(f"{self.table.name}: mean ± std over {self.x.seeds} seeds", fontsize=10)
+        return _png(fig)
+
+    def _plot_per_class(self) -> bytes:
+        names = []
+        for r in self.records:
+            names = list(r.evals.get("clean", {}).get("all", {}).get("per_class", {}))
+            if names:
+                break
+        fig, axes = _figure(1, 1, (12, 4))
+        ax = axes[0]
+        width = 0.8 / (len(self.by_row) + 1)
+        series = dict(self.by_row)
+        for i, (label, runs) in enumerate(series.items()):
+            vals = []
+            for name in names:
+                got = [
+                    v for r in runs
+                    if (v := r.evals.get("clean", {}).get("all", {}).get("per_class", {}).get(name))
+                    is not None
+                ]  # fmt: skip
+                vals.append(100 * statistics.fmean(got) if got else 0.0)
+            ax.bar([j + i * width for j in range(len(names))], vals, width, label=label)
+        if self.baseline is not None:
+            vals = [100 * (self.baseline["all"]["per_class"].get(n) or 0.0) for n in names]
+            ax.bar([j + len(series) * width for j in range(len(names))], vals, width,
+                   label="trivial baseline", color="#999999")  # fmt: skip
+        ax.set_xticks([j + 0.4 for j in range(len(names))], names, rotation=45, ha="right",
+                      fontsize=8)  # fmt: skip
+        ax.set_ylabel("IoU % (clean, mean over seeds)")
+        ax.legend(fontsize=8)
+        return _png(fig)
+
+    def _plot_calibration(self) -> bytes:
+        groups = self._robustness_groups()[:3]
+        fig, axes = _figure(2, 3, (14, 7))
+        for col, (title, conditions) in enumerate(groups):
+            levels = list(range(len(conditions)))
+            for r, (key, name) in enumerate(
+                (("miou", "mIoU %"), ("geometry_iou", "geometry IoU %"))
+            ):
+                ax = axes[r * 3 + col]
+                for row in self.table.rows:
+                    if not all(self.applies(row.label, c) for c in conditions[1:]):
+                        continue
+                    stats = [self.stat(row.label, c.name, key) for c in conditions]
+                    ax.errorbar(levels, [s.mean for s in stats],
+                                yerr=[0.0 if math.isnan(s.std) else s.std for s in stats],
+                                marker="o", capsize=3, label=row.label)  # fmt: skip
+                ax.set_xticks(levels, [c.name for c in conditions], rotation=20, fontsize=7)
+                ax.set_ylabel(name)
+                if r == 0:
+                    ax.set_title(title, fontsize=10)
+        axes[0].legend(fontsize=7)
+        return _png(fig)
+
+    def _plot_sensors(self) -> bytes:
+        title, conditions = self._robustness_groups()[3]
+        fig, axes = _figure(1, 2, (14, 4))
+        rows = [r.label for r in self.table.rows]
+        width = 0.8 / len(rows)
+        for ax, (key, name) in zip(axes, _METRICS, strict=False):
+            for i, label in enumerate(rows):
+                xs, ys, es = [], [], []
+                for j, c in enumerate(conditions):
+                    if self.applies(label, c):
+                        s = self.stat(label, c.name, key)
+                        xs.append(j + i * width)
+                        ys.append(s.mean)
+                        es.append(0.0 if math.isnan(s.std) else s.std)
+                ax.bar(xs, ys, width, yerr=es, capsize=2, label=label)
+            ax.set_xticks([j + 0.4 for j in range(len(conditions))], [c.name for c in conditions],
+                          fontsize=8)  # fmt: skip
+            ax.set_ylabel(name)
+            ax.set_title(title, fontsize=10)
+        axes[0].legend(fontsize=7)
+        return _png(fig)
+
+
+_METRICS = (("miou", "mIoU %"), ("geometry_iou", "geometry IoU %"))
+_ABLATION_NAMES = {
+    "images": "images zeroed",
+    "cameras": "cameras permuted",
+    "lidar": "LiDAR removed",
+}
+
+
+def _md_row(cells: Sequence[str]) -> str:
+    return "| " + " | ".join(cells) + " |"
+
+
+def _md_rule(n: int) -> str:
+    return "|" + "---|" * n
+
+
+def _figure(rows: int, cols: int, size: tuple[float, float]) -> tuple[Any, list[Any]]:
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=size, layout="constrained")
+    axes = fig.subplots(rows, cols, squeeze=False)
+    return fig, [ax for line in axes for ax in line]
+
+
+def _png(fig: Any) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    return buf.getvalue()

@@ -1,0 +1,323 @@
+"""Running a table: every row × seed trained once and scored under the table's
+conditions, resumably.
+
+The run store (``--runs``, default ``OUT/runs``) holds one folder per trained model,
+named by a digest of its resolved configuration and training data, so rows of different
+tables with the same configuration share one model::
+
+    RUNS/.lock                  held by the experiment using the store
+    RUNS/<digest>/              a `coocc train` run directory (config.json, last.pt, ...)
+                  train.json    written when training finished: steps, seconds, loss terms
+                  evals.json    condition name → Evaluator results, one entry per condition
+                  diagnosis.json what a fused model does with its inputs (diagnose.py)
+                  error.txt     the last error of this run (removed when it succeeds)
+    RUNS/baseline-<digest>.json the trivial baseline on the evaluation split
+
+A finished step is never redone: a run with ``train.json`` is not retrained, a condition
+in ``evals.json`` not rescored; a run interrupted after its first checkpoint continues
+from ``last.pt`` (the trainer's exact resume), one interrupted before it starts again.
+A run that fails (a bad row, a non-finite loss, a full disk) records its one-line error
+and the table goes on with the other runs; the next invocation tries it again.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import shutil
+import statistics
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from rich.console import Console
+
+from coocc.atomic import write_text_atomic
+from coocc.config import CoOccConfig, dump_config, load_config
+from coocc.data.build import open_dataset
+from coocc.data.errors import error_line
+from coocc.distributed import resolve_device
+from coocc.evaluation import AblationError, score_baseline, score_model
+from coocc.experiments.diagnose import fusion_statistics
+from coocc.experiments.tables import Condition, Row, Table
+from coocc.training.run_dir import RunDirLock, read_jsonl
+from coocc.training.trainer import Trainer
+
+EVAL_SEED = 0
+"""Seed of every test-time perturbation: each model sees the same calibration errors and
+the same dropped points."""
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """What every row of a table shares: base config, data, seeds, budget, evaluation."""
+
+    base: str
+    data: Path
+    out: Path
+    runs: Path
+    seeds: int = 3
+    budget_steps: int | None = None
+    budget_minutes: float | None = None
+    sets: tuple[str, ...] = ()
+    data_miscalib: Path | None = None
+    train_split: str = "train"
+    val_split: str = "val"
+    device: str = "auto"
+
+    def budget_overrides(self) -> list[str]:
+        out = []
+        if self.budget_steps is not None:
+            out.append(f"train.max_steps={self.budget_steps}")
+        if self.budget_minutes is not None:
+            out.append(f"train.time_limit_s={60 * self.budget_minutes}")
+        return out
+
+    def config(self, row: Row, seed: int) -> CoOccConfig:
+        """The row's resolved configuration for ``seed`` (a ConfigError names a bad key)."""
+        overrides = [*self.sets, *row.overrides, *self.budget_overrides()]
+        overrides += [f"train.seed={seed}", "train.eval_every=0"]
+        return load_config(self.base, overrides)
+
+    def train_data(self, row: Row) -> Path:
+        if row.data == "main":
+            return self.data
+        if self.data_miscalib is None:
+            raise ValueError(
+                f"row {row.label!r} trains on miscalibrated data: pass --data-miscalib DIR "
+                "(a dataset written by `coocc synth --miscalib-rot/--miscalib-trans`)"
+            )
+        return self.data_miscalib
+
+
+def run_digest(cfg: CoOccConfig, data: Path) -> str:
+    """The run store's key: the resolved configuration and the training data's path."""
+    text = dump_config(cfg) + "\n" + os.path.realpath(data)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+@dataclass
+class RunRecord:
+    """One row × seed: where its model lives and what is known about it."""
+
+    row: str
+    seed: int
+    run: str | None = None
+    config: dict[str, Any] | None = None
+    train: dict[str, Any] | None = None
+    evals: dict[str, Any] = field(default_factory=dict)
+    diagnosis: dict[str, Any] | None = None
+    error: str | None = None
+
+    def as_json(self) -> dict[str, Any]:
+        return {
+            "row": self.row, "seed": self.seed, "run": self.run, "config": self.config,
+            "train": self.train, "evals": self.evals, "diagnosis": self.diagnosis,
+            "error": self.error,
+        }  # fmt: skip
+
+
+def applies(condition: Condition, cfg: CoOccConfig) -> bool:
+    """Whether the condition changes what a model of ``cfg`` reads (a camera-only model
+    is not scored with its LiDAR removed: the table says n/a)."""
+    needs = condition.needs
+    if needs == "camera":
+        return cfg.camera.enabled
+    if needs == "lidar":
+        return cfg.lidar.enabled
+    return True
+
+
+def loss_summary(run_dir: Path, tail: float = 0.25) -> dict[str, float]:
+    """Each logged loss term averaged over the last ``tail`` of the run's steps."""
+    records = [r for r in read_jsonl(run_dir / "metrics.jsonl") if "loss" in r]
+    if not records:
+        return {}
+    last = records[-max(1, math.ceil(tail * len(records))) :]
+    keys = sorted({k for r in last for k in r if k.startswith("loss")})
+    return {k: statistics.fmean(r[k] for r in last if k in r) for k in keys}
+
+
+class TableRunner:
+    """Trains and scores one table's rows × seeds in ``experiment.runs``."""
+
+    def __init__(self, experiment: Experiment, table: Table, console: Console) -> None:
+        self.x, self.table, self.console = experiment, table, console
+        self.device = resolve_device(experiment.device)
+
+    def run(self) -> tuple[list[RunRecord], dict[str, Any] | None]:
+        """Every row × seed (seed-major: the first seed of every row before the second),
+        then the trivial baseline; returns the records and the baseline's results."""
+        self.x.runs.mkdir(parents=True, exist_ok=True)
+        lock = RunDirLock(self.x.runs)
+        try:
+            tasks = [(row, seed) for seed in range(self.x.seeds) for row in self.table.rows]
+            records, durations = [], []
+            started = time.perf_counter()
+            for i, (row, seed) in enumerate(tasks, 1):
+                t0 = time.perf_counter()
+                record, worked = self._run_one(row, seed, f"[{i}/{len(tasks)}]")
+                records.append(record)
+                if worked:
+                    durations.append(time.perf_counter() - t0)
+                    left = sum(1 for r, s in tasks[i:] if not self._finished(r, s))
+                    eta = statistics.fmean(durations) * left
+                    self.console.print(
+                        f"  done in {_clock(durations[-1])}; elapsed "
+                        f"{_clock(time.perf_counter() - started)}, ETA {_clock(eta)} "
+                        f"({left} run(s) to go)"
+                    )
+            baseline = self._baseline(records)
+        finally:
+            lock.release()
+        return records, baseline
+
+    # --- one row × seed ----------------------------------------------------------------
+
+    def _run_one(self, row: Row, seed: int, tag: str) -> tuple[RunRecord, bool]:
+        record = RunRecord(row.label, seed)
+        where = f"{tag} {self.table.name} · {row.label} · seed {seed}"
+        try:
+            cfg = self.x.config(row, seed)
+            data = self.x.train_data(row)
+        except ValueError as e:  # ConfigError included
+            record.error = str(e)
+            self.console.print(f"{where}: [red]error[/] {record.error}", soft_wrap=True)
+            return record, False
+        digest = run_digest(cfg, data)
+        run_dir = self.x.runs / digest
+        record.run, record.config = digest, json.loads(dump_config(cfg))
+        todo = self._pending(cfg, run_dir)
+        trained = (run_dir / "train.json").is_file()
+        if trained and not todo and not self._wants_diagnosis(cfg, run_dir):
+            self.console.print(f"{where}: done ({run_dir})", soft_wrap=True)
+            self._load(record, run_dir)
+            return record, False
+        step = "evaluate" if trained else "train"
+        self.console.print(f"{where}: {step} → {run_dir}", soft_wrap=True)
+        try:
+            if not trained:
+                self._train(cfg, data, run_dir)
+            self._evaluate(cfg, run_dir, todo)
+            (run_dir / "error.txt").unlink(missing_ok=True)
+        except (KeyboardInterrupt, SystemExit):
+            raise
+        except Exception as e:  # a broken run must not lose the others
+            record.error = error_line(e) or type(e).__name__
+            run_dir.mkdir(parents=True, exist_ok=True)
+            write_text_atomic(run_dir / "error.txt", record.error + "\n")
+            write_text_atomic(run_dir / "error.log", traceback.format_exc())
+            self.console.print(
+                f"{where}: [red]error[/] {record.error} (see {run_dir}/error.log)", soft_wrap=True
+            )
+        self._load(record, run_dir)
+        return record, True
+
+    def _finished(self, row: Row, seed: int) -> bool:
+        try:
+            cfg = self.x.config(row, seed)
+            run_dir = self.x.runs / run_digest(cfg, self.x.train_data(row))
+        except ValueError:
+            return True  # it fails at once
+        return (
+            (run_dir / "train.json").is_file()
+            and not self._pending(cfg, run_dir)
+            and not self._wants_diagnosis(cfg, run_dir)
+        )
+
+    def _wants_diagnosis(self, cfg: CoOccConfig, run_dir: Path) -> bool:
+        return (
+            self.table.diagnose
+            and cfg.branch == "fused"
+            and not (run_dir / "diagnosis.json").is_file()
+        )
+
+    def _pending(self, cfg: CoOccConfig, run_dir: Path) -> list[Condition]:
+        done = _read_json(run_dir / "evals.json") or {}
+        return [c for c in self.table.conditions if applies(c, cfg) and c.name not in done]
+
+    def _load(self, record: RunRecord, run_dir: Path) -> None:
+        record.train = _read_json(run_dir / "train.json")
+        record.evals = _read_json(run_dir / "evals.json") or {}
+        record.diagnosis = _read_json(run_dir / "diagnosis.json")
+        if record.error is None and (run_dir / "error.txt").is_file():
+            record.error = (run_dir / "error.txt").read_text().strip()
+
+    def _train(self, cfg: CoOccConfig, data: Path, run_dir: Path) -> None:
+        resume = (run_dir / "last.pt").is_file()
+        if run_dir.exists() and not resume:
+            shutil.rmtree(run_dir)  # killed before its first checkpoint: start again
+        t0 = time.perf_counter()
+        trainer = Trainer(
+            cfg, data, run_dir, resume=resume, device=self.x.device,
+            train_split=self.x.train_split, val_split=None, console=self.console,
+            progress=False,
+        )  # fmt: skip
+        trainer.fit()
+        summary = {
+            "steps": trainer.step,
+            "seconds": time.perf_counter() - t0,
+            "resumed": resume,
+            "loss_terms": loss_summary(run_dir),
+            "data": str(data),
+        }
+        write_text_atomic(run_dir / "train.json", json.dumps(summary, indent=2))
+
+    def _evaluate(self, cfg: CoOccConfig, run_dir: Path, todo: list[Condition]) -> None:
+        diagnose = self._wants_diagnosis(cfg, run_dir)
+        if not todo and not diagnose:
+            return
+        from coocc.predict import load_model
+
+        cfg, model = load_model(run_dir / "last.pt", device=self.device)
+        ds = open_dataset(self.x.data, self.x.val_split, cfg, train=False)
+        if diagnose:
+            stats = fusion_statistics(model, ds, cfg, self.device)
+            write_text_atomic(run_dir / "diagnosis.json", json.dumps(stats, indent=2))
+        evals = _read_json(run_dir / "evals.json") or {}
+        for condition in todo:
+            try:
+                results = score_model(
+                    model, ds, cfg, self.device, miscalib=(condition.rot_deg, condition.trans_cm),
+                    seed=EVAL_SEED, ablate=condition.ablate, degrade=condition.degrade,
+                )  # fmt: skip
+            except AblationError as e:  # e.g. 'cameras' on a one-camera dataset
+                results = {"n/a": e.reason}
+            evals[condition.name] = results
+            write_text_atomic(run_dir / "evals.json", json.dumps(evals, indent=2))
+        del model
+        if self.device.type == "cuda":
+            torch.cuda.empty_cache()
+
+    def _baseline(self, records: list[RunRecord]) -> dict[str, Any] | None:
+        """The trivial baseline on the evaluation split, fitted on the training split."""
+        configs = [r.config for r in records if r.config is not None]
+        if not configs:
+            return None
+        cfg = CoOccConfig.model_validate(configs[0])
+        key = json.dumps([cfg.grid.model_dump(), os.path.realpath(self.x.data),
+                          self.x.train_split, self.x.val_split])  # fmt: skip
+        path = self.x.runs / f"baseline-{hashlib.sha256(key.encode()).hexdigest()[:16]}.json"
+        cached: dict[str, Any] | None = _read_json(path)
+        if cached is not None:
+            return cached
+        results = score_baseline(self.x.data, self.x.train_split, self.x.val_split, cfg)
+        write_text_atomic(path, json.dumps(results, indent=2))
+        return results
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _clock(seconds: float) -> str:
+    s = round(seconds)
+    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"

@@ -1,0 +1,189 @@
+"""The paper's tables (and the robustness study it argues for but never runs) as declared
+lists of rows: a row is a label and the config overrides that make it, run on the
+experiment's base config and data. Each table also names the test-time conditions its
+rows are scored under (:class:`Condition`); every row × seed is one trained model.
+
+Rows of different tables that resolve to the same configuration share one run (the run
+store is keyed by the resolved config, :mod:`coocc.experiments.runner`), so the fused
+model of ``modalities`` is also ``components``' last row and ``fusion``'s k = 2 row.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from coocc.data.degrade import Degradation, parse_degradation
+from coocc.evaluation import ABLATIONS
+from coocc.experiments import TABLE_NAMES
+
+
+@dataclass(frozen=True)
+class Condition:
+    """How the test data is given to a model: the clean input, a calibration error
+    (``rot_deg`` / ``trans_cm`` Gaussian std per camera), an input taken away
+    (``ablate``, :data:`coocc.evaluation.ABLATIONS`) or a sensor degradation."""
+
+    name: str
+    rot_deg: float = 0.0
+    trans_cm: float = 0.0
+    ablate: str | None = None
+    degrade: Degradation | None = None
+
+    @property
+    def needs(self) -> Literal["camera", "lidar"] | None:
+        """The branch a model must have for the condition to change its input."""
+        if self.ablate is not None:
+            return "lidar" if self.ablate == "lidar" else "camera"
+        if self.degrade is not None:
+            return self.degrade.sensor
+        if self.rot_deg or self.trans_cm:
+            return "camera"
+        return None
+
+
+CLEAN = Condition("clean")
+
+
+def ablation(name: str) -> Condition:
+    assert name in ABLATIONS
+    return Condition(f"ablate:{name}", ablate=name)
+
+
+def miscalib(rot_deg: float, trans_cm: float) -> Condition:
+    parts = ([f"rot={rot_deg:g}"] if rot_deg else []) + (
+        [f"trans={trans_cm:g}"] if trans_cm else []
+    )
+    return Condition("+".join(parts) or "clean", rot_deg=rot_deg, trans_cm=trans_cm)
+
+
+def degraded(text: str) -> Condition:
+    d = parse_degradation(text)
+    return Condition(d.name, degrade=d)
+
+
+@dataclass(frozen=True)
+class Row:
+    """A table row: ``label`` → config ``overrides`` (``key=value``); ``data`` names
+    which of the experiment's datasets trains it (``"miscalib"``: the one whose written
+    calibration is perturbed, ``coocc experiment --data-miscalib``)."""
+
+    label: str
+    overrides: tuple[str, ...] = ()
+    data: Literal["main", "miscalib"] = "main"
+
+
+@dataclass(frozen=True)
+class Table:
+    name: str
+    title: str
+    rows: tuple[Row, ...]
+    conditions: tuple[Condition, ...] = (CLEAN,)
+    paper: dict[str, str] = field(default_factory=dict)  # row label → the paper's mIoU
+    compare: str | None = None
+    diagnose: bool = False  # also measure what each fused model does with its inputs
+    """Each row's Δ mIoU is against ``"previous"`` row (an ablation that adds one part at
+    a time) or the row of this label; None: no Δ column."""
+
+
+CAMERA_ONLY = Row("camera-only", ("lidar.enabled=false",))
+LIDAR_ONLY = Row("LiDAR-only", ("camera.enabled=false",))
+FUSED = Row("fused (GSFusion)")
+CONCAT = Row("concatenated", ("fusion.kind=concat",))
+WEIGHTED = Row("weighted", ("fusion.kind=weighted",))
+
+ROT_LEVELS = (0.25, 0.5, 1.0, 2.0)
+TRANS_LEVELS = (2.0, 5.0, 10.0, 20.0)
+ROBUSTNESS_CONDITIONS = (
+    CLEAN,
+    *(miscalib(r, 0.0) for r in ROT_LEVELS),
+    *(miscalib(0.0, t) for t in TRANS_LEVELS),
+    *(miscalib(r, t) for r, t in zip(ROT_LEVELS, TRANS_LEVELS, strict=True)),
+    degraded("beams=16"),
+    degraded("beams=8"),
+    degraded("points=0.5"),
+    degraded("dark=0.3"),
+    degraded("noise=0.1"),
+)
+
+TABLES: dict[str, Table] = {
+    t.name: t
+    for t in (
+        Table(
+            "modalities",
+            "Modalities (the main table's camera-only / LiDAR-only / fused rows), each "
+            "also scored with an input taken away at test time",
+            (CAMERA_ONLY, LIDAR_ONLY, FUSED),
+            (CLEAN, *(ablation(a) for a in ABLATIONS)),
+            {"fused (GSFusion)": "27.1"},  # nuScenes val, SurroundOcc GT, R101 896×1600
+            diagnose=True,
+        ),
+        Table(
+            "components",
+            "Components (Table III): base concatenation → + GSFusion → + L_rc → + L_rd",
+            (
+                Row("base (concat)", ("fusion.kind=concat", "render.enabled=false")),
+                Row("+ GSFusion", ("render.enabled=false",)),
+                Row("+ L_rc", ("render.lambda_depth=0",)),
+                Row("+ L_rd", ()),
+            ),
+            paper={
+                "base (concat)": "24.2",
+                "+ GSFusion": "25.9",
+                "+ L_rc": "26.4",
+                "+ L_rd": "27.1",
+            },
+            compare="previous",
+        ),
+        Table(
+            "fusion",
+            "Fusion strategy and parameters (Table IV): k neighbours, n_s rendering samples "
+            "(the paper's 56 / 112 are the base config's n_s / 2 and n_s)",
+            (
+                Row("k=1, n_s/2", ("fusion.k=1", "render.n_samples=8")),
+                Row("k=1, n_s", ("fusion.k=1",)),
+                Row("k=2, n_s", ()),
+                Row("k=3, n_s", ("fusion.k=3",)),
+                CONCAT,
+                WEIGHTED,
+            ),
+            paper={
+                "k=1, n_s/2": "25.9",
+                "k=1, n_s": "26.3",
+                "k=2, n_s": "27.1",
+                "k=3, n_s": "27.2",
+                "concatenated": "24.5",
+                "weighted": "25.6",
+            },
+            compare="k=2, n_s",
+            diagnose=True,
+        ),
+        Table(
+            "ranges",
+            "Ranges (Table VI): mIoU / geometry IoU inside the 25 / 50 / 100 m boxes",
+            (CAMERA_ONLY, LIDAR_ONLY, FUSED),
+        ),
+        Table(
+            "robustness",
+            "Robustness (beyond the paper): calibration errors at test time (rotation °, "
+            "translation cm, Gaussian std per camera), LiDAR and camera degradations; the "
+            "second arm trains on data whose written calibration is perturbed",
+            (
+                FUSED,
+                WEIGHTED,
+                CONCAT,
+                CAMERA_ONLY,
+                LIDAR_ONLY,
+                Row("fused (GSFusion), trained miscalibrated", (), "miscalib"),
+                Row("weighted, trained miscalibrated", WEIGHTED.overrides, "miscalib"),
+                Row("concatenated, trained miscalibrated", CONCAT.overrides, "miscalib"),
+            ),
+            ROBUSTNESS_CONDITIONS,
+        ),
+    )
+}
+
+assert (*TABLES, "efficiency") == TABLE_NAMES
+
+EFFICIENCY_PRESETS = ("nusc-r50-256x704", "nusc-r50-896x1600", "nusc-r101-896x1600")
+"""Table V's rows: image size and backbone at the paper's model."""

@@ -1,0 +1,186 @@
+"""`coocc experiment`: a tiny 2-row, 2-seed, 2-step table end to end — every run trained
+and scored, mean ± std in the table, a second invocation skipping finished runs, a run
+interrupted after its checkpoint resumed, a broken row reported without losing the
+others — and the report's statistics."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+from rich.console import Console
+
+from coocc.cli import main
+from coocc.experiments import TABLE_NAMES
+from coocc.experiments.efficiency import efficiency_markdown, run_efficiency
+from coocc.experiments.report import Report, Stat
+from coocc.experiments.runner import Experiment, RunRecord, TableRunner, run_digest
+from coocc.experiments.tables import CLEAN, TABLES, Row, Table, ablation
+from coocc.synth.presets import preset
+from coocc.synth.sample import make_sample
+from coocc.synth.writers import write_nuscenes
+from tests.test_training import FAST
+
+ROWS = (Row("camera-only", ("lidar.enabled=false",)), Row("fused"))
+TINY = Table("tiny", "A tiny table", ROWS, (CLEAN, ablation("lidar")), compare="fused")
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("synth")
+    cfg = preset("nusc-tiny", sweeps=1)
+    write_nuscenes(root, [make_sample(s, cfg) for s in (1, 2, 3)], split="train")
+    write_nuscenes(root, [make_sample(90, cfg)], split="val")
+    return root
+
+
+def _experiment(data: Path, out: Path, seeds: int = 2) -> Experiment:
+    return Experiment(
+        base="tiny-synth", data=data, out=out, runs=out / "runs", seeds=seeds, budget_steps=2,
+        sets=tuple(FAST),
+    )  # fmt: skip
+
+
+def _run(x: Experiment, table: Table) -> tuple[list[RunRecord], str, Report]:
+    console = Console(record=True, width=200)
+    records, baseline = TableRunner(x, table, console).run()
+    report = Report(x, table, records, baseline, "coocc experiment tiny")
+    report.write(x.out)
+    return records, console.export_text(), report
+
+
+def test_a_tiny_table_trains_scores_resumes_and_reports(data: Path, tmp_path: Path) -> None:
+    x = _experiment(data, tmp_path / "out")
+    records, log, report = _run(x, TINY)
+    assert [(r.row, r.seed) for r in records] == [
+        ("camera-only", 0), ("fused", 0), ("camera-only", 1), ("fused", 1),
+    ]  # fmt: skip
+    assert all(r.error is None for r in records), [r.error for r in records]
+    assert len({r.run for r in records}) == 4  # four models: two rows × two seeds
+    for r in records:
+        assert r.train is not None and r.train["steps"] == 2 and not r.train["resumed"]
+        assert r.config is not None and r.config["train"]["seed"] == r.seed
+        assert r.config["train"]["max_steps"] == 2
+        assert set(r.train["loss_terms"]) >= {"loss", "loss_ce", "loss_lovasz"}
+        expected = {"clean"} | ({"ablate:lidar"} if r.row == "fused" else set())
+        assert set(r.evals) == expected  # the camera-only model is not scored without LiDAR
+        assert 0 <= r.evals["clean"]["all"]["miou"] <= 1
+    assert "ETA" in log and "[4/4] tiny · fused · seed 1: train" in log
+
+    saved = json.loads((x.out / "results.json").read_text())
+    assert [r["run"] for r in saved["runs"]] == [r.run for r in records]
+    assert saved["runs"][1]["evals"]["clean"] == records[1].evals["clean"]
+    assert saved["baseline"]["all"]["voxels"] > 0
+    table = (x.out / "table.md").read_text()
+    for r in ROWS:
+        stat = report.stat(r.label)
+        assert stat.n == 2
+        assert f"| {r.label} | {stat} |" in table and " ± " in str(stat)
+    assert "| trivial baseline |" in table and "## Every seed" in table
+    miou = 100 * records[0].evals["clean"]["all"]["miou"]
+    assert f"{miou:.2f} /" in table  # seed 0's own value
+    assert "Errors" not in table
+    assert (x.out / "miou.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    # A second invocation trains and scores nothing.
+    stamps = {r.run: (x.runs / str(r.run) / "last.pt").stat().st_mtime_ns for r in records}
+    again, log, _ = _run(x, TINY)
+    assert [a.as_json() for a in again] == [r.as_json() for r in records]
+    assert log.count(": done (") == 4 and "train →" not in log
+    assert stamps == {r.run: (x.runs / str(r.run) / "last.pt").stat().st_mtime_ns for r in records}
+
+    # A run killed after its checkpoint (no train.json, no evals) continues from last.pt.
+    cut = x.runs / str(records[1].run)
+    (cut / "train.json").unlink()
+    (cut / "evals.json").unlink()
+    resumed, log, _ = _run(x, TINY)
+    assert log.count("train →") == 1 and log.count(": done (") == 3
+    assert resumed[1].train is not None and resumed[1].train["resumed"]
+    assert resumed[1].train["steps"] == 2
+    assert resumed[1].evals["clean"] == records[1].evals["clean"]  # the same model
+
+
+def test_a_broken_row_reports_its_error_without_losing_the_others(
+    data: Path, tmp_path: Path
+) -> None:
+    table = Table(
+        "broken",
+        "Some rows fail",
+        (
+            Row("good", ("lidar.enabled=false",)),
+            Row("bad key", ("fusion.k=0",)),  # refused by the config
+            Row("bad data", ("grid.num_classes=5",)),  # fails when training opens the data
+            Row("no miscalibrated data", (), "miscalib"),
+        ),
+    )
+    x = _experiment(data, tmp_path / "out", seeds=1)
+    records, _, report = _run(x, table)
+    by_row = {r.row: r for r in records}
+    assert by_row["good"].error is None and by_row["good"].evals["clean"]["all"]["voxels"] > 0
+    assert by_row["bad key"].error is not None and "fusion.k" in by_row["bad key"].error
+    assert by_row["bad data"].error is not None and "num_classes" in by_row["bad data"].error
+    err = by_row["no miscalibrated data"].error
+    assert err is not None and "--data-miscalib" in err
+    assert "\n" not in by_row["bad data"].error  # one line; the traceback is in error.log
+    assert (x.runs / str(by_row["bad data"].run) / "error.log").is_file()
+    md = (x.out / "table.md").read_text()
+    assert "## Errors" in md and f"- bad data · seed 0: {by_row['bad data'].error}" in md
+    assert f"| good | {report.stat('good')} |" in md
+
+
+def test_the_command_runs_a_table_and_refuses_two_budgets(data: Path, tmp_path: Path) -> None:
+    out = tmp_path / "mod"
+    sets = [a for item in FAST for a in ("--set", item)]
+    base = ["experiment", "modalities", "--data", str(data), "--out", str(out), *sets]
+    both = CliRunner().invoke(main, [*base, "--budget-steps", "1", "--budget-minutes", "1"])
+    assert both.exit_code == 2 and "give one budget, not both" in both.output
+    bad = CliRunner().invoke(main, [*base, "--set", "fusion.k=0"])
+    assert bad.exit_code == 1 and "fusion.k" in bad.output and "Traceback" not in bad.output
+    result = CliRunner().invoke(main, [*base, "--seeds", "1", "--budget-steps", "1"])
+    assert result.exit_code == 0, result.output
+    saved = json.loads((out / "results.json").read_text())
+    assert saved["command"].startswith("coocc experiment modalities --config tiny-synth")
+    assert {r["row"] for r in saved["runs"]} == {r.label for r in TABLES["modalities"].rows}
+    fused = next(r for r in saved["runs"] if r["row"] == "fused (GSFusion)")
+    assert set(fused["evals"]) == {"clean", "ablate:images", "ablate:cameras", "ablate:lidar"}
+    assert (out / "per_class.png").is_file() and (out / "table.md").is_file()
+
+
+def test_rows_with_one_configuration_share_one_model(data: Path) -> None:
+    x = _experiment(data, Path("unused"))
+    fused = x.config(TABLES["modalities"].rows[2], 0)
+    last = x.config(TABLES["components"].rows[3], 0)
+    assert run_digest(fused, data) == run_digest(last, data)
+    assert run_digest(x.config(Row("a", ("fusion.k=3",)), 0), data) != run_digest(fused, data)
+    assert run_digest(x.config(Row("a"), 1), data) != run_digest(fused, data)
+
+
+def test_stat_and_delta() -> None:
+    a, b = Stat((10.0, 11.0, 12.0)), Stat((10.5, 11.5, 12.5))
+    assert (a.mean, a.std, str(a)) == (11.0, 1.0, "11.0 ± 1.0")
+    assert b.delta(a) == "+0.5 (no measurable difference)"
+    c = Stat((20.0, 20.2, 19.8))
+    assert c.delta(a) == "+9.0 (measurable)"
+    assert a.delta(c) == "−9.0 (measurable)"
+    assert str(Stat(())) == "—" and math.isnan(Stat((1.0,)).std) and str(Stat((1.0,))) == "1.0"
+
+
+def test_every_table_is_declared() -> None:
+    assert (*TABLES, "efficiency") == TABLE_NAMES
+    for t in TABLES.values():
+        labels = [r.label for r in t.rows]
+        assert len(set(labels)) == len(labels), t.name
+        assert t.compare in (None, "previous", *labels), t.name
+        assert set(t.paper) <= set(labels), t.name
+
+
+def test_efficiency_measures_a_forward(data: Path) -> None:
+    rows = run_efficiency(["tiny-synth"], data, "val", "cpu", tuple(FAST), Console(quiet=True))
+    (row,) = rows
+    assert row["device"] == "cpu" and row["precision"] == "fp32"
+    assert row["seconds"] > 0 and row["peak_gb"] >= 0 and row["parameters_m"] > 0
+    md = efficiency_markdown(rows, "coocc experiment efficiency")
+    assert "**Measured on CPU**" in md and "| tiny-synth | resnet18 | 48×80 |" in md
