@@ -91,27 +91,29 @@ demo: native
 	  --out $(DEMO_RUN)/viz --count 3; \
 	echo "demo finished in $$(( $$(date +%s) - start )) s; results in $(DEMO_RUN)/eval.json"
 
-# The experiment suite (README "Experiments"): the demo's data and model at 4 epochs, three
-# seeds, every table into docs/results/experiments/ (runs kept in runs/experiments, so an
-# interrupted suite resumes where it stopped). TABLES=... runs a subset.
-EXP_SETS ?= --set optim.epochs=4 --set 'optim.milestones=[3]'
+# The experiment suite (README "Experiments"): the demo's scenes with surface-only GT
+# (--ignore-interior), the demo's model at 3 epochs (120 steps), three seeds, every table into
+# docs/results/experiments/ (runs kept in runs/experiments, so an interrupted suite resumes
+# where it stopped). TABLES=... runs a subset.
+EXP_DATA ?= data/experiments
+EXP_SETS ?= --set optim.epochs=3 --set 'optim.milestones=[2]'
 EXP_OUT ?= docs/results/experiments
 EXP_RUNS ?= runs/experiments
 EXP_SEEDS ?= 3
 TABLES ?= modalities components fusion robustness ranges efficiency
 experiments: native
 	@set -e; \
-	if [ ! -f $(DEMO_DATA)/index_val.json ]; then \
-	  coocc synth --out $(DEMO_DATA) --samples 40 --seed 1000 --split train; \
-	  coocc synth --out $(DEMO_DATA) --samples 8 --seed 5000 --split val; \
+	if [ ! -f $(EXP_DATA)/index_val.json ]; then \
+	  coocc synth --out $(EXP_DATA) --samples 40 --seed 1000 --split train --ignore-interior; \
+	  coocc synth --out $(EXP_DATA) --samples 8 --seed 5000 --split val --ignore-interior; \
 	fi; \
-	if [ ! -f $(DEMO_DATA)-miscalib/index_train.json ]; then \
-	  coocc synth --out $(DEMO_DATA)-miscalib --samples 40 --seed 1000 --split train \
-	    --miscalib-rot 1 --miscalib-trans 5; \
+	if [ ! -f $(EXP_DATA)-miscalib/index_train.json ]; then \
+	  coocc synth --out $(EXP_DATA)-miscalib --samples 40 --seed 1000 --split train \
+	    --ignore-interior --miscalib-rot 1 --miscalib-trans 5; \
 	fi; \
 	for table in $(TABLES); do \
-	  coocc experiment $$table --config configs/demo.toml --data $(DEMO_DATA) \
-	    --data-miscalib $(DEMO_DATA)-miscalib --runs $(EXP_RUNS) --out $(EXP_OUT)/$$table \
+	  coocc experiment $$table --config configs/demo.toml --data $(EXP_DATA) \
+	    --data-miscalib $(EXP_DATA)-miscalib --runs $(EXP_RUNS) --out $(EXP_OUT)/$$table \
 	    --seeds $(EXP_SEEDS) $(EXP_SETS); \
 	done
 

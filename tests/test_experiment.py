@@ -10,11 +10,15 @@ import math
 from pathlib import Path
 
 import pytest
+import torch
+import torch.nn.functional as F
 from click.testing import CliRunner
 from rich.console import Console
+from torch import nn
 
 from coocc.cli import main
 from coocc.experiments import TABLE_NAMES
+from coocc.experiments.diagnose import block_rms
 from coocc.experiments.efficiency import efficiency_markdown, run_efficiency
 from coocc.experiments.report import Report, Stat
 from coocc.experiments.runner import Experiment, RunRecord, TableRunner, run_digest
@@ -146,6 +150,14 @@ def test_the_command_runs_a_table_and_refuses_two_budgets(data: Path, tmp_path: 
     assert {r["row"] for r in saved["runs"]} == {r.label for r in TABLES["modalities"].rows}
     fused = next(r for r in saved["runs"] if r["row"] == "fused (GSFusion)")
     assert set(fused["evals"]) == {"clean", "ablate:images", "ablate:cameras", "ablate:lidar"}
+    diag = fused["diagnosis"]
+    assert 0 < diag["camera_nonempty"] <= 1 and 0 < diag["lidar_nonempty"] <= 1
+    assert set(diag["input_share"]) == {"camera", "lidar", "gated lidar"}
+    assert math.isclose(sum(diag["input_share"].values()), 1.0, rel_tol=1e-6)
+    assert len(diag["neighbours"]) == 3 and math.isclose(sum(diag["neighbours"]), 1.0, rel_tol=1e-6)
+    assert 0 <= diag["omega_zero"] <= 1
+    assert all(r["diagnosis"] is None for r in saved["runs"] if r["row"] != "fused (GSFusion)")
+    assert "## What the fused models do with their inputs" in (out / "table.md").read_text()
     assert (out / "per_class.png").is_file() and (out / "table.md").is_file()
 
 
@@ -156,6 +168,22 @@ def test_rows_with_one_configuration_share_one_model(data: Path) -> None:
     assert run_digest(fused, data) == run_digest(last, data)
     assert run_digest(x.config(Row("a", ("fusion.k=3",)), 0), data) != run_digest(fused, data)
     assert run_digest(x.config(Row("a"), 1), data) != run_digest(fused, data)
+
+
+def test_each_inputs_share_is_its_part_of_the_first_layer() -> None:
+    torch.manual_seed(0)
+    conv = nn.Conv3d(7, 5, 3, padding=1, bias=False)
+    parts = [torch.randn(2, 3, 4, 5, 6), torch.randn(2, 4, 4, 5, 6) * 3]
+    rms = block_rms(conv, parts)
+    # The layer is linear: the blocks' outputs add up to the output on the concatenation.
+    alone = [
+        F.conv3d(p, conv.weight[:, a:b], padding=1)
+        for p, (a, b) in zip(parts, [(0, 3), (3, 7)], strict=True)
+    ]
+    torch.testing.assert_close(alone[0] + alone[1], conv(torch.cat(parts, 1)))
+    for got, y in zip(rms, alone, strict=True):
+        assert math.isclose(got, float(y.pow(2).mean().sqrt()), rel_tol=1e-5)
+    assert rms[1] > rms[0]  # three times the input, about three times the output
 
 
 def test_stat_and_delta() -> None:

@@ -33,7 +33,8 @@ from coocc.data.build import Dataset
 from coocc.models.fusion import ConvFuser, GSFusion, VisFuser, occupied, scatter_voxels
 
 
-def _block_rms(conv: nn.Conv3d, parts: list[torch.Tensor]) -> list[float]:
+@torch.no_grad()
+def block_rms(conv: nn.Conv3d, parts: list[torch.Tensor]) -> list[float]:
     """RMS of ``conv`` (no bias) applied to each input block alone."""
     out, start = [], 0
     for part in parts:
@@ -93,7 +94,7 @@ class _Probe:
                 names.append("gated camera")
             first = fusion.reduce[0]
             assert isinstance(first, nn.Conv3d)
-            row["input_share"] = dict(zip(names, _shares(_block_rms(first, parts)), strict=True))
+            row["input_share"] = dict(zip(names, _shares(block_rms(first, parts)), strict=True))
             counts = (nb >= 0).sum(dim=1)
             row["neighbours"] = [
                 float((counts == j).float().mean()) for j in range(nb.shape[1] + 1)
@@ -104,7 +105,7 @@ class _Probe:
         elif isinstance(fusion, ConvFuser):
             conv = fusion.fuse[0]
             assert isinstance(conv, nn.Conv3d)
-            shares = _shares(_block_rms(conv, [camera, lidar]))
+            shares = _shares(block_rms(conv, [camera, lidar]))
             row["input_share"] = dict(zip(["camera", "lidar"], shares, strict=True))
         elif isinstance(fusion, VisFuser):
             w = fusion.visibility(fusion.img_enc(camera), fusion.pts_enc(lidar))
