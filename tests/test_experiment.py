@@ -177,10 +177,10 @@ def test_each_inputs_share_is_its_part_of_the_first_layer() -> None:
     rms = block_rms(conv, parts)
     # The layer is linear: the blocks' outputs add up to the output on the concatenation.
     alone = [
-        F.conv3d(p, conv.weight[:, a:b], padding=1)
+        F.conv3d(p, conv.weight[:, a:b].detach(), padding=1)
         for p, (a, b) in zip(parts, [(0, 3), (3, 7)], strict=True)
     ]
-    torch.testing.assert_close(alone[0] + alone[1], conv(torch.cat(parts, 1)))
+    torch.testing.assert_close(alone[0] + alone[1], conv(torch.cat(parts, 1)).detach())
     for got, y in zip(rms, alone, strict=True):
         assert math.isclose(got, float(y.pow(2).mean().sqrt()), rel_tol=1e-5)
     assert rms[1] > rms[0]  # three times the input, about three times the output
