@@ -92,15 +92,17 @@ demo: native
 	echo "demo finished in $$(( $$(date +%s) - start )) s; results in $(DEMO_RUN)/eval.json"
 
 # The experiment suite (README "Experiments"): the demo's scenes with surface-only GT
-# (--ignore-interior), the demo's model at 3 epochs (120 steps), three seeds, every table into
+# (--ignore-interior), the demo's model and recipe (240 steps), three seeds, every table into
 # docs/results/experiments/ (runs kept in runs/experiments, so an interrupted suite resumes
-# where it stopped). TABLES=... runs a subset.
+# where it stopped). The tables run in the order their new models matter: modalities,
+# components and robustness (fusion kinds) first, then k / n_s and training on
+# miscalibrated data. TABLES=... runs a subset; EXP_SETS adds overrides.
 EXP_DATA ?= data/experiments
-EXP_SETS ?= --set optim.epochs=3 --set 'optim.milestones=[2]'
+EXP_SETS ?=
 EXP_OUT ?= docs/results/experiments
 EXP_RUNS ?= runs/experiments
 EXP_SEEDS ?= 3
-TABLES ?= modalities components fusion robustness ranges efficiency
+TABLES ?= modalities components robustness fusion miscalib-training ranges efficiency
 experiments: native
 	@set -e; \
 	if [ ! -f $(EXP_DATA)/index_val.json ]; then \

@@ -118,3 +118,10 @@ def test_missing_or_malicious_pretrained_weights_are_one_line(tmp_path: Path) ->
         ResNetFPN("resnet18", 8, pretrained=str(evil))
     assert "weights_only" not in str(e.value) and "refused" in str(e.value)
     assert issubclass(PretrainedWeightsError, ConfigError)
+
+
+@pytest.mark.parametrize("other", ["lidar.enabled=false", "decoder.kind=openoccupancy"])
+def test_point_evidence_needs_the_lidar_and_the_light_decoder(other: str) -> None:
+    with pytest.raises(ConfigError, match=r"decoder\.point_evidence: reads LiDAR points"):
+        load_config("tiny-synth", ["decoder.point_evidence=true", other])
+    assert load_config("tiny-synth", ["decoder.point_evidence=true"]).decoder.point_evidence

@@ -1,5 +1,6 @@
 """The cascade decoder: refined children where occupancy is likely, parents elsewhere."""
 
+import pytest
 import torch
 import torch.nn.functional as F
 
@@ -70,3 +71,28 @@ def test_trilinear_upsampling_is_grid_sample_at_the_children_centres():
     grid = norm.flip(-1).reshape(1, 1, 1, -1, 3).expand(2, -1, -1, -1, -1)
     sampled = F.grid_sample(feat, grid, mode="bilinear", padding_mode="border", align_corners=False)
     torch.testing.assert_close(up.reshape(2, 3, -1), sampled.reshape(2, 3, -1))
+
+
+def test_point_evidence_reaches_exactly_the_refined_children_that_hold_points():
+    torch.manual_seed(0)
+    dec = OccupancyDecoder(8, 5, cascade_ratio=2, max_refine=None, point_evidence=True).eval()
+    x = torch.randn(1, 8, 4, 4, 2)
+    target = torch.zeros(1, 8, 8, 4, dtype=torch.long)
+    target[0, 2:4, 6:8, 0:2] = 3  # coarse voxel (1, 3, 0) is refined (GT occupancy)
+    none = torch.zeros(1, 8, 8, 4, dtype=torch.int64)
+    some = none.clone()
+    some[0, 3, 7, 1] = 5  # a child of the refined voxel
+    some[0, 0, 0, 0] = 5  # a child of a voxel that may or may not be refined
+    with torch.no_grad():
+        a = dec(x, target, none)
+        b = dec(x, target, some)
+    differs = (a["logits"] != b["logits"]).any(dim=1)[0]
+    assert differs[3, 7, 1]  # the refined child with points sees them
+    refined = (a["logits"] != upsample_nearest(a["coarse"], 2)).any(dim=1)[0]
+    expect = torch.zeros_like(differs)
+    expect[3, 7, 1] = True
+    expect[0, 0, 0] = bool(refined[0, 0, 0])
+    assert torch.equal(differs, expect)  # nothing else changes
+    torch.testing.assert_close(a["coarse"], b["coarse"])  # the coarse head reads no points
+    with pytest.raises(ValueError, match="argument 'point_counts': required"):
+        dec(x, target)

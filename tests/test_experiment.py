@@ -150,14 +150,18 @@ def test_the_command_runs_a_table_and_refuses_two_budgets(data: Path, tmp_path: 
     assert {r["row"] for r in saved["runs"]} == {r.label for r in TABLES["modalities"].rows}
     fused = next(r for r in saved["runs"] if r["row"] == "fused (GSFusion)")
     assert set(fused["evals"]) == {"clean", "ablate:images", "ablate:cameras", "ablate:lidar"}
-    diag = fused["diagnosis"]
+    for run in saved["runs"]:
+        for part in ("with_return", "without_return"):
+            seen = run["diagnosis"]["observed"][part]
+            assert seen["voxels"] > 0 and 0 <= seen["class"] <= seen["occupied"] <= 1
+    diag = fused["diagnosis"]["fusion"]
     assert 0 < diag["camera_nonempty"] <= 1 and 0 < diag["lidar_nonempty"] <= 1
     assert set(diag["input_share"]) == {"camera", "lidar", "gated lidar"}
     assert math.isclose(sum(diag["input_share"].values()), 1.0, rel_tol=1e-6)
     assert len(diag["neighbours"]) == 3 and math.isclose(sum(diag["neighbours"]), 1.0, rel_tol=1e-6)
     assert 0 <= diag["omega_zero"] <= 1
-    assert all(r["diagnosis"] is None for r in saved["runs"] if r["row"] != "fused (GSFusion)")
-    assert "## What the fused models do with their inputs" in (out / "table.md").read_text()
+    assert all("fusion" not in r["diagnosis"] for r in saved["runs"] if r is not fused)
+    assert "## What the models do with what they see" in (out / "table.md").read_text()
     assert (out / "per_class.png").is_file() and (out / "table.md").is_file()
 
 
@@ -206,9 +210,23 @@ def test_every_table_is_declared() -> None:
 
 
 def test_efficiency_measures_a_forward(data: Path) -> None:
-    rows = run_efficiency(["tiny-synth"], data, "val", "cpu", tuple(FAST), Console(quiet=True))
+    rows = run_efficiency([("tiny-synth", tuple(FAST))], data, "val", "cpu", Console(quiet=True))
     (row,) = rows
     assert row["device"] == "cpu" and row["precision"] == "fp32"
     assert row["seconds"] > 0 and row["peak_gb"] >= 0 and row["parameters_m"] > 0
     md = efficiency_markdown(rows, "coocc experiment efficiency")
     assert "**Measured on CPU**" in md and "| tiny-synth | resnet18 | 48×80 |" in md
+
+
+def test_a_subset_of_rows_keeps_their_order_and_refuses_unknown_labels() -> None:
+    fusion = TABLES["fusion"]
+    sub = fusion.only(("weighted", "k=1, n_s"))
+    assert [r.label for r in sub.rows] == ["k=1, n_s", "weighted"]  # the table's order
+    assert sub.compare is None  # its reference row "k=2, n_s" is not among them
+    assert fusion.only(("k=2, n_s", "weighted")).compare == "k=2, n_s"
+    with pytest.raises(ValueError, match=r"no row 'k=9' in fusion; its rows: \['k=1, n_s/2'"):
+        fusion.only(("k=9",))
+    result = CliRunner().invoke(
+        main, ["experiment", "fusion", "--data", ".", "--out", "unused", "--row", "k=9"]
+    )
+    assert result.exit_code == 2 and "--row: no row 'k=9' in fusion" in result.output

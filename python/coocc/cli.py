@@ -450,6 +450,10 @@ def eval_cmd(
     default=None,
     help="Training data whose written calibration is perturbed (robustness' second arm).",
 )
+@click.option(
+    "--row", "rows", multiple=True, metavar="LABEL",
+    help="Run only this row of the table (repeat); default: every row.",
+)  # fmt: skip
 @click.option("--train-split", default="train", show_default=True)
 @click.option("--val-split", default="val", show_default=True)
 @_device
@@ -464,6 +468,7 @@ def experiment(
     budget_minutes: float | None,
     overrides: tuple[str, ...],
     data_miscalib: Path | None,
+    rows: tuple[str, ...],
     train_split: str,
     val_split: str,
     device: str,
@@ -490,19 +495,20 @@ def experiment(
     argv += [] if data_miscalib is None else ["--data-miscalib", str(data_miscalib)]
     for item in overrides:
         argv += ["--set", item]
+    for label in rows:
+        argv += ["--row", label]
     command = shlex.join(argv)
     if table == "efficiency":
         from coocc.atomic import write_text_atomic
         from coocc.experiments.efficiency import efficiency_markdown, run_efficiency
         from coocc.experiments.tables import EFFICIENCY_PRESETS
 
-        rows = run_efficiency(
-            [*EFFICIENCY_PRESETS, config], data, val_split, device, overrides, console
-        )
+        sources: list[tuple[str, tuple[str, ...]]] = [(p, ()) for p in EFFICIENCY_PRESETS]
+        measured = run_efficiency([*sources, (config, overrides)], data, val_split, device, console)
         out.mkdir(parents=True, exist_ok=True)
-        payload = {"table": "efficiency", "command": command, "rows": rows}
+        payload = {"table": "efficiency", "command": command, "rows": measured}
         write_text_atomic(out / "results.json", json.dumps(payload, indent=2))
-        write_text_atomic(out / "table.md", efficiency_markdown(rows, command))
+        write_text_atomic(out / "table.md", efficiency_markdown(measured, command))
         console.print(f"wrote {out / 'table.md'}")
         return
     from coocc.experiments.report import Report
@@ -515,8 +521,12 @@ def experiment(
         data_miscalib=data_miscalib, train_split=train_split, val_split=val_split,
         device=device,
     )  # fmt: skip
-    records, baseline = TableRunner(x, TABLES[table], console).run()
-    written = Report(x, TABLES[table], records, baseline, command).write(out)
+    try:
+        chosen = TABLES[table].only(rows) if rows else TABLES[table]
+    except ValueError as e:
+        raise click.UsageError(f"--row: {e}") from None
+    records, baseline = TableRunner(x, chosen, console).run()
+    written = Report(x, chosen, records, baseline, command).write(out)
     failed = [r for r in records if r.error]
     console.print(f"wrote {', '.join(str(p) for p in written)}")
     if failed:

@@ -142,6 +142,9 @@ class DecoderConfig(_Section):
     cascade_ratio: Positive = 2  # fused grid = GT grid / cascade_ratio
     max_refine: NonNegative | None = 60_000
     """light: most coarse voxels refined per batch (null: every candidate)."""
+    point_evidence: bool = False
+    """light: each refined child also reads log(1 + LiDAR points inside it), the GT-grid
+    evidence the fused grid pools away (needs the LiDAR branch)."""
     stage_channels: tuple[Positive, ...] = (128, 256, 512, 1024)
     """openoccupancy: the 3D ResNet's stage widths (one stage each, stride 1 then 2)."""
     blocks_per_stage: Positive = 2  # openoccupancy: basic blocks per stage (ResNet-18's)
@@ -291,6 +294,13 @@ class CoOccConfig(_Section):
             raise ValueError(
                 f"camera.depth_bins: (min, max, step) = {self.camera.depth_bins} must give a "
                 "whole number of bins"
+            )
+        if self.decoder.point_evidence and not (
+            self.lidar.enabled and self.decoder.kind == "light"
+        ):
+            raise ValueError(
+                "decoder.point_evidence: reads LiDAR points in the light decoder's refinement; "
+                "it needs lidar.enabled = true and decoder.kind = 'light'"
             )
         if self.optim.global_batch is not None and self.optim.accumulate != 1:
             raise ValueError(

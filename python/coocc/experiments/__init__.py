@@ -4,6 +4,14 @@
 :mod:`coocc.experiments.tables` declares each table's rows under these names.
 """
 
-TABLE_NAMES = ("modalities", "components", "fusion", "ranges", "robustness", "efficiency")
+TABLE_NAMES = (
+    "modalities",
+    "components",
+    "fusion",
+    "ranges",
+    "robustness",
+    "miscalib-training",
+    "efficiency",
+)
 """Every ``coocc experiment`` table; ``efficiency`` trains nothing
 (:mod:`coocc.experiments.efficiency`)."""

@@ -1,7 +1,12 @@
-"""What a fusion model does with its two volumes, measured on the evaluation data: the
+"""What a model does with what its sensors see, measured on the evaluation data: the
 diagnosis behind the fusion and modalities tables.
 
-For every fused model (forward hooks, eval mode, clean input):
+For every model (``observed``): the GT-occupied voxels split by whether a LiDAR return
+(any sweep) lies in them; for each part, the share the model predicts occupied and the
+share it predicts with the right class. A model that reads its LiDAR gets the voxels with
+a return nearly all occupied; those without one it has to infer.
+
+For every fused model (``fusion``; forward hooks, eval mode, clean input):
 
 - ``camera_nonempty`` / ``lidar_nonempty``: fraction of fused-grid voxels whose camera
   (F_I) or LiDAR (F_L) feature is non-zero. GSFusion searches neighbours among the
@@ -23,6 +28,7 @@ import statistics
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -30,7 +36,9 @@ from torch import nn
 from coocc.config import CoOccConfig
 from coocc.data.batch import collate, to_device
 from coocc.data.build import Dataset
+from coocc.data.labels import IGNORE
 from coocc.models.fusion import ConvFuser, GSFusion, VisFuser, occupied, scatter_voxels
+from coocc.ops import voxelize
 
 
 @torch.no_grad()
@@ -113,23 +121,65 @@ class _Probe:
         self.rows.append(row)
 
 
+def lidar_hits(points: torch.Tensor, cfg: CoOccConfig) -> np.ndarray:
+    """(P, ≥3) LiDAR-frame points → (X, Y, Z) bool: GT-grid voxels holding one or more."""
+    grid = cfg.grid
+    hit = np.zeros(grid.occ_shape, bool)
+    coords = voxelize(points[:, :3].contiguous().numpy(), grid.occ_voxel_size, grid.pc_range).coords
+    hit[tuple(coords.T.astype(np.int64))] = True
+    return hit
+
+
+def _observed(prediction: np.ndarray, target: np.ndarray, hit: np.ndarray) -> dict[str, Any]:
+    occupied = (target != 0) & (target != IGNORE)
+    out: dict[str, Any] = {}
+    for name, part in (("with_return", occupied & hit), ("without_return", occupied & ~hit)):
+        n = int(part.sum())
+        out[name] = {
+            "voxels": n,
+            "occupied": float((prediction[part] != 0).mean()) if n else float("nan"),
+            "class": float((prediction[part] == target[part]).mean()) if n else float("nan"),
+        }
+    return out
+
+
 @torch.no_grad()
-def fusion_statistics(
+def model_statistics(
     model: nn.Module, ds: Dataset, cfg: CoOccConfig, device: torch.device, samples: int = 4
 ) -> dict[str, Any]:
-    """The module docstring's statistics, averaged over the first ``samples`` samples;
-    {} for a single-modality model."""
+    """The module docstring's statistics over the first ``samples`` samples of ``ds``:
+    ``observed`` for every model, ``fusion`` (averaged per sample) for a fused one."""
     fusion = getattr(model, "fusion", None)
-    if fusion is None or cfg.branch != "fused":
-        return {}
     model.eval()
-    probe = _Probe(fusion)
+    probe = _Probe(fusion) if fusion is not None and cfg.branch == "fused" else None
+    observed = []
     try:
         for i in range(min(samples, len(ds))):
-            model(to_device(collate([ds[i]]), device))
+            batch = collate([ds[i]])
+            prediction = model(to_device(batch, device)).logits.argmax(1)[0].cpu().numpy()
+            target = batch["occupancy"][0].numpy()
+            observed.append(_observed(prediction, target, lidar_hits(batch["points"], cfg)))
     finally:
-        probe.close()
-    return average_dicts(probe.rows)
+        if probe is not None:
+            probe.close()
+    out: dict[str, Any] = {"observed": _pool_observed(observed)}
+    if probe is not None:
+        out["fusion"] = average_dicts(probe.rows)
+    return out
+
+
+def _pool_observed(parts: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per-sample shares pooled over the samples' voxels."""
+    out: dict[str, Any] = {}
+    for name in ("with_return", "without_return"):
+        n = sum(p[name]["voxels"] for p in parts)
+        out[name] = {"voxels": n} | {
+            key: sum(p[name][key] * p[name]["voxels"] for p in parts if p[name]["voxels"]) / n
+            if n
+            else float("nan")
+            for key in ("occupied", "class")
+        }
+    return out
 
 
 def average_dicts(items: Sequence[dict[str, Any]]) -> dict[str, Any]:

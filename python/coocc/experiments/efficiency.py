@@ -74,21 +74,20 @@ def measure(
 
 
 def run_efficiency(
-    sources: list[str],
+    sources: list[tuple[str, tuple[str, ...]]],
     data: Path,
     split: str,
     device: str,
-    sets: tuple[str, ...],
     console: Console,
 ) -> list[dict[str, Any]]:
+    """One row per (config, overrides) and precision (fp32, and AMP on CUDA)."""
     dev = resolve_device(device)
     precisions = (False, True) if dev.type == "cuda" else (False,)
     rows = []
-    for i, source in enumerate(sources, 1):
+    for i, (source, sets) in enumerate(sources, 1):
         for amp in precisions:
-            console.print(
-                f"[{i}/{len(sources)}] efficiency · {source} · {'amp' if amp else 'fp32'}"
-            )
+            precision = "amp" if amp else "fp32"
+            console.print(f"[{i}/{len(sources)}] efficiency · {source} · {precision}")
             rows.append(measure(source, data, split, dev, amp, sets))
     return rows
 

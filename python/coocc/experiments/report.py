@@ -154,11 +154,11 @@ class Report:
             "standard error.",
             "",
         ]
-        lines += getattr(self, f"_md_{t.name}", self._md_generic)()
+        lines += getattr(self, f"_md_{t.name.replace('-', '_')}", self._md_generic)()
         if t.diagnose:
             lines += [
                 "",
-                "## What the fused models do with their inputs",
+                "## What the models do with what they see",
                 "",
                 *self._md_diagnosis(),
             ]
@@ -286,6 +286,8 @@ class Report:
         out: list[str] = []
         for key, name in (("miou", "mIoU"), ("geometry_iou", "geometry IoU")):
             for title, conditions in self._robustness_groups():
+                if len(conditions) < 2:
+                    continue  # the table has no condition of this group
                 out += ["", f"### {name}: {title}", ""]
                 head = ["row"] + [c.name for c in conditions]
                 out += [_md_row(head), _md_rule(len(head))]
@@ -295,6 +297,8 @@ class Report:
                         else "n/a" for c in conditions
                     ]))  # fmt: skip
         return out
+
+    _md_miscalib_training = _md_robustness
 
     def _robustness_groups(self) -> list[tuple[str, list[Condition]]]:
         by_name = {c.name: c for c in self.table.conditions}
@@ -313,34 +317,57 @@ class Report:
         ]  # fmt: skip
 
     def _md_diagnosis(self) -> list[str]:
-        """coocc.experiments.diagnose's statistics, mean over seeds, per fused row."""
+        """coocc.experiments.diagnose's statistics, mean over seeds, per row."""
         out = [
-            "On the first 4 evaluation samples (clean input), mean over seeds: non-empty "
-            "fraction of the fused grid per volume; each input's share of the fusion's first "
-            "layer (RMS of that layer on the input alone, normalised; VisFuser: its mean "
-            "visibility weight); GSFusion's LiDAR voxels with 0..k camera neighbours and its "
-            "gate ω (fraction exactly 0, mean, 90th percentile).",
+            "On the first 4 evaluation samples (clean input), mean over seeds. GT-occupied "
+            "voxels holding a LiDAR return (any sweep) and those without one: the share "
+            "predicted occupied, and with the right class.",
+            "",
+        ]
+        head = ["row", "with a return: voxels / occupied / class",
+                "without: voxels / occupied / class"]  # fmt: skip
+        out += [_md_row(head), _md_rule(len(head))]
+        fused = []
+        for label, runs in self.by_row.items():
+            diags = [r.diagnosis for r in runs if r.diagnosis and "observed" in r.diagnosis]
+            if not diags:
+                continue
+            avg = average_dicts(diags)
+            cells = [label]
+            for part in ("with_return", "without_return"):
+                o = avg["observed"][part]
+                cells.append(
+                    f"{o['voxels']:.0f} / {100 * o['occupied']:.0f} % / {100 * o['class']:.0f} %"
+                )
+            out.append(_md_row(cells))
+            if "fusion" in avg:
+                fused.append((label, avg["fusion"]))
+        if not fused:
+            return out
+        out += [
+            "",
+            "Fused models: non-empty fraction of the fused grid per volume; each input's share "
+            "of the fusion's first layer (RMS of that layer on the input alone, normalised; "
+            "VisFuser: its mean visibility weight); GSFusion's LiDAR voxels with 0..k camera "
+            "neighbours in the radius and its gate ω (fraction exactly 0, mean, 90th "
+            "percentile).",
             "",
         ]
         head = ["row", "camera / LiDAR non-empty", "input share", "neighbours 0..k", "ω = 0",
                 "ω mean", "ω p90"]  # fmt: skip
         out += [_md_row(head), _md_rule(len(head))]
-        for label, runs in self.by_row.items():
-            diags = [r.diagnosis for r in runs if r.diagnosis]
-            if not diags:
-                continue
-            avg = average_dicts(diags)
-            share = avg.get("input_share", {})
+        for label, f in fused:
+            share = f.get("input_share", {})
             cells = [
                 label,
-                f"{100 * avg['camera_nonempty']:.0f} % / {100 * avg['lidar_nonempty']:.1f} %",
+                f"{100 * f['camera_nonempty']:.0f} % / {100 * f['lidar_nonempty']:.1f} %",
                 ", ".join(f"{k} {100 * v:.0f} %" for k, v in share.items()) or "—",
-                " / ".join(f"{100 * v:.0f} %" for v in avg.get("neighbours", [])) or "—",
+                " / ".join(f"{100 * v:.0f} %" for v in f.get("neighbours", [])) or "—",
             ]
-            zero = avg.get("omega_zero")
+            zero = f.get("omega_zero")
             cells.append("—" if zero is None else f"{100 * zero:.0f} %")
             for key in ("omega_mean", "omega_p90"):
-                cells.append(f"{avg[key]:.3f}" if key in avg else "—")
+                cells.append(f"{f[key]:.3f}" if key in f else "—")
             out.append(_md_row(cells))
         return out
 

@@ -9,7 +9,7 @@ tables with the same configuration share one model::
     RUNS/<digest>/              a `coocc train` run directory (config.json, last.pt, ...)
                   train.json    written when training finished: steps, seconds, loss terms
                   evals.json    condition name → Evaluator results, one entry per condition
-                  diagnosis.json what a fused model does with its inputs (diagnose.py)
+                  diagnosis.json what the model does with what its sensors see (diagnose.py)
                   error.txt     the last error of this run (removed when it succeeds)
     RUNS/baseline-<digest>.json the trivial baseline on the evaluation split
 
@@ -43,7 +43,7 @@ from coocc.data.build import open_dataset
 from coocc.data.errors import error_line
 from coocc.distributed import resolve_device
 from coocc.evaluation import AblationError, score_baseline, score_model
-from coocc.experiments.diagnose import fusion_statistics
+from coocc.experiments.diagnose import model_statistics
 from coocc.experiments.tables import Condition, Row, Table
 from coocc.training.run_dir import RunDirLock, read_jsonl
 from coocc.training.trainer import Trainer
@@ -231,11 +231,7 @@ class TableRunner:
         )
 
     def _wants_diagnosis(self, cfg: CoOccConfig, run_dir: Path) -> bool:
-        return (
-            self.table.diagnose
-            and cfg.branch == "fused"
-            and not (run_dir / "diagnosis.json").is_file()
-        )
+        return self.table.diagnose and not (run_dir / "diagnosis.json").is_file()
 
     def _pending(self, cfg: CoOccConfig, run_dir: Path) -> list[Condition]:
         done = _read_json(run_dir / "evals.json") or {}
@@ -277,7 +273,7 @@ class TableRunner:
         cfg, model = load_model(run_dir / "last.pt", device=self.device)
         ds = open_dataset(self.x.data, self.x.val_split, cfg, train=False)
         if diagnose:
-            stats = fusion_statistics(model, ds, cfg, self.device)
+            stats = model_statistics(model, ds, cfg, self.device)
             write_text_atomic(run_dir / "diagnosis.json", json.dumps(stats, indent=2))
         evals = _read_json(run_dir / "evals.json") or {}
         for condition in todo:

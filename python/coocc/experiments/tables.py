@@ -10,6 +10,7 @@ model of ``modalities`` is also ``components``' last row and ``fusion``'s k = 2 
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -81,7 +82,18 @@ class Table:
     conditions: tuple[Condition, ...] = (CLEAN,)
     paper: dict[str, str] = field(default_factory=dict)  # row label → the paper's mIoU
     compare: str | None = None
-    diagnose: bool = False  # also measure what each fused model does with its inputs
+    diagnose: bool = False  # also measure what each model does with its inputs (diagnose.py)
+
+    def only(self, labels: tuple[str, ...]) -> Table:
+        """This table with only the rows of ``labels`` (a ValueError names an unknown one)."""
+        known = [r.label for r in self.rows]
+        unknown = [label for label in labels if label not in known]
+        if unknown:
+            raise ValueError(f"no row {unknown[0]!r} in {self.name}; its rows: {known}")
+        rows = tuple(r for r in self.rows if r.label in labels)
+        compare = self.compare if self.compare in (None, "previous", *labels) else None
+        return dataclasses.replace(self, rows=rows, compare=compare)
+
     """Each row's Δ mIoU is against ``"previous"`` row (an ablation that adds one part at
     a time) or the row of this label; None: no Δ column."""
 
@@ -166,19 +178,24 @@ TABLES: dict[str, Table] = {
         Table(
             "robustness",
             "Robustness (beyond the paper): calibration errors at test time (rotation °, "
-            "translation cm, Gaussian std per camera), LiDAR and camera degradations; the "
-            "second arm trains on data whose written calibration is perturbed",
+            "translation cm, Gaussian std per camera), LiDAR and camera degradations",
+            (FUSED, WEIGHTED, CONCAT, CAMERA_ONLY, LIDAR_ONLY),
+            ROBUSTNESS_CONDITIONS,
+        ),
+        Table(
+            "miscalib-training",
+            "Training on miscalibrated data (beyond the paper): each fusion trained on the "
+            "clean calibration and on data whose written calibration is perturbed (images "
+            "from the true one), scored under the same test-time calibration errors",
             (
                 FUSED,
-                WEIGHTED,
-                CONCAT,
-                CAMERA_ONLY,
-                LIDAR_ONLY,
                 Row("fused (GSFusion), trained miscalibrated", (), "miscalib"),
+                WEIGHTED,
                 Row("weighted, trained miscalibrated", WEIGHTED.overrides, "miscalib"),
+                CONCAT,
                 Row("concatenated, trained miscalibrated", CONCAT.overrides, "miscalib"),
             ),
-            ROBUSTNESS_CONDITIONS,
+            tuple(c for c in ROBUSTNESS_CONDITIONS if c.degrade is None),
         ),
     )
 }

@@ -26,7 +26,7 @@ from coocc.models.lidar import LidarBranch
 from coocc.models.lidar_sparse import SparseLidarBranch
 from coocc.models.openoccupancy import CameraGeometry, OpenOccupancyDecoder
 from coocc.models.render import RenderHead, render_losses
-from coocc.ops import ray_samples
+from coocc.ops import ray_samples, voxelize
 
 
 @dataclass(frozen=True)
@@ -99,7 +99,7 @@ class CoOcc(nn.Module):
             self.adapt: nn.Module = nn.Conv3d(ch, d.channels, 1)
             self.decoder = OccupancyDecoder(
                 d.channels, cfg.grid.num_classes + 1, cascade_ratio=d.cascade_ratio,
-                max_refine=d.max_refine,
+                max_refine=d.max_refine, point_evidence=d.point_evidence,
             )  # fmt: skip
         else:
             self.adapt = nn.Identity()  # the 3D ResNet's stem sets the width
@@ -146,7 +146,8 @@ class CoOcc(nn.Module):
         point_logits = point_index = None
         if isinstance(self.decoder, OccupancyDecoder):
             refine_target = batch["occupancy"].long() if self.training else None
-            dec = self.decoder(self.adapt(fused), refine_target)
+            counts = self._point_counts(batch, b) if self.decoder.point_evidence else None
+            dec = self.decoder(self.adapt(fused), refine_target, counts)
             logits, coarse = dec["logits"], dec["coarse"]
         else:
             geometry = None
@@ -265,6 +266,21 @@ class CoOcc(nn.Module):
             return logits.sum() * 0.0
         flat = logits.flatten(0, 1).permute(0, 2, 3, 1)[valid]
         return F.cross_entropy(flat, bins[valid])
+
+    def _point_counts(self, batch: Batch, b: int) -> torch.Tensor:
+        """(B, X, Y, Z) int64 LiDAR points (every sweep) per GT-grid voxel."""
+        grid = self.cfg.grid
+        v = voxelize(
+            batch["points"][:, :3].detach().contiguous(), grid.occ_voxel_size, grid.pc_range,
+            batch=batch["points_batch"].contiguous(),
+        )  # fmt: skip
+        x, y, z = grid.occ_shape
+        out = torch.zeros(b, x, y, z, dtype=torch.int64, device=batch["points"].device)
+        coords = v.coords.to(out.device).long()
+        out[v.batch.to(out.device).long(), coords[:, 0], coords[:, 1], coords[:, 2]] = v.counts.to(
+            out.device
+        ).long()
+        return out
 
     def _render(
         self, fused: torch.Tensor, batch: Batch

@@ -27,29 +27,47 @@ class OccupancyDecoder(nn.Module):
     its centre plus its offset; every other fine voxel keeps its parent's coarse logits.
     At most ``max_refine`` coarse voxels are refined per batch (None: all candidates).
     This keeps the GT-resolution work proportional to the occupied space (the 0.2 m grid
-    has 10.5 M voxels)."""
+    has 10.5 M voxels). With ``point_evidence`` each child also reads log(1 + the LiDAR
+    points inside it): the GT-resolution evidence that pooling into the fused grid loses
+    (which half of a 1 m cell a wall is in), as OpenOccupancy's fine points read the LiDAR
+    voxels."""
 
-    def __init__(self, channels: int, num_classes: int, *, cascade_ratio: int,
-                 max_refine: int | None = 60_000) -> None:  # fmt: skip
+    def __init__(
+        self,
+        channels: int,
+        num_classes: int,
+        *,
+        cascade_ratio: int,
+        max_refine: int | None = 60_000,
+        point_evidence: bool = False,
+    ) -> None:
         super().__init__()
         self.cascade_ratio = cascade_ratio
         self.max_refine = max_refine
+        self.point_evidence = point_evidence
         self.stage1 = ResBlock3d(channels, channels)
         self.stage2 = ResBlock3d(channels, 2 * channels, stride=2)
         self.lateral = nn.Conv3d(2 * channels, channels, 1)
         self.merge = ResBlock3d(channels, channels)
         self.coarse_head = nn.Conv3d(channels, num_classes, 1)
         self.refine = nn.Sequential(
-            nn.Linear(channels + num_classes + 3, channels), nn.ReLU(inplace=True),
+            nn.Linear(channels + num_classes + 3 + int(point_evidence), channels),
+            nn.ReLU(inplace=True),
             nn.Linear(channels, num_classes),
         )  # fmt: skip
 
     def forward(
-        self, x: torch.Tensor, target: torch.Tensor | None = None
+        self,
+        x: torch.Tensor,
+        target: torch.Tensor | None = None,
+        point_counts: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
         """(B, C, X', Y', Z') → ``coarse`` logits there and ``logits`` at the GT grid
         (X'·r, Y'·r, Z'·r); ``target`` (B, X, Y, Z), when given, adds the coarse voxels
-        holding GT occupancy to the refined set."""
+        holding GT occupancy to the refined set; ``point_counts`` (B, X, Y, Z), the LiDAR
+        points per GT voxel, is required with ``point_evidence``."""
+        if self.point_evidence and point_counts is None:
+            raise ValueError("argument 'point_counts': required by point_evidence=True")
         s1 = self.stage1(x)
         s2 = self.stage2(s1)
         up = F.interpolate(
@@ -94,7 +112,12 @@ class OccupancyDecoder(nn.Module):
         per_child = at_centres[bb, fx.reshape(-1), fy.reshape(-1), fz.reshape(-1)]
         parent = coarse[bi, :, ix, iy, iz]  # (n, K)
         offset = (ch.to(x.dtype) + 0.5) / r - 0.5  # (r³, 3)
-        inp = torch.cat([per_child, parent.repeat_interleave(r**3, 0), offset.repeat(n, 1)], 1)
+        parts = [per_child, parent.repeat_interleave(r**3, 0), offset.repeat(n, 1)]
+        if self.point_evidence:
+            assert point_counts is not None
+            counts = point_counts[bb, fx.reshape(-1), fy.reshape(-1), fz.reshape(-1)]
+            parts.append(torch.log1p(counts.to(x.dtype))[:, None])
+        inp = torch.cat(parts, 1)
         logits_children = self.refine(inp)  # (n·r³, K)
         fine.index_put_((bb, fx.reshape(-1), fy.reshape(-1), fz.reshape(-1)), logits_children)
         return {"coarse": coarse, "logits": fine.permute(0, 4, 1, 2, 3), "features": feat}
