@@ -20,7 +20,7 @@ from coocc.cli import main
 from coocc.experiments import TABLE_NAMES
 from coocc.experiments.diagnose import block_rms
 from coocc.experiments.efficiency import efficiency_markdown, run_efficiency
-from coocc.experiments.report import Report, Stat
+from coocc.experiments.report import Report, Stat, t_975
 from coocc.experiments.runner import Experiment, RunRecord, TableRunner, run_digest
 from coocc.experiments.tables import CLEAN, TABLES, Row, Table, ablation
 from coocc.synth.presets import preset
@@ -96,10 +96,15 @@ def test_a_tiny_table_trains_scores_resumes_and_reports(data: Path, tmp_path: Pa
     assert log.count(": done (") == 4 and "train →" not in log
     assert stamps == {r.run: (x.runs / str(r.run) / "last.pt").stat().st_mtime_ns for r in records}
 
+    # Another table's failure on a shared model is not this table's error.
+    (x.runs / str(records[0].run) / "error.txt").write_text("beams=16: out of memory\n")
+    again, _, _ = _run(x, TINY)
+    assert again[0].error is None
+
     # A run killed after its checkpoint (no train.json, no evals) continues from last.pt.
     cut = x.runs / str(records[1].run)
     (cut / "train.json").unlink()
-    (cut / "evals.json").unlink()
+    (cut / f"evals-{x.eval_key}.json").unlink()
     resumed, log, _ = _run(x, TINY)
     assert log.count("train →") == 1 and log.count(": done (") == 3
     assert resumed[1].train is not None and resumed[1].train["resumed"]
@@ -190,6 +195,20 @@ def test_each_inputs_share_is_its_part_of_the_first_layer() -> None:
     assert rms[1] > rms[0]  # three times the input, about three times the output
 
 
+def test_a_halved_key_follows_the_base_config(data: Path) -> None:
+    x = _experiment(data, Path("unused"))  # FAST: render.n_samples=8
+    row = TABLES["fusion"].rows[0]
+    assert row.label == "k=1, n_s/2"
+    cfg = x.config(row, 0)
+    assert (cfg.render.n_samples, cfg.fusion.k) == (4, 1)
+    demo = Experiment(base="configs/demo.toml", data=data, out=Path("o"), runs=Path("r"))
+    halved, explicit = (
+        demo.config(row, 0),
+        demo.config(Row("n", ("fusion.k=1", "render.n_samples=8")), 0),
+    )
+    assert run_digest(halved, data) == run_digest(explicit, data)  # the demo's 16 → 8
+
+
 def test_stat_and_delta() -> None:
     a, b = Stat((10.0, 11.0, 12.0)), Stat((10.5, 11.5, 12.5))
     assert (a.mean, a.std, str(a)) == (11.0, 1.0, "11.0 ± 1.0")
@@ -198,6 +217,20 @@ def test_stat_and_delta() -> None:
     assert c.delta(a) == "+9.0 (measurable)"
     assert a.delta(c) == "−9.0 (measurable)"
     assert str(Stat(())) == "—" and math.isnan(Stat((1.0,)).std) and str(Stat((1.0,))) == "1.0"
+    assert str(Stat((1.0, 2.0), expected=3)) == "1.5 ± 0.7 (n=2)"
+    # Welch, 3 seeds each, std 1.5: SE = √1.5 = 1.22, ν = 4, t = 2.776 → threshold 3.40.
+    d = Stat((-1.0, 0.5, 2.0))
+    e = Stat(tuple(v + 3.0 for v in d.values))  # beyond 2·SE (2.45), within t·SE
+    assert e.delta(d) == "+3.0 (no measurable difference)"
+    g = Stat(tuple(v + 3.6 for v in d.values))
+    assert g.delta(d) == "+3.6 (measurable)"
+
+
+def test_the_t_quantiles_are_students() -> None:
+    scipy_stats = pytest.importorskip("scipy.stats")
+    for dof in range(1, 31):
+        assert math.isclose(t_975(dof), scipy_stats.t.ppf(0.975, dof), abs_tol=5e-4), dof
+    assert t_975(3.7) == t_975(3) and t_975(500) == 1.96
 
 
 def test_every_table_is_declared() -> None:

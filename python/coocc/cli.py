@@ -452,7 +452,7 @@ def eval_cmd(
 )
 @click.option(
     "--row", "rows", multiple=True, metavar="LABEL",
-    help="Run only this row of the table (repeat); default: every row.",
+    help="Run only this row of the table (repeat); OUT then holds only these rows.",
 )  # fmt: skip
 @click.option("--train-split", default="train", show_default=True)
 @click.option("--val-split", default="val", show_default=True)
@@ -491,12 +491,17 @@ def experiment(
     argv += [] if runs is None else ["--runs", str(runs)]
     argv += ["--seeds", str(seeds)] if table != "efficiency" else []
     argv += [] if budget_steps is None else ["--budget-steps", str(budget_steps)]
-    argv += [] if budget_minutes is None else ["--budget-minutes", f"{budget_minutes:g}"]
+    argv += [] if budget_minutes is None else ["--budget-minutes", repr(budget_minutes)]
     argv += [] if data_miscalib is None else ["--data-miscalib", str(data_miscalib)]
     for item in overrides:
         argv += ["--set", item]
     for label in rows:
         argv += ["--row", label]
+    for flag, value, default in (
+        ("--train-split", train_split, "train"), ("--val-split", val_split, "val"),
+        ("--device", device, "auto"),
+    ):  # fmt: skip
+        argv += [flag, value] if value != default else []
     command = shlex.join(argv)
     if table == "efficiency":
         from coocc.atomic import write_text_atomic

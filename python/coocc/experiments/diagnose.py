@@ -107,9 +107,13 @@ class _Probe:
             row["neighbours"] = [
                 float((counts == j).float().mean()) for j in range(nb.shape[1] + 1)
             ]
-            row["omega_zero"] = float((omega == 0).float().mean())
-            row["omega_mean"] = float(omega.mean())
-            row["omega_p90"] = float(torch.quantile(omega.flatten()[:1_000_000].float(), 0.9))
+            if omega.numel():  # no LiDAR voxel in the sample: no gate to describe
+                flat = omega.flatten().float()
+                # torch.quantile takes at most 2^24 values: an even subsample beyond that.
+                sample = flat[:: max(1, flat.numel() // 1_000_000)]
+                row["omega_zero"] = float((flat == 0).float().mean())
+                row["omega_mean"] = float(flat.mean())
+                row["omega_p90"] = float(torch.quantile(sample, 0.9))
         elif isinstance(fusion, ConvFuser):
             conv = fusion.fuse[0]
             assert isinstance(conv, nn.Conv3d)

@@ -21,6 +21,7 @@ from rich.console import Console
 from coocc.config import load_config
 from coocc.data.batch import collate, to_device
 from coocc.data.build import open_dataset
+from coocc.data.errors import error_line
 from coocc.distributed import resolve_device
 from coocc.models.coocc import CoOcc
 from coocc.peak_memory import peak_mb, reset_peak
@@ -88,12 +89,19 @@ def run_efficiency(
         for amp in precisions:
             precision = "amp" if amp else "fp32"
             console.print(f"[{i}/{len(sources)}] efficiency · {source} · {precision}")
-            rows.append(measure(source, data, split, dev, amp, sets))
+            try:
+                rows.append(measure(source, data, split, dev, amp, sets))
+            except (KeyboardInterrupt, SystemExit):
+                raise
+            except Exception as e:  # e.g. out of memory at 896×1600: the other rows stand
+                message = error_line(e) or type(e).__name__
+                console.print(f"  [red]error[/] {message}", soft_wrap=True)
+                rows.append({"config": source, "precision": precision, "error": message})
     return rows
 
 
 def efficiency_markdown(rows: list[dict[str, Any]], command: str) -> str:
-    cpu = any(r["device"] == "cpu" for r in rows)
+    cpu = any(r.get("device") == "cpu" for r in rows)
     lines = [
         "# Efficiency (Table V): inference latency and peak memory, batch 1",
         "",
@@ -113,6 +121,9 @@ def efficiency_markdown(rows: list[dict[str, Any]], command: str) -> str:
         "|---|---|---|---:|---|---|---:|---:|---|",
     ]  # fmt: skip
     for r in rows:
+        if "error" in r:
+            lines.append(f"| {r['config']} | error: {r['error']} | | | | {r['precision']} | | | |")
+            continue
         paper = PAPER_A40.get(r["config"])
         h, w = r["image_size"]
         lines.append(

@@ -2,8 +2,10 @@
 config), ``table.md`` in the paper's layout (mean ± std over seeds, then every seed's
 value) and PNG plots.
 
-Values are percentages. A Δ between two rows is called measurable only when it exceeds
-twice its standard error, √(s_a²/n_a + s_b²/n_b) over the seeds; otherwise the table says
+Values are percentages. A Δ between two rows is called measurable only when Welch's
+t-test rejects "no difference" at the two-sided 5 % level: |Δ| > t(0.975, ν)·SE with
+SE = √(s_a²/n_a + s_b²/n_b) over the seeds and ν the Welch–Satterthwaite degrees of
+freedom (2.78·SE for two rows of three seeds with equal spread); otherwise the table says
 "no measurable difference".
 """
 
@@ -29,12 +31,25 @@ from coocc.experiments.tables import (
     miscalib,
 )
 
+T_975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228,
+         2.201, 2.179, 2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086,
+         2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042)  # fmt: skip
+"""Student's t 97.5 % quantiles for 1..30 degrees of freedom (beyond: 1.96)."""
+
+
+def t_975(dof: float) -> float:
+    """The two-sided 95 % critical t value; a fractional ν is rounded down (stricter)."""
+    k = max(1, math.floor(dof))
+    return T_975[k - 1] if k <= len(T_975) else 1.96
+
 
 @dataclass(frozen=True)
 class Stat:
-    """One metric of one row over its seeds (percent)."""
+    """One metric of one row over its seeds (percent); ``expected`` seeds were asked for,
+    and a cell with fewer values says how many it has."""
 
     values: tuple[float, ...]
+    expected: int | None = None
 
     @property
     def n(self) -> int:
@@ -48,21 +63,35 @@ class Stat:
     def std(self) -> float:
         return statistics.stdev(self.values) if self.n >= 2 else math.nan
 
+    @property
+    def err(self) -> float:
+        """The std for an error bar (0 without one)."""
+        return 0.0 if math.isnan(self.std) else self.std
+
     def __str__(self) -> str:
         if not self.values:
             return "—"
-        return f"{self.mean:.1f}" + (f" ± {self.std:.1f}" if self.n >= 2 else "")
+        text = f"{self.mean:.1f}" + (f" ± {self.std:.1f}" if self.n >= 2 else "")
+        if self.expected is not None and self.n < self.expected:
+            text += f" (n={self.n})"
+        return text
 
     def delta(self, other: Stat) -> str:
-        """``+1.2 (measurable)`` or ``+0.3 (no measurable difference)`` vs ``other``."""
+        """``+1.2 (measurable)`` or ``+0.3 (no measurable difference)`` vs ``other``
+        (Welch's t-test at 5 %, module docstring)."""
         if not self.values or not other.values:
             return "—"
         d = self.mean - other.mean
         text = f"{'−' if d < 0 else '+'}{abs(d):.1f}"
         if self.n < 2 or other.n < 2:
             return text
-        se = math.sqrt(self.std**2 / self.n + other.std**2 / other.n)
-        return text + (" (measurable)" if abs(d) > 2 * se else " (no measurable difference)")
+        va, vb = self.std**2 / self.n, other.std**2 / other.n
+        se = math.sqrt(va + vb)
+        if se == 0:
+            return text + (" (measurable)" if d else " (no measurable difference)")
+        dof = (va + vb) ** 2 / (va**2 / (self.n - 1) + vb**2 / (other.n - 1))
+        measurable = abs(d) > t_975(dof) * se
+        return text + (" (measurable)" if measurable else " (no measurable difference)")
 
 
 def metric(record: RunRecord, condition: str, key: str = "miou", box: str = "all") -> float | None:
@@ -91,7 +120,7 @@ class Report:
 
     def stat(self, row: str, condition: str = "clean", key: str = "miou", box: str = "all") -> Stat:
         vals = [metric(r, condition, key, box) for r in self.by_row[row]]
-        return Stat(tuple(v for v in vals if v is not None))
+        return Stat(tuple(v for v in vals if v is not None), self.x.seeds)
 
     def pair(self, row: str, condition: str = "clean", box: str = "all") -> str:
         """``mIoU / geometry IoU`` cell, each mean ± std."""
@@ -99,17 +128,43 @@ class Report:
         return f"{self.stat(row, condition, box=box)} / {iou}"
 
     def applies(self, row: str, condition: Condition) -> bool:
-        """False when the row's model lacks the branch the condition changes."""
+        """False when the row's model lacks the branch the condition changes, or the
+        scoring found it does not apply (stored as ``{"n/a": reason}``)."""
         for r in self.by_row[row]:
+            if "n/a" in r.evals.get(condition.name, {}):
+                return False
             if r.config is not None:
-                needs = condition.needs
-                return needs is None or bool(r.config[needs]["enabled"])
+                return condition.applies(
+                    r.config["camera"]["enabled"], r.config["lidar"]["enabled"]
+                )
         return True
 
     def baseline_value(self, key: str = "miou", box: str = "all") -> str:
-        if self.baseline is None:
+        if self.baseline is None or box not in self.baseline:
             return "—"
         return f"{100 * self.baseline[box][key]:.1f}"
+
+    def _baseline_row(self, columns: int) -> str:
+        """The trivial baseline's mIoU and geometry IoU under a table of ``columns``."""
+        cells = ["trivial baseline", self.baseline_value(), self.baseline_value("geometry_iou")]
+        return _md_row(cells + [""] * (columns - 3))
+
+    def per_class(self, label: str) -> dict[str, float]:
+        """Class name → the row's clean per-class IoU (percent), mean over its seeds."""
+        values: dict[str, list[float]] = {}
+        for r in self.by_row[label]:
+            per_class = r.evals.get("clean", {}).get("all", {}).get("per_class", {})
+            for name, v in per_class.items():
+                if v is not None:
+                    values.setdefault(name, []).append(100 * v)
+        return {name: statistics.fmean(v) for name, v in values.items()}
+
+    def class_names(self) -> list[str]:
+        for r in self.records:
+            per_class = r.evals.get("clean", {}).get("all", {}).get("per_class")
+            if per_class:
+                return list(per_class)
+        return []
 
     # --- outputs -----------------------------------------------------------------------
 
@@ -150,8 +205,8 @@ class Report:
             f"Base config `{x.base}`{' with ' + ' '.join(x.sets) if x.sets else ''}; "
             f"trained on `{x.data}` ({x.train_split}), scored on its `{x.val_split}` split; "
             f"budget {budget}; seeds {', '.join(map(str, range(x.seeds)))}. Values in %, "
-            "mean ± std over the seeds (sample std); a Δ is measurable only beyond twice its "
-            "standard error.",
+            "mean ± std over the seeds (sample std; n shown when seeds are missing); a Δ is "
+            "measurable when Welch's t-test over the seeds rejects no difference at 5 %.",
             "",
         ]
         lines += getattr(self, f"_md_{t.name.replace('-', '_')}", self._md_generic)()
@@ -163,10 +218,16 @@ class Report:
                 *self._md_diagnosis(),
             ]
         lines += ["", "## Every seed", "", *self._md_seeds()]
-        errors = [r for r in self.records if r.error]
+        errors = [f"- {r.row} · seed {r.seed}: {r.error}" for r in self.records if r.error]
+        errors += [
+            f"- {r.row} · seed {r.seed}, diagnosis: {r.diagnosis['error']}"
+            for r in self.records
+            if r.diagnosis and "error" in r.diagnosis
+        ]
+        if self.baseline is not None and "error" in self.baseline:
+            errors.append(f"- trivial baseline: {self.baseline['error']}")
         if errors:
-            lines += ["", "## Errors", ""]
-            lines += [f"- {r.row} · seed {r.seed}: {r.error}" for r in errors]
+            lines += ["", "## Errors", "", *errors]
         return "\n".join(lines) + "\n"
 
     def _md_generic(self) -> list[str]:
@@ -190,8 +251,7 @@ class Report:
             if t.paper:
                 cells.append(t.paper.get(label, "—"))
             out.append(_md_row(cells))
-        base = ["trivial baseline", self.baseline_value(), self.baseline_value("geometry_iou")]
-        out.append(_md_row(base + [""] * (len(head) - 3)))
+        out.append(self._baseline_row(len(head)))
         return out
 
     def _md_modalities(self) -> list[str]:
@@ -210,8 +270,7 @@ class Report:
             if self.table.paper:
                 cells.append(self.table.paper.get(row.label, "—"))
             out.append(_md_row(cells))
-        base = ["trivial baseline", self.baseline_value(), self.baseline_value("geometry_iou")]
-        out.append(_md_row(base + [""] * (len(head) - 3)))
+        out.append(self._baseline_row(len(head)))
         out += ["", "Loss terms over the last quarter of training (mean over seeds; share of "
                 "the summed terms):", ""]  # fmt: skip
         out += self._md_losses()
@@ -240,25 +299,16 @@ class Report:
         return out
 
     def _md_per_class(self) -> list[str]:
-        names: list[str] = []
-        for r in self.records:
-            per_class = r.evals.get("clean", {}).get("all", {}).get("per_class")
-            if per_class:
-                names = list(per_class)
-                break
+        names = self.class_names()
         if not names:
             return ["(no finished run)"]
+        means = {label: self.per_class(label) for label in self.by_row}
         out = [_md_row(["class", *self.by_row, "trivial baseline"]),
                _md_rule(len(self.by_row) + 2)]  # fmt: skip
         for name in names:
-            cells = [name]
-            for runs in self.by_row.values():
-                vals = [
-                    v for r in runs
-                    if (v := r.evals.get("clean", {}).get("all", {}).get("per_class", {}).get(name))
-                    is not None
-                ]  # fmt: skip
-                cells.append(f"{100 * statistics.fmean(vals):.1f}" if vals else "—")
+            cells = [name] + [
+                f"{means[label][name]:.1f}" if name in means[label] else "—" for label in means
+            ]
             b = (self.baseline or {}).get("all", {}).get("per_class", {}).get(name)
             cells.append("—" if b is None else f"{100 * b:.1f}")
             out.append(_md_row(cells))
@@ -409,9 +459,9 @@ class Report:
         for ax, (key, name) in zip(axes, _METRICS, strict=False):
             stats = [self.stat(label, key=key) for label in labels]
             means = [s.mean for s in stats]
-            errs = [0.0 if math.isnan(s.std) else s.std for s in stats]
+            errs = [s.err for s in stats]
             ax.bar(range(len(labels)), means, yerr=errs, capsize=4, color="#4C72B0")
-            if self.baseline is not None:
+            if self.baseline is not None and "all" in self.baseline:
                 ax.axhline(100 * self.baseline["all"][key], color="#C44E52", ls="--",
                            label="trivial baseline")  # fmt: skip
                 ax.legend(loc="lower right", fontsize=8)
@@ -421,28 +471,17 @@ class Report:
         return _png(fig)
 
     def _plot_per_class(self) -> bytes:
-        names = []
-        for r in self.records:
-            names = list(r.evals.get("clean", {}).get("all", {}).get("per_class", {}))
-            if names:
-                break
+        names = self.class_names()
         fig, axes = _figure(1, 1, (12, 4))
         ax = axes[0]
         width = 0.8 / (len(self.by_row) + 1)
-        series = dict(self.by_row)
-        for i, (label, runs) in enumerate(series.items()):
-            vals = []
-            for name in names:
-                got = [
-                    v for r in runs
-                    if (v := r.evals.get("clean", {}).get("all", {}).get("per_class", {}).get(name))
-                    is not None
-                ]  # fmt: skip
-                vals.append(100 * statistics.fmean(got) if got else 0.0)
-            ax.bar([j + i * width for j in range(len(names))], vals, width, label=label)
-        if self.baseline is not None:
+        for i, label in enumerate(self.by_row):
+            means = self.per_class(label)
+            ax.bar([j + i * width for j in range(len(names))],
+                   [means.get(n, 0.0) for n in names], width, label=label)  # fmt: skip
+        if self.baseline is not None and "all" in self.baseline:
             vals = [100 * (self.baseline["all"]["per_class"].get(n) or 0.0) for n in names]
-            ax.bar([j + len(series) * width for j in range(len(names))], vals, width,
+            ax.bar([j + len(self.by_row) * width for j in range(len(names))], vals, width,
                    label="trivial baseline", color="#999999")  # fmt: skip
         ax.set_xticks([j + 0.4 for j in range(len(names))], names, rotation=45, ha="right",
                       fontsize=8)  # fmt: skip
@@ -464,7 +503,7 @@ class Report:
                         continue
                     stats = [self.stat(row.label, c.name, key) for c in conditions]
                     ax.errorbar(levels, [s.mean for s in stats],
-                                yerr=[0.0 if math.isnan(s.std) else s.std for s in stats],
+                                yerr=[s.err for s in stats],
                                 marker="o", capsize=3, label=row.label)  # fmt: skip
                 ax.set_xticks(levels, [c.name for c in conditions], rotation=20, fontsize=7)
                 ax.set_ylabel(name)
@@ -486,7 +525,7 @@ class Report:
                         s = self.stat(label, c.name, key)
                         xs.append(j + i * width)
                         ys.append(s.mean)
-                        es.append(0.0 if math.isnan(s.std) else s.std)
+                        es.append(s.err)
                 ax.bar(xs, ys, width, yerr=es, capsize=2, label=label)
             ax.set_xticks([j + 0.4 for j in range(len(conditions))], [c.name for c in conditions],
                           fontsize=8)  # fmt: skip

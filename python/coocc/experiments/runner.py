@@ -8,10 +8,13 @@ tables with the same configuration share one model::
     RUNS/.lock                  held by the experiment using the store
     RUNS/<digest>/              a `coocc train` run directory (config.json, last.pt, ...)
                   train.json    written when training finished: steps, seconds, loss terms
-                  evals.json    condition name → Evaluator results, one entry per condition
-                  diagnosis.json what the model does with what its sensors see (diagnose.py)
-                  error.txt     the last error of this run (removed when it succeeds)
+                  evals-<e>.json condition name → Evaluator results on evaluation set e
+                  diagnosis-<e>.json what the model does with what its sensors see there
+                  error.txt, error.log  the last error of this run (removed on success)
     RUNS/baseline-<digest>.json the trivial baseline on the evaluation split
+
+``e`` is a digest of the evaluation data's path and split, so scoring the same models on
+another split or dataset never reads the scores of the first.
 
 A finished step is never redone: a run with ``train.json`` is not retrained, a condition
 in ``evals.json`` not rescored; a run interrupted after its first checkpoint continues
@@ -80,9 +83,23 @@ class Experiment:
 
     def config(self, row: Row, seed: int) -> CoOccConfig:
         """The row's resolved configuration for ``seed`` (a ConfigError names a bad key)."""
-        overrides = [*self.sets, *row.overrides, *self.budget_overrides()]
+        halved = []
+        if row.halve:
+            base = json.loads(dump_config(load_config(self.base, self.sets)))
+            for key in row.halve:
+                value: Any = base
+                for part in key.split("."):
+                    value = value[part]
+                halved.append(f"{key}={int(value) // 2}")
+        overrides = [*self.sets, *halved, *row.overrides, *self.budget_overrides()]
         overrides += [f"train.seed={seed}", "train.eval_every=0"]
         return load_config(self.base, overrides)
+
+    @property
+    def eval_key(self) -> str:
+        """Names the evaluation set (data path and split) in a run's score files."""
+        text = json.dumps([os.path.realpath(self.data), self.val_split])
+        return hashlib.sha256(text.encode()).hexdigest()[:12]
 
     def train_data(self, row: Row) -> Path:
         if row.data == "main":
@@ -120,17 +137,6 @@ class RunRecord:
             "train": self.train, "evals": self.evals, "diagnosis": self.diagnosis,
             "error": self.error,
         }  # fmt: skip
-
-
-def applies(condition: Condition, cfg: CoOccConfig) -> bool:
-    """Whether the condition changes what a model of ``cfg`` reads (a camera-only model
-    is not scored with its LiDAR removed: the table says n/a)."""
-    needs = condition.needs
-    if needs == "camera":
-        return cfg.camera.enabled
-    if needs == "lidar":
-        return cfg.lidar.enabled
-    return True
 
 
 def loss_summary(run_dir: Path, tail: float = 0.25) -> dict[str, float]:
@@ -194,7 +200,7 @@ class TableRunner:
         record.run, record.config = digest, json.loads(dump_config(cfg))
         todo = self._pending(cfg, run_dir)
         trained = (run_dir / "train.json").is_file()
-        if trained and not todo and not self._wants_diagnosis(cfg, run_dir):
+        if self._is_done(cfg, run_dir):
             self.console.print(f"{where}: done ({run_dir})", soft_wrap=True)
             self._load(record, run_dir)
             return record, False
@@ -224,25 +230,36 @@ class TableRunner:
             run_dir = self.x.runs / run_digest(cfg, self.x.train_data(row))
         except ValueError:
             return True  # it fails at once
+        return self._is_done(cfg, run_dir)
+
+    def _is_done(self, cfg: CoOccConfig, run_dir: Path) -> bool:
+        """Trained, scored under every condition of this table, diagnosed if it asks."""
         return (
             (run_dir / "train.json").is_file()
             and not self._pending(cfg, run_dir)
-            and not self._wants_diagnosis(cfg, run_dir)
+            and not self._wants_diagnosis(run_dir)
         )
 
-    def _wants_diagnosis(self, cfg: CoOccConfig, run_dir: Path) -> bool:
-        return self.table.diagnose and not (run_dir / "diagnosis.json").is_file()
+    def _evals_path(self, run_dir: Path) -> Path:
+        return run_dir / f"evals-{self.x.eval_key}.json"
+
+    def _diagnosis_path(self, run_dir: Path) -> Path:
+        return run_dir / f"diagnosis-{self.x.eval_key}.json"
+
+    def _wants_diagnosis(self, run_dir: Path) -> bool:
+        return self.table.diagnose and not self._diagnosis_path(run_dir).is_file()
 
     def _pending(self, cfg: CoOccConfig, run_dir: Path) -> list[Condition]:
-        done = _read_json(run_dir / "evals.json") or {}
-        return [c for c in self.table.conditions if applies(c, cfg) and c.name not in done]
+        done = _read_json(self._evals_path(run_dir)) or {}
+        branches = (cfg.camera.enabled, cfg.lidar.enabled)
+        return [c for c in self.table.conditions if c.applies(*branches) and c.name not in done]
 
     def _load(self, record: RunRecord, run_dir: Path) -> None:
+        """What the run dir holds for this table (its own error, if any, is set already:
+        an error file left by another table sharing the model is not this table's)."""
         record.train = _read_json(run_dir / "train.json")
-        record.evals = _read_json(run_dir / "evals.json") or {}
-        record.diagnosis = _read_json(run_dir / "diagnosis.json")
-        if record.error is None and (run_dir / "error.txt").is_file():
-            record.error = (run_dir / "error.txt").read_text().strip()
+        record.evals = _read_json(self._evals_path(run_dir)) or {}
+        record.diagnosis = _read_json(self._diagnosis_path(run_dir))
 
     def _train(self, cfg: CoOccConfig, data: Path, run_dir: Path) -> None:
         resume = (run_dir / "last.pt").is_file()
@@ -265,17 +282,16 @@ class TableRunner:
         write_text_atomic(run_dir / "train.json", json.dumps(summary, indent=2))
 
     def _evaluate(self, cfg: CoOccConfig, run_dir: Path, todo: list[Condition]) -> None:
-        diagnose = self._wants_diagnosis(cfg, run_dir)
+        """Scores the pending conditions (each written as it finishes), then diagnoses."""
+        diagnose = self._wants_diagnosis(run_dir)
         if not todo and not diagnose:
             return
         from coocc.predict import load_model
 
         cfg, model = load_model(run_dir / "last.pt", device=self.device)
         ds = open_dataset(self.x.data, self.x.val_split, cfg, train=False)
-        if diagnose:
-            stats = model_statistics(model, ds, cfg, self.device)
-            write_text_atomic(run_dir / "diagnosis.json", json.dumps(stats, indent=2))
-        evals = _read_json(run_dir / "evals.json") or {}
+        path = self._evals_path(run_dir)
+        evals = _read_json(path) or {}
         for condition in todo:
             try:
                 results = score_model(
@@ -285,7 +301,13 @@ class TableRunner:
             except AblationError as e:  # e.g. 'cameras' on a one-camera dataset
                 results = {"n/a": e.reason}
             evals[condition.name] = results
-            write_text_atomic(run_dir / "evals.json", json.dumps(evals, indent=2))
+            write_text_atomic(path, json.dumps(evals, indent=2))
+        if diagnose:
+            try:
+                stats = model_statistics(model, ds, cfg, self.device)
+            except Exception as e:  # the scores stand without it; the table says why
+                stats = {"error": error_line(e) or type(e).__name__}
+            write_text_atomic(self._diagnosis_path(run_dir), json.dumps(stats, indent=2))
         del model
         if self.device.type == "cuda":
             torch.cuda.empty_cache()
@@ -302,7 +324,12 @@ class TableRunner:
         cached: dict[str, Any] | None = _read_json(path)
         if cached is not None:
             return cached
-        results = score_baseline(self.x.data, self.x.train_split, self.x.val_split, cfg)
+        try:
+            results = score_baseline(self.x.data, self.x.train_split, self.x.val_split, cfg)
+        except Exception as e:  # the runs' results are written without it
+            message = error_line(e) or type(e).__name__
+            self.console.print(f"trivial baseline: [red]error[/] {message}", soft_wrap=True)
+            return {"error": message}
         write_text_atomic(path, json.dumps(results, indent=2))
         return results
 

@@ -42,6 +42,11 @@ class Condition:
             return "camera"
         return None
 
+    def applies(self, camera: bool, lidar: bool) -> bool:
+        """Whether the condition changes what a model with these branches reads (a
+        camera-only model is not scored with its LiDAR removed: the table says n/a)."""
+        return {"camera": camera, "lidar": lidar, None: True}[self.needs]
+
 
 CLEAN = Condition("clean")
 
@@ -72,6 +77,9 @@ class Row:
     label: str
     overrides: tuple[str, ...] = ()
     data: Literal["main", "miscalib"] = "main"
+    halve: tuple[str, ...] = ()
+    """Integer keys set to half their value in the base config (after ``--set``), before
+    ``overrides``: the paper's n_s = 56 beside its 112 whatever the base's n_s."""
 
 
 @dataclass(frozen=True)
@@ -82,6 +90,8 @@ class Table:
     conditions: tuple[Condition, ...] = (CLEAN,)
     paper: dict[str, str] = field(default_factory=dict)  # row label → the paper's mIoU
     compare: str | None = None
+    """Each row's Δ mIoU is against ``"previous"`` row (an ablation that adds one part at
+    a time) or the row of this label; None: no Δ column."""
     diagnose: bool = False  # also measure what each model does with its inputs (diagnose.py)
 
     def only(self, labels: tuple[str, ...]) -> Table:
@@ -93,9 +103,6 @@ class Table:
         rows = tuple(r for r in self.rows if r.label in labels)
         compare = self.compare if self.compare in (None, "previous", *labels) else None
         return dataclasses.replace(self, rows=rows, compare=compare)
-
-    """Each row's Δ mIoU is against ``"previous"`` row (an ablation that adds one part at
-    a time) or the row of this label; None: no Δ column."""
 
 
 CAMERA_ONLY = Row("camera-only", ("lidar.enabled=false",))
@@ -152,7 +159,7 @@ TABLES: dict[str, Table] = {
             "Fusion strategy and parameters (Table IV): k neighbours, n_s rendering samples "
             "(the paper's 56 / 112 are the base config's n_s / 2 and n_s)",
             (
-                Row("k=1, n_s/2", ("fusion.k=1", "render.n_samples=8")),
+                Row("k=1, n_s/2", ("fusion.k=1",), halve=("render.n_samples",)),
                 Row("k=1, n_s", ("fusion.k=1",)),
                 Row("k=2, n_s", ()),
                 Row("k=3, n_s", ("fusion.k=3",)),
