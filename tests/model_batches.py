@@ -52,6 +52,7 @@ def random_batch(
         cam_to_lidar=torch.from_numpy(np.broadcast_to(t, (batch_size, n, 4, 4)).copy()),
         points=pts.repeat(batch_size, 1),
         points_batch=torch.arange(batch_size).repeat_interleave(len(pts)),
+        points_beam=torch.full((batch_size * len(pts),), -1, dtype=torch.int64),
         depth=depth,
         occupancy=occ,
         meta=[{"token": f"random{b}"} for b in range(batch_size)],

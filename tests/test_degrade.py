@@ -18,7 +18,10 @@ from coocc.data.build import open_dataset
 from coocc.data.datasets import IMAGENET_MEAN, IMAGENET_STD
 from coocc.data.degrade import SPINNING_LIDAR, Degradation, parse_degradation
 from coocc.evaluation import score_model
+from coocc.synth.presets import preset
+from coocc.synth.sample import make_sample
 from coocc.synth.sensors import Lidar
+from coocc.synth.writers import write_nuscenes
 from tests.test_eval_ablate import _cfg, _Recorder
 from tests.test_output_paths import write_dataset
 
@@ -33,7 +36,8 @@ def _scan(ranges: np.ndarray) -> tuple[torch.Tensor, np.ndarray]:
     return torch.from_numpy(pts.astype(np.float32)), beam
 
 
-def _batch(points: torch.Tensor, seed: int = 0) -> Batch:
+def _batch(points: torch.Tensor, seed: int = 0, beams: np.ndarray | None = None) -> Batch:
+    """One sample, two cameras of random images; ``beams``: the points' rings (None: −1)."""
     rng = np.random.default_rng(seed)
     raw = torch.from_numpy(rng.random((1, 2, 3, 8, 10), dtype=np.float32))
     mean = torch.from_numpy(IMAGENET_MEAN).view(3, 1, 1)
@@ -43,6 +47,9 @@ def _batch(points: torch.Tensor, seed: int = 0) -> Batch:
         "images": (raw - mean) / std,
         "points": points,
         "points_batch": torch.zeros(len(points), dtype=torch.int64),
+        "points_beam": torch.full((len(points),), -1, dtype=torch.int64)
+        if beams is None
+        else torch.from_numpy(beams.astype(np.int64)),
     }
 
 
@@ -64,16 +71,42 @@ def test_every_point_is_binned_to_the_beam_that_cast_it(seed: int) -> None:
 
 
 @pytest.mark.parametrize("keep", [16, 8, 4, 1])
-def test_beam_reduction_keeps_exactly_the_chosen_beams(keep: int) -> None:
+@pytest.mark.parametrize("rings", [True, False])
+def test_beam_reduction_keeps_exactly_the_chosen_beams(keep: int, rings: bool) -> None:
     rng = np.random.default_rng(keep)
     points, beam = _scan(rng.uniform(2.0, 60.0, Lidar().azimuth_steps * Lidar().beams))
-    batch = _batch(points)
+    if rings:  # the scan's own rings: the points may sit anywhere (another sweep's origin)
+        points = points + torch.tensor([3.0, -1.0, 0.5, 0.0, 0.0])
+    batch = _batch(points, beams=beam if rings else None)
     out = Degradation("beams", keep).apply(batch, np.random.default_rng(0))
-    expect = beam % (32 // keep) == 0  # the top beam (0) and every (32/keep)-th below it
-    assert torch.equal(out["points"], points[torch.from_numpy(expect)])
-    assert len(np.unique(beam[expect])) == keep
-    assert torch.equal(out["points_batch"], batch["points_batch"][torch.from_numpy(expect)])
+    expect = torch.from_numpy(beam % (32 // keep) == 0)  # beams 0, k, 2k, ...
+    assert torch.equal(out["points"], points[expect])
+    assert len(np.unique(beam[expect.numpy()])) == keep
+    for key in ("points_batch", "points_beam"):
+        assert torch.equal(out[key], batch[key][expect])  # type: ignore[literal-required]
     assert out["points"] is not points and len(batch["points"]) == len(points)
+
+
+def test_beam_reduction_refuses_scans_without_ring_ids() -> None:
+    points, beam = _scan(np.full(Lidar().azimuth_steps * Lidar().beams, 10.0, np.float32))
+    batch = _batch(points, beams=np.zeros_like(beam))
+    with pytest.raises(ValueError, match=r"every point is on ring 0: the scan files carry no"):
+        Degradation("beams", 16).apply(batch, np.random.default_rng(0))
+
+
+def test_synthetic_scans_carry_the_beam_of_every_point(tmp_path: Path) -> None:
+    cfg = preset("nusc-tiny", sweeps=3)
+    sample = make_sample(7, cfg)
+    write_nuscenes(tmp_path, [sample], split="train")
+    ds = open_dataset(tmp_path, "train", _cfg("lidar.sweeps=3"), train=False)
+    got = ds[0]["points_beam"].numpy()
+    want = np.concatenate([sw.beams for sw in sample.sweeps])
+    np.testing.assert_array_equal(got, want)
+    for sw, origin in zip(sample.sweeps, sample.sweep_origins, strict=True):
+        # Each sweep's beam is its elevation from its own sensor position.
+        local = torch.from_numpy(sw.points[:, :3] - origin)
+        near = SPINNING_LIDAR.beam_of(local).numpy()
+        assert (near == sw.beams).mean() > 0.99  # range noise moves a few across a border
 
 
 def test_point_dropout_keeps_the_expected_share_and_follows_its_generator() -> None:

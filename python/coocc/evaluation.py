@@ -178,7 +178,8 @@ def ablate_batch(batch: Batch, ablate: str, seed: int = 0) -> Batch:
       :func:`camera_derangement` (``images[b, j]`` ← ``images[b, perm[j]]``, also
       ``images_raw``), while the calibration (intrinsics, poses, augmentation) stays: the
       model is told the wrong geometry for every image.
-    - ``lidar``: no points (``points`` (0, F), ``points_batch`` (0,), dtypes kept), and
+    - ``lidar``: no points (``points`` (0, F), ``points_batch`` and ``points_beam`` (0,),
+      dtypes kept), and
       no projected LiDAR ``depth`` (zeros).
     """
     _check_name(ablate)
@@ -196,6 +197,7 @@ def ablate_batch(batch: Batch, ablate: str, seed: int = 0) -> Batch:
     else:
         out["points"] = batch["points"][:0]
         out["points_batch"] = batch["points_batch"][:0]
+        out["points_beam"] = batch["points_beam"][:0]
         out["depth"] = torch.zeros_like(batch["depth"])
     return cast(Batch, out)
 

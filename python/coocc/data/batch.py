@@ -26,6 +26,7 @@ class Sample(TypedDict):
     projection: torch.Tensor
     cam_to_lidar: torch.Tensor
     points: torch.Tensor
+    points_beam: torch.Tensor
     depth: torch.Tensor
     occupancy: torch.Tensor
     meta: dict[str, Any]
@@ -52,6 +53,9 @@ class Batch(TypedDict):
     sweep, expressed in the key frame."""
     points_batch: torch.Tensor
     """(ΣP,) int64 sample index of each point."""
+    points_beam: torch.Tensor
+    """(ΣP,) int64 the beam (ring) of the LiDAR that measured each point, as its scan
+    file gives it (coocc synth: 0 the top beam); −1 where the format has none (KITTI)."""
     depth: torch.Tensor
     """(B, N, H, W) float32 projected key-frame LiDAR depth (camera z, m); 0 where none."""
     occupancy: torch.Tensor
@@ -136,6 +140,7 @@ def collate(samples: list[Sample]) -> Batch:
         points_batch=torch.cat(
             [torch.full((len(s["points"]),), b, dtype=torch.int64) for b, s in enumerate(samples)]
         ),
+        points_beam=torch.cat([s["points_beam"] for s in samples]),
         meta=[s["meta"] for s in samples],
     )
 

@@ -56,7 +56,9 @@ def _finish(
     aug: AugConfig,
     rng: np.random.Generator | None,
     meta: dict[str, Any],
+    beams: np.ndarray | None = None,
 ) -> Sample:
+    """The sample's tensors; ``beams`` (P,) the ring of each point (None: unknown, −1)."""
     outs, posts = [], []
     for img in images:
         size = aug.image_size or img.shape[:2]
@@ -86,6 +88,9 @@ def _finish(
         projection=torch.from_numpy((post.astype(np.float64) @ intrinsics).astype(np.float32)),
         cam_to_lidar=torch.from_numpy(cam_to_lidar.astype(np.float32)),
         points=torch.from_numpy(points.astype(np.float32)),
+        points_beam=torch.from_numpy(
+            np.full(len(points), -1, np.int64) if beams is None else beams.astype(np.int64)
+        ),
         depth=torch.from_numpy(depth),
         occupancy=torch.from_numpy(np.ascontiguousarray(occupancy)),
         meta=meta,
@@ -159,9 +164,10 @@ class NuScenesOccupancy(Dataset[Sample]):
         info = self.index.samples[i]
         key = occ.read_nuscenes_points(self.root / info.lidar_path)
         key5 = np.concatenate([key[:, :4], np.zeros((len(key), 1), np.float32)], axis=1)
-        parts = [key5]
+        parts, rings = [key5], [key[:, 4]]
         for sw in info.sweeps[: max(0, self.sweeps - 1)]:
             pts = occ.read_nuscenes_points(self.root / sw.path)
+            rings.append(pts[:, 4])
             t = np.asarray(sw.sweep_to_lidar)
             xyz = pts[:, :3].astype(np.float64) @ t[:3, :3].T + t[:3, 3]
             parts.append(
@@ -182,8 +188,9 @@ class NuScenesOccupancy(Dataset[Sample]):
             "source": str(self.index_path),
         }
         return _finish(
-            images, intr, poses, np.concatenate(parts), key5, occupancy, self.aug, rng, meta
-        )
+            images, intr, poses, np.concatenate(parts), key5, occupancy, self.aug, rng, meta,
+            np.concatenate(rings).astype(np.int64),
+        )  # fmt: skip
 
     def _image(self, i: int, name: str) -> np.ndarray:
         """Camera ``name`` of sample i, which must have the size its index records: the

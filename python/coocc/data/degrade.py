@@ -1,11 +1,13 @@
 """Sensor degradations applied to a :class:`~coocc.data.batch.Batch` at test time: the
 robustness study's LiDAR and camera conditions (``coocc experiment robustness``).
 
-- ``beams=N``: keep N of the LiDAR's beams (every ``beams / N``-th, the top beam kept),
-  the others' points removed. A point's beam is found from its elevation seen from the
-  LiDAR-frame origin, on the rig's evenly spaced beams (:data:`SPINNING_LIDAR`: the
-  synthetic LiDAR's 32 beams from +10° to −30°; nuScenes' HDL-32E spans +10.67° to
-  −30.67°). Points of earlier sweeps are binned the same way in the key frame.
+- ``beams=N``: keep N of the LiDAR's beams (every ``beams / N``-th: rings 0, k, 2k, ...),
+  the others' points removed. A point's beam is its ring as the scan file gives it
+  (``points_beam``; coocc synth writes the true beam, 0 the top one), each sweep measured
+  from its own sensor position. Where the format has no ring (−1: KITTI's single sweep),
+  it is found from the elevation seen from the LiDAR-frame origin, on the rig's evenly
+  spaced beams (:attr:`Degradation.layout`, default :data:`SPINNING_LIDAR`: the synthetic
+  LiDAR's 32 beams from +10° to −30°).
 - ``points=F``: each point dropped with probability F.
 - ``dark=F``: images scaled to F of their brightness (F < 1 darkens).
 - ``noise=S``: Gaussian noise of std S added to every RGB value in [0, 1], clipped.
@@ -90,9 +92,9 @@ class Degradation:
         """A degraded copy of ``batch``; ``rng`` draws the random ones (points, noise)."""
         out = dict(batch)
         if self.sensor == "lidar":
-            keep = self._kept_points(batch["points"], rng)
-            out["points"] = batch["points"][keep]
-            out["points_batch"] = batch["points_batch"][keep]
+            keep = self._kept_points(batch, rng)
+            for key in ("points", "points_batch", "points_beam"):
+                out[key] = batch[key][keep]  # type: ignore[literal-required]
         else:
             raw = batch["images_raw"]
             if self.kind == "dark":
@@ -106,11 +108,19 @@ class Degradation:
             out["images"] = (raw - mean) / std
         return cast(Batch, out)
 
-    def _kept_points(self, points: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
+    def _kept_points(self, batch: Batch, rng: np.random.Generator) -> torch.Tensor:
+        points = batch["points"]
         if self.kind == "points":
             return torch.from_numpy(rng.random(len(points)) >= self.level)
+        beam = batch["points_beam"]
+        if len(beam) and bool((beam == 0).all()) and len(beam) > self.layout.beams:
+            raise ValueError(
+                "argument 'batch': every point is on ring 0: the scan files carry no beam ids "
+                "(written by an older coocc synth?); write the dataset again"
+            )
+        beam = torch.where(beam >= 0, beam, self.layout.beam_of(points))
         every = self.layout.beams // int(self.level)
-        return self.layout.beam_of(points) % every == 0
+        return beam % every == 0
 
 
 def parse_degradation(text: str) -> Degradation:

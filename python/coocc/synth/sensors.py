@@ -85,6 +85,7 @@ class Sweep:
     points: np.ndarray  # (N, 5) float32 x, y, z, intensity, time (s, <= 0)
     labels: np.ndarray  # (N,) uint8 class of the surface each point hit
     time: float = 0.0  # seconds relative to the key frame
+    beams: np.ndarray | None = None  # (N,) int16 beam of each point, 0 the top one
 
 
 @dataclass(frozen=True)
@@ -169,7 +170,8 @@ def scan(
     out = np.concatenate(
         [pts, np.clip(inten, 0, 1)[:, None], np.full((len(pts), 1), time)], axis=1
     ).astype(np.float32)
-    return Sweep(out, lab, time)
+    beam = (np.flatnonzero(keep) % lidar.beams).astype(np.int16)  # scan order (azimuth, beam)
+    return Sweep(out, lab, time, beam)
 
 
 def render(

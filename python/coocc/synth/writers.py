@@ -26,6 +26,7 @@ from coocc.data.formats.nuscenes_index import (
 )
 from coocc.data.labels import IGNORE
 from coocc.synth.sample import SynthSample
+from coocc.synth.sensors import Sweep
 
 # nuScenes class → SemanticKITTI class (docs/design.md §4 tables); IGNORE stays IGNORE.
 NUSC_TO_KITTI = np.array(
@@ -42,11 +43,12 @@ def _write_png(path: Path, image: np.ndarray) -> None:
     write_atomic(path, buf.getvalue())
 
 
-def _lidar_bin(sweep_points: np.ndarray, origin: np.ndarray) -> np.ndarray:
-    """(N, 5) x, y, z, intensity, ring in the sweep's own sensor frame."""
-    pts = sweep_points[:, :3] - origin
-    ring = np.zeros(len(pts), np.float32)  # beam ids are not kept by the renderer
-    return np.concatenate([pts, sweep_points[:, 3:4], ring[:, None]], axis=1).astype("<f4")
+def _lidar_bin(sweep: Sweep, origin: np.ndarray) -> np.ndarray:
+    """(N, 5) x, y, z, intensity, ring (the beam, 0 the top one) in the sweep's own
+    sensor frame."""
+    pts = sweep.points[:, :3] - origin
+    ring = np.zeros(len(pts)) if sweep.beams is None else sweep.beams
+    return np.concatenate([pts, sweep.points[:, 3:4], ring[:, None]], axis=1).astype("<f4")
 
 
 def write_nuscenes(
@@ -60,11 +62,11 @@ def write_nuscenes(
         scene = f"scene-{i // samples_per_scene:04d}"
         lidar_rel = f"samples/LIDAR_TOP/{token}.pcd.bin"
         key = s.sweeps[0]
-        write_atomic(root / lidar_rel, _lidar_bin(key.points, s.sweep_origins[0]).tobytes())
+        write_atomic(root / lidar_rel, _lidar_bin(key, s.sweep_origins[0]).tobytes())
         sweeps = []
         for k in range(1, len(s.sweeps)):
             rel = f"sweeps/LIDAR_TOP/{token}_{k:02d}.pcd.bin"
-            write_atomic(root / rel, _lidar_bin(s.sweeps[k].points, s.sweep_origins[k]).tobytes())
+            write_atomic(root / rel, _lidar_bin(s.sweeps[k], s.sweep_origins[k]).tobytes())
             transform = np.eye(4)
             transform[:3, 3] = s.sweep_origins[k]
             sweeps.append(SweepInfo(rel, transform.tolist(), s.sweeps[k].time))
