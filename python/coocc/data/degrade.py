@@ -94,7 +94,7 @@ class Degradation:
         if self.sensor == "lidar":
             keep = self._kept_points(batch, rng)
             for key in ("points", "points_batch", "points_beam"):
-                out[key] = batch[key][keep]  # type: ignore[literal-required]
+                out[key] = batch[key][keep]
         else:
             raw = batch["images_raw"]
             if self.kind == "dark":
