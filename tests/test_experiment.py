@@ -26,6 +26,7 @@ from coocc.experiments.tables import CLEAN, TABLES, Row, Table, ablation
 from coocc.synth.presets import preset
 from coocc.synth.sample import make_sample
 from coocc.synth.writers import write_nuscenes
+from coocc.training.run_dir import RunDirLock
 from tests.test_training import FAST
 
 ROWS = (Row("camera-only", ("lidar.enabled=false",)), Row("fused"))
@@ -95,6 +96,15 @@ def test_a_tiny_table_trains_scores_resumes_and_reports(data: Path, tmp_path: Pa
     assert [a.as_json() for a in again] == [r.as_json() for r in records]
     assert log.count(": done (") == 4 and "train →" not in log
     assert stamps == {r.run: (x.runs / str(r.run) / "last.pt").stat().st_mtime_ns for r in records}
+
+    # A report from the store alone, while another experiment holds it.
+    holder = RunDirLock(x.runs)
+    try:
+        collected, baseline = TableRunner(x, TINY, Console(quiet=True)).collect()
+    finally:
+        holder.release()
+    assert [c.as_json() for c in collected] == [r.as_json() for r in records]
+    assert baseline == saved["baseline"]
 
     # Another table's failure on a shared model is not this table's error.
     (x.runs / str(records[0].run) / "error.txt").write_text("beams=16: out of memory\n")

@@ -454,6 +454,10 @@ def eval_cmd(
     "--row", "rows", multiple=True, metavar="LABEL",
     help="Run only this row of the table (repeat); OUT then holds only these rows.",
 )  # fmt: skip
+@click.option(
+    "--report-only", is_flag=True,
+    help="Write the report from the runs the store holds; train and score nothing.",
+)  # fmt: skip
 @click.option("--train-split", default="train", show_default=True)
 @click.option("--val-split", default="val", show_default=True)
 @_device
@@ -469,6 +473,7 @@ def experiment(
     overrides: tuple[str, ...],
     data_miscalib: Path | None,
     rows: tuple[str, ...],
+    report_only: bool,
     train_split: str,
     val_split: str,
     device: str,
@@ -483,6 +488,8 @@ def experiment(
 
     if budget_steps is not None and budget_minutes is not None:
         raise click.UsageError("--budget-steps / --budget-minutes: give one budget, not both")
+    if report_only and table == "efficiency":
+        raise click.UsageError("--report-only: efficiency keeps no runs; it measures anew")
     resolve_device(device)
     check_writable(out, directory=True)
     load_config(config, overrides)  # a bad base config or --set fails before any run
@@ -530,11 +537,12 @@ def experiment(
         chosen = TABLES[table].only(rows) if rows else TABLES[table]
     except ValueError as e:
         raise click.UsageError(f"--row: {e}") from None
-    records, baseline = TableRunner(x, chosen, console).run()
+    runner = TableRunner(x, chosen, console)
+    records, baseline = runner.collect() if report_only else runner.run()
     written = Report(x, chosen, records, baseline, command).write(out)
     failed = [r for r in records if r.error]
     console.print(f"wrote {', '.join(str(p) for p in written)}")
-    if failed:
+    if failed and not report_only:
         raise click.ClickException(
             f"{len(failed)} of {len(records)} run(s) failed (listed in {out / 'table.md'}); "
             "run the command again to retry them"

@@ -183,6 +183,27 @@ class TableRunner:
             lock.release()
         return records, baseline
 
+    def collect(self) -> tuple[list[RunRecord], dict[str, Any] | None]:
+        """What the store already holds for every row × seed, training and scoring
+        nothing and taking no lock (a report while another table runs); the baseline
+        only if it was computed."""
+        records = []
+        for seed in range(self.x.seeds):
+            for row in self.table.rows:
+                record = RunRecord(row.label, seed)
+                try:
+                    cfg = self.x.config(row, seed)
+                    digest = run_digest(cfg, self.x.train_data(row))
+                except ValueError as e:
+                    record.error = str(e)
+                else:
+                    record.run, record.config = digest, json.loads(dump_config(cfg))
+                    self._load(record, self.x.runs / digest)
+                records.append(record)
+        configs = [r.config for r in records if r.config is not None]
+        cached = _read_json(self._baseline_path(configs[0])) if configs else None
+        return records, cached
+
     # --- one row × seed ----------------------------------------------------------------
 
     def _run_one(self, row: Row, seed: int, tag: str) -> tuple[RunRecord, bool]:
@@ -312,15 +333,19 @@ class TableRunner:
         if self.device.type == "cuda":
             torch.cuda.empty_cache()
 
+    def _baseline_path(self, config: dict[str, Any]) -> Path:
+        """The cached baseline of this grid, data and pair of splits."""
+        key = json.dumps([config["grid"], os.path.realpath(self.x.data),
+                          self.x.train_split, self.x.val_split])  # fmt: skip
+        return self.x.runs / f"baseline-{hashlib.sha256(key.encode()).hexdigest()[:16]}.json"
+
     def _baseline(self, records: list[RunRecord]) -> dict[str, Any] | None:
         """The trivial baseline on the evaluation split, fitted on the training split."""
         configs = [r.config for r in records if r.config is not None]
         if not configs:
             return None
         cfg = CoOccConfig.model_validate(configs[0])
-        key = json.dumps([cfg.grid.model_dump(), os.path.realpath(self.x.data),
-                          self.x.train_split, self.x.val_split])  # fmt: skip
-        path = self.x.runs / f"baseline-{hashlib.sha256(key.encode()).hexdigest()[:16]}.json"
+        path = self._baseline_path(configs[0])
         cached: dict[str, Any] | None = _read_json(path)
         if cached is not None:
             return cached
