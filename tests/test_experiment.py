@@ -23,11 +23,8 @@ from coocc.experiments.efficiency import efficiency_markdown, run_efficiency
 from coocc.experiments.report import Report, Stat, t_975
 from coocc.experiments.runner import Experiment, RunRecord, TableRunner, run_digest
 from coocc.experiments.tables import CLEAN, TABLES, Row, Table, ablation
-from coocc.synth.presets import preset
-from coocc.synth.sample import make_sample
-from coocc.synth.writers import write_nuscenes
 from coocc.training.run_dir import RunDirLock
-from tests.test_training import FAST
+from tests.test_training import FAST, write_tiny_nuscenes
 
 ROWS = (Row("camera-only", ("lidar.enabled=false",)), Row("fused"))
 TINY = Table("tiny", "A tiny table", ROWS, (CLEAN, ablation("lidar")), compare="fused")
@@ -35,11 +32,7 @@ TINY = Table("tiny", "A tiny table", ROWS, (CLEAN, ablation("lidar")), compare="
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("synth")
-    cfg = preset("nusc-tiny", sweeps=1)
-    write_nuscenes(root, [make_sample(s, cfg) for s in (1, 2, 3)], split="train")
-    write_nuscenes(root, [make_sample(90, cfg)], split="val")
-    return root
+    return write_tiny_nuscenes(tmp_path_factory.mktemp("synth"))
 
 
 def _experiment(data: Path, out: Path, seeds: int = 2) -> Experiment:

@@ -46,13 +46,17 @@ def sets(*items: str) -> list[str]:
     return out
 
 
-@pytest.fixture(scope="module")
-def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("synth")
+def write_tiny_nuscenes(root: Path) -> Path:
+    """Three training samples and one held-out sample, one sweep each, at ``root``."""
     cfg = preset("nusc-tiny", sweeps=1)
     write_nuscenes(root, [make_sample(s, cfg) for s in (1, 2, 3)], split="train")
     write_nuscenes(root, [make_sample(90, cfg)], split="val")
     return root
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return write_tiny_nuscenes(tmp_path_factory.mktemp("synth"))
 
 
 def coocc(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
