@@ -91,3 +91,58 @@ def ray_loop(intrinsics, cam_to_lidar, image_size, downsample, n_samples, near, 
                 step = (far - near) / (n_samples - 1)
                 deltas[c, i, j] = step * np.linalg.norm(rot @ ray)
     return depths, pts, deltas
+
+
+def first_hit_loop(volume, origin, direction, voxel_size, pc_range):
+    """One ray's first non-free voxel by a sweep over every grid-plane crossing (not a DDA):
+    between consecutive crossings the ray stays in one voxel, found from the midpoint.
+    Returns (label, metres to where the ray leaves that voxel), or (0, inf) on a miss."""
+    lo = [float(v) for v in pc_range[:3]]
+    vs = [float(voxel_size)] * 3 if np.isscalar(voxel_size) else [float(v) for v in voxel_size]
+    o = [float(v) for v in origin]
+    d = [float(v) for v in direction]
+    norm = math.sqrt(sum(v * v for v in d))
+    d = [v / norm for v in d]
+    shape = volume.shape
+    crossings = [0.0]
+    for a in range(3):
+        if d[a] != 0:
+            for i in range(shape[a] + 1):
+                t = (lo[a] + i * vs[a] - o[a]) / d[a]
+                if t > 0:
+                    crossings.append(t)
+    crossings.sort()
+    for t0, t1 in zip(crossings, crossings[1:], strict=False):
+        if t1 - t0 < 1e-12:
+            continue
+        mid = 0.5 * (t0 + t1)
+        idx = [math.floor((o[a] + mid * d[a] - lo[a]) / vs[a]) for a in range(3)]
+        if all(0 <= idx[a] < shape[a] for a in range(3)):
+            label = int(volume[idx[0], idx[1], idx[2]])
+            if label != 0:
+                return label, t1
+    return 0, math.inf
+
+
+def ray_iou_loop(pairs, num_classes, thresholds, directions, voxel_size, pc_range):
+    """RayIoU over (prediction, gt, origins) triples, every ray marched by
+    :func:`first_hit_loop`. Returns (T, num_classes) IoU (NaN where a class is absent)."""
+    gt_n = np.zeros(num_classes + 1)
+    pred_n = np.zeros(num_classes + 1)
+    tp = np.zeros((len(thresholds), num_classes + 1))
+    for pred, gt, origins in pairs:
+        for o in origins:
+            for d in directions:
+                g, gd = first_hit_loop(gt, o, d, voxel_size, pc_range)
+                if g == 0 or g > num_classes:
+                    continue
+                p, pd = first_hit_loop(pred, o, d, voxel_size, pc_range)
+                p = 0 if p > num_classes else p
+                gt_n[g] += 1
+                pred_n[p] += 1
+                for i, tau in enumerate(thresholds):
+                    if p == g and abs(pd - gd) < tau:
+                        tp[i, g] += 1
+    union = (gt_n + pred_n)[None, 1:] - tp[:, 1:]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(union > 0, tp[:, 1:] / union, np.nan)
