@@ -94,10 +94,10 @@ def entry() -> None:
 @main.command()
 @click.option(
     "--preset",
-    type=click.Choice(["nusc-tiny", "kitti"]),
+    type=click.Choice(["nusc-tiny", "occ3d-tiny", "kitti"]),
     default="nusc-tiny",
     show_default=True,
-    help="Sensor rig, grids and output layout.",
+    help="Sensor rig, grids and output layout (occ3d-tiny: Occ3D-nuScenes GT with masks).",
 )
 @click.option(
     "--out",
@@ -128,7 +128,7 @@ def synth(
     ignore_interior: bool,
 ) -> None:
     """Generate a synthetic multi-sensor dataset in the nuScenes or SemanticKITTI layout."""
-    from coocc.synth.presets import LAYOUTS
+    from coocc.synth.presets import LAYOUTS, OCC3D_LIDAR_IN_EGO
     from coocc.synth.presets import preset as make_preset
     from coocc.synth.sample import make_sample
     from coocc.synth.writers import write_kitti, write_nuscenes
@@ -136,8 +136,9 @@ def synth(
     overrides: dict[str, object] = {
         "miscalib_rot_deg": miscalib_rot,
         "miscalib_trans_cm": miscalib_trans,
-        "ignore_interior": ignore_interior,
     }
+    if ignore_interior:  # occ3d-tiny's GT is surface-only without the flag too
+        overrides["ignore_interior"] = True
     if sweeps is not None:
         overrides["sweeps"] = sweeps
     cfg = make_preset(preset, **overrides)
@@ -148,7 +149,11 @@ def synth(
         for i in range(samples):
             made.append(make_sample(seed + i, cfg))
             progress.advance(task)
-    if LAYOUTS[preset] == "nuscenes":
+    if LAYOUTS[preset] == "occ3d":
+        where = write_nuscenes(
+            out, made, split=split, gt_layout="occ3d", lidar_in_ego=OCC3D_LIDAR_IN_EGO
+        )
+    elif LAYOUTS[preset] == "surroundocc":
         where = write_nuscenes(out, made, split=split)
     else:
         where = write_kitti(out, made)
@@ -179,9 +184,10 @@ def data() -> None:
 )
 @click.option(
     "--gt-layout",
-    type=click.Choice(["surroundocc", "nuscenes-occupancy"]),
+    type=click.Choice(["surroundocc", "nuscenes-occupancy", "occ3d"]),
     default="surroundocc",
     show_default=True,
+    help="occ3d: Occ3D-nuScenes' OCC_ROOT/<scene>/<token>/labels.npz (ego frame, masks).",
 )
 @click.option(
     "--occ-root", default="gts", show_default=True, help="GT folder, relative to the dataroot."
@@ -347,6 +353,12 @@ def train(
     "mean image); cameras: each camera given another camera's image, calibration kept; "
     "lidar: no points.",
 )
+@click.option(
+    "--ray-iou",
+    is_flag=True,
+    help="Also score RayIoU at 1, 2, 4 m (SparseOcc; nuScenes-layout data): rays from the "
+    "LiDAR positions of each scene's frames, through the GT without visibility masks.",
+)
 @_device
 def eval_cmd(
     ckpt: Path,
@@ -359,9 +371,11 @@ def eval_cmd(
     seed: int,
     baseline_split: str | None,
     ablations: tuple[str, ...],
+    ray_iou: bool,
     device: str,
 ) -> None:
-    """Score a checkpoint on a split: per-class IoU, mIoU, geometry IoU, range boxes."""
+    """Score a checkpoint on a split: per-class IoU, mIoU, geometry IoU, range boxes
+    (Occ3D: inside mask_camera, the challenge's metric), and RayIoU with --ray-iou."""
     import json
 
     from coocc.data.build import open_dataset
@@ -389,11 +403,23 @@ def eval_cmd(
     except AblationError as e:
         raise click.ClickException(f"--ablate {e.ablate}: {e.reason}") from None
     ds = open_dataset(data, split, cfg, train=False)
+    if ray_iou and cfg.grid.dataset == "kitti":
+        raise click.UsageError("--ray-iou: needs nuScenes-layout data (the scenes' poses)")
     names = class_names(cfg.grid.dataset)
     miscalib = (miscalib_rot, miscalib_trans)
-    model_results = score_model(model, ds, cfg, dev, miscalib=miscalib, seed=seed)
+    model_results = score_model(
+        model, ds, cfg, dev, miscalib=miscalib, seed=seed, ray_iou=ray_iou
+    )
     results: dict[str, object] = {"model": model_results}
     console.print(results_table(model_results, names, f"{ckpt} on {split} ({len(ds)} samples)"))
+    if ray_iou:
+        r, m = model_results["ray_iou"], model_results["all"]
+        console.print(
+            f"mIoU {100 * m['miou']:.1f}   RayIoU {100 * r['ray_iou']:.1f} (@1 m "
+            f"{100 * r['ray_iou@1']:.1f}, @2 m {100 * r['ray_iou@2']:.1f}, @4 m "
+            f"{100 * r['ray_iou@4']:.1f}; depth error {r['depth_error']:.2f} m over "
+            f"{r['rays']} rays)"
+        )
     if ablations:
         ablated: dict[str, dict[str, Any]] = {}
         for name in ablations:
@@ -558,11 +584,13 @@ def experiment(
 @click.option(
     "--format",
     "out_format",
-    type=click.Choice(["npy", "semantickitti"]),
+    type=click.Choice(["npy", "occ3d", "semantickitti"]),
     default="npy",
     show_default=True,
-    help="npy: OUT/surroundocc/*.npy and OUT/dense/*.npy; semantickitti: the SemanticKITTI "
-    "SSC benchmark's submission layout, OUT/sequences/NN/predictions/NNNNNN.label.",
+    help="npy: OUT/surroundocc/*.npy and OUT/dense/*.npy; occ3d: OUT/<token>.npz, Occ3D "
+    "labels under the keys arr_0 and pred (what the challenge devkit and SparseOcc's "
+    "scripts read); semantickitti: the SemanticKITTI SSC benchmark's submission layout, "
+    "OUT/sequences/NN/predictions/NNNNNN.label.",
 )
 @_device
 def predict(
@@ -574,8 +602,9 @@ def predict(
     out_format: str,
     device: str,
 ) -> None:
-    """Write predictions: OUT/surroundocc/*.npy ([x, y, z, label]) and OUT/dense/*.npy, or
-    with --format semantickitti OUT/sequences/NN/predictions/*.label (e.g. --split test)."""
+    """Write predictions: OUT/surroundocc/*.npy ([x, y, z, label]) and OUT/dense/*.npy;
+    with --format occ3d OUT/<token>.npz; with --format semantickitti
+    OUT/sequences/NN/predictions/*.label (e.g. --split test)."""
     from coocc.data.build import open_dataset
     from coocc.data.datasets import SemanticKittiSSC
     from coocc.distributed import resolve_device
@@ -583,6 +612,7 @@ def predict(
         load_model,
         predictions,
         sample_name,
+        write_occ3d_prediction,
         write_prediction,
         write_semantickitti_prediction,
     )
@@ -596,12 +626,19 @@ def predict(
             f"--format semantickitti: {data} is a nuScenes-layout dataset, and the "
             "SemanticKITTI submission layout holds SemanticKITTI frames only (use --format npy)"
         )
+    if out_format == "occ3d" and cfg.grid.dataset != "occ3d":
+        raise click.ClickException(
+            f"--format occ3d: the model predicts a {cfg.grid.dataset} grid "
+            f"{cfg.grid.occ_shape}, not Occ3D-nuScenes' (use --format npy)"
+        )
     with Progress(console=console, transient=True) as progress:
         task = progress.add_task("predicting", total=len(ds))
         for sample, _, result in predictions(model, ds, dev):
             labels = result["labels"].numpy()
             if out_format == "semantickitti":
                 write_semantickitti_prediction(out, sample["meta"], labels)
+            elif out_format == "occ3d":
+                write_occ3d_prediction(out, sample_name(sample["meta"]), labels)
             else:
                 write_prediction(out, sample_name(sample["meta"]), labels)
             progress.advance(task)
@@ -627,7 +664,7 @@ def viz_sample(data: Path, sequence: str, out: Path, count: int) -> None:
     """One PNG per sample: cameras with projected LiDAR depth, BEV and 3D view of the GT."""
     from coocc.data.datasets import NuScenesOccupancy, SemanticKittiSSC
     from coocc.data.formats import semantickitti as kitti
-    from coocc.data.labels import KITTI_PALETTE, NUSCENES_PALETTE
+    from coocc.data.labels import KITTI_PALETTE, palette_of_layout
     from coocc.predict import output_path
     from coocc.viz import sample_figure
 
@@ -635,7 +672,8 @@ def viz_sample(data: Path, sequence: str, out: Path, count: int) -> None:
     if data.is_file():
         nusc = NuScenesOccupancy(data, sweeps=1, require_gt=False)  # no GT: drawn as "no GT"
         ds = nusc
-        vs, rng, palette = nusc.layout.voxel_size, nusc.layout.pc_range, NUSCENES_PALETTE
+        layout = nusc.layout
+        vs, rng, palette = layout.voxel_size, layout.pc_range, palette_of_layout(layout.name)
     else:
         ds = SemanticKittiSSC(data, [sequence], require_gt=False)  # test sequences: "no GT"
         vs, rng, palette = kitti.VOXEL_SIZE, kitti.PC_RANGE, KITTI_PALETTE
@@ -661,7 +699,7 @@ def viz_prediction(
 ) -> None:
     """One PNG per sample: GT and prediction (BEV, 3D), inputs and rendered colour/depth."""
     from coocc.data.build import open_dataset
-    from coocc.data.labels import KITTI_PALETTE, NUSCENES_PALETTE
+    from coocc.data.labels import palette as palette_of
     from coocc.distributed import resolve_device
     from coocc.predict import load_model, output_path, predictions, sample_name
     from coocc.viz import prediction_figure
@@ -670,7 +708,7 @@ def viz_prediction(
     check_writable(out, directory=True)
     cfg, model = load_model(ckpt, config=config, device=dev)
     ds = open_dataset(data, split, cfg, train=False, require_gt=False)  # no GT: "no GT" panels
-    palette = KITTI_PALETTE if cfg.grid.dataset == "kitti" else NUSCENES_PALETTE
+    palette = palette_of(cfg.grid.dataset)
     out.mkdir(parents=True, exist_ok=True)
     for k, (sample, _, result) in enumerate(predictions(model, ds, dev, with_render=True)):
         if k >= count:

@@ -19,6 +19,8 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from coocc.class_weights import official_table_error
+from coocc.data.formats import occ3d
+from coocc.data.labels import OCC3D_CLASSES
 from coocc.ops.voxelize import grid_shape
 
 Range6 = tuple[float, float, float, float, float, float]
@@ -60,7 +62,9 @@ class _Section(BaseModel):
 class GridConfig(_Section):
     """The volume and the ground-truth grid."""
 
-    dataset: Literal["nuscenes", "kitti"] = "nuscenes"
+    dataset: Literal["nuscenes", "occ3d", "kitti"] = "nuscenes"
+    """``nuscenes``: SurroundOcc / nuScenes-Occupancy GT (LiDAR frame, 16 classes);
+    ``occ3d``: Occ3D-nuScenes (ego frame, 17 classes: "others" is 17); ``kitti``."""
     pc_range: Range6 = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)
     occ_voxel_size: PositiveFloat = 0.5
     num_classes: Annotated[int, Field(ge=1, le=254)] = 16  # 1..N; 0 is free, 255 ignore
@@ -207,6 +211,9 @@ class DataConfig(_Section):
     image_flip: bool = False
     bev_flip: bool = False
     workers: NonNegative = 0  # DataLoader worker processes
+    train_mask: Literal["camera", "lidar", "none"] = "camera"
+    """Occ3D GT: voxels outside this visibility mask are ignored in training (evaluation
+    always scores inside ``mask_camera``, the challenge's metric)."""
 
 
 class TrainConfig(_Section):
@@ -411,6 +418,8 @@ PRESET_SOURCES: dict[str, str] = {
     "nusc-r101-896x1600-cam": "coocc_nusc/coocc_cam_r101_896x1600.py",
     "nusc-lidar": "coocc_nusc/coocc_lidar.py",
     "openocc-r101": "coocc_nusc/coocc_multi_r101_openoccupancy.py",
+    "occ3d-r50-256x704": "coocc_nusc/coocc_multi_r50_256x704.py on Occ3D-nuScenes' grid (no "
+    "Occ3D config of theirs; the grid, range and classes are the layout's)",
     "kitti-r50": "uniocc_kitti/cascade_multi_kitti.py (their SemanticKITTI development config: "
     "30 epochs, steps at 20 and 25; no cleaned KITTI config is published)",
 }
@@ -450,6 +459,16 @@ def _preset_dicts() -> dict[str, dict[str, Any]]:
             {"grid": {"dataset": "nuscenes", "pc_range": (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0),
                       "occ_voxel_size": 0.2},
              "lidar": {"voxel_size": 0.1}, "decoder": {"cascade_ratio": 4}},
+        ),
+        "occ3d-r50-256x704": _paper(
+            "occ3d-r50-256x704",
+            {"grid": {"dataset": "occ3d", "pc_range": occ3d.PC_RANGE,
+                      "occ_voxel_size": occ3d.VOXEL_SIZE, "num_classes": len(OCC3D_CLASSES)},
+             "camera": {"backbone": "resnet50", "image_size": (256, 704)},
+             # The sparse encoder's three stride-2 stages end on the 0.8 m fused grid.
+             "lidar": {"voxel_size": 0.1},
+             # No published Occ3D class counts: weights from the training split's own.
+             "loss": {"class_weights": "inverse_log_frequency"}},
         ),
         "kitti-r50": _paper(
             "kitti-r50",

@@ -21,18 +21,14 @@ from torch import nn
 from coocc.config import CoOccConfig, GridConfig
 from coocc.data.batch import Batch, collate, to_device
 from coocc.data.build import Dataset, open_dataset
-from coocc.data.datasets import IMAGENET_MEAN
+from coocc.data.datasets import IMAGENET_MEAN, NuScenesOccupancy
 from coocc.data.degrade import Degradation
 from coocc.data.geometry import perturb_pose
-from coocc.data.labels import IGNORE, KITTI_CLASSES, NUSCENES_CLASSES
+from coocc.data.labels import IGNORE, class_names
 from coocc.distributed import DistInfo, all_sum
-from coocc.metrics import ConfusionMatrix
+from coocc.metrics import ConfusionMatrix, RayIoU, query_origins
 
 RANGE_FRACTIONS = (0.25, 0.5, 1.0)
-
-
-def class_names(dataset: str) -> tuple[str, ...]:
-    return KITTI_CLASSES if dataset == "kitti" else NUSCENES_CLASSES
 
 
 def range_masks(
@@ -54,25 +50,49 @@ def range_masks(
 
 class Evaluator:
     """Accumulates predictions (B, X, Y, Z) against targets over the whole grid and each
-    range box; :meth:`results` reduces across ranks."""
+    range box, and with ``ray_iou`` RayIoU (:mod:`coocc.metrics.ray_iou`) from each
+    sample's ``meta["ray_gt"]`` (unmasked GT) and ``meta["ray_origins"]``; :meth:`results`
+    reduces across ranks."""
 
     def __init__(
-        self, num_classes: int, shape: Sequence[int], voxel_size: float, pc_range: Sequence[float]
+        self,
+        num_classes: int,
+        shape: Sequence[int],
+        voxel_size: float,
+        pc_range: Sequence[float],
+        *,
+        ray_iou: bool = False,
     ) -> None:
         self.num_classes = num_classes
+        self.voxel_size, self.pc_range = voxel_size, tuple(pc_range)
         self.masks = range_masks(shape, voxel_size, pc_range)
         self.matrices = {"all": ConfusionMatrix(num_classes)} | {
             k: ConfusionMatrix(num_classes) for k in self.masks
         }
+        self.rays = RayIoU(num_classes) if ray_iou else None
 
     @classmethod
-    def for_grid(cls, grid: GridConfig) -> Evaluator:
+    def for_grid(cls, grid: GridConfig, *, ray_iou: bool = False) -> Evaluator:
         """An evaluator of the config's GT grid (classes, shape, voxel size, range)."""
-        return cls(grid.num_classes, grid.occ_shape, grid.occ_voxel_size, grid.pc_range)
+        return cls(
+            grid.num_classes, grid.occ_shape, grid.occ_voxel_size, grid.pc_range, ray_iou=ray_iou
+        )
 
     def update(
-        self, prediction: torch.Tensor | np.ndarray, target: torch.Tensor | np.ndarray
+        self,
+        prediction: torch.Tensor | np.ndarray,
+        target: torch.Tensor | np.ndarray,
+        metas: Sequence[dict[str, Any]] = (),
     ) -> None:
+        if self.rays is not None:
+            if len(metas) != (1 if prediction.ndim == 3 else len(prediction)):
+                raise ValueError("argument 'metas': RayIoU needs each sample's meta")
+            volumes = [prediction] if prediction.ndim == 3 else list(prediction)
+            for volume, meta in zip(volumes, metas, strict=True):
+                self.rays.update(
+                    torch.as_tensor(volume).to(torch.uint8), meta["ray_gt"], meta["ray_origins"],
+                    voxel_size=self.voxel_size, pc_range=self.pc_range,
+                )  # fmt: skip
         p = np.asarray(prediction.cpu() if isinstance(prediction, torch.Tensor) else prediction)
         t = np.asarray(target.cpu() if isinstance(target, torch.Tensor) else target)
         if p.ndim == 3:
@@ -101,6 +121,23 @@ class Evaluator:
                 }
                 entry["voxels"] = int(counts.sum())
             out[key] = entry
+        if self.rays is not None:
+            r = self.rays
+            if info is not None:  # sum the counts over ranks before dividing
+                r = RayIoU(self.num_classes, r.thresholds)
+                r.gt_rays = all_sum(self.rays.gt_rays, info)
+                r.pred_rays = all_sum(self.rays.pred_rays, info)
+                r.true_positive = all_sum(self.rays.true_positive, info)
+                sums = all_sum(
+                    np.array(
+                        [self.rays.depth_error_sum, self.rays.depth_error_count,
+                         self.rays.rays, self.rays.pred_missed], np.float64,
+                    ), info,
+                )  # fmt: skip
+                r.depth_error_sum = float(sums[0])
+                r.depth_error_count, r.rays, r.pred_missed = (int(v) for v in sums[1:])
+            labels = names or [str(i) for i in range(1, self.num_classes + 1)]
+            out["ray_iou"] = r.result(labels)
         return out
 
 
@@ -236,7 +273,7 @@ def evaluate(
             target = batch["occupancy"]
             with torch.autocast(device.type, enabled=amp and device.type == "cuda"):
                 logits = model(to_device(batch, device)).logits
-            evaluator.update(logits.argmax(1), target)
+            evaluator.update(logits.argmax(1), target, batch["meta"])
     finally:
         model.train(was_training)
     return evaluator
@@ -253,25 +290,43 @@ def score_model(
     ablate: str | None = None,
     degrade: Degradation | None = None,
     info: DistInfo | None = None,
+    ray_iou: bool = False,
 ) -> dict[str, Any]:
     """:meth:`Evaluator.results` of ``model`` over ``ds``, one sample a batch. Under DDP
     (``info``) each rank takes every ``world_size``-th sample and the counts are summed.
     ``ds`` must require GT (:func:`coocc.data.build.open_dataset`'s default): a sample
     without it would be skipped, not scored. ``ablate``: one of :data:`ABLATIONS`, checked
     against the model's branches first (:func:`check_ablation`); ``degrade``: a sensor
-    degradation (:func:`evaluate`)."""
+    degradation (:func:`evaluate`). ``ray_iou``: also RayIoU (nuScenes-layout data), cast
+    from the LiDAR positions of each sample's scene frames through its unmasked GT."""
     if not ds.require_gt:
         raise ValueError("argument 'ds': opened with require_gt=False; evaluation needs GT")
     if ablate is not None:
         check_ablation(ablate, cfg)
-    evaluator = Evaluator.for_grid(cfg.grid)
+    if ray_iou and not isinstance(ds, NuScenesOccupancy):
+        raise ValueError("argument 'ray_iou': RayIoU needs a nuScenes-layout dataset (poses)")
+    evaluator = Evaluator.for_grid(cfg.grid, ray_iou=ray_iou)
     rank, world = (info.rank, info.world_size) if info is not None else (0, 1)
-    batches = (collate([ds[i]]) for i in range(rank, len(ds), world))
+    batches = (
+        collate([_with_rays(ds, i, cfg) if ray_iou else ds[i]]) for i in range(rank, len(ds), world)
+    )
     evaluate(
         model, batches, evaluator, device,
         amp=cfg.optim.amp, miscalib=miscalib, seed=seed, ablate=ablate, degrade=degrade,
     )  # fmt: skip
     return evaluator.results(info, class_names(cfg.grid.dataset))
+
+
+def _with_rays(ds: Dataset, i: int, cfg: CoOccConfig) -> Any:
+    """Sample i with RayIoU's inputs in its meta: the GT without a visibility mask (RayIoU
+    uses none) and the ray origins (:func:`coocc.metrics.query_origins`)."""
+    sample = ds[i]
+    meta = {
+        **sample["meta"],
+        "ray_gt": ds.occupancy(i, mask="none"),
+        "ray_origins": query_origins(ds.frame_origins(i), cfg.grid.pc_range),
+    }
+    return {**sample, "meta": meta}
 
 
 def _signed(points: float) -> str:
@@ -339,9 +394,14 @@ def results_table(results: dict[str, Any], names: Sequence[str], title: str) -> 
     table.add_row("geometry IoU", f"{100 * results['all']['geometry_iou']:.1f}")
     table.add_row("mIoU", f"{100 * results['all']['miou']:.1f}")
     for key, entry in results.items():
-        if key != "all":
+        if key not in ("all", "ray_iou"):
             table.add_row(
                 f"mIoU / IoU @ {key}",
                 f"{100 * entry['miou']:.1f} / {100 * entry['geometry_iou']:.1f}",
             )
+    if "ray_iou" in results:
+        r = results["ray_iou"]
+        for key in ("ray_iou", *(k for k in r if k.startswith("ray_iou@"))):
+            shown = key.replace("ray_iou", "RayIoU").replace("@", " @ ")
+            table.add_row(shown + (" m" if "@" in key else ""), f"{100 * r[key]:.1f}")
     return table

@@ -20,6 +20,7 @@ from coocc.config import CoOccConfig, load_config
 from coocc.data.batch import Batch, Sample, collate, to_device
 from coocc.data.build import Dataset
 from coocc.data.errors import DataFormatError
+from coocc.data.formats import occ3d
 from coocc.data.formats import occupancy as occ
 from coocc.data.formats import semantickitti as kitti
 from coocc.data.formats._io import save_npy_atomic
@@ -98,6 +99,15 @@ def write_prediction(out: Path, name: str, labels: np.ndarray) -> None:
     if labels.shape == occ.SURROUNDOCC.grid:
         occ.write_sparse(sparse, labels, occ.SURROUNDOCC)
     save_npy_atomic(dense, np.ascontiguousarray(labels, np.uint8))
+
+
+def write_occ3d_prediction(out: Path, name: str, labels: np.ndarray) -> Path:
+    """``out/NAME.npz``: an Occ3D-nuScenes prediction as the field's scripts read it
+    (:func:`coocc.data.formats.occ3d.write_prediction`), path checked by
+    :func:`output_path`. Returns the path written."""
+    path = output_path(out, name, ".npz")
+    occ3d.write_prediction(path, np.ascontiguousarray(labels, np.uint8))
+    return path
 
 
 def write_semantickitti_prediction(out: Path, meta: dict[str, Any], labels: np.ndarray) -> Path:

@@ -73,9 +73,19 @@ def open_dataset(
                 index, "index", f"not found (this directory has {found or 'none'})"
             )
         ds = NuScenesOccupancy(
-            index, sweeps=cfg.lidar.sweeps, aug=aug, seed=cfg.train.seed, require_gt=require_gt
+            index,
+            sweeps=cfg.lidar.sweeps,
+            aug=aug,
+            seed=cfg.train.seed,
+            require_gt=require_gt,
+            gt_mask=d.train_mask if train else "camera",
         )
         check_layout(cfg, ds.layout, index)
+        if (cfg.grid.dataset == "occ3d") != ds.ego_frame:
+            raise ConfigError(
+                f"grid.dataset: {cfg.grid.dataset!r} but {index} holds {ds.layout.name} GT "
+                f"(use grid.dataset={'occ3d' if ds.ego_frame else 'nuscenes'})"
+            )
     if len(ds) == 0:
         raise DataFormatError(root, split, "the split has no samples")
     return ds
@@ -92,9 +102,9 @@ def _check_kind(root: Path, cfg: CoOccConfig) -> None:
             f"({', '.join(indexes)}), not SemanticKITTI sequences/ (use a nuScenes config, "
             "e.g. grid.dataset=nuscenes with its grid)"
         )
-    if cfg.grid.dataset == "nuscenes" and sequences and not indexes:
+    if cfg.grid.dataset != "kitti" and sequences and not indexes:
         raise ConfigError(
-            f"grid.dataset: 'nuscenes' but {root} is a SemanticKITTI root (sequences/), "
+            f"grid.dataset: {cfg.grid.dataset!r} but {root} is a SemanticKITTI root (sequences/), "
             "without a nuScenes-layout index_*.json (use a SemanticKITTI config, e.g. the "
             "kitti-r50 preset)"
         )

@@ -16,6 +16,7 @@ from torch.utils.data import Dataset
 from coocc.data.augment import bev_flip_matrix, flip_bev, sample_image_aug
 from coocc.data.batch import Sample
 from coocc.data.errors import DataFormatError
+from coocc.data.formats import occ3d
 from coocc.data.formats import occupancy as occ
 from coocc.data.formats import semantickitti as kitti
 from coocc.data.formats.nuscenes_index import load_index
@@ -98,8 +99,13 @@ def _finish(
 
 
 class NuScenesOccupancy(Dataset[Sample]):
-    """Samples of a nuScenes-layout index (``index_*.json``) with SurroundOcc or
-    nuScenes-Occupancy GT.
+    """Samples of a nuScenes-layout index (``index_*.json``) with SurroundOcc,
+    nuScenes-Occupancy or Occ3D GT.
+
+    The sample's frame is its GT's: the key frame's LiDAR for SurroundOcc and
+    nuScenes-Occupancy, the ego frame for Occ3D (points, sweeps and cameras are moved there
+    with the index's ``lidar_to_ego``; the Sample's ``cam_to_lidar`` is then camera → ego).
+    Occ3D voxels outside ``gt_mask`` ("camera", "lidar" or "none") are IGNORE.
 
     With ``require_gt`` (the default: training and evaluation) every sample must have an
     ``occ_path``; one without is a :class:`DataFormatError` here, never an all-free grid.
@@ -115,14 +121,23 @@ class NuScenesOccupancy(Dataset[Sample]):
         aug: AugConfig | None = None,
         seed: int = 0,
         require_gt: bool = True,
+        gt_mask: str = "camera",
     ) -> None:
         self.index_path = Path(index_path)
         self.root = self.index_path.parent
         self.index = load_index(self.index_path)
-        layouts = {"surroundocc": occ.SURROUNDOCC, "nuscenes-occupancy": occ.NUSC_OCCUPANCY}
+        layouts = {
+            "surroundocc": occ.SURROUNDOCC,
+            "nuscenes-occupancy": occ.NUSC_OCCUPANCY,
+            "occ3d": occ3d.LAYOUT,
+        }
         if self.index.gt_layout not in layouts:
             raise DataFormatError(self.index_path, "gt_layout", f"unknown {self.index.gt_layout!r}")
         self.layout = layouts[self.index.gt_layout]
+        if gt_mask not in occ3d.MASKS:
+            raise ValueError(f"argument 'gt_mask': choose one of {list(occ3d.MASKS)}")
+        self.gt_mask = gt_mask
+        self.ego_frame = self.index.gt_layout == "occ3d"
         self.require_gt = require_gt
         if require_gt:
             missing = [i for i, info in enumerate(self.index.samples) if not info.occ_path]
@@ -140,15 +155,50 @@ class NuScenesOccupancy(Dataset[Sample]):
         """Augmentation draws depend on (seed, epoch, index): reproducible runs."""
         self.epoch = epoch
 
-    def occupancy(self, i: int) -> np.ndarray:
+    def occupancy(self, i: int, mask: str | None = None) -> np.ndarray:
         """(X, Y, Z) uint8 GT of sample i alone (no images or points are read); all IGNORE
-        for a sample without GT when the dataset does not require it."""
+        for a sample without GT when the dataset does not require it. Occ3D: outside
+        ``mask`` (default the dataset's ``gt_mask``) IGNORE."""
         info = self.index.samples[i]
         if not info.occ_path:
             if self.require_gt:
                 self._no_gt(i, 0)
             return np.full(self.layout.grid, IGNORE, np.uint8)
+        if self.ego_frame:
+            frame = occ3d.read_labels(self.root / info.occ_path)
+            return frame.masked(self.gt_mask if mask is None else mask)
         return occ.read_sparse(self.root / info.occ_path, self.layout)
+
+    def lidar_to_frame(self, i: int) -> np.ndarray:
+        """4×4 from sample i's LiDAR frame to its GT frame (identity unless Occ3D)."""
+        info = self.index.samples[i]
+        if not self.ego_frame:
+            return np.eye(4)
+        assert info.lidar_to_ego is not None  # load_index requires it for Occ3D
+        return np.asarray(info.lidar_to_ego, np.float64)
+
+    def frame_origins(self, i: int) -> np.ndarray:
+        """(T, 3) the LiDAR positions of every frame of sample i's scene, in time order,
+        in sample i's GT frame (RayIoU's ray origins, :func:`coocc.metrics.query_origins`).
+        Without poses (a version-1 index) only the sample's own LiDAR."""
+        info = self.index.samples[i]
+        own = self.lidar_to_frame(i)[:3, 3][None]
+        if info.ego_to_global is None or info.lidar_to_ego is None:
+            return own
+        frame_to_global = np.asarray(info.ego_to_global) @ (
+            np.eye(4) if self.ego_frame else np.asarray(info.lidar_to_ego)
+        )
+        global_to_frame = np.linalg.inv(frame_to_global)
+        scene = [
+            s for s in self.index.samples
+            if s.scene == info.scene and s.ego_to_global is not None and s.lidar_to_ego is not None
+        ]  # fmt: skip
+        scene.sort(key=lambda s: s.timestamp)
+        out = []
+        for s in scene:
+            lidar_to_global = np.asarray(s.ego_to_global) @ np.asarray(s.lidar_to_ego)
+            out.append((global_to_frame @ lidar_to_global)[:3, 3])
+        return np.stack(out)
 
     def _no_gt(self, i: int, more: int) -> NoReturn:
         token = self.index.samples[i].token
@@ -179,6 +229,11 @@ class NuScenesOccupancy(Dataset[Sample]):
         images = [self._image(i, n) for n in names]
         intr = np.stack([np.asarray(info.cameras[n].intrinsics) for n in names])
         poses = np.stack([np.asarray(info.cameras[n].cam_to_lidar) for n in names])
+        if self.ego_frame:
+            to_frame = self.lidar_to_frame(i)
+            poses = to_frame @ poses
+            for part in parts:  # parts[0] is key5
+                part[:, :3] = part[:, :3].astype(np.float64) @ to_frame[:3, :3].T + to_frame[:3, 3]
         occupancy = self.occupancy(i)
         rng = np.random.default_rng([self.seed, self.epoch, i]) if self._augmenting() else None
         meta = {

@@ -18,6 +18,25 @@ NUSCENES_CLASSES = (
 NUSCENES_LABEL: dict[str, int] = {name: i + 1 for i, name in enumerate(NUSCENES_CLASSES)}
 """nuScenes class name → label id (1..16), derived from `NUSCENES_CLASSES`."""
 
+OCC3D_CLASSES = (*NUSCENES_CLASSES, "others")
+"""Classes 1..17 of coocc on Occ3D-nuScenes: the nuScenes classes at their labels, and
+Occ3D's class 0 "others" after them as 17 (Occ3D's 17 "free" is coocc's 0)."""
+
+OCC3D_FREE = 17
+OCC3D_OTHERS = 0
+
+
+def occ3d_to_coocc(labels: np.ndarray) -> np.ndarray:
+    """Occ3D labels (0 others, 1..16 nuScenes, 17 free) → coocc's (0 free, 1..16, 17
+    others): the two ends swap, the rest keep their id. Its own inverse."""
+    out = labels.copy()
+    out[labels == OCC3D_FREE] = FREE
+    out[labels == OCC3D_OTHERS] = len(OCC3D_CLASSES)
+    return out
+
+
+coocc_to_occ3d = occ3d_to_coocc
+
 KITTI_CLASSES = (
     "car", "bicycle", "motorcycle", "truck", "other-vehicle", "person", "bicyclist",
     "motorcyclist", "road", "parking", "sidewalk", "other-ground", "building", "fence",
@@ -48,6 +67,25 @@ KITTI_PALETTE = np.array(
     dtype=np.uint8,
 )  # fmt: skip
 """RGB per SemanticKITTI label (row 0 = free), the paper's palette."""
+
+
+OCC3D_PALETTE = np.concatenate([NUSCENES_PALETTE, np.array([[112, 128, 144]], np.uint8)])
+"""RGB per coocc label on Occ3D: the nuScenes palette and slate grey for "others"."""
+
+
+def class_names(dataset: str) -> tuple[str, ...]:
+    """Names of labels 1..N of a ``grid.dataset``."""
+    return {"kitti": KITTI_CLASSES, "occ3d": OCC3D_CLASSES}.get(dataset, NUSCENES_CLASSES)
+
+
+def palette(dataset: str) -> np.ndarray:
+    """(N + 1, 3) uint8 RGB per label of a ``grid.dataset`` (row 0 free)."""
+    return {"kitti": KITTI_PALETTE, "occ3d": OCC3D_PALETTE}.get(dataset, NUSCENES_PALETTE)
+
+
+def palette_of_layout(name: str) -> np.ndarray:
+    """The palette of a GT layout's labels (by its ``SparseLayout.name``)."""
+    return OCC3D_PALETTE if name.startswith("Occ3D") else NUSCENES_PALETTE
 
 
 def kitti_learning_lut() -> np.ndarray:

@@ -21,10 +21,15 @@ from typing import Any
 import numpy as np
 
 from coocc.data.errors import DataFormatError
-from coocc.data.formats.nuscenes_index import CameraInfo, SampleIndex, SampleInfo, SweepInfo
+from coocc.data.formats.nuscenes_index import (
+    GT_LAYOUTS,
+    CameraInfo,
+    SampleIndex,
+    SampleInfo,
+    SweepInfo,
+)
 
 TABLES = ("scene", "sample", "sample_data", "calibrated_sensor", "ego_pose", "sensor")
-GT_LAYOUTS = ("surroundocc", "nuscenes-occupancy")
 
 
 def quaternion_matrix(q: Iterable[float]) -> np.ndarray:
@@ -128,14 +133,19 @@ class Tables:
                 self.folder / f"{table}.json", f"{table} {record.get('token')!r}", str(e)
             ) from None
 
-    def to_global(self, sd: dict[str, Any]) -> np.ndarray:
-        """4×4 sensor → global of one sample_data record."""
+    def sensor_poses(self, sd: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+        """(sensor → ego, ego → global) 4×4 of one sample_data record."""
         who = f"sample_data {sd.get('token')!r}"
         calib_token = self.field("sample_data", sd, "calibrated_sensor_token")
         calib = self.get("calibrated_sensor", calib_token, referenced_by=who)
         ego_token = self.field("sample_data", sd, "ego_pose_token")
         ego = self.get("ego_pose", ego_token, referenced_by=who)
-        out: np.ndarray = self.pose_of("ego_pose", ego) @ self.pose_of("calibrated_sensor", calib)
+        return self.pose_of("calibrated_sensor", calib), self.pose_of("ego_pose", ego)
+
+    def to_global(self, sd: dict[str, Any]) -> np.ndarray:
+        """4×4 sensor → global of one sample_data record."""
+        to_ego, ego_to_global = self.sensor_poses(sd)
+        out: np.ndarray = ego_to_global @ to_ego
         return out
 
 
@@ -233,8 +243,11 @@ def _sample_info(
     base = Path(lidar["filename"]).name
     if gt_layout == "surroundocc":
         occ_path = f"{occ_root}/samples/{base}.npy"
+    elif gt_layout == "occ3d":
+        occ_path = f"{occ_root}/{scene['name']}/{sample['token']}/labels.npz"
     else:
         occ_path = f"{occ_root}/scene_{scene['token']}/occupancy/{lidar['token']}.npy"
+    lidar_to_ego, ego_to_global = t.sensor_poses(lidar)
     return SampleInfo(
         sample["token"],
         scene["name"],
@@ -243,6 +256,8 @@ def _sample_info(
         sweeps,
         cams,
         occ_path,
+        lidar_to_ego.tolist(),
+        ego_to_global.tolist(),
     )
 
 

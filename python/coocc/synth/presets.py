@@ -4,12 +4,18 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
+
+from coocc.data.formats import occ3d
 from coocc.data.formats import semantickitti as kitti
 from coocc.synth.sample import SynthConfig, TargetGrid
 from coocc.synth.scene import SceneGrid
 from coocc.synth.sensors import Lidar, kitti_camera, nuscenes_rig
 
 NUSC_RANGE = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)
+OCC3D_LIDAR_IN_EGO = (0.8, 0.0, 1.8)
+"""Where the synthetic rig's LiDAR sits in its ego frame (nuScenes': about 0.94, 0, 1.84),
+with the ground (LiDAR frame z = −1.8) at ego z = 0."""
 
 
 def nusc_tiny() -> SynthConfig:
@@ -21,6 +27,23 @@ def nusc_tiny() -> SynthConfig:
         cameras=nuscenes_rig(0.2),
         lidar=Lidar(),
         sweeps=3,
+    )
+
+
+def occ3d_tiny() -> SynthConfig:
+    """nusc-tiny's rig on Occ3D-nuScenes' grid: 0.2 m scene, GT at 0.4 m over Occ3D's ego
+    range (200×200×16; drawn in the LiDAR frame, the range shifted by the LiDAR's place in
+    the ego frame, so the voxels are the same), camera and LiDAR visibility masks."""
+    shift = np.array([*OCC3D_LIDAR_IN_EGO, *OCC3D_LIDAR_IN_EGO])
+    lidar_range = tuple(float(v) for v in np.asarray(occ3d.PC_RANGE) - shift)
+    return SynthConfig(
+        scene=SceneGrid(lidar_range, 0.2, -1.8),  # type: ignore[arg-type]
+        target=TargetGrid(lidar_range, occ3d.VOXEL_SIZE),  # type: ignore[arg-type]
+        cameras=nuscenes_rig(0.2),
+        lidar=Lidar(),
+        sweeps=3,
+        ignore_interior=True,
+        visibility_masks=True,
     )
 
 
@@ -36,8 +59,9 @@ def kitti_like() -> SynthConfig:
     )
 
 
-PRESETS = {"nusc-tiny": nusc_tiny, "kitti": kitti_like}
-LAYOUTS = {"nusc-tiny": "nuscenes", "kitti": "kitti"}
+PRESETS = {"nusc-tiny": nusc_tiny, "occ3d-tiny": occ3d_tiny, "kitti": kitti_like}
+LAYOUTS = {"nusc-tiny": "surroundocc", "occ3d-tiny": "occ3d", "kitti": "kitti"}
+"""The GT layout each preset writes (the first two in the nuScenes layout)."""
 
 
 def preset(name: str, **overrides: object) -> SynthConfig:

@@ -13,6 +13,7 @@ from coocc.data.labels import IGNORE
 from coocc.ops.voxelize import grid_shape
 from coocc.synth.scene import SceneGrid, generate_scene_and_markings
 from coocc.synth.sensors import Camera, CameraImage, Lidar, Sweep, render, scan
+from coocc.synth.visibility import visibility_masks
 
 
 @dataclass(frozen=True)
@@ -41,6 +42,7 @@ class SynthConfig:
     miscalib_rot_deg: float = 0.0  # std of the written calibration's rotation error
     miscalib_trans_cm: float = 0.0  # std of the written calibration's translation error
     ignore_interior: bool = False  # solid voxels with no free face neighbour → IGNORE
+    visibility_masks: bool = False  # Occ3D's mask_lidar / mask_camera (synth/visibility.py)
 
 
 @dataclass(frozen=True)
@@ -53,6 +55,8 @@ class SynthSample:
     images: list[CameraImage]
     cameras: list[Camera]  # the true calibration (what rendered the images)
     written_cam_to_lidar: np.ndarray  # (N, 4, 4) the calibration to write
+    mask_lidar: np.ndarray | None = None  # (X', Y', Z') bool, with visibility_masks
+    mask_camera: np.ndarray | None = None
 
 
 def downsample_labels(fine: np.ndarray, factor: int) -> np.ndarray:
@@ -103,6 +107,7 @@ def make_sample(seed: int, cfg: SynthConfig) -> SynthSample:
             "integer multiple of the scene's"
         )
     occupancy = downsample_labels(scene, factor)
+    solid = occupancy
     if cfg.ignore_interior:
         occupancy = mask_interior(occupancy)
     origins = np.zeros((cfg.sweeps, 3), np.float32)
@@ -122,4 +127,11 @@ def make_sample(seed: int, cfg: SynthConfig) -> SynthSample:
         if cfg.cameras
         else np.zeros((0, 4, 4), np.float32)
     )
-    return SynthSample(seed, scene, occupancy, sweeps, origins, images, cfg.cameras, written)
+    masks = (None, None)
+    if cfg.visibility_masks:
+        masks = visibility_masks(
+            solid, cfg.target.voxel_size, cfg.target.pc_range, origins, cfg.lidar, cfg.cameras
+        )
+    return SynthSample(
+        seed, scene, occupancy, sweeps, origins, images, cfg.cameras, written, *masks
+    )

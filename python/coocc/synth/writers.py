@@ -3,7 +3,9 @@ point reads them through the same code as real data.
 
 - nuScenes layout: ``index.json`` (our safe index), ``samples/LIDAR_TOP/*.pcd.bin``
   (float32 × 5: x, y, z, intensity, ring), ``sweeps/LIDAR_TOP/*.pcd.bin`` (in each
-  sweep's own sensor frame), ``samples/<CAM>/*.png``, SurroundOcc-style ``gts/*.npy``.
+  sweep's own sensor frame), ``samples/<CAM>/*.png``, and the GT: SurroundOcc-style
+  ``gts/<scene>/<token>.npy``, or Occ3D's ``gts/<scene>/<token>/labels.npz`` (ego frame,
+  with the visibility masks; the index records the LiDAR → ego pose).
 - SemanticKITTI layout: ``sequences/SS/{velodyne,image_2,voxels}`` and ``calib.txt``.
 """
 
@@ -14,6 +16,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from coocc.data.formats import occ3d
 from coocc.data.formats import occupancy as occ
 from coocc.data.formats import semantickitti as kitti
 from coocc.data.formats._io import write_atomic
@@ -52,10 +55,24 @@ def _lidar_bin(sweep: Sweep, origin: np.ndarray) -> np.ndarray:
 
 
 def write_nuscenes(
-    root: str | Path, samples: list[SynthSample], split: str = "train", samples_per_scene: int = 1
+    root: str | Path,
+    samples: list[SynthSample],
+    split: str = "train",
+    samples_per_scene: int = 1,
+    *,
+    gt_layout: str = "surroundocc",
+    lidar_in_ego: tuple[float, float, float] = (0.0, 0.0, 0.0),
 ) -> Path:
-    """Writes the samples and returns the index path."""
+    """Writes the samples and returns the index path. ``gt_layout`` "occ3d" needs samples
+    with visibility masks; ``lidar_in_ego`` is then the LiDAR's position in the ego frame
+    (the GT grid is the same voxels in both frames)."""
+    if gt_layout not in ("surroundocc", "occ3d"):
+        raise ValueError(f"argument 'gt_layout': 'surroundocc' or 'occ3d', got {gt_layout!r}")
+    if gt_layout == "occ3d" and any(s.mask_camera is None for s in samples):
+        raise ValueError("argument 'samples': the occ3d layout needs visibility masks")
     root = Path(root)
+    lidar_to_ego = np.eye(4)
+    lidar_to_ego[:3, 3] = lidar_in_ego
     infos = []
     for i, s in enumerate(samples):
         token = f"synth{s.seed:08d}"
@@ -80,11 +97,22 @@ def write_nuscenes(
                 written.astype(np.float64).tolist(),
                 cam.image_size,
             )
-        occ_rel = f"gts/{scene}/{token}.npy"
-        occ.write_sparse(root / occ_rel, s.occupancy, occ.SURROUNDOCC)
-        infos.append(SampleInfo(token, scene, 1_000_000 * i, lidar_rel, sweeps, cams, occ_rel))
+        if gt_layout == "occ3d":
+            occ_rel = f"gts/{scene}/{token}/labels.npz"
+            semantics = np.where(s.occupancy == IGNORE, 0, s.occupancy).astype(np.uint8)
+            assert s.mask_lidar is not None and s.mask_camera is not None
+            occ3d.write_labels(root / occ_rel, semantics, s.mask_lidar, s.mask_camera)
+        else:
+            occ_rel = f"gts/{scene}/{token}.npy"
+            occ.write_sparse(root / occ_rel, s.occupancy, occ.SURROUNDOCC)
+        infos.append(
+            SampleInfo(
+                token, scene, 1_000_000 * i, lidar_rel, sweeps, cams, occ_rel,
+                lidar_to_ego.tolist(),
+            )
+        )  # fmt: skip
     index_path = root / f"index_{split}.json"
-    save_index(index_path, SampleIndex("surroundocc", split, infos))
+    save_index(index_path, SampleIndex(gt_layout, split, infos))
     return index_path
 
 

@@ -4,7 +4,9 @@ separate, explicit step).
 
 Per sample: the LiDAR file (float32 × 5) and its sweeps with their sweep → LiDAR
 transforms and time offsets, per camera the image path, intrinsics and camera → LiDAR
-transform, and the occupancy GT path with its layout. Paths are relative to the index.
+transform, the occupancy GT path with its layout, and (version 2) the LiDAR → ego and ego
+→ global poses: Occ3D's GT lives in the ego frame, and RayIoU casts from the LiDAR
+positions of a scene's other frames. Paths are relative to the index.
 
 Outputs (predictions, pictures) are named after the sample token, so a token must be a
 safe file name (:func:`is_safe_name`) and unique within its index; both are checked on
@@ -25,7 +27,8 @@ from coocc.data.errors import DataFormatError
 from coocc.data.formats._io import write_atomic
 
 FORMAT = "coocc-nuscenes-index"
-VERSION = 1
+VERSION = 2
+READABLE_VERSIONS = (1, 2)  # version 1 has no poses
 
 # nuScenes tokens are 32 lowercase hex digits; the synthetic generator writes synth00000010.
 # Either way a token names output files, so it must be one plain file name: no separator,
@@ -71,11 +74,13 @@ class SampleInfo:
     sweeps: list[SweepInfo] = field(default_factory=list)
     cameras: dict[str, CameraInfo] = field(default_factory=dict)
     occ_path: str | None = None
+    lidar_to_ego: list[list[float]] | None = None  # 4×4; None in a version-1 index
+    ego_to_global: list[list[float]] | None = None  # 4×4; None in a version-1 index
 
 
 @dataclass(frozen=True)
 class SampleIndex:
-    gt_layout: str  # "surroundocc" | "nuscenes-occupancy"
+    gt_layout: str  # "surroundocc" | "nuscenes-occupancy" | "occ3d"
     split: str
     samples: list[SampleInfo]
 
@@ -85,7 +90,7 @@ def save_index(path: str | Path, index: SampleIndex) -> None:
     write_atomic(path, json.dumps(doc, indent=1).encode())
 
 
-GT_LAYOUTS = ("surroundocc", "nuscenes-occupancy")
+GT_LAYOUTS = ("surroundocc", "nuscenes-occupancy", "occ3d")
 
 # Tolerances of the calibration checks: a bottom row within _ROW_TOL of (0, 0, 0, 1) is
 # numerical noise of a matrix product and is snapped to it (the ray kernels want it
@@ -315,7 +320,13 @@ def _sample(path: Path, where: str, s: dict[str, Any]) -> SampleInfo:
         [_sweep(path, f"{where}.sweeps[{j}]", w) for j, w in enumerate(sweeps)],
         cams,
         _occ_path(path, where, s.get("occ_path")),
+        _pose(path, f"{where}.lidar_to_ego", s.get("lidar_to_ego")),
+        _pose(path, f"{where}.ego_to_global", s.get("ego_to_global")),
     )
+
+
+def _pose(path: Path, where: str, value: Any) -> list[list[float]] | None:
+    return None if value is None else _rigid(path, where, value)
 
 
 def _non_finite(name: str) -> _NonFinite:
@@ -345,8 +356,10 @@ def load_index(path: str | Path) -> SampleIndex:
         raise DataFormatError(p, "index", f"expected a JSON object, got {type(doc).__name__}")
     if doc.get("format") != FORMAT:
         raise DataFormatError(p, "format", f"expected {FORMAT!r}, got {doc.get('format')!r}")
-    if doc.get("version") != VERSION or isinstance(doc.get("version"), bool):
-        raise DataFormatError(p, "version", f"expected {VERSION}, got {doc.get('version')!r}")
+    if doc.get("version") not in READABLE_VERSIONS or isinstance(doc.get("version"), bool):
+        raise DataFormatError(
+            p, "version", f"expected one of {list(READABLE_VERSIONS)}, got {doc.get('version')!r}"
+        )
     gt_layout = doc.get("gt_layout")
     if gt_layout not in GT_LAYOUTS:
         raise DataFormatError(
@@ -358,6 +371,15 @@ def load_index(path: str | Path) -> SampleIndex:
     if "samples" not in doc:
         raise DataFormatError(p, "samples", "missing")
     entries = _list(p, "samples", doc["samples"])
+    if gt_layout == "occ3d" and any(
+        isinstance(e, dict) and e.get("lidar_to_ego") is None for e in entries
+    ):
+        first = next(
+            i for i, e in enumerate(entries) if isinstance(e, dict) and e.get("lidar_to_ego") is None
+        )
+        raise DataFormatError(
+            p, f"samples[{first}].lidar_to_ego", "missing: Occ3D GT is in the ego frame"
+        )
     samples = []
     first_of: dict[str, int] = {}  # token → index of the sample that has it
     for i, s in enumerate(entries):
