@@ -23,6 +23,7 @@ def test_presets_validate_and_derive_the_papers_grids():
         "nusc-r101-896x1600-cam",
         "nusc-lidar",
         "openocc-r101",
+        "occ3d-r50-256x704",
         "kitti-r50",
     }
     c = load_config("nusc-r101-896x1600")
@@ -35,6 +36,9 @@ def test_presets_validate_and_derive_the_papers_grids():
     o = load_config("openocc-r101")
     assert o.grid.occ_shape == (512, 512, 40) and o.decoder.cascade_ratio == 4
     assert o.fused_shape == (128, 128, 10)
+    q = load_config("occ3d-r50-256x704")
+    assert q.grid.occ_shape == (200, 200, 16) and q.grid.num_classes == 17
+    assert q.fused_shape == (100, 100, 8) and q.lidar_sparse_shape == (800, 800, 64)
     k = load_config("kitti-r50")
     assert k.grid.occ_shape == (256, 256, 32) and k.grid.num_classes == 19
     assert (k.optim.epochs, k.optim.milestones) == (30, (20, 25))
@@ -45,7 +49,9 @@ def test_paper_presets_carry_the_authors_recipe_and_cite_it():
         c = load_config(name)
         assert name in PRESET_SOURCES
         assert c.decoder.kind == "openoccupancy" and c.decoder.fine_topk == 15_000
-        assert (c.loss.class_weights, c.loss.normalise) == ("official", True)
+        # Occ3D has no published class counts: its weights come from the training split.
+        weights = "inverse_log_frequency" if c.grid.dataset == "occ3d" else "official"
+        assert (c.loss.class_weights, c.loss.normalise) == (weights, True)
         assert c.optim.global_batch == 8 and c.camera.pretrained in ("imagenet",)
         assert c.lidar.encoder == "sparse" or not c.lidar.enabled
     assert load_config("nusc-r101-896x1600-cam").branch == "camera"

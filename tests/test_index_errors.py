@@ -119,7 +119,7 @@ CASES: list[tuple[str, Callable[[Doc], None], str, str]] = [
     ("samples-missing", _drop(lambda d: d, "samples"), r"samples", r"missing"),
     ("sample-list", _top("samples", [[1, 2]]), r"samples\[0\]", r"expected an object, got a list"),
     ("sample-string", _top("samples", ["s"]), r"samples\[0\]", r"expected an object, got the str"),
-    ("gt-layout", _top("gt_layout", "occ3d"), r"gt_layout", r"expected one of"),
+    ("gt-layout", _top("gt_layout", "occ4d"), r"gt_layout", r"expected one of"),
     ("split", _top("split", 3), r"split", r"expected a string, got 3"),
     (
         "timestamp-string",
