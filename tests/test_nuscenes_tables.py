@@ -10,7 +10,7 @@ from click.testing import CliRunner
 from coocc.cli import main
 from coocc.data import DataFormatError
 from coocc.data.formats.nuscenes_index import load_index
-from coocc.data.nuscenes_tables import build_index, index_from_infos_pickle, quaternion_matrix
+from coocc.data.nuscenes_tables import build_index, quaternion_matrix
 
 
 def yaw_quat(deg):
@@ -182,27 +182,6 @@ def test_cli_and_errors(tmp_path):
     (root / "v1.0-mini" / "ego_pose.json").unlink()
     with pytest.raises(DataFormatError, match=r"ego_pose\.json: ego_pose: table not found"):
         build_index(root, "v1.0-mini")
-
-
-def test_infos_pickle_needs_explicit_permission(tmp_path):
-    info = {"token": "t", "timestamp": 0, "lidar_path": "l.bin", "sweeps": [], "cams": {}}
-    path = tmp_path / "infos.pkl"
-    path.write_bytes(pickle.dumps({"infos": [info]}))
-    with pytest.raises(ValueError, match="'allow_pickle'"):
-        index_from_infos_pickle(path)
-    assert index_from_infos_pickle(path, allow_pickle=True).samples[0].token == "t"
-    res = CliRunner().invoke(
-        main,
-        [
-            "data",
-            "nuscenes-index",
-            "--from-infos-pickle",
-            str(path),
-            "--out",
-            str(tmp_path / "i.json"),
-        ],
-    )
-    assert res.exit_code != 0 and "--allow-pickle" in res.output
 
 
 def test_official_split_without_the_devkit_says_how_to_get_it(tmp_path):

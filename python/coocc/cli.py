@@ -202,12 +202,14 @@ def data() -> None:
 @click.option(
     "--from-infos-pickle",
     type=click.Path(exists=True, dir_okay=False, path_type=Path),
-    help="Convert the field's infos .pkl instead of reading the tables.",
+    help="Convert the field's info .pkl (mmdet3d >= 1.x data_list, or the older infos) "
+    "instead of reading the tables; its paths are rewritten relative to --dataroot.",
 )
 @click.option(
     "--allow-pickle",
     is_flag=True,
-    help="Required with --from-infos-pickle: unpickling runs code from the file.",
+    help="Required with --from-infos-pickle: you mean to read a pickle (it is read by a "
+    "restricted unpickler: plain containers and numpy arrays only).",
 )
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True)
 def nuscenes_index(
@@ -224,16 +226,18 @@ def nuscenes_index(
 ) -> None:
     """Build coocc's JSON sample index (versioned, safe) for a nuScenes-layout dataset."""
     from coocc.data.formats.nuscenes_index import save_index
-    from coocc.data.nuscenes_tables import build_index, index_from_infos_pickle, official_split
+    from coocc.data.infos import index_from_infos
+    from coocc.data.nuscenes_tables import build_index, official_split
 
     if from_infos_pickle is not None:
         if not allow_pickle:
-            raise click.UsageError(
-                "--from-infos-pickle needs --allow-pickle (unpickling runs code)"
-            )
-        index = index_from_infos_pickle(
-            from_infos_pickle, allow_pickle=True, gt_layout=gt_layout, split=split
-        )
+            raise click.UsageError("--from-infos-pickle needs --allow-pickle (it reads a pickle)")
+        if dataroot is None:
+            raise click.UsageError("--from-infos-pickle needs --dataroot (its paths lead there)")
+        index = index_from_infos(
+            from_infos_pickle, dataroot, gt_layout=gt_layout, occ_root=occ_root, split=split,
+            index_dir=out.parent, allow_pickle=True,
+        )  # fmt: skip
     else:
         if dataroot is None:
             raise click.UsageError("--dataroot is required (or --from-infos-pickle)")

@@ -7,8 +7,7 @@ environment with the rest of this stack. Transforms are composed exactly as the 
 info files do: sensor → ego (calibrated_sensor) → global (ego_pose at that sensor's
 timestamp) → back to the key frame's LiDAR.
 
-Importing the field's ``.pkl`` info files is possible with :func:`index_from_infos_pickle`,
-which unpickles (runs code from the file) and therefore requires ``allow_pickle=True``.
+The field's ``.pkl`` info files are imported by :mod:`coocc.data.infos`.
 """
 
 from __future__ import annotations
@@ -276,56 +275,3 @@ def _intrinsics(t: Tables, calib: dict[str, Any], channel: str) -> list[list[flo
         )
     out: list[list[float]] = k.tolist()
     return out
-
-
-def index_from_infos_pickle(
-    path: str | Path,
-    *,
-    allow_pickle: bool = False,
-    gt_layout: str = "surroundocc",
-    split: str = "all",
-) -> SampleIndex:
-    """Converts the field's mmdet3d-style ``infos`` pickle. Unpickling runs code from the
-    file, so it needs ``allow_pickle=True`` — use it only on files you trust."""
-    if not allow_pickle:
-        raise ValueError(
-            "argument 'allow_pickle': loading a pickle runs code from it; pass "
-            "allow_pickle=True (CLI: --allow-pickle) only for a file you trust"
-        )
-    import pickle
-
-    with open(path, "rb") as f:
-        doc = pickle.load(f)  # explicitly allowed by the caller
-    rows = doc["infos"] if isinstance(doc, dict) and "infos" in doc else doc
-    infos = []
-    for i, r in enumerate(rows):
-        try:
-            sweeps = []
-            for s in r.get("sweeps", []):
-                m = np.eye(4)
-                m[:3, :3] = np.asarray(s["sensor2lidar_rotation"])
-                m[:3, 3] = s["sensor2lidar_translation"]
-                dt = (s["timestamp"] - r["timestamp"]) / 1e6
-                sweeps.append(SweepInfo(s["data_path"], m.tolist(), float(dt)))
-            cams = {}
-            for name, c in r.get("cams", {}).items():
-                m = np.eye(4)
-                m[:3, :3] = np.asarray(c["sensor2lidar_rotation"])
-                m[:3, 3] = c["sensor2lidar_translation"]
-                cams[name] = CameraInfo(
-                    c["data_path"], np.asarray(c["cam_intrinsic"]).tolist(), m.tolist(), (900, 1600)
-                )
-            infos.append(
-                SampleInfo(
-                    str(r["token"]),
-                    str(r.get("scene_token", "")),
-                    int(r["timestamp"]),
-                    r["lidar_path"],
-                    sweeps,
-                    cams,
-                    r.get("occ_path"),
-                )
-            )
-        except KeyError as e:
-            raise DataFormatError(path, f"infos[{i}].{e.args[0]}", "missing") from None
-    return SampleIndex(gt_layout, split, infos)

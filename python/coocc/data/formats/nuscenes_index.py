@@ -86,8 +86,12 @@ class SampleIndex:
 
 
 def save_index(path: str | Path, index: SampleIndex) -> None:
+    """Writes the index atomically, after checking it as :func:`load_index` will (a
+    converter's mistake is an error naming the field, never a file that cannot load)."""
     doc = {"format": FORMAT, "version": VERSION, **asdict(index)}
-    write_atomic(path, json.dumps(doc, indent=1).encode())
+    text = json.dumps(doc, indent=1)
+    parse_index(Path(path), text)
+    write_atomic(path, text.encode())
 
 
 GT_LAYOUTS = ("surroundocc", "nuscenes-occupancy", "occ3d")
@@ -346,6 +350,11 @@ def load_index(path: str | Path) -> SampleIndex:
         text = p.read_bytes().decode("utf-8")
     except UnicodeDecodeError as e:
         raise DataFormatError(p, "index", f"not UTF-8 text ({e})") from None
+    return parse_index(p, text)
+
+
+def parse_index(p: Path, text: str) -> SampleIndex:
+    """The index in ``text`` (the contents of ``p``), checked as :func:`load_index` says."""
     try:
         doc = json.loads(text, parse_constant=_non_finite)
     except json.JSONDecodeError as e:
