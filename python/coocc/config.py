@@ -214,6 +214,9 @@ class DataConfig(_Section):
     train_mask: Literal["camera", "lidar", "none"] = "camera"
     """Occ3D GT: voxels outside this visibility mask are ignored in training (evaluation
     always scores inside ``mask_camera``, the challenge's metric)."""
+    kitti_pre2020_voxels: bool = False
+    """SemanticKITTI voxel files downloaded before 2020-08-24 sit one voxel up
+    (semantic-kitti-api issue 49); true shifts them back on load."""
 
 
 class TrainConfig(_Section):

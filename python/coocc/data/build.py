@@ -63,7 +63,10 @@ def open_dataset(
             raise ConfigError(f"split {split!r}: choose from {sorted(KITTI_SPLITS)} or seq:NN,NN")
         if not seqs:
             raise DataFormatError(root / "sequences", split, "no sequence of this split found")
-        ds = SemanticKittiSSC(root, seqs, aug=aug, seed=cfg.train.seed, require_gt=require_gt)
+        ds = SemanticKittiSSC(
+            root, seqs, aug=aug, seed=cfg.train.seed, require_gt=require_gt,
+            pre2020_shift=d.kitti_pre2020_voxels,
+        )  # fmt: skip
         check_layout(cfg, KITTI_LAYOUT, root / "sequences")
     else:
         index = root / f"index_{split}.json"

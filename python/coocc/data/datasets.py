@@ -290,8 +290,10 @@ class SemanticKittiSSC(Dataset[Sample]):
         aug: AugConfig | None = None,
         seed: int = 0,
         require_gt: bool = True,
+        pre2020_shift: bool = False,
     ) -> None:
         self.root = Path(root)
+        self.pre2020_shift = pre2020_shift
         if not sequences:
             raise DataFormatError(self.root, "sequences", "no sequence given")
         self.require_gt = require_gt
@@ -331,8 +333,9 @@ class SemanticKittiSSC(Dataset[Sample]):
         seq, name = self.frames[i]
         if seq in self.without_gt:
             return np.full(kitti.GRID, IGNORE, np.uint8)
-        invalid = kitti.read_bitmask(seq / "voxels" / f"{name}.invalid", "invalid")
-        return kitti.read_label(seq / "voxels" / f"{name}.label", invalid)
+        shift = self.pre2020_shift
+        invalid = kitti.read_bitmask(seq / "voxels" / f"{name}.invalid", "invalid", pre2020_shift=shift)
+        return kitti.read_label(seq / "voxels" / f"{name}.label", invalid, pre2020_shift=shift)
 
     def __getitem__(self, i: int) -> Sample:
         seq, name = self.frames[i]

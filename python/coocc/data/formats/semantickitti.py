@@ -7,6 +7,13 @@ voxels → 255). ``velodyne/NNNNNN.bin`` is float32 × 4 (x, y, z, remission). `
 holds P2 (3×4) and Tr (3×4, padded to 4×4); the image projection is P2·Tr.
 A benchmark submission holds ``sequences/SS/predictions/NNNNNN.label``, laid out like a
 ``.label`` (:func:`write_prediction`).
+
+Voxel files released before 2020-08-24 are shifted one voxel up: the voxelizer advanced its
+counter before each write, so voxel ``i`` of the flat (x, y, z) order sits at ``i + 1`` (+z,
+wrapping from the top row to the next y; semantic-kitti-api issue 49, jbehley/voxelizer
+PR 4). ``pre2020_shift=True`` moves every voxel of ``.bin``, ``.label``, ``.invalid`` and
+``.occluded`` back by one flat element; the last voxel, written out of bounds then, is lost
+(free, or invalid in ``.invalid``).
 """
 
 from __future__ import annotations
@@ -42,13 +49,28 @@ def pack_bits(mask: np.ndarray) -> np.ndarray:
     return np.packbits(mask.reshape(-1).astype(np.uint8), bitorder="big")
 
 
-def read_bitmask(path: str | Path, field: str = "voxels") -> np.ndarray:
-    """A bit-packed voxel file → (256, 256, 32) bool."""
+def undo_pre2020_shift(flat: np.ndarray, fill: int | bool) -> np.ndarray:
+    """A flat per-voxel array of a pre-2020-08-24 file → where its voxels belong: element
+    ``i + 1`` goes back to ``i``; the last voxel, which the old files lost, is ``fill``."""
+    out = np.empty_like(flat)
+    out[:-1] = flat[1:]
+    out[-1] = fill
+    return out
+
+
+def read_bitmask(
+    path: str | Path, field: str = "voxels", *, pre2020_shift: bool = False
+) -> np.ndarray:
+    """A bit-packed voxel file → (256, 256, 32) bool (see the module's note on
+    ``pre2020_shift``; the lost last voxel reads set in ``.invalid``, clear otherwise)."""
     raw = np.frombuffer(read_bytes(path, field), dtype=np.uint8)
     want = int(np.prod(GRID)) // 8
     if raw.size != want:
         raise DataFormatError(path, field, f"{raw.size} bytes, expected {want} for {GRID}")
-    return unpack_bits(raw).reshape(GRID)
+    bits = unpack_bits(raw)
+    if pre2020_shift:
+        bits = undo_pre2020_shift(bits, Path(path).suffix == ".invalid")
+    return bits.reshape(GRID)
 
 
 def write_bitmask(path: str | Path, mask: np.ndarray) -> None:
@@ -57,11 +79,16 @@ def write_bitmask(path: str | Path, mask: np.ndarray) -> None:
     write_atomic(path, pack_bits(mask).tobytes())
 
 
-def read_label(path: str | Path, invalid: np.ndarray | None = None) -> np.ndarray:
-    """A ``.label`` file → (256, 256, 32) uint8 classes 0..19, 255 where ``invalid``."""
+def read_label(
+    path: str | Path, invalid: np.ndarray | None = None, *, pre2020_shift: bool = False
+) -> np.ndarray:
+    """A ``.label`` file → (256, 256, 32) uint8 classes 0..19, 255 where ``invalid``
+    (``pre2020_shift``: the module's note; give ``invalid`` read the same way)."""
     raw = read_records(path, "label", np.dtype("<u2"), 1).reshape(-1)
     if raw.size != int(np.prod(GRID)):
         raise DataFormatError(path, "label", f"{raw.size} voxels, expected {int(np.prod(GRID))}")
+    if pre2020_shift:
+        raw = undo_pre2020_shift(raw, 0)
     classes = kitti_learning_lut()[raw]
     unknown = classes < 0
     if unknown.any():
