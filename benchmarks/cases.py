@@ -140,3 +140,18 @@ def street_volume(seed: int = 0):
         labels[x : x + sx, y : y + sy, 4 : 4 + h] = rng.integers(1, 17)
     labels[180:220, 180:220, 4:] = 0  # keep the sensor rig in the clear
     return labels, vs, pc_range
+
+
+def occ3d_volume(seed: int = 0):
+    """A (200, 200, 16) uint8 label volume on Occ3D-nuScenes' grid (0.4 m over
+    [-40, 40]² × [-1, 5.4]): ground to z = 0.2 m and random boxes standing on it."""
+    rng = np.random.default_rng(seed)
+    labels = np.zeros((200, 200, 16), np.uint8)
+    labels[:, :, :3] = 11
+    for _ in range(250):
+        x, y = rng.integers(0, 195, 2)
+        sx, sy = rng.integers(2, 20, 2)
+        h = rng.integers(3, 14)
+        labels[x : x + sx, y : y + sy, 3 : 3 + h] = rng.integers(1, 18)
+    labels[80:120, 90:110, 3:] = 0  # the ego's street in the clear
+    return labels, 0.4, [-40.0, -40.0, -1.0, 40.0, 40.0, 5.4]

@@ -623,6 +623,52 @@ print(json.dumps(out))
 """
 
 
+def bench_ray_iou(report: Report, repeat: int, quick: bool) -> None:
+    """RayIoU of one Occ3D-sized sample: SparseOcc's full query set (14040 rays from each
+    of 8 origins) through the GT and a prediction, against the per-ray Python marcher of
+    the tests (timed on a subset, reported per ray)."""
+    from coocc.metrics import RayIoU, query_directions
+    from tests.reference import first_hit_loop
+
+    gt, vs, rng = cases.occ3d_volume()
+    pred = np.roll(gt, 1, axis=0)
+    dirs = query_directions()
+    origins = np.stack(
+        [np.linspace(-20, 20, 8), np.zeros(8), np.full(8, 1.84)], axis=1
+    ).astype(np.float32)
+    if quick:
+        dirs = dirs[::8]
+    casts = 2 * len(dirs) * len(origins)  # every ray through both volumes
+
+    def ours() -> RayIoU:
+        m = RayIoU(17)
+        m.update(pred, gt, origins, voxel_size=vs, pc_range=rng, directions=dirs)
+        return m
+
+    t_o = median_ms(ours, max(1, repeat // 3))
+    name = f"{len(origins)} origins x {len(dirs)} rays, 2 volumes {gt.shape}"
+    report.add(Row("RayIoU", name, "coocc", t_o, 1.0, "reference",
+                   f"{casts / t_o * 1e3 / 1e6:.2f} M rays/s"))  # fmt: skip
+    subset = np.random.default_rng(0).choice(len(dirs), 150 if quick else 400, replace=False)
+    from coocc.metrics.ray_iou import first_hits
+
+    label, depth = first_hits(gt, origins[:1], dirs[subset], voxel_size=vs, pc_range=rng)
+    start = time.perf_counter()
+    naive = [first_hit_loop(gt, origins[0], dirs[r], vs, rng) for r in subset]
+    per_ray = (time.perf_counter() - start) / len(subset)
+    agrees = all(
+        int(label[k]) == lab and (lab == 0 or abs(float(depth[k]) - t) < 1e-4)
+        for k, (lab, t) in enumerate(naive)
+    )
+    t_n = per_ray * casts * 1e3
+    report.add(Row("RayIoU", name, "naive Python marcher (per ray, on a subset)", t_n,
+                   t_n / t_o, "same hits" if agrees else "differ",
+                   f"{1 / per_ray / 1e3:.1f} k rays/s"))  # fmt: skip
+    report.targets.append(
+        {"target": "RayIoU >= 100x the naive marcher", "value": t_n / t_o, "met": t_n / t_o >= 100}
+    )
+
+
 def bench_threads(report: Report, repeat: int, quick: bool) -> None:
     """KNN with 1 and 2 rayon threads (a pool is sized once per process: subprocesses)."""
     n_cases = 1 if quick else len(cases.KNN_CASES)
@@ -695,6 +741,7 @@ def main(argv: list[str] | None = None) -> int:
             "voxelize",
             "rays",
             "raycast",
+            "ray_iou",
             "synth",
             "threads",
             "sparse",
@@ -711,6 +758,7 @@ def main(argv: list[str] | None = None) -> int:
         "voxelize": bench_voxelize,
         "rays": bench_rays,
         "raycast": bench_raycast,
+        "ray_iou": bench_ray_iou,
         "synth": bench_synth,
         "threads": bench_threads,
         "sparse": bench_sparse,

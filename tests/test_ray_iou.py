@@ -76,7 +76,7 @@ def test_a_wall_moved_back_scores_by_its_distance(shift_m, expected):
 def test_depth_is_to_the_exit_face_of_the_hit_voxel():
     label, depth = first_hits(_wall(WALL), ORIGINS, ALONG_X, voxel_size=VS, pc_range=RANGE)
     far_face = RANGE[0] + (WALL + 1) * VS
-    np.testing.assert_allclose(depth.numpy(), far_face - ORIGINS[:, 0], atol=1e-5)
+    np.testing.assert_allclose(depth, far_face - ORIGINS[:, 0], atol=1e-5)
     assert label.tolist() == [5, 5, 5]
 
 
@@ -181,7 +181,7 @@ def test_bad_inputs_name_the_argument():
     gt = _wall(WALL)
     with pytest.raises(ValueError, match="argument 'prediction': shape"):
         _score(gt[:-1], gt)
-    with pytest.raises(TypeError, match="uint8"):
+    with pytest.raises(TypeError, match="argument .prediction.: expected a uint8"):
         _score(gt.astype(np.int64), gt)
     with pytest.raises(ValueError, match="label 40 above 16"):
         _score(_wall(WALL, 40), gt)

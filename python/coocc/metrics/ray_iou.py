@@ -83,34 +83,46 @@ def first_hits(
     voxel_size: Sequence[float] | float,
     pc_range: Sequence[float],
     engine: str = "auto",
-) -> tuple[torch.Tensor, torch.Tensor]:
+) -> tuple[np.ndarray, np.ndarray]:
     """Every direction cast from every origin (origin-major) to its first non-free voxel.
 
-    Returns ``(label, depth)``: (K·R,) int64 label (0 when the ray leaves the grid) and
-    float64 metres to the hit voxel's exit face (+inf on a miss). On the device of
-    ``volume``; ``engine`` as in :func:`coocc.ops.raycast`.
+    The rays are cast where ``volume`` lives (Rust for numpy and CPU tensors, the torch
+    twin on CUDA; ``engine`` as in :func:`coocc.ops.raycast`); the hits come back to the
+    CPU. Returns ``(label, depth)``: (K·R,) int64 label (0 when the ray leaves the grid)
+    and float64 metres to the hit voxel's exit face (+inf on a miss).
     """
-    vol = torch.as_tensor(volume)
-    dev = vol.device
-    o = torch.as_tensor(origins, dtype=torch.float32).to(dev).reshape(-1, 3)
-    d = torch.as_tensor(directions, dtype=torch.float32).to(dev).reshape(-1, 3)
-    ray_o = o.repeat_interleave(d.shape[0], dim=0)
-    ray_d = d.repeat(o.shape[0], 1)
-    hits = raycast(vol, ray_o, ray_d, voxel_size=voxel_size, pc_range=pc_range, engine=engine)
-    vs = torch.as_tensor(
-        np.broadcast_to(np.asarray(voxel_size, np.float64), (3,)).copy(), device=dev
-    )
-    lo = torch.as_tensor(np.asarray(pc_range[:3], np.float64), device=dev)
-    hit = hits.label != 0
-    dd = ray_d.to(torch.float64)
-    dd = dd / dd.norm(dim=1, keepdim=True)
-    vox = hits.voxel.to(torch.float64)
-    far_face = lo + (vox + (dd > 0).to(torch.float64)) * vs
-    with torch.no_grad():
-        t_axis = (far_face - ray_o.to(torch.float64)) / dd
-    t_axis = torch.where(dd == 0, torch.full_like(t_axis, math.inf), t_axis)
-    depth = torch.where(hit, t_axis.min(dim=1).values, torch.full_like(t_axis[:, 0], math.inf))
-    return hits.label.to(torch.int64), depth
+    o = np.asarray(torch.as_tensor(origins).cpu(), np.float32).reshape(-1, 3)
+    d = np.asarray(torch.as_tensor(directions).cpu(), np.float32).reshape(-1, 3)
+    ray_o = np.repeat(o, len(d), axis=0)
+    ray_d = np.tile(d, (len(o), 1))
+    if isinstance(volume, torch.Tensor) and volume.device.type != "cpu":
+        hits = raycast(
+            volume, torch.from_numpy(ray_o).to(volume.device),
+            torch.from_numpy(ray_d).to(volume.device),
+            voxel_size=voxel_size, pc_range=pc_range, engine=engine,
+        )  # fmt: skip
+        label, voxel = hits.label.cpu().numpy(), hits.voxel.cpu().numpy()
+    else:
+        vol = volume.numpy() if isinstance(volume, torch.Tensor) else volume
+        if engine == "torch":
+            vol, ray_o_t, ray_d_t = (torch.from_numpy(a) for a in (vol, ray_o, ray_d))
+            hits_t = raycast(vol, ray_o_t, ray_d_t, voxel_size=voxel_size, pc_range=pc_range,
+                             engine="torch")  # fmt: skip
+            label, voxel = hits_t.label.numpy(), hits_t.voxel.numpy()
+        else:
+            hits_n = raycast(vol, ray_o, ray_d, voxel_size=voxel_size, pc_range=pc_range,
+                             engine=engine)  # fmt: skip
+            label, voxel = hits_n.label, hits_n.voxel
+    vs = np.broadcast_to(np.asarray(voxel_size, np.float64), (3,))
+    lo = np.asarray(pc_range[:3], np.float64)
+    unit = ray_d.astype(np.float64)
+    unit /= np.linalg.norm(unit, axis=1, keepdims=True)
+    far_face = lo + (voxel.astype(np.float64) + (unit > 0)) * vs
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_axis = np.where(unit == 0, np.inf, (far_face - ray_o.astype(np.float64)) / unit)
+    hit = label != 0
+    depth = np.where(hit, t_axis.min(axis=1), np.inf)
+    return label.astype(np.int64), depth
 
 
 class RayIoU:
@@ -155,20 +167,17 @@ class RayIoU:
                 f"{tuple(target.shape)}"
             )
         dirs = self._directions if directions is None else directions
-        pred = torch.as_tensor(prediction)
-        gt = torch.as_tensor(target)
-        if pred.dtype != torch.uint8 or gt.dtype != torch.uint8:
-            raise TypeError("arguments 'prediction' and 'target': expected uint8 label volumes")
-        if int(pred.max()) > self.num_classes and int(pred.max()) != IGNORE:
-            raise ValueError(
-                f"argument 'prediction': label {int(pred.max())} above {self.num_classes}"
-            )
+        for name, volume in (("prediction", prediction), ("target", target)):
+            if volume.dtype not in (np.uint8, torch.uint8):
+                raise TypeError(f"argument '{name}': expected a uint8 label volume")
+        top = int(prediction.max())
+        if top > self.num_classes and top != IGNORE:
+            raise ValueError(f"argument 'prediction': label {top} above {self.num_classes}")
         grid = {"voxel_size": voxel_size, "pc_range": pc_range, "engine": self.engine}
-        gt_label, gt_depth = first_hits(gt, origins, dirs, **grid)
-        pred_label, pred_depth = first_hits(pred, origins, dirs, **grid)
+        gt_label, gt_depth = first_hits(target, origins, dirs, **grid)
+        pred_label, pred_depth = first_hits(prediction, origins, dirs, **grid)
         valid = (gt_label != FREE) & (gt_label != IGNORE) & (gt_label <= self.num_classes)
-        g, p = gt_label[valid].cpu().numpy(), pred_label[valid].cpu().numpy()
-        gd, pd = gt_depth[valid].cpu().numpy(), pred_depth[valid].cpu().numpy()
+        g, p, gd, pd = gt_label[valid], pred_label[valid], gt_depth[valid], pred_depth[valid]
         p = np.where(p > self.num_classes, FREE, p)  # an IGNORE prediction hits no class
         k = self.num_classes + 1
         self.gt_rays += np.bincount(g, minlength=k)[:k]
