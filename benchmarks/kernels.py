@@ -627,15 +627,16 @@ def bench_ray_iou(report: Report, repeat: int, quick: bool) -> None:
     """RayIoU of one Occ3D-sized sample: SparseOcc's full query set (14040 rays from each
     of 8 origins) through the GT and a prediction, against the per-ray Python marcher of
     the tests (timed on a subset, reported per ray)."""
-    from coocc.metrics import RayIoU, query_directions
     from tests.reference import first_hit_loop
+
+    from coocc.metrics import RayIoU, query_directions
 
     gt, vs, rng = cases.occ3d_volume()
     pred = np.roll(gt, 1, axis=0)
     dirs = query_directions()
-    origins = np.stack(
-        [np.linspace(-20, 20, 8), np.zeros(8), np.full(8, 1.84)], axis=1
-    ).astype(np.float32)
+    origins = np.stack([np.linspace(-20, 20, 8), np.zeros(8), np.full(8, 1.84)], axis=1).astype(
+        np.float32
+    )
     if quick:
         dirs = dirs[::8]
     casts = 2 * len(dirs) * len(origins)  # every ray through both volumes

@@ -3,6 +3,7 @@ obviousness, not speed."""
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections import defaultdict
 
@@ -112,7 +113,7 @@ def first_hit_loop(volume, origin, direction, voxel_size, pc_range):
                 if t > 0:
                     crossings.append(t)
     crossings.sort()
-    for t0, t1 in zip(crossings, crossings[1:], strict=False):
+    for t0, t1 in itertools.pairwise(crossings):
         if t1 - t0 < 1e-12:
             continue
         mid = 0.5 * (t0 + t1)

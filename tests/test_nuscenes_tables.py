@@ -1,7 +1,6 @@
 """`coocc data nuscenes-index` on a tiny folder of official-format tables."""
 
 import json
-import pickle
 
 import numpy as np
 import pytest

@@ -170,7 +170,9 @@ def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
     cfg = preset("occ3d-tiny", sweeps=1)
     samples = [make_sample(s, cfg) for s in (61, 62)]
     write_nuscenes(root, samples, split="train", gt_layout="occ3d", lidar_in_ego=OCC3D_LIDAR_IN_EGO)
-    write_nuscenes(root, samples[1:], split="val", gt_layout="occ3d", lidar_in_ego=OCC3D_LIDAR_IN_EGO)
+    write_nuscenes(
+        root, samples[1:], split="val", gt_layout="occ3d", lidar_in_ego=OCC3D_LIDAR_IN_EGO
+    )
     return root
 
 
@@ -202,7 +204,9 @@ def test_training_targets_ignore_what_the_mask_does_not_see(data: Path):
     for mask, keep in (("camera", frame.mask_camera), ("lidar", frame.mask_lidar)):
         ds = NuScenesOccupancy(data / "index_train.json", sweeps=1, gt_mask=mask)
         target = ds[0]["occupancy"].numpy()
-        assert (target[~keep] == IGNORE).all() and np.array_equal(target[keep], frame.semantics[keep])
+        assert (target[~keep] == IGNORE).all() and np.array_equal(
+            target[keep], frame.semantics[keep]
+        )
     ds = NuScenesOccupancy(data / "index_train.json", sweeps=1, gt_mask="none")
     assert np.array_equal(ds[0]["occupancy"].numpy(), frame.semantics)
 
@@ -213,7 +217,7 @@ def test_the_config_must_say_occ3d(data: Path):
     lidar_cfg = load_config("tiny-synth", [*FAST, *OCC3D_GRID, "data.train_mask=lidar"])
     assert open_dataset(data, "train", lidar_cfg, train=True).gt_mask == "lidar"
     assert open_dataset(data, "val", lidar_cfg, train=False).gt_mask == "camera"
-    with pytest.raises(ConfigError, match="grid.num_classes: 16"):
+    with pytest.raises(ConfigError, match=r"grid\.num_classes: 16"):
         open_dataset(data, "train", load_config("tiny-synth", FAST), train=False)
     preset_cfg = load_config("occ3d-r50-256x704")
     assert preset_cfg.grid.occ_shape == GRID and preset_cfg.grid.num_classes == 17

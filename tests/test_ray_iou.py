@@ -181,7 +181,7 @@ def test_bad_inputs_name_the_argument():
     gt = _wall(WALL)
     with pytest.raises(ValueError, match="argument 'prediction': shape"):
         _score(gt[:-1], gt)
-    with pytest.raises(TypeError, match="argument .prediction.: expected a uint8"):
+    with pytest.raises(TypeError, match="argument 'prediction': expected a uint8"):
         _score(gt.astype(np.int64), gt)
     with pytest.raises(ValueError, match="label 40 above 16"):
         _score(_wall(WALL, 40), gt)

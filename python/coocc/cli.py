@@ -316,8 +316,9 @@ def train(
 ) -> None:
     """Train a model (alone, or under torchrun --nproc_per_node=N for DDP)."""
     from coocc.config import load_config
+    from coocc.data.labels import class_names
     from coocc.distributed import resolve_device, teardown
-    from coocc.evaluation import class_names, results_table
+    from coocc.evaluation import results_table
     from coocc.training.trainer import Trainer
 
     resolve_device(device)  # a device error before anything is read (each rank sets its own)
@@ -383,12 +384,12 @@ def eval_cmd(
     import json
 
     from coocc.data.build import open_dataset
+    from coocc.data.labels import class_names
     from coocc.distributed import resolve_device
     from coocc.evaluation import (
         AblationError,
         ablation_line,
         check_ablation,
-        class_names,
         results_table,
         score_baseline,
         score_model,
@@ -411,9 +412,7 @@ def eval_cmd(
         raise click.UsageError("--ray-iou: needs nuScenes-layout data (the scenes' poses)")
     names = class_names(cfg.grid.dataset)
     miscalib = (miscalib_rot, miscalib_trans)
-    model_results = score_model(
-        model, ds, cfg, dev, miscalib=miscalib, seed=seed, ray_iou=ray_iou
-    )
+    model_results = score_model(model, ds, cfg, dev, miscalib=miscalib, seed=seed, ray_iou=ray_iou)
     results: dict[str, object] = {"model": model_results}
     console.print(results_table(model_results, names, f"{ckpt} on {split} ({len(ds)} samples)"))
     if ray_iou:

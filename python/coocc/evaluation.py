@@ -320,6 +320,7 @@ def score_model(
 def _with_rays(ds: Dataset, i: int, cfg: CoOccConfig) -> Any:
     """Sample i with RayIoU's inputs in its meta: the GT without a visibility mask (RayIoU
     uses none) and the ray origins (:func:`coocc.metrics.query_origins`)."""
+    assert isinstance(ds, NuScenesOccupancy)  # score_model checked
     sample = ds[i]
     meta = {
         **sample["meta"],

@@ -334,7 +334,9 @@ class SemanticKittiSSC(Dataset[Sample]):
         if seq in self.without_gt:
             return np.full(kitti.GRID, IGNORE, np.uint8)
         shift = self.pre2020_shift
-        invalid = kitti.read_bitmask(seq / "voxels" / f"{name}.invalid", "invalid", pre2020_shift=shift)
+        invalid = kitti.read_bitmask(
+            seq / "voxels" / f"{name}.invalid", "invalid", pre2020_shift=shift
+        )
         return kitti.read_label(seq / "voxels" / f"{name}.label", invalid, pre2020_shift=shift)
 
     def __getitem__(self, i: int) -> Sample:

@@ -33,7 +33,13 @@ import numpy as np
 from PIL import Image
 
 from coocc.data.errors import DataFormatError
-from coocc.data.formats.nuscenes_index import GT_LAYOUTS, CameraInfo, SampleIndex, SampleInfo, SweepInfo
+from coocc.data.formats.nuscenes_index import (
+    GT_LAYOUTS,
+    CameraInfo,
+    SampleIndex,
+    SampleInfo,
+    SweepInfo,
+)
 from coocc.data.nuscenes_tables import pose
 
 try:  # numpy ≥ 2 keeps these under numpy._core; numpy 1.x under numpy.core
@@ -92,8 +98,18 @@ def load_infos(path: str | Path) -> Any:
             return InfoUnpickler(f).load()
     except RefusedGlobal as e:
         raise DataFormatError(p, "infos", str(e)) from None
-    except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, IndexError, KeyError) as e:
-        raise DataFormatError(p, "infos", f"not a readable pickle ({type(e).__name__}: {e})") from None
+    except (
+        pickle.UnpicklingError,
+        EOFError,
+        ValueError,
+        TypeError,
+        AttributeError,
+        IndexError,
+        KeyError,
+    ) as e:
+        raise DataFormatError(
+            p, "infos", f"not a readable pickle ({type(e).__name__}: {e})"
+        ) from None
 
 
 _PREFIX_DIRS = ("samples", "sweeps")
@@ -170,7 +186,9 @@ class _Paths:
 NUSCENES_IMAGE = (900, 1600)  # (H, W), when the image is not there to ask
 
 
-def _old_info(r: dict[str, Any], i: int, paths: _Paths, occ: Callable[..., str | None]) -> SampleInfo:
+def _old_info(
+    r: dict[str, Any], i: int, paths: _Paths, occ: Callable[..., str | None]
+) -> SampleInfo:
     where = f"infos[{i}]"
     t0 = int(r["timestamp"])
     sweeps = []
@@ -178,7 +196,11 @@ def _old_info(r: dict[str, Any], i: int, paths: _Paths, occ: Callable[..., str |
         w = f"{where}.sweeps[{j}]"
         m = _rigid_from(s["sensor2lidar_rotation"], s["sensor2lidar_translation"], w)
         sweeps.append(
-            SweepInfo(paths(s["data_path"], f"{w}.data_path"), m.tolist(), (int(s["timestamp"]) - t0) / 1e6)
+            SweepInfo(
+                paths(s["data_path"], f"{w}.data_path"),
+                m.tolist(),
+                (int(s["timestamp"]) - t0) / 1e6,
+            )
         )
     cams = {}
     for name, c in r.get("cams", {}).items():
@@ -209,11 +231,15 @@ def _name(raw: Any) -> str:
     return raw.replace("\\", "/").rstrip("/").rsplit("/", 1)[-1]
 
 
-def _v2_info(r: dict[str, Any], i: int, paths: _Paths, occ: Callable[..., str | None]) -> SampleInfo:
+def _v2_info(
+    r: dict[str, Any], i: int, paths: _Paths, occ: Callable[..., str | None]
+) -> SampleInfo:
     where = f"data_list[{i}]"
     t0 = float(r["timestamp"])  # seconds
     lp = r["lidar_points"]
-    lidar = paths(f"samples/LIDAR_TOP/{_name(lp['lidar_path'])}", f"{where}.lidar_points.lidar_path")
+    lidar = paths(
+        f"samples/LIDAR_TOP/{_name(lp['lidar_path'])}", f"{where}.lidar_points.lidar_path"
+    )
     lidar_to_ego = _matrix(lp["lidar2ego"], (4, 4), f"{where}.lidar_points.lidar2ego")
     ego_to_global = _matrix(r["ego2global"], (4, 4), f"{where}.ego2global")
     sweeps = []
@@ -284,7 +310,9 @@ def index_from_infos(
         rows, convert, what = doc, _old_info, "infos"
     else:
         keys = sorted(doc) if isinstance(doc, dict) else type(doc).__name__
-        raise DataFormatError(p, "infos", f"neither 'data_list' (mmdet3d >= 1.x) nor 'infos': {keys}")
+        raise DataFormatError(
+            p, "infos", f"neither 'data_list' (mmdet3d >= 1.x) nor 'infos': {keys}"
+        )
     if not isinstance(rows, list):
         raise DataFormatError(p, what, f"expected a list, got {type(rows).__name__}")
     paths = _Paths(root)

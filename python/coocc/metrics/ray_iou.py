@@ -96,23 +96,25 @@ def first_hits(
     ray_o = np.repeat(o, len(d), axis=0)
     ray_d = np.tile(d, (len(o), 1))
     if isinstance(volume, torch.Tensor) and volume.device.type != "cpu":
-        hits = raycast(
-            volume, torch.from_numpy(ray_o).to(volume.device),
-            torch.from_numpy(ray_d).to(volume.device),
+        device = volume.device
+        on_device = raycast(
+            volume, torch.from_numpy(ray_o).to(device), torch.from_numpy(ray_d).to(device),
             voxel_size=voxel_size, pc_range=pc_range, engine=engine,
         )  # fmt: skip
-        label, voxel = hits.label.cpu().numpy(), hits.voxel.cpu().numpy()
+        label, voxel = on_device.label.cpu().numpy(), on_device.voxel.cpu().numpy()
     else:
-        vol = volume.numpy() if isinstance(volume, torch.Tensor) else volume
-        if engine == "torch":
-            vol, ray_o_t, ray_d_t = (torch.from_numpy(a) for a in (vol, ray_o, ray_d))
-            hits_t = raycast(vol, ray_o_t, ray_d_t, voxel_size=voxel_size, pc_range=pc_range,
-                             engine="torch")  # fmt: skip
-            label, voxel = hits_t.label.numpy(), hits_t.voxel.numpy()
+        vol = volume.numpy() if isinstance(volume, torch.Tensor) else np.asarray(volume)
+        if engine == "torch":  # the twin on the CPU (tests compare it with the kernel)
+            twin = raycast(
+                torch.from_numpy(vol), torch.from_numpy(ray_o), torch.from_numpy(ray_d),
+                voxel_size=voxel_size, pc_range=pc_range, engine="torch",
+            )  # fmt: skip
+            label, voxel = twin.label.numpy(), twin.voxel.numpy()
         else:
-            hits_n = raycast(vol, ray_o, ray_d, voxel_size=voxel_size, pc_range=pc_range,
-                             engine=engine)  # fmt: skip
-            label, voxel = hits_n.label, hits_n.voxel
+            native = raycast(
+                vol, ray_o, ray_d, voxel_size=voxel_size, pc_range=pc_range, engine=engine
+            )
+            label, voxel = native.label, native.voxel
     vs = np.broadcast_to(np.asarray(voxel_size, np.float64), (3,))
     lo = np.asarray(pc_range[:3], np.float64)
     unit = ray_d.astype(np.float64)
@@ -173,9 +175,12 @@ class RayIoU:
         top = int(prediction.max())
         if top > self.num_classes and top != IGNORE:
             raise ValueError(f"argument 'prediction': label {top} above {self.num_classes}")
-        grid = {"voxel_size": voxel_size, "pc_range": pc_range, "engine": self.engine}
-        gt_label, gt_depth = first_hits(target, origins, dirs, **grid)
-        pred_label, pred_depth = first_hits(prediction, origins, dirs, **grid)
+        gt_label, gt_depth = first_hits(
+            target, origins, dirs, voxel_size=voxel_size, pc_range=pc_range, engine=self.engine
+        )
+        pred_label, pred_depth = first_hits(
+            prediction, origins, dirs, voxel_size=voxel_size, pc_range=pc_range, engine=self.engine
+        )
         valid = (gt_label != FREE) & (gt_label != IGNORE) & (gt_label <= self.num_classes)
         g, p, gd, pd = gt_label[valid], pred_label[valid], gt_depth[valid], pred_depth[valid]
         p = np.where(p > self.num_classes, FREE, p)  # an IGNORE prediction hits no class

@@ -127,7 +127,7 @@ def make_sample(seed: int, cfg: SynthConfig) -> SynthSample:
         if cfg.cameras
         else np.zeros((0, 4, 4), np.float32)
     )
-    masks = (None, None)
+    masks: tuple[np.ndarray | None, np.ndarray | None] = (None, None)
     if cfg.visibility_masks:
         masks = visibility_masks(
             solid, cfg.target.voxel_size, cfg.target.pc_range, origins, cfg.lidar, cfg.cameras

@@ -4,8 +4,10 @@ A free voxel is visible from a sensor when the segment from the sensor to its ce
 no solid voxel; a solid voxel when a ray to one of the faces it turns to the sensor (a
 point just inside that face's centre) reaches it first. (The centre alone would hide most
 of the ground: a ray to the centre of a ground voxel at a grazing angle enters the surface
-layer through the neighbouring voxel.) ``mask_camera``: visible from at least one camera whose image the centre projects
-into; ``mask_lidar``: visible from at least one sweep's LiDAR position within the LiDAR's
+layer through the neighbouring voxel.)
+
+``mask_camera``: visible from at least one camera whose image the centre projects into;
+``mask_lidar``: visible from at least one sweep's LiDAR position within the LiDAR's
 elevation range and maximum range. The volume is cast with every solid voxel (IGNORE
 interiors too), so what lies behind a wall or inside a building is masked out.
 """
@@ -27,12 +29,16 @@ def _centres(shape: Sequence[int], voxel_size: float, pc_range: Sequence[float])
 
 
 def _first_hits(
-    solid: np.ndarray, origin: np.ndarray, targets: np.ndarray, grid: dict[str, object]
+    solid: np.ndarray,
+    origin: np.ndarray,
+    targets: np.ndarray,
+    voxel_size: float,
+    pc_range: Sequence[float],
 ) -> tuple[np.ndarray, np.ndarray]:
     """Flat id of the first solid voxel (−1: none) and its entry distance, per target."""
     d = (targets - origin).astype(np.float32)
     o = np.broadcast_to(origin.astype(np.float32), d.shape).copy()
-    hits = raycast(solid, o, d, **grid)  # type: ignore[arg-type]
+    hits = raycast(solid, o, d, voxel_size=voxel_size, pc_range=pc_range)
     flat = np.ravel_multi_index(tuple(np.maximum(hits.voxel, 0).T), solid.shape)
     return np.where(hits.label > 0, flat, -1), hits.distance
 
@@ -49,10 +55,9 @@ def _unoccluded(
     out = np.zeros(len(voxels), bool)
     if not len(voxels):
         return out
-    grid = {"voxel_size": voxel_size, "pc_range": pc_range}
     is_solid = solid.reshape(-1)[voxels] > 0
     free = ~is_solid
-    hit, distance = _first_hits(solid, origin, centres[free], grid)
+    hit, distance = _first_hits(solid, origin, centres[free], voxel_size, pc_range)
     reach = np.linalg.norm(centres[free] - origin, axis=1)
     out[free] = (hit < 0) | (distance > reach)
     rows = np.nonzero(is_solid)[0]
@@ -64,7 +69,7 @@ def _unoccluded(
             continue
         point = centres[facing].copy()
         point[:, axis] += np.sign(origin[axis] - point[:, axis]) * inset
-        hit, _ = _first_hits(solid, origin, point, grid)
+        hit, _ = _first_hits(solid, origin, point, voxel_size, pc_range)
         out[facing] |= hit == voxels[facing]
     return out
 
@@ -82,7 +87,6 @@ def visibility_masks(
     solid = (volume > 0).astype(np.uint8)
     centres = _centres(volume.shape, voxel_size, pc_range)
     flat = np.arange(len(centres))
-    grid = {"voxel_size": voxel_size, "pc_range": pc_range}
     lidar_mask = np.zeros(len(centres), bool)
     lo, hi = np.deg2rad(min(lidar.elevation_deg)), np.deg2rad(max(lidar.elevation_deg))
     for origin in np.asarray(lidar_origins, np.float64).reshape(-1, 3):
@@ -90,7 +94,9 @@ def visibility_masks(
         dist = np.linalg.norm(rel, axis=1)
         elevation = np.arcsin(np.clip(rel[:, 2] / np.maximum(dist, 1e-9), -1, 1))
         seen = (dist <= lidar.max_range) & (elevation >= lo) & (elevation <= hi) & ~lidar_mask
-        lidar_mask[seen] = _unoccluded(solid, origin, centres[seen], flat[seen], **grid)
+        lidar_mask[seen] = _unoccluded(
+            solid, origin, centres[seen], flat[seen], voxel_size, pc_range
+        )
     camera_mask = np.zeros(len(centres), bool)
     for cam in cameras:
         pose = np.asarray(cam.cam_to_lidar, np.float64)
@@ -101,5 +107,7 @@ def visibility_masks(
             u, v = uv[:, 0] / z, uv[:, 1] / z
         h, w = cam.image_size
         seen = (z > 0.1) & (u >= 0) & (u < w) & (v >= 0) & (v < h) & ~camera_mask
-        camera_mask[seen] = _unoccluded(solid, pose[:3, 3], centres[seen], flat[seen], **grid)
+        camera_mask[seen] = _unoccluded(
+            solid, pose[:3, 3], centres[seen], flat[seen], voxel_size, pc_range
+        )
     return lidar_mask.reshape(volume.shape), camera_mask.reshape(volume.shape)

@@ -384,7 +384,9 @@ def parse_index(p: Path, text: str) -> SampleIndex:
         isinstance(e, dict) and e.get("lidar_to_ego") is None for e in entries
     ):
         first = next(
-            i for i, e in enumerate(entries) if isinstance(e, dict) and e.get("lidar_to_ego") is None
+            i
+            for i, e in enumerate(entries)
+            if isinstance(e, dict) and e.get("lidar_to_ego") is None
         )
         raise DataFormatError(
             p, f"samples[{first}].lidar_to_ego", "missing: Occ3D GT is in the ego frame"

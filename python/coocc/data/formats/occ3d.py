@@ -161,7 +161,9 @@ def read_prediction(path: str | Path) -> np.ndarray:
     arrays = _load_npz(p)
     key = next((k for k in PREDICTION_KEYS if k in arrays), None)
     if key is None:
-        raise DataFormatError(p, "prediction", f"no array {list(PREDICTION_KEYS)} in {sorted(arrays)}")
+        raise DataFormatError(
+            p, "prediction", f"no array {list(PREDICTION_KEYS)} in {sorted(arrays)}"
+        )
     volume = _volume(p, arrays, key)
     if volume.dtype != np.uint8 or volume.max(initial=0) > OCC3D_FREE:
         raise DataFormatError(p, key, f"expected uint8 labels 0..{OCC3D_FREE}")
