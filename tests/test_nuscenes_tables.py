@@ -8,7 +8,8 @@ from click.testing import CliRunner
 
 from coocc.cli import main
 from coocc.data import DataFormatError
-from coocc.data.formats.nuscenes_index import load_index
+from coocc.data.datasets import NuScenesOccupancy
+from coocc.data.formats.nuscenes_index import load_index, save_index
 from coocc.data.nuscenes_tables import build_index, quaternion_matrix
 
 
@@ -158,6 +159,24 @@ def test_index_from_tables(tmp_path):
     assert len(build_index(root, "v1.0-mini", sweeps=1).samples[1].sweeps) == 0
     with pytest.raises(ValueError, match="'scenes'"):
         build_index(root, "v1.0-mini", scenes=["scene-9999"])
+
+
+def test_occ3d_index_and_the_ray_origins_of_a_scene(tmp_path):
+    root = write_tables(tmp_path)
+    index = build_index(root, "v1.0-mini", gt_layout="occ3d")
+    k0, k1 = index.samples
+    assert k1.occ_path == "gts/scene-0001/k1/labels.npz"
+    np.testing.assert_allclose(np.asarray(k1.lidar_to_ego)[:3, 3], [0.9, 0.0, 1.8])
+    np.testing.assert_allclose(np.asarray(k1.ego_to_global)[:3, 3], [2.0, 0.0, 0.0])
+    save_index(root / "index_all.json", index)
+    ds = NuScenesOccupancy(root / "index_all.json")
+    # In k1's ego frame: k0's LiDAR 2 m behind k1's, which is 0.9 m ahead of the ego.
+    np.testing.assert_allclose(ds.frame_origins(1), [[-1.1, 0, 1.8], [0.9, 0, 1.8]], atol=1e-9)
+    lidar = build_index(root, "v1.0-mini")
+    save_index(root / "index_lidar.json", lidar)
+    ds = NuScenesOccupancy(root / "index_lidar.json")
+    # In k1's LiDAR frame (yawed 90° on the ego): 2 m behind along ego x is LiDAR +y.
+    np.testing.assert_allclose(ds.frame_origins(1), [[0, 2, 0], [0, 0, 0]], atol=1e-9)
 
 
 def test_cli_and_errors(tmp_path):
