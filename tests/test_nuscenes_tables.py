@@ -164,7 +164,7 @@ def test_index_from_tables(tmp_path):
 def test_occ3d_index_and_the_ray_origins_of_a_scene(tmp_path):
     root = write_tables(tmp_path)
     index = build_index(root, "v1.0-mini", gt_layout="occ3d")
-    k0, k1 = index.samples
+    k1 = index.samples[1]
     assert k1.occ_path == "gts/scene-0001/k1/labels.npz"
     np.testing.assert_allclose(np.asarray(k1.lidar_to_ego)[:3, 3], [0.9, 0.0, 1.8])
     np.testing.assert_allclose(np.asarray(k1.ego_to_global)[:3, 3], [2.0, 0.0, 0.0])
