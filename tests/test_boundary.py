@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 import textwrap
+from typing import Any
 
 import numpy as np
 import pytest
@@ -213,16 +214,23 @@ RUN_ALL = textwrap.dedent(
 )
 
 
-def test_results_do_not_depend_on_the_thread_count():
-    digests = {}
-    for n in ("1", "2", "3"):
-        env = dict(os.environ, RAYON_NUM_THREADS=n)
+def outputs_per_thread_count(script: str, counts: tuple[int, ...] = (1, 2, 3)) -> dict[int, Any]:
+    """The JSON ``script`` prints, run in a fresh process per rayon thread count (a pool is
+    sized once per process); the script reports ``threads``, checked here."""
+    outputs = {}
+    for n in counts:
+        env = dict(os.environ, RAYON_NUM_THREADS=str(n))
         out = subprocess.run(
-            [sys.executable, "-c", RUN_ALL], env=env, check=True, capture_output=True, text=True
+            [sys.executable, "-c", script], env=env, check=True, capture_output=True, text=True
         )
         info = json.loads(out.stdout)
-        assert info["threads"] == int(n)
-        digests[n] = info["digest"]
+        assert info["threads"] == n
+        outputs[n] = info
+    return outputs
+
+
+def test_results_do_not_depend_on_the_thread_count():
+    digests = {n: info["digest"] for n, info in outputs_per_thread_count(RUN_ALL).items()}
     assert len(set(digests.values())) == 1, digests
 
 

@@ -2,9 +2,6 @@
 
 import json
 import math
-import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -13,6 +10,7 @@ import torch
 from coocc.metrics import RayIoU, query_directions, query_origins
 from coocc.metrics.ray_iou import first_hits
 from tests.reference import first_hit_loop, ray_iou_loop
+from tests.test_boundary import outputs_per_thread_count
 
 # A 20 m × 20 m × 4 m room at 0.5 m voxels: walls moved by whole voxels move the depth
 # along a perpendicular ray by exactly that much.
@@ -165,16 +163,11 @@ print(json.dumps({"threads": _native.num_threads(), "result": r, "tp": m.true_po
 
 
 def test_results_do_not_depend_on_the_thread_count():
-    seen = {}
-    for n in ("1", "2", "3"):
-        env = dict(os.environ, RAYON_NUM_THREADS=n)
-        out = subprocess.run(
-            [sys.executable, "-c", RUN], env=env, check=True, capture_output=True, text=True
-        )
-        info = json.loads(out.stdout)
-        assert info["threads"] == int(n)
-        seen[n] = json.dumps([info["result"], info["tp"]], sort_keys=True)
-    assert len(set(seen.values())) == 1
+    seen = {
+        json.dumps([info["result"], info["tp"]], sort_keys=True)
+        for info in outputs_per_thread_count(RUN).values()
+    }
+    assert len(seen) == 1
 
 
 def test_bad_inputs_name_the_argument():
