@@ -5,8 +5,10 @@ others — and the report's statistics."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+import os
 from pathlib import Path
 
 import pytest
@@ -17,11 +19,18 @@ from rich.console import Console
 from torch import nn
 
 from coocc.cli import main
+from coocc.config import dump_config, load_config
 from coocc.experiments import TABLE_NAMES
 from coocc.experiments.diagnose import block_rms
 from coocc.experiments.efficiency import efficiency_markdown, run_efficiency
 from coocc.experiments.report import Report, Stat, t_975
-from coocc.experiments.runner import Experiment, RunRecord, TableRunner, run_digest
+from coocc.experiments.runner import (
+    KEYS_ADDED_WITH_NEUTRAL_DEFAULTS,
+    Experiment,
+    RunRecord,
+    TableRunner,
+    run_digest,
+)
 from coocc.experiments.tables import CLEAN, TABLES, Row, Table, ablation
 from coocc.training.run_dir import RunDirLock
 from tests.test_training import FAST, write_tiny_nuscenes
@@ -180,6 +189,19 @@ def test_rows_with_one_configuration_share_one_model(data: Path) -> None:
     assert run_digest(fused, data) == run_digest(last, data)
     assert run_digest(x.config(Row("a", ("fusion.k=3",)), 0), data) != run_digest(fused, data)
     assert run_digest(x.config(Row("a"), 1), data) != run_digest(fused, data)
+
+
+def test_an_option_added_at_its_default_keeps_the_stored_models(tmp_path: Path) -> None:
+    cfg = load_config("tiny-synth")
+    text = dump_config(cfg)
+    assert json.dumps(json.loads(text), indent=2) == text  # the key's text is the dump's
+    before = json.loads(text)
+    for section, key in KEYS_ADDED_WITH_NEUTRAL_DEFAULTS:
+        del before[section][key]  # a configuration from before the option existed
+    old_key = json.dumps(before, indent=2) + "\n" + os.path.realpath(tmp_path)
+    assert run_digest(cfg, tmp_path) == hashlib.sha256(old_key.encode()).hexdigest()[:16]
+    changed = load_config("tiny-synth", ["data.train_mask=lidar"])
+    assert run_digest(changed, tmp_path) != run_digest(cfg, tmp_path)
 
 
 def test_each_inputs_share_is_its_part_of_the_first_layer() -> None:

@@ -112,9 +112,23 @@ class Experiment:
         return self.data_miscalib
 
 
+# Options added to the configuration after a run store was first filled. While one holds
+# its default it stays out of the key: the stored models were trained as that default
+# behaves, so a new option does not orphan them; set to anything else it is part of the key.
+KEYS_ADDED_WITH_NEUTRAL_DEFAULTS = (
+    ("data", "train_mask"),
+    ("data", "kitti_pre2020_voxels"),
+)
+
+
 def run_digest(cfg: CoOccConfig, data: Path) -> str:
     """The run store's key: the resolved configuration and the training data's path."""
-    text = dump_config(cfg) + "\n" + os.path.realpath(data)
+    resolved = json.loads(dump_config(cfg))
+    defaults = json.loads(dump_config(CoOccConfig()))
+    for section, key in KEYS_ADDED_WITH_NEUTRAL_DEFAULTS:
+        if resolved[section][key] == defaults[section][key]:
+            del resolved[section][key]
+    text = json.dumps(resolved, indent=2) + "\n" + os.path.realpath(data)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
