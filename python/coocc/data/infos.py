@@ -55,7 +55,7 @@ _ALLOWED: dict[tuple[str, str], Callable[..., Any] | type] = {}
 for _package in ("numpy.core", "numpy._core"):  # written by numpy 1.x and 2.x
     _ALLOWED[(f"{_package}.multiarray", "_reconstruct")] = _multiarray._reconstruct
     _ALLOWED[(f"{_package}.multiarray", "scalar")] = _multiarray.scalar
-    _ALLOWED[(f"{_package}.numeric", "_frombuffer")] = _numeric._frombuffer
+    _ALLOWED[(f"{_package}.numeric", "_frombuffer")] = _numeric._frombuffer  # type: ignore[attr-defined]
 _ALLOWED.update(
     {
         ("numpy", "ndarray"): np.ndarray,
