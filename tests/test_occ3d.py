@@ -299,3 +299,17 @@ def test_eval_prints_ray_iou_beside_miou(data: Path, checkpoint: Path, tmp_path:
     assert set(r) >= {"ray_iou", "ray_iou@1", "ray_iou@2", "ray_iou@4", "depth_error", "rays"}
     assert r["rays"] > 1000 and 0 <= r["ray_iou"] <= 1
     assert set(r["per_class"]) == set(OCC3D_CLASSES)
+
+
+def test_eval_prints_ray_iou_on_the_surroundocc_grid_too(tmp_path: Path):
+    from tests.test_output_paths import write_checkpoint, write_dataset
+
+    nusc = write_dataset(tmp_path / "nusc")
+    res = CliRunner().invoke(
+        main, ["eval", "--ckpt", str(write_checkpoint(tmp_path / "c.pt")), "--data", str(nusc),
+               "--split", "train", "--ray-iou", "--json", str(tmp_path / "e.json"),
+               "--device", "cpu"],
+    )  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert "RayIoU" in res.output
+    assert json.loads((tmp_path / "e.json").read_text())["model"]["ray_iou"]["rays"] > 1000
