@@ -634,9 +634,10 @@ def bench_ray_iou(report: Report, repeat: int, quick: bool) -> None:
     gt, vs, rng = cases.occ3d_volume()
     pred = np.roll(gt, 1, axis=0)
     dirs = query_directions()
-    origins = np.stack([np.linspace(-20, 20, 8), np.zeros(8), np.full(8, 1.84)], axis=1).astype(
-        np.float32
-    )
+    # A drive along x, off the grid's planes (from an origin on one, diagonal rays pass
+    # exactly through voxel edges, where casters may break the tie either way).
+    drive = np.linspace(-19.93, 20.07, 8)
+    origins = np.stack([drive, np.full(8, 0.13), np.full(8, 1.84)], axis=1).astype(np.float32)
     if quick:
         dirs = dirs[::8]
     casts = 2 * len(dirs) * len(origins)  # every ray through both volumes
