@@ -201,6 +201,21 @@ def test_resume_refuses_a_change_to_the_optimisation(
     assert all(after[k] == v for k, v in before.items() if k != ".lock")
 
 
+def test_a_run_from_before_an_option_resumes_with_its_default(
+    data: Path, trained: Path, tmp_path: Path
+) -> None:
+    run = copy_run(trained, tmp_path)
+    doc = json.loads((run / "config.json").read_text())
+    del doc["data"]["train_mask"]  # as written before the option existed
+    (run / "config.json").write_text(json.dumps(doc))
+    coocc("train", "--data", str(data), "--out", str(run), "--resume", *ARGS,
+          *sets("train.max_steps=3"))  # fmt: skip
+    assert [r["step"] for r in read_jsonl(run / "metrics.jsonl")][-1] == 3
+    proc = coocc("train", "--data", str(data), "--out", str(run), "--resume", *ARGS,
+                 *sets("train.max_steps=4", "data.train_mask=lidar"), check=False)  # fmt: skip
+    assert proc.returncode == 1 and "['data.train_mask']" in proc.stderr
+
+
 def test_resume_without_config_json_uses_the_checkpoints(
     data: Path, trained: Path, tmp_path: Path
 ) -> None:

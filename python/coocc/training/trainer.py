@@ -232,6 +232,7 @@ class Trainer:
                 write_text_atomic(config_path, dump_config(self.cfg))
             return
         saved, from_file = self._saved_config(config_path)
+        saved = _with_defaults(saved, json.loads(dump_config(CoOccConfig())))
         now = json.loads(dump_config(self.cfg))
         diff = sorted(_diff_keys(saved, now))
         refused = [k for k in diff if k not in RESUMABLE_KEYS]
@@ -598,6 +599,15 @@ def _get_key(config: Any, dotted: str) -> Any:
     for part in dotted.split("."):
         config = config.get(part) if isinstance(config, dict) else None
     return config
+
+
+def _with_defaults(saved: Any, defaults: Any) -> Any:
+    """A saved config with the options it predates at their defaults: a run written before
+    an option existed behaved as its default, so resuming it with the default is no change."""
+    if not (isinstance(saved, dict) and isinstance(defaults, dict)):
+        return saved
+    filled = {k: _with_defaults(v, defaults.get(k)) for k, v in saved.items()}
+    return {**{k: v for k, v in defaults.items() if k not in saved}, **filled}
 
 
 def _diff_keys(a: Any, b: Any, prefix: str = "") -> list[str]:
