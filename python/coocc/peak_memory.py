@@ -21,11 +21,13 @@ def _status_mb(field: str) -> float:
 
 
 def reset_peak() -> float:
-    """Resets the peak to the current resident memory and returns it (MB)."""
+    """Resets the peak to the current resident memory and returns that mark (MB)."""
     Path("/proc/self/clear_refs").write_text("5")
-    return _status_mb("VmRSS")
+    # The mark the kernel set, not a second VmRSS read, which may already differ.
+    return _status_mb("VmHWM")
 
 
 def peak_mb() -> float:
-    """The peak resident memory since the last :func:`reset_peak` (MB)."""
-    return _status_mb("VmHWM")
+    """The peak resident memory since the last :func:`reset_peak` (MB). The kernel
+    folds the current RSS into VmHWM lazily, so the larger of the two is the peak."""
+    return max(_status_mb("VmHWM"), _status_mb("VmRSS"))
