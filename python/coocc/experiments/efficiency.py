@@ -2,9 +2,12 @@
 real sample of the experiment's data at batch 1, next to the paper's numbers on one A40.
 
 On CUDA: fp32 and AMP, ``torch.cuda.max_memory_allocated`` after a reset, timing
-synchronised, three warm-up passes, the median of ten. On CPU: fp32 only (CPU autocast
-is not the paper's setting), the resident-memory high-water mark the forward adds
-(``/proc/self/status`` VmHWM after a reset), one warm-up pass, the median of three.
+synchronised, three warm-up passes, the median of ten; the peak counts the weights, the
+inputs and the forward's tensors, as the paper's GPU memory does. On CPU: fp32 only (CPU
+autocast is not the paper's setting), one warm-up pass, the median of three; the peak is
+the resident memory the model and its forwards add to the process that holds the input
+(``/proc/self/status`` high-water mark, reset before the model is built), so it too counts
+the weights and every forward, warm-up included.
 Weights are random (timing and memory do not depend on them).
 """
 
@@ -35,11 +38,12 @@ def measure(
 ) -> dict[str, Any]:
     """Latency (s) and peak memory (GB) of one forward of ``source``'s model."""
     cfg = load_config(source, [*sets, "camera.pretrained=null"])
-    torch.manual_seed(0)
-    model = CoOcc(cfg, load_pretrained=False).to(device).eval()
     ds = open_dataset(data, split, cfg, train=False)
     batch = to_device(collate([ds[0]]), device)
     cuda = device.type == "cuda"
+    before = 0.0 if cuda else reset_peak()  # the input exists; the model does not yet
+    torch.manual_seed(0)
+    model = CoOcc(cfg, load_pretrained=False).to(device).eval()
     warmup, repeats = (3, 10) if cuda else (1, 3)
 
     def forward() -> None:
@@ -50,10 +54,8 @@ def measure(
 
     for _ in range(warmup):
         forward()
-    if cuda:
+    if cuda:  # the weights and the input stay allocated: the reset keeps them in the peak
         torch.cuda.reset_peak_memory_stats()
-    else:
-        before = reset_peak()
     times = []
     for _ in range(repeats):
         t = time.perf_counter()
@@ -69,7 +71,9 @@ def measure(
         "device": torch.cuda.get_device_name(device) if cuda else "cpu",
         "seconds": statistics.median(times),
         "peak_gb": peak,
-        "memory": "cuda max_memory_allocated" if cuda else "resident high-water mark added",
+        "memory": "cuda max_memory_allocated"
+        if cuda
+        else "resident high-water mark the model and its forwards add",
         "points": int(batch["points"].shape[0]),
     }
 
@@ -110,9 +114,10 @@ def efficiency_markdown(rows: list[dict[str, Any]], command: str) -> str:
         "One real sample of the experiment's data (six cameras resized to the preset's "
         "image size; the data's sweeps), random weights. "
         + (
-            "**Measured on CPU**: fp32 only, peak = the resident memory the forward adds, "
-            "not comparable with the paper's GPU memory; run on a CUDA machine for fp32 "
-            "and AMP GPU numbers."
+            "**Measured on CPU**: fp32 only, peak = the resident memory the model (weights) "
+            "and its forwards add, the CPU's counterpart of the paper's GPU memory but not "
+            "the same quantity (CPU kernels keep other buffers); run on a CUDA machine for "
+            "fp32 and AMP GPU numbers."
             if cpu else "CUDA: max_memory_allocated, synchronised timing."
         ),
         "",
