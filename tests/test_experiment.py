@@ -268,12 +268,14 @@ def test_every_table_is_declared() -> None:
 
 
 def test_efficiency_measures_a_forward(data: Path) -> None:
-    rows = run_efficiency([("tiny-synth", tuple(FAST))], data, "val", "cpu", Console(quiet=True))
-    (row,) = rows
+    model = ("tiny-synth", tuple(FAST))
+    rows = run_efficiency([model, model], data, "val", "cpu", Console(quiet=True))
+    row = rows[0]
     assert row["device"] == "cpu" and row["precision"] == "fp32"
     assert row["seconds"] > 0 and row["parameters_m"] > 0
     weights_gb = row["parameters_m"] * 4e-3  # fp32
-    assert row["peak_gb"] >= 0.9 * weights_gb, (row["peak_gb"], weights_gb)  # weights counted
+    for r in rows:  # the weights count, in the second row as in the first
+        assert r["peak_gb"] >= 0.9 * weights_gb, (r["peak_gb"], weights_gb)
     md = efficiency_markdown(rows, "coocc experiment efficiency")
     assert "**Measured on CPU**" in md and "| tiny-synth | resnet18 | 48×80 |" in md
 

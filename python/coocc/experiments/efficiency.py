@@ -13,6 +13,7 @@ Weights are random (timing and memory do not depend on them).
 
 from __future__ import annotations
 
+import multiprocessing
 import statistics
 import time
 from pathlib import Path
@@ -78,6 +79,14 @@ def measure(
     }
 
 
+def _in_a_fresh_process(*args: Any) -> dict[str, Any]:
+    """:func:`measure` in a new process: one that has run another model keeps its freed
+    memory resident, and the next model's allocations would reuse it unseen."""
+    with multiprocessing.get_context("spawn").Pool(1) as pool:
+        row: dict[str, Any] = pool.apply(measure, args)
+    return row
+
+
 def run_efficiency(
     sources: list[tuple[str, tuple[str, ...]]],
     data: Path,
@@ -94,7 +103,10 @@ def run_efficiency(
             precision = "amp" if amp else "fp32"
             console.print(f"[{i}/{len(sources)}] efficiency · {source} · {precision}")
             try:
-                rows.append(measure(source, data, split, dev, amp, sets))
+                if dev.type == "cpu":
+                    rows.append(_in_a_fresh_process(source, data, split, dev, amp, sets))
+                else:
+                    rows.append(measure(source, data, split, dev, amp, sets))
             except (KeyboardInterrupt, SystemExit):
                 raise
             except Exception as e:  # e.g. out of memory at 896×1600: the other rows stand
