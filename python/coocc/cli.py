@@ -667,7 +667,8 @@ def viz_sample(data: Path, sequence: str, out: Path, count: int) -> None:
     """One PNG per sample: cameras with projected LiDAR depth, BEV and 3D view of the GT."""
     from coocc.data.datasets import NuScenesOccupancy, SemanticKittiSSC
     from coocc.data.formats import semantickitti as kitti
-    from coocc.data.labels import KITTI_PALETTE, palette_of_layout
+    from coocc.data.labels import KITTI_PALETTE
+    from coocc.data.labels import palette as palette_of
     from coocc.predict import output_path
     from coocc.viz import sample_figure
 
@@ -676,7 +677,8 @@ def viz_sample(data: Path, sequence: str, out: Path, count: int) -> None:
         nusc = NuScenesOccupancy(data, sweeps=1, require_gt=False)  # no GT: drawn as "no GT"
         ds = nusc
         layout = nusc.layout
-        vs, rng, palette = layout.voxel_size, layout.pc_range, palette_of_layout(layout.name)
+        dataset = "occ3d" if nusc.ego_frame else "nuscenes"
+        vs, rng, palette = layout.voxel_size, layout.pc_range, palette_of(dataset)
     else:
         ds = SemanticKittiSSC(data, [sequence], require_gt=False)  # test sequences: "no GT"
         vs, rng, palette = kitti.VOXEL_SIZE, kitti.PC_RANGE, KITTI_PALETTE

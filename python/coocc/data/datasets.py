@@ -138,6 +138,7 @@ class NuScenesOccupancy(Dataset[Sample]):
             raise ValueError(f"argument 'gt_mask': choose one of {list(occ3d.MASKS)}")
         self.gt_mask = gt_mask
         self.ego_frame = self.index.gt_layout == "occ3d"
+        self._scenes: dict[str, list[Any]] | None = None
         self.require_gt = require_gt
         if require_gt:
             missing = [i for i, info in enumerate(self.index.samples) if not info.occ_path]
@@ -189,16 +190,21 @@ class NuScenesOccupancy(Dataset[Sample]):
             np.eye(4) if self.ego_frame else np.asarray(info.lidar_to_ego)
         )
         global_to_frame = np.linalg.inv(frame_to_global)
-        scene = [
-            s for s in self.index.samples
-            if s.scene == info.scene and s.ego_to_global is not None and s.lidar_to_ego is not None
-        ]  # fmt: skip
-        scene.sort(key=lambda s: s.timestamp)
         out = []
-        for s in scene:
+        for s in self._scene_frames()[info.scene]:
             lidar_to_global = np.asarray(s.ego_to_global) @ np.asarray(s.lidar_to_ego)
             out.append((global_to_frame @ lidar_to_global)[:3, 3])
         return np.stack(out)
+
+    def _scene_frames(self) -> dict[str, list[Any]]:
+        """Scene name → its samples with poses in time order, grouped once (every sample's
+        :meth:`frame_origins` needs its scene's)."""
+        if self._scenes is None:
+            self._scenes = {}
+            for s in sorted(self.index.samples, key=lambda s: s.timestamp):
+                if s.ego_to_global is not None and s.lidar_to_ego is not None:
+                    self._scenes.setdefault(s.scene, []).append(s)
+        return self._scenes
 
     def _no_gt(self, i: int, more: int) -> NoReturn:
         token = self.index.samples[i].token

@@ -83,11 +83,6 @@ def palette(dataset: str) -> np.ndarray:
     return {"kitti": KITTI_PALETTE, "occ3d": OCC3D_PALETTE}.get(dataset, NUSCENES_PALETTE)
 
 
-def palette_of_layout(name: str) -> np.ndarray:
-    """The palette of a GT layout's labels (by its ``SparseLayout.name``)."""
-    return OCC3D_PALETTE if name.startswith("Occ3D") else NUSCENES_PALETTE
-
-
 def kitti_learning_lut() -> np.ndarray:
     """(65536,) int16 lookup raw id → class, -1 for ids the map does not know."""
     lut = np.full(1 << 16, -1, dtype=np.int16)

@@ -95,26 +95,19 @@ def first_hits(
     d = np.asarray(torch.as_tensor(directions).cpu(), np.float32).reshape(-1, 3)
     ray_o = np.repeat(o, len(d), axis=0)
     ray_d = np.tile(d, (len(o), 1))
-    if isinstance(volume, torch.Tensor) and volume.device.type != "cpu":
-        device = volume.device
-        on_device = raycast(
-            volume, torch.from_numpy(ray_o).to(device), torch.from_numpy(ray_d).to(device),
+    if isinstance(volume, torch.Tensor):  # cast where it lives
+        on = volume.device
+        hits = raycast(
+            volume, torch.from_numpy(ray_o).to(on), torch.from_numpy(ray_d).to(on),
             voxel_size=voxel_size, pc_range=pc_range, engine=engine,
         )  # fmt: skip
-        label, voxel = on_device.label.cpu().numpy(), on_device.voxel.cpu().numpy()
+        label, voxel = hits.label.cpu().numpy(), hits.voxel.cpu().numpy()
     else:
-        vol = volume.numpy() if isinstance(volume, torch.Tensor) else np.asarray(volume)
-        if engine == "torch":  # the twin on the CPU (tests compare it with the kernel)
-            twin = raycast(
-                torch.from_numpy(vol), torch.from_numpy(ray_o), torch.from_numpy(ray_d),
-                voxel_size=voxel_size, pc_range=pc_range, engine="torch",
-            )  # fmt: skip
-            label, voxel = twin.label.numpy(), twin.voxel.numpy()
-        else:
-            native = raycast(
-                vol, ray_o, ray_d, voxel_size=voxel_size, pc_range=pc_range, engine=engine
-            )
-            label, voxel = native.label, native.voxel
+        found = raycast(
+            np.asarray(volume), ray_o, ray_d, voxel_size=voxel_size, pc_range=pc_range,
+            engine=engine,
+        )  # fmt: skip
+        label, voxel = found.label, found.voxel
     vs = np.broadcast_to(np.asarray(voxel_size, np.float64), (3,))
     lo = np.asarray(pc_range[:3], np.float64)
     unit = ray_d.astype(np.float64)
