@@ -96,7 +96,9 @@ demo: native
 # docs/results/experiments/ (runs kept in runs/experiments, so an interrupted suite resumes
 # where it stopped). The tables run in the order their new models matter: modalities,
 # components and robustness (fusion kinds) first, then k / n_s and training on
-# miscalibrated data. TABLES=... runs a subset; EXP_SETS adds overrides.
+# miscalibrated data. The committed tables' runs are reused (--reuse) where the store lacks
+# them, so a fresh clone extends them instead of training them again. TABLES=... runs a
+# subset; EXP_SETS adds overrides.
 EXP_DATA ?= data/experiments
 EXP_SETS ?=
 EXP_OUT ?= docs/results/experiments
@@ -113,10 +115,14 @@ experiments: native
 	  coocc synth --out $(EXP_DATA)-miscalib --samples 40 --seed 1000 --split train \
 	    --ignore-interior --miscalib-rot 1 --miscalib-trans 5; \
 	fi; \
+	reuse=""; \
+	for f in $(EXP_OUT)/*/results.json; do \
+	  case $$f in */efficiency/*) ;; *) if [ -f $$f ]; then reuse="$$reuse --reuse $$f"; fi;; esac; \
+	done; \
 	for table in $(TABLES); do \
 	  coocc experiment $$table --config configs/demo.toml --data $(EXP_DATA) \
 	    --data-miscalib $(EXP_DATA)-miscalib --runs $(EXP_RUNS) --out $(EXP_OUT)/$$table \
-	    --seeds $(EXP_SEEDS) $(EXP_SETS); \
+	    --seeds $(EXP_SEEDS) $(EXP_SETS) $$([ $$table = efficiency ] || echo $$reuse); \
 	done
 
 clean:

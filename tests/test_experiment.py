@@ -5,6 +5,7 @@ others — and the report's statistics."""
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -29,6 +30,7 @@ from coocc.experiments.runner import (
     Experiment,
     RunRecord,
     TableRunner,
+    reuse_results,
     run_digest,
 )
 from coocc.experiments.tables import CLEAN, TABLES, Row, Table, ablation
@@ -150,6 +152,55 @@ def test_a_broken_row_reports_its_error_without_losing_the_others(
     md = (x.out / "table.md").read_text()
     assert "## Errors" in md and f"- bad data · seed 0: {by_row['bad data'].error}" in md
     assert f"| good | {report.stat('good')} |" in md
+
+
+def test_a_fresh_store_reuses_committed_results_without_training(
+    data: Path, tmp_path: Path
+) -> None:
+    x = _experiment(data, tmp_path / "first", seeds=1)
+    records, _, _ = _run(x, TINY)
+    committed = x.out / "results.json"
+    fresh = dataclasses.replace(x, out=tmp_path / "second", runs=tmp_path / "second" / "runs")
+    console = Console(record=True, width=200)
+    again, _ = TableRunner(fresh, TINY, console, reuse=(committed,)).run()
+    log = console.export_text()
+    assert f"reused 2 finished run(s) from {committed}" in log and "train →" not in log
+    assert [(a.run, a.evals) for a in again] == [(r.run, r.evals) for r in records]
+    assert all(a.train is not None and a.train["reused_from"] == str(committed) for a in again)
+    assert not any((fresh.runs / str(a.run) / "last.pt").exists() for a in again)
+    assert reuse_results(committed, fresh) == 0  # what the store holds is never overwritten
+
+    # A condition the reused runs were never scored under needs their model: a clear error.
+    wider = Table("wider", "One more condition", ROWS, (CLEAN, ablation("images")))
+    scored, _ = TableRunner(fresh, wider, Console(quiet=True)).run()
+    assert all(s.error is not None and "reused from" in s.error for s in scored)
+    assert all(s.evals["clean"] == r.evals["clean"] for s, r in zip(scored, records, strict=True))
+
+    # A second file adds the conditions it scored to the folders reused from the first.
+    saved = json.loads(committed.read_text())
+    for run in saved["runs"]:
+        run["evals"]["ablate:images"] = run["evals"]["clean"]
+        run["evals"]["clean"] = {"changed": True}  # the first file's scores stand
+    wider_results = tmp_path / "wider.json"
+    wider_results.write_text(json.dumps(saved))
+    assert reuse_results(wider_results, fresh) == 2
+    assert reuse_results(wider_results, fresh) == 0
+    scored, _ = TableRunner(fresh, wider, Console(quiet=True)).run()
+    assert [s.error for s in scored] == [None, None]
+    assert all(s.evals["clean"] == r.evals["clean"] for s, r in zip(scored, records, strict=True))
+    assert (x.runs / str(records[0].run) / "last.pt").is_file()  # trained there: kept
+    assert reuse_results(wider_results, x) == 0
+
+    # Scores on another evaluation set are not this one's.
+    elsewhere = dataclasses.replace(x, runs=tmp_path / "third", val_split="train")
+    assert reuse_results(committed, elsewhere) == 0
+    bad = tmp_path / "bad.json"
+    bad.write_text("[]")
+    with pytest.raises(ValueError, match=r"bad\.json: not a table.s results\.json"):
+        reuse_results(bad, fresh)
+    args = ["experiment", "modalities", "--data", str(data), "--out", str(tmp_path / "cli")]
+    refused = CliRunner().invoke(main, [*args, "--reuse", str(bad)])
+    assert refused.exit_code == 2 and "not a table's results.json" in refused.output
 
 
 def test_the_command_runs_a_table_and_refuses_two_budgets(data: Path, tmp_path: Path) -> None:

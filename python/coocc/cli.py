@@ -487,6 +487,12 @@ def eval_cmd(
     "--report-only", is_flag=True,
     help="Write the report from the runs the store holds; train and score nothing.",
 )  # fmt: skip
+@click.option(
+    "--reuse", multiple=True, metavar="RESULTS",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    help="A committed results.json (repeat): its finished runs with this table's key and "
+    "evaluation set fill the store's absent folders instead of being trained again.",
+)  # fmt: skip
 @click.option("--train-split", default="train", show_default=True)
 @click.option("--val-split", default="val", show_default=True)
 @_device
@@ -503,6 +509,7 @@ def experiment(
     data_miscalib: Path | None,
     rows: tuple[str, ...],
     report_only: bool,
+    reuse: tuple[Path, ...],
     train_split: str,
     val_split: str,
     device: str,
@@ -519,6 +526,8 @@ def experiment(
         raise click.UsageError("--budget-steps / --budget-minutes: give one budget, not both")
     if report_only and table == "efficiency":
         raise click.UsageError("--report-only: efficiency keeps no runs; it measures anew")
+    if reuse and (report_only or table == "efficiency"):
+        raise click.UsageError("--reuse: it fills a run store for training; give it to a run")
     resolve_device(device)
     check_writable(out, directory=True)
     load_config(config, overrides)  # a bad base config or --set fails before any run
@@ -533,6 +542,8 @@ def experiment(
         argv += ["--set", item]
     for label in rows:
         argv += ["--row", label]
+    for path in reuse:
+        argv += ["--reuse", str(path)]
     for flag, value, default in (
         ("--train-split", train_split, "train"), ("--val-split", val_split, "val"),
         ("--device", device, "auto"),
@@ -553,7 +564,7 @@ def experiment(
         console.print(f"wrote {out / 'table.md'}")
         return
     from coocc.experiments.report import Report
-    from coocc.experiments.runner import Experiment, TableRunner
+    from coocc.experiments.runner import Experiment, TableRunner, load_results
     from coocc.experiments.tables import TABLES
 
     x = Experiment(
@@ -566,7 +577,12 @@ def experiment(
         chosen = TABLES[table].only(rows) if rows else TABLES[table]
     except ValueError as e:
         raise click.UsageError(f"--row: {e}") from None
-    runner = TableRunner(x, chosen, console)
+    for path in reuse:
+        try:
+            load_results(path)
+        except ValueError as e:
+            raise click.BadParameter(str(e), param_hint="--reuse") from None
+    runner = TableRunner(x, chosen, console, reuse)
     records, baseline = runner.collect() if report_only else runner.run()
     written = Report(x, chosen, records, baseline, command).write(out)
     failed = [r for r in records if r.error]

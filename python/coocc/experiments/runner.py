@@ -21,6 +21,10 @@ in ``evals.json`` not rescored; a run interrupted after its first checkpoint con
 from ``last.pt`` (the trainer's exact resume), one interrupted before it starts again.
 A run that fails (a bad row, a non-finite loss, a full disk) records its one-line error
 and the table goes on with the other runs; the next invocation tries it again.
+
+The store is scratch; a table's ``results.json`` is the lasting record. ``--reuse FILE``
+fills the store's absent folders from one (its runs' ``train.json`` and scores, no model),
+so a fresh checkout extends committed tables without training their models again.
 """
 
 from __future__ import annotations
@@ -98,8 +102,7 @@ class Experiment:
     @property
     def eval_key(self) -> str:
         """Names the evaluation set (data path and split) in a run's score files."""
-        text = json.dumps([os.path.realpath(self.data), self.val_split])
-        return hashlib.sha256(text.encode()).hexdigest()[:12]
+        return eval_key(self.data, self.val_split)
 
     def train_data(self, row: Row) -> Path:
         if row.data == "main":
@@ -130,6 +133,12 @@ def run_digest(cfg: CoOccConfig, data: Path) -> str:
             del resolved[section][key]
     text = json.dumps(resolved, indent=2) + "\n" + os.path.realpath(data)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def eval_key(data: str | Path, split: str) -> str:
+    """The evaluation set's name: a digest of its data's real path and its split."""
+    text = json.dumps([os.path.realpath(data), split])
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 
 @dataclass
@@ -164,10 +173,15 @@ def loss_summary(run_dir: Path, tail: float = 0.25) -> dict[str, float]:
 
 
 class TableRunner:
-    """Trains and scores one table's rows × seeds in ``experiment.runs``."""
+    """Trains and scores one table's rows × seeds in ``experiment.runs``; ``reuse`` names
+    committed ``results.json`` files whose finished runs fill the store's absent folders."""
 
-    def __init__(self, experiment: Experiment, table: Table, console: Console) -> None:
+    def __init__(
+        self, experiment: Experiment, table: Table, console: Console,
+        reuse: tuple[Path, ...] = (),
+    ) -> None:  # fmt: skip
         self.x, self.table, self.console = experiment, table, console
+        self.reuse = reuse
         self.device = resolve_device(experiment.device)
 
     def run(self) -> tuple[list[RunRecord], dict[str, Any] | None]:
@@ -176,6 +190,9 @@ class TableRunner:
         self.x.runs.mkdir(parents=True, exist_ok=True)
         lock = RunDirLock(self.x.runs)
         try:
+            for path in self.reuse:
+                count = reuse_results(path, self.x)
+                self.console.print(f"reused {count} finished run(s) from {path}", soft_wrap=True)
             tasks = [(row, seed) for seed in range(self.x.seeds) for row in self.table.rows]
             records, durations = [], []
             started = time.perf_counter()
@@ -323,6 +340,12 @@ class TableRunner:
             return
         from coocc.predict import load_model
 
+        train = _read_json(run_dir / "train.json") or {}
+        if "reused_from" in train and not (run_dir / "last.pt").is_file():
+            raise ValueError(
+                f"{run_dir}: its scores were reused from {train['reused_from']} without its "
+                "model; remove the folder to train it again"
+            )
         cfg, model = load_model(run_dir / "last.pt", device=self.device)
         ds = open_dataset(self.x.data, self.x.val_split, cfg, train=False)
         path = self._evals_path(run_dir)
@@ -371,6 +394,55 @@ class TableRunner:
             return {"error": message}
         write_text_atomic(path, json.dumps(results, indent=2))
         return results
+
+
+def load_results(path: Path) -> dict[str, Any]:
+    """A table's ``results.json``; a ValueError names the file when it is not one."""
+    results = _read_json(path)
+    if not isinstance(results, dict) or not isinstance(results.get("runs"), list):
+        raise ValueError(f"{path}: not a table's results.json (written by coocc experiment)")
+    return results
+
+
+def reuse_results(path: Path, x: Experiment) -> int:
+    """Writes the finished runs of the table results ``path`` into ``x.runs`` and returns
+    how many folders gained scores. A run is taken when its key, recomputed here from its
+    config and data, is its stored key (the same model on the same data) and its scores
+    are on ``x``'s evaluation set; it fills an absent folder or adds the conditions a
+    folder reused from another file lacks. A folder trained here, or a training in
+    progress, is never written."""
+    results = load_results(path)
+    if eval_key(results.get("data", ""), results.get("val_split", "")) != x.eval_key:
+        return 0  # scored on another evaluation set
+    count = 0
+    for run in results["runs"]:
+        train, evals, config = run.get("train"), run.get("evals"), run.get("config")
+        if run.get("error") or not (train and evals and config and run.get("run")):
+            continue
+        try:
+            digest = run_digest(CoOccConfig.model_validate(config), Path(train["data"]))
+        except (KeyError, TypeError, ValueError):
+            continue
+        run_dir = x.runs / digest
+        held = _read_json(run_dir / "train.json")
+        if digest != run["run"] or (run_dir.exists() and not (held and "reused_from" in held)):
+            continue
+        evals_path = run_dir / f"evals-{x.eval_key}.json"
+        diagnosis_path = run_dir / f"diagnosis-{x.eval_key}.json"
+        known = _read_json(evals_path) or {}
+        new_diagnosis = bool(run.get("diagnosis")) and not diagnosis_path.is_file()
+        if held and set(evals) <= set(known) and not new_diagnosis:
+            continue
+        run_dir.mkdir(parents=True, exist_ok=True)
+        scores = {**evals, **known}  # a condition once scored keeps its first scores
+        write_text_atomic(evals_path, json.dumps(scores, indent=2))
+        if new_diagnosis:
+            write_text_atomic(diagnosis_path, json.dumps(run["diagnosis"], indent=2))
+        if not held:
+            summary = {**train, "reused_from": str(path)}
+            write_text_atomic(run_dir / "train.json", json.dumps(summary, indent=2))  # done
+        count += 1
+    return count
 
 
 def _read_json(path: Path) -> Any:
