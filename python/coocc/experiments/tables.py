@@ -203,6 +203,7 @@ TABLES: dict[str, Table] = {
                 Row("concatenated, trained miscalibrated", CONCAT.overrides, "miscalib"),
             ),
             tuple(c for c in ROBUSTNESS_CONDITIONS if c.degrade is None),
+            diagnose=True,  # what training on a perturbed calibration does to the gate
         ),
     )
 }
