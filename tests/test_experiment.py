@@ -203,6 +203,25 @@ def test_a_fresh_store_reuses_committed_results_without_training(
     assert refused.exit_code == 2 and "not a table's results.json" in refused.output
 
 
+def test_the_calibration_tables_plot_curves_and_robustness_its_sensors(tmp_path: Path) -> None:
+    x = Experiment(base="tiny-synth", data=tmp_path, out=tmp_path, runs=tmp_path, seeds=2)
+    for name, expected in (
+        ("robustness", {"calibration.png", "sensors.png"}),
+        ("miscalib-training", {"calibration.png"}),  # no sensor degradations in it
+    ):
+        table = TABLES[name]
+        records = [
+            RunRecord(row.label, seed, evals={
+                c.name: {"all": {"miou": 0.1 + 0.01 * seed, "geometry_iou": 0.8}}
+                for c in table.conditions
+            })
+            for seed in range(2) for row in table.rows
+        ]  # fmt: skip
+        plots = Report(x, table, records, None, f"coocc experiment {name}").plots()
+        assert set(plots) == expected
+        assert all(png[:8] == b"\x89PNG\r\n\x1a\n" for png in plots.values())
+
+
 def test_the_command_runs_a_table_and_refuses_two_budgets(data: Path, tmp_path: Path) -> None:
     out = tmp_path / "mod"
     sets = [a for item in FAST for a in ("--set", item)]

@@ -443,11 +443,11 @@ class Report:
     def plots(self) -> dict[str, bytes]:
         if not any(r.evals for r in self.records):
             return {}
-        if self.table.name == "robustness":
-            return {
-                "calibration.png": self._plot_calibration(),
-                "sensors.png": self._plot_sensors(),
-            }
+        if self.table.name in ("robustness", "miscalib-training"):
+            out = {"calibration.png": self._plot_calibration()}
+            if any(c.degrade is not None for c in self.table.conditions):
+                out["sensors.png"] = self._plot_sensors()
+            return out
         out = {"miou.png": self._plot_bars()}
         if self.table.name == "modalities":
             out["per_class.png"] = self._plot_per_class()
