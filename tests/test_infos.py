@@ -57,17 +57,20 @@ def _v2_infos(sweep_path: str = "./data/nuscenes/sweeps/LIDAR_TOP/sw.pcd.bin") -
     """What mmdetection3d >= 1.x's update_infos_to_v2 writes (4x4 lists, bare names,
     seconds, numpy scalars in the instances)."""
     lidar_to_ego = _rigid(np.eye(3), LIDAR_TO_EGO_T)
+    ego_to_global = _rigid(quaternion_matrix(Q), EGO_T)
+    sweep_to_global = ego_to_global @ lidar_to_ego @ SWEEP_TO_LIDAR
+    sweep_ego_to_global = sweep_to_global @ np.linalg.inv(lidar_to_ego)
     return {
         "metainfo": {"dataset": "nuscenes", "version": "v1.0-mini", "info_version": "1.1",
                      "categories": {"car": 0, "truck": 1}},
         "data_list": [{
             "sample_idx": 0, "token": "tok", "timestamp": 1533201470.448696,
-            "ego2global": _rigid(quaternion_matrix(Q), EGO_T).tolist(),
+            "ego2global": ego_to_global.tolist(),
             "lidar_points": {"num_pts_feats": 5, "lidar_path": "key.pcd.bin",
                              "lidar2ego": lidar_to_ego.tolist()},
             "lidar_sweeps": [{
                 "timestamp": 1533201470.398696, "sample_data_token": "sd",
-                "ego2global": np.eye(4).tolist(),
+                "ego2global": sweep_ego_to_global.tolist(),
                 "lidar_points": {"lidar_path": sweep_path, "lidar2ego": lidar_to_ego.tolist(),
                                  "lidar2sensor": np.linalg.inv(SWEEP_TO_LIDAR).tolist()},
             }],
@@ -165,9 +168,10 @@ def test_paths_under_this_root_and_relative_to_the_index(root: Path, tmp_path: P
     absolute = str(root.resolve() / "samples/LIDAR_TOP/key.pcd.bin")
     assert relative_path(absolute, root) == "samples/LIDAR_TOP/key.pcd.bin"
     path = _dump(tmp_path / "v2.pkl", _v2_infos(), 4)
-    elsewhere = tmp_path / "indexes"
-    index = index_from_infos(path, root, index_dir=elsewhere, allow_pickle=True)
-    assert index.samples[0].lidar_path == "../nuscenes/samples/LIDAR_TOP/key.pcd.bin"
+    index = index_from_infos(path, root, index_dir=tmp_path, allow_pickle=True)
+    assert index.samples[0].lidar_path == "nuscenes/samples/LIDAR_TOP/key.pcd.bin"
+    with pytest.raises(ValueError, match=r"'index_dir'.*does not hold the dataset root"):
+        index_from_infos(path, root, index_dir=tmp_path / "indexes", allow_pickle=True)
 
 
 def test_missing_files_are_counted_in_one_message(root: Path, tmp_path: Path):
@@ -210,7 +214,7 @@ def test_malformed_infos_name_the_entry(root: Path, tmp_path: Path):
     with pytest.raises(DataFormatError, match="neither 'data_list'"):
         index_from_infos(path, root, allow_pickle=True)
     (tmp_path / "cut.pkl").write_bytes(pickle.dumps(_v2_infos())[:100])
-    with pytest.raises(DataFormatError, match="not a readable pickle"):
+    with pytest.raises(DataFormatError, match="not a readable info pickle: truncated"):
         index_from_infos(tmp_path / "cut.pkl", root, allow_pickle=True)
     with pytest.raises(ValueError, match="'allow_pickle'"):
         index_from_infos(path, root)

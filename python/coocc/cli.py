@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -228,12 +229,18 @@ def nuscenes_index(
     from coocc.data.formats.nuscenes_index import save_index
     from coocc.data.infos import index_from_infos
     from coocc.data.nuscenes_tables import build_index, official_split
+    from coocc.data.paths import inside
 
     if from_infos_pickle is not None:
         if not allow_pickle:
             raise click.UsageError("--from-infos-pickle needs --allow-pickle (it reads a pickle)")
         if dataroot is None:
             raise click.UsageError("--from-infos-pickle needs --dataroot (its paths lead there)")
+        if not inside(Path(os.path.realpath(out.parent)), dataroot):
+            raise click.UsageError(
+                "--out: the index must sit in --dataroot or a folder above it (it names "
+                "files under its own folder only)"
+            )
         index = index_from_infos(
             from_infos_pickle, dataroot, gt_layout=gt_layout, occ_root=occ_root, split=split,
             index_dir=out.parent, allow_pickle=True,

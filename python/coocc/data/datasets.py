@@ -10,7 +10,6 @@ from typing import Any, NoReturn
 
 import numpy as np
 import torch
-from PIL import Image
 from torch.utils.data import Dataset
 
 from coocc.data.augment import bev_flip_matrix, flip_bev, sample_image_aug
@@ -21,7 +20,9 @@ from coocc.data.formats import occupancy as occ
 from coocc.data.formats import semantickitti as kitti
 from coocc.data.formats.nuscenes_index import load_index
 from coocc.data.geometry import depth_map
+from coocc.data.images import load_image
 from coocc.data.labels import IGNORE
+from coocc.data.paths import contained
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
@@ -35,16 +36,6 @@ class AugConfig:
     scale_jitter: float = 0.0
     image_flip: bool = False
     bev_flip: bool = False
-
-
-def load_image(path: Path) -> np.ndarray:
-    if not path.is_file():
-        raise DataFormatError(path, "image", "file not found")
-    try:
-        with Image.open(path) as img:
-            return np.asarray(img.convert("RGB"))
-    except OSError as e:
-        raise DataFormatError(path, "image", f"unreadable ({e})") from None
 
 
 def _finish(
@@ -166,9 +157,9 @@ class NuScenesOccupancy(Dataset[Sample]):
                 self._no_gt(i, 0)
             return np.full(self.layout.grid, IGNORE, np.uint8)
         if self.ego_frame:
-            frame = occ3d.read_labels(self.root / info.occ_path)
+            frame = occ3d.read_labels(self._file(info.occ_path, f"samples[{i}].occ_path"))
             return frame.masked(self.gt_mask if mask is None else mask)
-        return occ.read_sparse(self.root / info.occ_path, self.layout)
+        return occ.read_sparse(self._file(info.occ_path, f"samples[{i}].occ_path"), self.layout)
 
     def lidar_to_frame(self, i: int) -> np.ndarray:
         """4×4 from sample i's LiDAR frame to its GT frame (identity unless Occ3D)."""
@@ -218,11 +209,11 @@ class NuScenesOccupancy(Dataset[Sample]):
 
     def __getitem__(self, i: int) -> Sample:
         info = self.index.samples[i]
-        key = occ.read_nuscenes_points(self.root / info.lidar_path)
+        key = occ.read_nuscenes_points(self._file(info.lidar_path, f"samples[{i}].lidar_path"))
         key5 = np.concatenate([key[:, :4], np.zeros((len(key), 1), np.float32)], axis=1)
         parts, rings = [key5], [key[:, 4]]
-        for sw in info.sweeps[: max(0, self.sweeps - 1)]:
-            pts = occ.read_nuscenes_points(self.root / sw.path)
+        for j, sw in enumerate(info.sweeps[: max(0, self.sweeps - 1)]):
+            pts = occ.read_nuscenes_points(self._file(sw.path, f"samples[{i}].sweeps[{j}].path"))
             rings.append(pts[:, 4])
             t = np.asarray(sw.sweep_to_lidar)
             xyz = pts[:, :3].astype(np.float64) @ t[:3, :3].T + t[:3, 3]
@@ -259,17 +250,15 @@ class NuScenesOccupancy(Dataset[Sample]):
         every point to the wrong pixel. (Resizing to the network input happens later, in
         the augmentation, with the intrinsics adjusted.)"""
         cam = self.index.samples[i].cameras[name]
-        path = self.root / cam.path
-        image = load_image(path)
-        if image.shape[:2] != tuple(cam.image_size):
-            raise DataFormatError(
-                path,
-                "image",
-                f"size (H, W) = {tuple(image.shape[:2])}, but {self.index_path} "
-                f"samples[{i}].cameras.{name}.image_size is {tuple(cam.image_size)} (the "
-                "intrinsics are for that size)",
-            )
-        return image
+        where = f"samples[{i}].cameras.{name}"
+        return load_image(
+            self._file(cam.path, f"{where}.path"), tuple(cam.image_size),
+            f"{self.index_path} {where}.image_size",
+        )  # fmt: skip
+
+    def _file(self, rel: str, field: str) -> Path:
+        """The file an index path names, once it resolves inside the index's folder."""
+        return contained(self.root, rel, self.index_path, field)
 
     def _augmenting(self) -> bool:
         a = self.aug

@@ -6,7 +6,8 @@ Per sample: the LiDAR file (float32 × 5) and its sweeps with their sweep → Li
 transforms and time offsets, per camera the image path, intrinsics and camera → LiDAR
 transform, the occupancy GT path with its layout, and (version 2) the LiDAR → ego and ego
 → global poses: Occ3D's GT lives in the ego frame, and RayIoU casts from the LiDAR
-positions of a scene's other frames. Paths are relative to the index.
+positions of a scene's other frames. Paths are relative to the index and stay inside its
+folder (:mod:`coocc.data.paths`).
 
 Outputs (predictions, pictures) are named after the sample token, so a token must be a
 safe file name (:func:`is_safe_name`) and unique within its index; both are checked on
@@ -25,6 +26,7 @@ import numpy as np
 
 from coocc.data.errors import DataFormatError
 from coocc.data.formats._io import write_atomic
+from coocc.data.paths import leads_out
 
 FORMAT = "coocc-nuscenes-index"
 VERSION = 2
@@ -197,7 +199,7 @@ def _numbers(path: Path, where: str, value: Any, shape: tuple[int, int]) -> np.n
     return out
 
 
-def _rigid(path: Path, where: str, value: Any) -> list[list[float]]:
+def rigid(path: Path, where: str, value: Any) -> list[list[float]]:
     """A 4x4 rigid transform: finite, rotation block orthonormal with det +1, bottom row
     (0, 0, 0, 1)."""
     m = _numbers(path, where, value, (4, 4))
@@ -271,21 +273,34 @@ def _token(path: Path, where: str, value: Any) -> str:
     return value
 
 
+def _relative(path: Path, where: str, value: Any) -> str:
+    """A path relative to the index's folder that stays inside it (by its text; the
+    dataset checks where it resolves before opening it)."""
+    text = _string(path, where, value)
+    if leads_out(text):
+        raise DataFormatError(
+            path, where, "leads outside the index's folder (absolute, a drive, or '..')"
+        )
+    return text
+
+
 def _occ_path(path: Path, where: str, value: Any) -> str | None:
-    if value is not None and not (isinstance(value, str) and value):
+    if value is None:
+        return None
+    if not (isinstance(value, str) and value):
         raise DataFormatError(
             path, f"{where}.occ_path", f"expected a path or null, got {_shown(value)}"
         )
-    return value
+    return _relative(path, f"{where}.occ_path", value)
 
 
 def _camera(path: Path, where: str, value: Any) -> CameraInfo:
     c = _object(path, where, value)
     image_size = _image_size(path, f"{where}.image_size", _get(path, where, c, "image_size"))
     return CameraInfo(
-        _string(path, f"{where}.path", _get(path, where, c, "path")),
+        _relative(path, f"{where}.path", _get(path, where, c, "path")),
         _intrinsics(path, f"{where}.intrinsics", _get(path, where, c, "intrinsics"), image_size),
-        _rigid(path, f"{where}.cam_to_lidar", _get(path, where, c, "cam_to_lidar")),
+        rigid(path, f"{where}.cam_to_lidar", _get(path, where, c, "cam_to_lidar")),
         image_size,
     )
 
@@ -298,8 +313,8 @@ def _sweep(path: Path, where: str, value: Any) -> SweepInfo:
             path, f"{where}.time", f"{time:g} s: a sweep precedes its key frame (time <= 0)"
         )
     return SweepInfo(
-        _string(path, f"{where}.path", _get(path, where, w, "path")),
-        _rigid(path, f"{where}.sweep_to_lidar", _get(path, where, w, "sweep_to_lidar")),
+        _relative(path, f"{where}.path", _get(path, where, w, "path")),
+        rigid(path, f"{where}.sweep_to_lidar", _get(path, where, w, "sweep_to_lidar")),
         time,
     )
 
@@ -320,7 +335,7 @@ def _sample(path: Path, where: str, s: dict[str, Any]) -> SampleInfo:
             _get(path, where, s, "timestamp"),
             "an integer (microseconds)",
         ),
-        _string(path, f"{where}.lidar_path", _get(path, where, s, "lidar_path")),
+        _relative(path, f"{where}.lidar_path", _get(path, where, s, "lidar_path")),
         [_sweep(path, f"{where}.sweeps[{j}]", w) for j, w in enumerate(sweeps)],
         cams,
         _occ_path(path, where, s.get("occ_path")),
@@ -330,7 +345,7 @@ def _sample(path: Path, where: str, s: dict[str, Any]) -> SampleInfo:
 
 
 def _pose(path: Path, where: str, value: Any) -> list[list[float]] | None:
-    return None if value is None else _rigid(path, where, value)
+    return None if value is None else rigid(path, where, value)
 
 
 def _non_finite(name: str) -> _NonFinite:
