@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
 from rich.console import Console
@@ -18,6 +19,9 @@ from coocc.data.errors import error_line
 from coocc.experiments import TABLE_NAMES
 
 console = Console()
+
+if TYPE_CHECKING:
+    from coocc.synth.sample import SynthSample
 
 
 def miscalib_options(what: str) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
@@ -41,28 +45,37 @@ class _Group(click.Group):
     message and exit status 1 instead of a traceback; ``--debug`` shows the traceback."""
 
     def invoke(self, ctx: click.Context) -> object:
-        from coocc.config import ConfigError
-        from coocc.data.errors import DataFormatError
-        from coocc.distributed import DeviceError
-        from coocc.training.checkpoint import CheckpointError
-        from coocc.training.trainer import TrainingStoppedError
-
         try:
             return super().invoke(ctx)
-        except (
-            ConfigError,
-            DataFormatError,
-            CheckpointError,
-            DeviceError,
-            TrainingStoppedError,
-        ) as e:
+        except Exception as e:
             if ctx.params.get("debug"):
                 raise
-            raise click.ClickException(error_line(e)) from None
-        except OSError as e:
-            if ctx.params.get("debug"):
-                raise
-            raise click.ClickException(os_error_line(e)) from None
+            if isinstance(e, _user_error_types()):
+                raise click.ClickException(one_line(error_line(e))) from None
+            if isinstance(e, OSError):
+                raise click.ClickException(one_line(os_error_line(e))) from None
+            raise
+
+
+# The errors that report a user's mistake or a bad file, by module: a module that was never
+# imported raised none of them, so a command that needs no torch never imports it here.
+_USER_ERRORS = (
+    ("coocc.config", "ConfigError"),
+    ("coocc.data.errors", "DataFormatError"),
+    ("coocc.distributed", "DeviceError"),
+    ("coocc.training.checkpoint", "CheckpointError"),
+    ("coocc.training.trainer", "TrainingStoppedError"),
+)
+
+
+def _user_error_types() -> tuple[type[BaseException], ...]:
+    found = (getattr(sys.modules.get(m), name, None) for m, name in _USER_ERRORS)
+    return tuple(t for t in found if isinstance(t, type))
+
+
+def one_line(text: str) -> str:
+    """``text`` on one line: a file's name or value may hold line breaks."""
+    return text.replace("\r", "\\r").replace("\n", "\\n")
 
 
 def os_error_line(e: OSError) -> str:
@@ -107,8 +120,14 @@ def entry() -> None:
     help="Dataset root to write.",
 )
 @click.option("--samples", type=click.IntRange(1), default=8, show_default=True)
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the first sample.")
-@click.option("--split", default="train", show_default=True, help="Split name (nuScenes index).")
+@click.option(
+    "--seed", type=click.IntRange(0, 2**31), default=0, show_default=True,
+    help="Seed of the first sample.",
+)  # fmt: skip
+@click.option(
+    "--split", default="train", show_default=True, callback=lambda c, p, v: _file_token(p, v),
+    help="Split name (nuScenes index: index_SPLIT.json).",
+)  # fmt: skip
 @click.option("--sweeps", type=click.IntRange(1), default=None, help="LiDAR sweeps per sample.")
 @miscalib_options("the written camera calibration")
 @click.option(
@@ -129,10 +148,9 @@ def synth(
     ignore_interior: bool,
 ) -> None:
     """Generate a synthetic multi-sensor dataset in the nuScenes or SemanticKITTI layout."""
-    from coocc.synth.presets import LAYOUTS, OCC3D_LIDAR_IN_EGO
+    from coocc.synth.presets import LAYOUTS
     from coocc.synth.presets import preset as make_preset
     from coocc.synth.sample import make_sample
-    from coocc.synth.writers import write_kitti, write_nuscenes
 
     overrides: dict[str, object] = {
         "miscalib_rot_deg": miscalib_rot,
@@ -143,26 +161,43 @@ def synth(
     if sweeps is not None:
         overrides["sweeps"] = sweeps
     cfg = make_preset(preset, **overrides)
-    made = []
     start = time.perf_counter()
     with Progress(console=console, transient=True) as progress:
         task = progress.add_task("rendering", total=samples)
-        for i in range(samples):
-            made.append(make_sample(seed + i, cfg))
-            progress.advance(task)
-    if LAYOUTS[preset] == "occ3d":
-        where = write_nuscenes(
-            out, made, split=split, gt_layout="occ3d", lidar_in_ego=OCC3D_LIDAR_IN_EGO
-        )
-    elif LAYOUTS[preset] == "surroundocc":
-        where = write_nuscenes(out, made, split=split)
-    else:
-        where = write_kitti(out, made)
+
+        def made() -> Iterator[SynthSample]:  # one at a time: each is written, then freed
+            for i in range(samples):
+                yield make_sample(seed + i, cfg)
+                progress.advance(task)
+
+        where = _write_synth(LAYOUTS[preset], out, made(), split)
     elapsed = time.perf_counter() - start
     console.print(
         f"wrote {samples} samples to {where} in {elapsed:.1f} s "
         f"({elapsed / samples:.2f} s per sample)"
     )
+
+
+def _write_synth(layout: str, out: Path, made: Iterator[SynthSample], split: str) -> Path:
+    from coocc.synth.presets import OCC3D_LIDAR_IN_EGO
+    from coocc.synth.writers import write_kitti, write_nuscenes
+
+    if layout == "occ3d":
+        return write_nuscenes(
+            out, made, split=split, gt_layout="occ3d", lidar_in_ego=OCC3D_LIDAR_IN_EGO
+        )
+    if layout == "surroundocc":
+        return write_nuscenes(out, made, split=split)
+    return write_kitti(out, made)
+
+
+def _file_token(param: click.Parameter, value: str) -> str:
+    """A value that names a file (``index_SPLIT.json``): one plain file name."""
+    from coocc.data.formats.nuscenes_index import SAFE_NAME_RULE, is_safe_name
+
+    if not is_safe_name(value):
+        raise click.BadParameter(f"must be a plain name ({SAFE_NAME_RULE})", param=param)
+    return value
 
 
 @main.group(cls=_Group)
@@ -350,7 +385,10 @@ def train(
 @click.option("--split", default="val", show_default=True)
 @click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path))
 @miscalib_options("the calibration the model is given")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the noise.")
+@click.option(
+    "--seed", type=click.IntRange(0, 2**31), default=0, show_default=True,
+    help="Seed of the noise.",
+)  # fmt: skip
 @click.option(
     "--baseline-split",
     default=None,

@@ -42,8 +42,8 @@ __all__ = ["MAX_DEPTH", "PickleRefused", "load_restricted", "shown_text"]
 MAX_DEPTH = 64  # info files nest 5-6 deep
 # Budget of Python objects per byte of the file, plus a base: the densest real info
 # pickle (small dicts of short keys) costs ~10 bytes of objects per byte of the file.
-_BUDGET_PER_BYTE = 64
-_BUDGET_BASE = 64 << 20
+_BUDGET_PER_BYTE = 32
+_BUDGET_BASE = 32 << 20
 # The most a numpy string type may hold per element (nuScenes names are short).
 _MAX_STRING_ITEMSIZE = 1 << 16
 

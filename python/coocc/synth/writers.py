@@ -11,6 +11,7 @@ point reads them through the same code as real data.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
@@ -21,10 +22,12 @@ from coocc.data.formats import occupancy as occ
 from coocc.data.formats import semantickitti as kitti
 from coocc.data.formats._io import write_atomic
 from coocc.data.formats.nuscenes_index import (
+    SAFE_NAME_RULE,
     CameraInfo,
     SampleIndex,
     SampleInfo,
     SweepInfo,
+    is_safe_name,
     save_index,
 )
 from coocc.data.labels import IGNORE
@@ -56,25 +59,28 @@ def _lidar_bin(sweep: Sweep, origin: np.ndarray) -> np.ndarray:
 
 def write_nuscenes(
     root: str | Path,
-    samples: list[SynthSample],
+    samples: Iterable[SynthSample],
     split: str = "train",
     samples_per_scene: int = 1,
     *,
     gt_layout: str = "surroundocc",
     lidar_in_ego: tuple[float, float, float] = (0.0, 0.0, 0.0),
 ) -> Path:
-    """Writes the samples and returns the index path. ``gt_layout`` "occ3d" needs samples
-    with visibility masks; ``lidar_in_ego`` is then the LiDAR's position in the ego frame
-    (the GT grid is the same voxels in both frames)."""
+    """Writes the samples (each as it arrives: a generator keeps one in memory) and returns
+    the index path. ``gt_layout`` "occ3d" needs samples with visibility masks;
+    ``lidar_in_ego`` is then the LiDAR's position in the ego frame (the GT grid is the
+    same voxels in both frames)."""
     if gt_layout not in ("surroundocc", "occ3d"):
         raise ValueError(f"argument 'gt_layout': 'surroundocc' or 'occ3d', got {gt_layout!r}")
-    if gt_layout == "occ3d" and any(s.mask_camera is None for s in samples):
-        raise ValueError("argument 'samples': the occ3d layout needs visibility masks")
+    if not is_safe_name(split):
+        raise ValueError(f"argument 'split': not a plain file name ({SAFE_NAME_RULE})")
     root = Path(root)
     lidar_to_ego = np.eye(4)
     lidar_to_ego[:3, 3] = lidar_in_ego
     infos = []
     for i, s in enumerate(samples):
+        if gt_layout == "occ3d" and s.mask_camera is None:
+            raise ValueError("argument 'samples': the occ3d layout needs visibility masks")
         token = f"synth{s.seed:08d}"
         scene = f"scene-{i // samples_per_scene:04d}"
         lidar_rel = f"samples/LIDAR_TOP/{token}.pcd.bin"
@@ -116,18 +122,20 @@ def write_nuscenes(
     return index_path
 
 
-def write_kitti(root: str | Path, samples: list[SynthSample], sequence: str = "00") -> Path:
-    """Writes the samples as frames of one SemanticKITTI sequence (one camera, image_2;
-    the target grid must be SemanticKITTI's 256×256×32). Returns the sequence folder."""
+def write_kitti(root: str | Path, samples: Iterable[SynthSample], sequence: str = "00") -> Path:
+    """Writes the samples (each as it arrives) as frames of one SemanticKITTI sequence (one
+    camera, image_2; the target grid must be SemanticKITTI's 256×256×32). Returns the
+    sequence folder."""
     seq = Path(root) / "sequences" / sequence
-    for s in samples:
+    first: SynthSample | None = None
+    for frame, s in enumerate(samples):
         if s.occupancy.shape != kitti.GRID:
             raise ValueError(
                 f"argument 'samples': occupancy grid {s.occupancy.shape} is not {kitti.GRID}"
             )
         if len(s.cameras) != 1:
             raise ValueError("argument 'samples': the KITTI layout has exactly one camera")
-    for frame, s in enumerate(samples):
+        first = s if first is None else first
         name = f"{frame:06d}"
         pts = s.sweeps[0].points
         kitti.write_velodyne(seq / "velodyne" / f"{name}.bin", pts[:, :4])
@@ -138,8 +146,10 @@ def write_kitti(root: str | Path, samples: list[SynthSample], sequence: str = "0
         kitti.write_bitmask(seq / "voxels" / f"{name}.bin", (classes > 0) & ~unknown)
         kitti.write_bitmask(seq / "voxels" / f"{name}.invalid", unknown)
         kitti.write_bitmask(seq / "voxels" / f"{name}.occluded", np.zeros(kitti.GRID, bool))
-    cam = samples[0].cameras[0]
-    written = samples[0].written_cam_to_lidar[0].astype(np.float64)
+    if first is None:
+        raise ValueError("argument 'samples': none")
+    cam = first.cameras[0]
+    written = first.written_cam_to_lidar[0].astype(np.float64)
     p2 = np.zeros((3, 4))
     p2[:, :3] = cam.intrinsics
     kitti.write_calib(seq / "calib.txt", kitti.KittiCalib(p2, np.linalg.inv(written)))

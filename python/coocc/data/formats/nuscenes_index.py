@@ -263,12 +263,13 @@ def _image_size(path: Path, where: str, value: Any) -> tuple[int, int]:
 
 def _token(path: Path, where: str, value: Any) -> str:
     if not isinstance(value, str):
-        raise DataFormatError(path, f"{where}.token", f"expected a string, got {value!r}")
+        raise DataFormatError(path, f"{where}.token", f"expected a string, got {_shown(value)}")
     if not is_safe_name(value):
+        shown = repr(value) if len(value) <= 80 else _shown(value)
         raise DataFormatError(
             path,
             f"{where}.token",
-            f"{value!r} is not a safe file name ({SAFE_NAME_RULE}); outputs are named after it",
+            f"{shown} is not a safe file name ({SAFE_NAME_RULE}); outputs are named after it",
         )
     return value
 
