@@ -87,7 +87,7 @@ def test_npz_where_npy_expected_is_named(tmp_path: Path) -> None:
 def test_complex_and_duplicate_gt_rows_are_refused(tmp_path: Path) -> None:
     rows = np.array([[1, 2, 3, 4], [5, 6, 7, 8]], np.int64)
     assert occ.read_sparse(_gt(tmp_path, "ok.npy", rows), occ.SURROUNDOCC)[1, 2, 3] == 4
-    with pytest.raises(DataFormatError, match="dtype complex"):
+    with pytest.raises(DataFormatError, match="dtype <c8; expected bool, int, uint, float"):
         occ.read_sparse(_gt(tmp_path, "c.npy", rows.astype(np.complex64)), occ.SURROUNDOCC)
     twice = np.array([[1, 2, 3, 4], [1, 2, 3, 9]], np.int64)
     with pytest.raises(DataFormatError, match="listed twice"):

@@ -105,7 +105,7 @@ def _bad_files(tmp_path: Path) -> dict[str, tuple[Path, str]]:
         "wrong shape": (_write_npz(tmp_path / "b.npz", **{**ok, "semantics": sem[:, :, :8]}),
                         r"semantics: expected shape \(200, 200, 16\)"),
         "float labels": (_write_npz(tmp_path / "c.npz", **{**ok, "semantics": sem * 1.0}),
-                         "semantics: expected uint8 labels"),
+                         "semantics: dtype <f8; expected int, uint"),
         "label above 17": (_write_npz(tmp_path / "d.npz", **{**ok, "semantics": over}),
                            r"labels \[18\] outside 0..17"),
         "mask not 0/1": (_write_npz(tmp_path / "e.npz", **{**ok, "mask_lidar": sem}),

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from coocc.data.errors import DataFormatError
-from coocc.data.formats._io import write_atomic
+from coocc.data.formats._io import read_bytes, write_atomic
 from coocc.data.paths import leads_out
 
 FORMAT = "coocc-nuscenes-index"
@@ -97,6 +97,8 @@ def save_index(path: str | Path, index: SampleIndex) -> None:
 
 
 GT_LAYOUTS = ("surroundocc", "nuscenes-occupancy", "occ3d")
+# nuScenes trainval's 34 k samples with 10 sweeps each take a few hundred MB.
+MAX_INDEX_BYTES = 4 << 30
 
 # Tolerances of the calibration checks: a bottom row within _ROW_TOL of (0, 0, 0, 1) is
 # numerical noise of a matrix product and is snapped to it (the ray kernels want it
@@ -360,10 +362,9 @@ def load_index(path: str | Path) -> SampleIndex:
     unique tokens. Every problem is a :class:`DataFormatError` naming the file, the sample
     (``samples[i]``) and the field."""
     p = Path(path)
-    if not p.is_file():
-        raise DataFormatError(p, "index", "file not found")
+    raw = read_bytes(p, "index", MAX_INDEX_BYTES)
     try:
-        text = p.read_bytes().decode("utf-8")
+        text = raw.decode("utf-8")
     except UnicodeDecodeError as e:
         raise DataFormatError(p, "index", f"not UTF-8 text ({e})") from None
     return parse_index(p, text)

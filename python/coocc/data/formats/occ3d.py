@@ -17,14 +17,13 @@ In coocc the labels are swapped at the ends (:func:`coocc.data.labels.occ3d_to_c
 from __future__ import annotations
 
 import io
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from coocc.data.errors import DataFormatError
-from coocc.data.formats._io import write_atomic
+from coocc.data.formats._io import read_npz, write_atomic
 from coocc.data.formats.occupancy import SparseLayout
 from coocc.data.labels import OCC3D_CLASSES, OCC3D_FREE, coocc_to_occ3d, occ3d_to_coocc
 
@@ -57,32 +56,14 @@ class Occ3DFrame:
         return np.where(keep, self.semantics, np.uint8(255)).astype(np.uint8)
 
 
-def _load_npz(path: Path) -> dict[str, np.ndarray]:
-    """Every array of an ``.npz`` (no pickles); each way of failing names the file."""
-    if not path.is_file():
-        raise DataFormatError(path, "labels", "file not found")
-    try:
-        with path.open("rb") as f:
-            z = np.load(f, allow_pickle=False)
-            if not isinstance(z, np.lib.npyio.NpzFile):
-                raise DataFormatError(path, "labels", "a single .npy array; expected an .npz")
-            with z:
-                return {k: np.asarray(z[k]) for k in z.files}
-    except DataFormatError:
-        raise
-    except ValueError as e:
-        if "pickle" in str(e).lower():
-            raise DataFormatError(
-                path, "labels", "holds a pickled (object) array; only plain arrays are read"
-            ) from None
-        raise DataFormatError(path, "labels", f"not a readable .npz ({e})") from None
-    except (EOFError, OSError, zipfile.BadZipFile) as e:
-        raise DataFormatError(path, "labels", f"not a readable .npz ({e or 'empty'})") from None
+# A member holds at most one int64 per voxel of the grid.
+_MAX_MEMBER = int(np.prod(GRID)) * 8
+_LABEL_MEMBERS = (("semantics", "iu"), ("mask_lidar", "biu"), ("mask_camera", "biu"))
 
 
 def _volume(path: Path, arrays: dict[str, np.ndarray], key: str) -> np.ndarray:
     if key not in arrays:
-        raise DataFormatError(path, key, f"missing (the file has {sorted(arrays)})")
+        raise DataFormatError(path, key, "missing")
     a = arrays[key]
     if a.shape != GRID:
         raise DataFormatError(path, key, f"expected shape {GRID}, got {a.shape}")
@@ -103,7 +84,7 @@ def _mask(path: Path, arrays: dict[str, np.ndarray], key: str) -> np.ndarray:
 def read_labels(path: str | Path) -> Occ3DFrame:
     """One Occ3D ``labels.npz`` → coocc's labels and bool masks."""
     p = Path(path)
-    arrays = _load_npz(p)
+    arrays = read_npz(p, "labels", _LABEL_MEMBERS, _MAX_MEMBER)
     sem = _volume(p, arrays, "semantics")
     if not np.issubdtype(sem.dtype, np.integer):
         raise DataFormatError(p, "semantics", f"expected uint8 labels, got {sem.dtype}")
@@ -158,12 +139,10 @@ def write_prediction(path: str | Path, labels: np.ndarray) -> None:
 def read_prediction(path: str | Path) -> np.ndarray:
     """A prediction file of the field (either key) → coocc labels."""
     p = Path(path)
-    arrays = _load_npz(p)
+    arrays = read_npz(p, "prediction", [(k, "iu") for k in PREDICTION_KEYS], _MAX_MEMBER)
     key = next((k for k in PREDICTION_KEYS if k in arrays), None)
     if key is None:
-        raise DataFormatError(
-            p, "prediction", f"no array {list(PREDICTION_KEYS)} in {sorted(arrays)}"
-        )
+        raise DataFormatError(p, "prediction", f"no array {list(PREDICTION_KEYS)}")
     volume = _volume(p, arrays, key)
     if volume.dtype != np.uint8 or volume.max(initial=0) > OCC3D_FREE:
         raise DataFormatError(p, key, f"expected uint8 labels 0..{OCC3D_FREE}")

@@ -11,14 +11,13 @@ Dense volumes here are (X, Y, Z) uint8, the order of docs/design.md §3.
 
 from __future__ import annotations
 
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from coocc.data.errors import DataFormatError
-from coocc.data.formats._io import read_records, save_npy_atomic
+from coocc.data.formats._io import read_npy, read_records, save_npy_atomic
 from coocc.data.labels import FREE, IGNORE
 
 
@@ -43,7 +42,8 @@ NUSC_OCCUPANCY = SparseLayout(
 def read_sparse(path: str | Path, layout: SparseLayout) -> np.ndarray:
     """A sparse GT file → dense (X, Y, Z) uint8 (0 free, 1..16 classes, 255 noise)."""
     p = Path(path)
-    rows = _load_npy(p, "occupancy")
+    # At most one row of four int64 per voxel of the grid: the size is known before reading.
+    rows = read_npy(p, "occupancy", "biuf", max_bytes=int(np.prod(layout.grid)) * 4 * 8)
     if rows.ndim != 2 or rows.shape[1] != 4:
         raise DataFormatError(p, "occupancy", f"expected (n, 4) numbers, got {rows.shape}")
     integral = np.issubdtype(rows.dtype, np.integer) or rows.dtype == np.bool_
@@ -79,25 +79,6 @@ def read_sparse(path: str | Path, layout: SparseLayout) -> np.ndarray:
     return dense
 
 
-def _load_npy(path: Path, field: str) -> np.ndarray:
-    """One ``.npy`` array (no pickles); every way of failing is a DataFormatError."""
-    if not path.is_file():
-        raise DataFormatError(path, field, "file not found")
-    try:
-        with path.open("rb") as f:  # closed on every path (np.load leaks it on a bad zip)
-            loaded = np.load(f, allow_pickle=False)
-            if isinstance(loaded, np.lib.npyio.NpzFile):
-                loaded.close()
-                raise DataFormatError(path, field, "an .npz archive; expected one .npy array")
-            return np.asarray(loaded)
-    except DataFormatError:
-        raise
-    except (ValueError, EOFError, OSError, zipfile.BadZipFile) as e:
-        raise DataFormatError(
-            path, field, f"not a readable .npy array ({e or 'empty file'})"
-        ) from None
-
-
 def write_sparse(path: str | Path, dense: np.ndarray, layout: SparseLayout) -> None:
     """Dense (X, Y, Z) uint8 → the layout's sparse file (255 written as label 0)."""
     if dense.shape != layout.grid:
@@ -112,6 +93,11 @@ def write_sparse(path: str | Path, dense: np.ndarray, layout: SparseLayout) -> N
     save_npy_atomic(path, np.concatenate([cols, label[:, None]], axis=1).astype(np.int64))
 
 
+# Far above any automotive LiDAR sweep (a 128-beam sensor gives about 2.6 M points a
+# second, nuScenes' 32 beams about 35 k a sweep), far below what would exhaust memory.
+MAX_SCAN_POINTS = 4_000_000
+
+
 def read_nuscenes_points(
     path: str | Path, width: int = 5, *, allow_empty: bool = False
 ) -> np.ndarray:
@@ -121,7 +107,7 @@ def read_nuscenes_points(
     float64 dump, another sensor's scan) is caught by sanity checks: finite coordinates
     within 1 km, intensity in [0, 255], ring ids whole numbers in [0, 255]. An empty scan
     is an error unless ``allow_empty``."""
-    pts = read_records(path, "points", np.dtype("<f4"), width)
+    pts = read_records(path, "points", np.dtype("<f4"), width, MAX_SCAN_POINTS)
     check_scan(path, pts, allow_empty=allow_empty)
     if width >= 5:
         intensity, ring = pts[:, 3], pts[:, 4]

@@ -25,7 +25,7 @@ import numpy as np
 
 from coocc.data.errors import DataFormatError
 from coocc.data.formats._io import read_bytes, read_records, write_atomic
-from coocc.data.formats.occupancy import check_scan
+from coocc.data.formats.occupancy import MAX_SCAN_POINTS, check_scan
 from coocc.data.labels import IGNORE, kitti_learning_lut
 
 GRID = (256, 256, 32)
@@ -63,8 +63,8 @@ def read_bitmask(
 ) -> np.ndarray:
     """A bit-packed voxel file → (256, 256, 32) bool (see the module's note on
     ``pre2020_shift``; the lost last voxel reads set in ``.invalid``, clear otherwise)."""
-    raw = np.frombuffer(read_bytes(path, field), dtype=np.uint8)
     want = int(np.prod(GRID)) // 8
+    raw = np.frombuffer(read_bytes(path, field, want), dtype=np.uint8)
     if raw.size != want:
         raise DataFormatError(path, field, f"{raw.size} bytes, expected {want} for {GRID}")
     bits = unpack_bits(raw)
@@ -84,7 +84,7 @@ def read_label(
 ) -> np.ndarray:
     """A ``.label`` file → (256, 256, 32) uint8 classes 0..19, 255 where ``invalid``
     (``pre2020_shift``: the module's note; give ``invalid`` read the same way)."""
-    raw = read_records(path, "label", np.dtype("<u2"), 1).reshape(-1)
+    raw = read_records(path, "label", np.dtype("<u2"), 1, int(np.prod(GRID))).reshape(-1)
     if raw.size != int(np.prod(GRID)):
         raise DataFormatError(path, "label", f"{raw.size} voxels, expected {int(np.prod(GRID))}")
     if pre2020_shift:
@@ -148,7 +148,7 @@ def write_prediction(path: str | Path, classes: np.ndarray) -> None:
 def read_velodyne(path: str | Path, *, allow_empty: bool = False) -> np.ndarray:
     """(N, 4) float32 x, y, z, remission. Remission lies in [0, 1]: a file of another
     layout whose size happens to fit (e.g. a nuScenes float32 × 5 scan) is refused."""
-    pts = read_records(path, "points", np.dtype("<f4"), 4)
+    pts = read_records(path, "points", np.dtype("<f4"), 4, MAX_SCAN_POINTS)
     check_scan(path, pts, allow_empty=allow_empty)
     if ((pts[:, 3] < 0) | (pts[:, 3] > 1)).any():
         raise DataFormatError(
@@ -192,7 +192,7 @@ class KittiCalib:
 
 def read_calib(path: str | Path) -> KittiCalib:
     p = Path(path)
-    text = read_bytes(p, "calib").decode("ascii", errors="replace")
+    text = read_bytes(p, "calib", 1 << 20).decode("ascii", errors="replace")
     rows: dict[str, np.ndarray] = {}
     for line in text.splitlines():
         if ":" not in line:
