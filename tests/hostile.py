@@ -5,24 +5,32 @@ it added."""
 
 from __future__ import annotations
 
+import io
 import json
 import pickle
 import struct
 import subprocess
 import sys
+import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
 
 # One process runs a batch of commands, each measured from a reset of the peak. A process
 # that ran other work holds freed memory that a new allocation may reuse unseen, so the
 # bound is loose on purpose: the blow-ups it guards against were gigabytes.
 _DRIVER = """
-import json, sys
+import importlib, json, sys
 from click.testing import CliRunner
 from coocc.peak_memory import peak_mb, reset_peak
 from coocc.cli import main
+job = json.load(open(sys.argv[1]))
+for module in job["preload"]:  # imported before any peak is measured
+    importlib.import_module(module)
 out = []
-for args in json.load(open(sys.argv[1])):
+for args in job["batch"]:
     mark = reset_peak()
     res = CliRunner().invoke(main, args)
     out.append({"exit": res.exit_code, "output": res.output, "added_mb": peak_mb() - mark,
@@ -41,12 +49,15 @@ class Outcome:
     raised: str | None  # an exception that escaped the command's handling
 
 
-def run_measured(batch: list[list[str]], scratch: Path, timeout: float = 600) -> list[Outcome]:
+def run_measured(
+    batch: list[list[str]], scratch: Path, preload: tuple[str, ...] = (), timeout: float = 600
+) -> list[Outcome]:
     """``coocc ARGS`` for each ARGS of ``batch``, in order, in one fresh Python process
-    (killed after ``timeout`` s); a command that kills the process ends the batch there,
+    (killed after ``timeout`` s) that first imports the modules of ``preload`` (so that
+    their import is not counted); a command that kills the process ends the batch there,
     and it and the rest are reported as ``raised="died"``."""
     todo, report = scratch / "batch.json", scratch / "outcomes.json"
-    todo.write_text(json.dumps(batch))
+    todo.write_text(json.dumps({"batch": batch, "preload": list(preload)}))
     report.unlink(missing_ok=True)
     proc = subprocess.run(
         [sys.executable, "-c", _DRIVER, str(todo), str(report)],
@@ -143,3 +154,70 @@ def infos_with(value: bytes) -> bytes:
         pickle.EMPTY_DICT + text("infos") + pickle.EMPTY_LIST + value + pickle.APPEND
         + pickle.SETITEM
     )  # fmt: skip
+
+
+# --- files of the datasets' formats ------------------------------------------------------
+
+
+def png_header(width: int, height: int) -> bytes:
+    """A PNG that claims ``width`` × ``height`` pixels and holds none (a decoder would
+    allocate the claimed size; a header read costs nothing)."""
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        crc = zlib.crc32(kind + body) & 0xFFFFFFFF
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", crc)
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b""))
+            + chunk(b"IEND", b""))  # fmt: skip
+
+
+def npy_header(shape: tuple[int, ...], descr: str = "<u1") -> bytes:
+    """A version-1 .npy header claiming ``shape`` of ``descr`` (followed by no data)."""
+    header = repr({"descr": descr, "fortran_order": False, "shape": shape}).encode()
+    header += b" " * (63 - (len(header) + 10) % 64) + b"\n"
+    return b"\x93NUMPY\x01\x00" + struct.pack("<H", len(header)) + header
+
+
+def npz(members: dict[str, bytes], method: int = zipfile.ZIP_DEFLATED) -> bytes:
+    """An .npz archive whose ``name.npy`` members hold the given bytes."""
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", method) as z:
+        for name, raw in members.items():
+            z.writestr(f"{name}.npy", raw)
+    return buf.getvalue()
+
+
+def npy_bytes(array: object) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, array, allow_pickle=True)
+    return buf.getvalue()
+
+
+def patch_central(archive: bytes, field_offset: int, value: int) -> bytes:
+    """``archive`` with a 2-byte field of every central-directory entry set to ``value``
+    (8: the flag bits, 10: the compression method)."""
+    out = bytearray(archive)
+    at = out.find(b"PK\x01\x02")
+    while at >= 0:
+        out[at + field_offset : at + field_offset + 2] = struct.pack("<H", value)
+        at = out.find(b"PK\x01\x02", at + 4)
+    return bytes(out)
+
+
+def corrupt_first_member(archive: bytes) -> bytes:
+    """``archive`` with the middle of its first member's compressed data overwritten."""
+    out = bytearray(archive)
+    name_len, extra_len = struct.unpack("<HH", out[26:30])
+    size = struct.unpack("<I", out[18:22])[0]
+    start = 30 + name_len + extra_len + size // 3
+    out[start : start + 16] = b"\xff" * 16
+    return bytes(out)
+
+
+def sparse_file(path: Path, size: int) -> Path:
+    """A file of ``size`` zero bytes that takes no disk (a hole)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("wb") as f:
+        f.truncate(size)
+    return path

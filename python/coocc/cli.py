@@ -743,10 +743,10 @@ def viz_sample(data: Path, sequence: str, out: Path, count: int) -> None:
     else:
         ds = SemanticKittiSSC(data, [sequence], require_gt=False)  # test sequences: "no GT"
         vs, rng, palette = kitti.VOXEL_SIZE, kitti.PC_RANGE, KITTI_PALETTE
-    out.mkdir(parents=True, exist_ok=True)
     for i in range(min(count, len(ds))):
-        sample = ds[i]
+        sample = ds[i]  # read before anything is written: a bad file leaves no folder
         name = sample["meta"].get("token") or sample["meta"].get("frame")
+        out.mkdir(parents=True, exist_ok=True)
         path = output_path(out, str(name), ".png")
         sample_figure(sample, vs, rng, palette).save(path)
         console.print(f"wrote {path}")
