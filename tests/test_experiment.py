@@ -35,6 +35,7 @@ from coocc.experiments.runner import (
 )
 from coocc.experiments.tables import CLEAN, TABLES, Row, Table, ablation
 from coocc.training.run_dir import RunDirLock
+from tests.test_output_paths import one_line_error
 from tests.test_training import FAST, write_tiny_nuscenes
 
 ROWS = (Row("camera-only", ("lidar.enabled=false",)), Row("fused"))
@@ -180,7 +181,7 @@ def test_a_fresh_store_reuses_committed_results_without_training(
     saved = json.loads(committed.read_text())
     for run in saved["runs"]:
         run["evals"]["ablate:images"] = run["evals"]["clean"]
-        run["evals"]["clean"] = {"changed": True}  # the first file's scores stand
+        run["evals"]["clean"] = {"all": {"miou": 0.5, "geometry_iou": 0.5}}  # first file's stand
     wider_results = tmp_path / "wider.json"
     wider_results.write_text(json.dumps(saved))
     assert reuse_results(wider_results, fresh) == 2
@@ -200,7 +201,7 @@ def test_a_fresh_store_reuses_committed_results_without_training(
         reuse_results(bad, fresh)
     args = ["experiment", "modalities", "--data", str(data), "--out", str(tmp_path / "cli")]
     refused = CliRunner().invoke(main, [*args, "--reuse", str(bad)])
-    assert refused.exit_code == 2 and "not a table's results.json" in refused.output
+    assert "not a table's results.json" in one_line_error(refused)
 
 
 def test_the_calibration_tables_plot_curves_and_robustness_its_sensors(tmp_path: Path) -> None:

@@ -609,7 +609,8 @@ def experiment(
         console.print(f"wrote {out / 'table.md'}")
         return
     from coocc.experiments.report import Report
-    from coocc.experiments.runner import Experiment, TableRunner, load_results
+    from coocc.experiments.results_file import load_results
+    from coocc.experiments.runner import Experiment, TableRunner
     from coocc.experiments.tables import TABLES
 
     x = Experiment(
@@ -622,11 +623,11 @@ def experiment(
         chosen = TABLES[table].only(rows) if rows else TABLES[table]
     except ValueError as e:
         raise click.UsageError(f"--row: {e}") from None
-    for path in reuse:
+    for path in reuse:  # every file checked whole before anything enters the store
         try:
             load_results(path)
         except ValueError as e:
-            raise click.BadParameter(str(e), param_hint="--reuse") from None
+            raise click.ClickException(f"--reuse: {one_line(str(e))}") from None
     runner = TableRunner(x, chosen, console, reuse)
     records, baseline = runner.collect() if report_only else runner.run()
     written = Report(x, chosen, records, baseline, command).write(out)

@@ -51,6 +51,7 @@ from coocc.data.errors import error_line
 from coocc.distributed import resolve_device
 from coocc.evaluation import AblationError, score_baseline, score_model
 from coocc.experiments.diagnose import model_statistics
+from coocc.experiments.results_file import load_results
 from coocc.experiments.tables import Condition, Row, Table
 from coocc.training.run_dir import RunDirLock, read_jsonl
 from coocc.training.trainer import Trainer
@@ -394,14 +395,6 @@ class TableRunner:
             return {"error": message}
         write_text_atomic(path, json.dumps(results, indent=2))
         return results
-
-
-def load_results(path: Path) -> dict[str, Any]:
-    """A table's ``results.json``; a ValueError names the file when it is not one."""
-    results = _read_json(path)
-    if not isinstance(results, dict) or not isinstance(results.get("runs"), list):
-        raise ValueError(f"{path}: not a table's results.json (written by coocc experiment)")
-    return results
 
 
 def reuse_results(path: Path, x: Experiment) -> int:
