@@ -122,3 +122,23 @@ def test_read_only_output_is_refused_before_any_work(tmp_path: Path, monkeypatch
     line = _one_line_error(res)
     assert line == f"Error: {readonly}: no permission to write here"
     assert list(readonly.iterdir()) == []
+
+
+def test_a_full_disk_in_any_atomic_write_names_the_file(tmp_path: Path) -> None:
+    """synth, predict and eval write through replace_atomic: ENOSPC from write() carries no
+    file name, and the message must name the one being written."""
+    from coocc.atomic import replace_atomic
+
+    target = tmp_path / "eval.json"
+
+    def full(f) -> None:
+        f.write(b"{")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    with pytest.raises(OSError) as e:
+        replace_atomic(target, full)
+    assert e.value.errno == errno.ENOSPC and e.value.filename == str(target)
+    assert not target.exists() and temp_files(target) == []
+    from coocc.cli import os_error_line
+
+    assert os_error_line(e.value) == f"{target}: no space left on the device"

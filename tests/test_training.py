@@ -132,13 +132,16 @@ def test_resume_after_kill9_reproduces_losses(data: Path, tmp_path: Path) -> Non
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    killed_at = ckpt.load(run / "last.pt")["progress"]["step"]
-    assert 1 <= killed_at < 5, killed_at
+    killed = ckpt.load(run / "last.pt")["progress"]
+    assert 1 <= killed["step"] < 5, killed
     coocc("train", "--out", str(run), "--resume", *args)
     assert losses(run) == expected  # exactly, every step
+    # The time spent before the kill counts: what a checkpoint records adds up over resumes.
+    assert ckpt.load(run / "last.pt")["progress"]["seconds"] > killed["seconds"] > 0
 
 
-def test_ctrl_c_saves_a_checkpoint(data: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("stop", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_ctrl_c_and_sigterm_save_a_checkpoint(data: Path, tmp_path: Path, stop: int) -> None:
     run = tmp_path / "run"
     proc = subprocess.Popen(
         [sys.executable, "-m", "coocc.cli", "train", "--out", str(run), "--data", str(data),
@@ -150,9 +153,9 @@ def test_ctrl_c_saves_a_checkpoint(data: Path, tmp_path: Path) -> None:
     deadline = time.monotonic() + 300
     while time.monotonic() < deadline and not ((run / "metrics.jsonl").is_file() and losses(run)):
         time.sleep(0.05)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(stop)
     _, err = proc.communicate(timeout=300)
-    assert proc.returncode != 0
+    assert proc.returncode == (128 + signal.SIGTERM if stop == signal.SIGTERM else 1), err
     assert "continue with --resume" in err
     step = ckpt.load(run / "last.pt")["progress"]["step"]
     assert step >= 1 and step == max(losses(run))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -14,7 +15,7 @@ import click
 from rich.console import Console
 from rich.progress import Progress
 
-from coocc.atomic import check_writable
+from coocc.atomic import check_writable, write_text_atomic
 from coocc.data.errors import error_line
 from coocc.experiments import TABLE_NAMES
 
@@ -28,15 +29,29 @@ def miscalib_options(what: str) -> Callable[[Callable[..., Any]], Callable[..., 
     """--miscalib-rot / --miscalib-trans: Gaussian calibration errors, in degrees and cm."""
 
     def apply(f: Callable[..., Any]) -> Callable[..., Any]:
-        for name, unit in (("--miscalib-trans", "cm"), ("--miscalib-rot", "degrees")):
+        # Bounds far beyond any calibration error (and NaN, which no range holds, refused).
+        for name, unit, top in (("--miscalib-trans", "cm", 1000.0),
+                                ("--miscalib-rot", "degrees", 90.0)):  # fmt: skip
             kind = "rotation" if unit == "degrees" else "translation"
             f = click.option(
-                name, type=click.FloatRange(0), default=0.0, show_default=True,
+                name, type=_FiniteRange(0.0, top), default=0.0, show_default=True,
                 help=f"Std ({unit}) of a {kind} error of {what}, per camera.",
             )(f)  # fmt: skip
         return f
 
     return apply
+
+
+class _FiniteRange(click.FloatRange):
+    """A float in [min, max]; NaN, which compares false with both ends, is refused too."""
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> Any:
+        out = super().convert(value, param, ctx)
+        if out != out:
+            self.fail(
+                f"{value!r} is not a number in the range {self._describe_range()}.", param, ctx
+            )
+        return out
 
 
 class _Group(click.Group):
@@ -366,6 +381,8 @@ def train(
     resolve_device(device)  # a device error before anything is read (each rank sets its own)
     check_writable(out, directory=True)
     cfg = load_config(config, overrides)
+    alone = int(os.environ.get("WORLD_SIZE", "1")) == 1  # torchrun's ranks stop together
+    previous = signal.signal(signal.SIGTERM, _terminated) if alone else None
     try:
         trainer = Trainer(
             cfg, data, out, resume=resume, device=device, train_split=train_split,
@@ -374,8 +391,21 @@ def train(
         results = trainer.fit()
         if trainer.info.is_main and results:
             console.print(results_table(results, class_names(cfg.grid.dataset), f"{out} (val)"))
+    except TerminatedError:
+        raise SystemExit(128 + signal.SIGTERM) from None  # saved; the trainer said how to resume
     finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
         teardown()
+
+
+class TerminatedError(KeyboardInterrupt):
+    """SIGTERM (a job scheduler, ``kill``), handled as Ctrl-C is: the trainer saves its
+    checkpoint and says how to resume."""
+
+
+def _terminated(signum: int, frame: object) -> None:
+    raise TerminatedError
 
 
 @main.command("eval")
@@ -490,8 +520,13 @@ def eval_cmd(
         )
     results["miscalibration"] = {"rot_deg": miscalib_rot, "trans_cm": miscalib_trans}
     if json_out is not None:
-        json_out.parent.mkdir(parents=True, exist_ok=True)
-        json_out.write_text(json.dumps(results, indent=2))
+        try:
+            text = json.dumps(results, indent=2, allow_nan=False)
+        except ValueError:
+            raise click.ClickException(
+                f"{json_out}: not written: the evaluation gave a non-finite score"
+            ) from None
+        write_text_atomic(json_out, text)
         console.print(f"wrote {json_out}")
 
 
@@ -596,7 +631,6 @@ def experiment(
         argv += [flag, value] if value != default else []
     command = shlex.join(argv)
     if table == "efficiency":
-        from coocc.atomic import write_text_atomic
         from coocc.experiments.efficiency import efficiency_markdown, run_efficiency
         from coocc.experiments.tables import EFFICIENCY_PRESETS
 

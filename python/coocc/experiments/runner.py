@@ -189,7 +189,7 @@ class TableRunner:
         """Every row × seed (seed-major: the first seed of every row before the second),
         then the trivial baseline; returns the records and the baseline's results."""
         self.x.runs.mkdir(parents=True, exist_ok=True)
-        lock = RunDirLock(self.x.runs)
+        lock = RunDirLock(self.x.runs, option="--runs")
         try:
             for path in self.reuse:
                 count = reuse_results(path, self.x)
@@ -318,7 +318,6 @@ class TableRunner:
         resume = (run_dir / "last.pt").is_file()
         if run_dir.exists() and not resume:
             shutil.rmtree(run_dir)  # killed before its first checkpoint: start again
-        t0 = time.perf_counter()
         trainer = Trainer(
             cfg, data, run_dir, resume=resume, device=self.x.device,
             train_split=self.x.train_split, val_split=None, console=self.console,
@@ -327,7 +326,7 @@ class TableRunner:
         trainer.fit()
         summary = {
             "steps": trainer.step,
-            "seconds": time.perf_counter() - t0,
+            "seconds": trainer.train_seconds,  # over every resume, not the last part only
             "resumed": resume,
             "loss_terms": loss_summary(run_dir),
             "data": str(data),

@@ -25,7 +25,7 @@ class RunDirLock:
     taken without waiting. The lock goes with the file descriptor, so a killed run never
     leaves it held; the file itself stays."""
 
-    def __init__(self, out: Path) -> None:
+    def __init__(self, out: Path, option: str = "--out") -> None:
         self.path = out / ".lock"
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
@@ -34,7 +34,7 @@ class RunDirLock:
             holder = _lock_holder(fd)
             os.close(fd)
             raise RunDirInUseError(
-                f"{out} is in use by {holder}; wait for that run to end or pass another --out"
+                f"{out} is in use by {holder}; wait for that run to end or pass another {option}"
             ) from None
         except BaseException:
             os.close(fd)

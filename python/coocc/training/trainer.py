@@ -179,6 +179,8 @@ class Trainer:
         self._build_optimisation()
         self._build_loader()
         self.epoch, self.batch_in_epoch, self.step, self.best = 0, 0, 0, -math.inf
+        self._seconds_before: float = 0.0
+        self._fit_started: float | None = None
         if resume:
             self._restore(ckpt.load(self.out / "last.pt"))
         # RNG state as of the last optimiser step: what a checkpoint taken later (Ctrl-C in
@@ -376,6 +378,7 @@ class Trainer:
         p = state["progress"]
         self.epoch, self.batch_in_epoch = int(p["epoch"]), int(p["batch"])
         self.step, self.best = int(p["step"]), float(p["best"])
+        self._seconds_before = float(p.get("seconds", 0.0))  # absent before it was recorded
 
     def _state(self) -> dict[str, Any]:
         return {
@@ -389,6 +392,7 @@ class Trainer:
                 "batch": self.batch_in_epoch,
                 "step": self.step,
                 "best": self.best,
+                "seconds": self.train_seconds,
             },
             "config": dump_config(self.cfg),
         }
@@ -408,6 +412,13 @@ class Trainer:
         total = self.cfg.optim.epochs * self.steps_per_epoch
         return min(total, self.cfg.train.max_steps) if self.cfg.train.max_steps else total
 
+    @property
+    def train_seconds(self) -> float:
+        """Seconds spent training this run so far, over every resume (the work of a killed
+        run after its last checkpoint is lost with it and not counted)."""
+        running = 0.0 if self._fit_started is None else time.perf_counter() - self._fit_started
+        return self._seconds_before + running
+
     def fit(self) -> dict[str, Any]:
         """Trains to the end (or ``train.max_steps`` / ``train.time_limit_s``) and returns the
         last evaluation; the run directory is released when it returns or raises."""
@@ -418,6 +429,7 @@ class Trainer:
 
     def _fit(self) -> dict[str, Any]:
         started = time.perf_counter()
+        self._fit_started = started
         results: dict[str, Any] = {}
         progress = Progress(
             TextColumn("[bold]train[/] epoch {task.fields[epoch]}"),
