@@ -262,6 +262,12 @@ def data() -> None:
     help="Required with --from-infos-pickle: you mean to read a pickle (it is read by a "
     "restricted unpickler: plain containers and numpy arrays only).",
 )
+@click.option(
+    "--gt-optional",
+    is_flag=True,
+    help="A split without GT (nuScenes' test split): a sample whose GT file is missing "
+    "gets none (predict and viz read it; train and eval name it).",
+)
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True)
 def nuscenes_index(
     dataroot: Path | None,
@@ -273,6 +279,7 @@ def nuscenes_index(
     sweeps: int,
     from_infos_pickle: Path | None,
     allow_pickle: bool,
+    gt_optional: bool,
     out: Path,
 ) -> None:
     """Build coocc's JSON sample index (versioned, safe) for a nuScenes-layout dataset."""
@@ -293,7 +300,7 @@ def nuscenes_index(
             )
         index = index_from_infos(
             from_infos_pickle, dataroot, gt_layout=gt_layout, occ_root=occ_root, split=split,
-            index_dir=out.parent, allow_pickle=True,
+            index_dir=out.parent, allow_pickle=True, require_gt=not gt_optional,
         )  # fmt: skip
     else:
         if dataroot is None:
@@ -316,6 +323,7 @@ def nuscenes_index(
             scenes=scenes,
             split=split,
             sweeps=sweeps,
+            require_gt=not gt_optional,
         )
     save_index(out, index)
     console.print(f"wrote {len(index.samples)} samples to {out}")

@@ -12,6 +12,7 @@ The field's ``.pkl`` info files are imported by :mod:`coocc.data.infos`.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Iterable
 from pathlib import Path
@@ -179,8 +180,11 @@ def build_index(
     scenes: Iterable[str] | None = None,
     split: str = "all",
     sweeps: int = 10,
+    require_gt: bool = True,
 ) -> SampleIndex:
-    """The index of every key frame of ``scenes`` (scene names; None = all)."""
+    """The index of every key frame of ``scenes`` (scene names; None = all). With
+    ``require_gt=False`` (a split without GT) a sample whose GT file is not under
+    ``dataroot`` has none."""
     if gt_layout not in GT_LAYOUTS:
         raise ValueError(f"argument 'gt_layout': choose one of {GT_LAYOUTS}, got {gt_layout!r}")
     t = Tables(dataroot, version)
@@ -193,7 +197,10 @@ def build_index(
         referenced_by = f"scene {scene['token']!r}.first_sample_token"
         while token:
             sample = t.get("sample", token, referenced_by=referenced_by)
-            infos.append(_sample_info(t, scene, sample, gt_layout, occ_root, sweeps))
+            info = _sample_info(t, scene, sample, gt_layout, occ_root, sweeps)
+            if not require_gt and info.occ_path and not (t.dataroot / info.occ_path).is_file():
+                info = dataclasses.replace(info, occ_path=None)
+            infos.append(info)
             token = t.field("sample", sample, "next")
             referenced_by = f"sample {sample['token']!r}.next"
     if wanted is not None:
