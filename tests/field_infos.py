@@ -178,7 +178,9 @@ def mmdet3d_1x(root: Path, version: str, *, with_lidar2sensor: bool) -> dict[str
                 "img_path": Path(c["data_path"]).name, "cam2img": c["cam_intrinsic"].tolist(),
                 "sample_data_token": c["sample_data_token"], "timestamp": c["timestamp"] / 1e6,
                 "cam2ego": _matrix(c["sensor2ego_rotation"], c["sensor2ego_translation"]),
-                "lidar2cam": _lidar2sensor(c["sensor2lidar_rotation"], c["sensor2lidar_translation"]),
+                "lidar2cam": _lidar2sensor(
+                    c["sensor2lidar_rotation"], c["sensor2lidar_translation"]
+                ),
             }  # fmt: skip
         data_list.append(new)
     metainfo = {"categories": {"car": 0}, "dataset": "nuscenes", "version": version,
