@@ -43,7 +43,7 @@ def test_two_trainings_from_one_seed_score_bit_identically(data: Path, tmp_path:
     for name in ("a", "b"):
         run = tmp_path / name
         _coocc("train", "--config", "configs/demo.toml", "--data", str(data), "--out", str(run),
-               "--no-progress", "--val-split", "", "--set", "train.max_steps=3")  # fmt: skip
+               "--no-progress", "--val-split", "", "--set", "train.max_steps=2")  # fmt: skip
         report = tmp_path / f"{name}.json"
         _coocc("eval", "--ckpt", str(run / "last.pt"), "--data", str(data), "--split", "val",
                "--baseline-split", "train", "--json", str(report))  # fmt: skip

@@ -174,6 +174,7 @@ def _one_step(data: Path, out: Path, *overrides: str) -> tuple[dict, dict, float
     return before, after, record["loss"]
 
 
+@pytest.mark.slow  # the accumulation plan itself is tested in make test
 def test_accumulated_step_equals_the_whole_batch_step(
     data: Path, tmp_path: Path, float64: None
 ) -> None:

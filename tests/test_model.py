@@ -27,9 +27,10 @@ def batch(tmp_path_factory):
     [],
     ["lidar.enabled=false"],
     ["camera.enabled=false"],
-    ["fusion.kind=concat"],
-    ["fusion.kind=weighted"],
-    ["fusion.two_way=true", "render.lambda_opacity=0.1"],
+    # the other fusions train in make test-slow (their modules are tested in test_fusion)
+    pytest.param(["fusion.kind=concat"], marks=pytest.mark.slow),
+    pytest.param(["fusion.kind=weighted"], marks=pytest.mark.slow),
+    pytest.param(["fusion.two_way=true", "render.lambda_opacity=0.1"], marks=pytest.mark.slow),
 ])  # fmt: skip
 def test_tiny_model_trains_every_parameter(batch, overrides):
     torch.manual_seed(0)

@@ -3,6 +3,7 @@ them back exactly."""
 
 import json
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -149,3 +150,18 @@ def test_synthetic_ground_truth_can_keep_surfaces_only():
         for step in (-1, 1):
             touches |= np.roll(free, step, axis=axis)
     assert touches[solid].all()
+
+
+def test_the_writers_take_one_sample_at_a_time(tmp_path: Path) -> None:
+    """``coocc synth`` hands the writers a generator: each sample is written before the
+    next is made, so memory does not grow with --samples."""
+    cfg = preset("nusc-tiny", sweeps=1)
+
+    def made():
+        for seed in (5, 6, 7):
+            if seed > 5:  # the previous sample is on disk before this one exists
+                assert (tmp_path / f"samples/LIDAR_TOP/synth{seed - 1:08d}.pcd.bin").is_file()
+            yield make_sample(seed, cfg)
+
+    index = write_nuscenes(tmp_path, made())
+    assert len(load_index(index).samples) == 3

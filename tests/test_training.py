@@ -110,6 +110,7 @@ def test_cli_train_eval_predict_viz(data: Path, tmp_path: Path) -> None:
     assert (pics / "synth00000090.png").stat().st_size > 10_000
 
 
+@pytest.mark.slow  # resume is also exercised in make test (test_checkpoint_integrity)
 def test_resume_after_kill9_reproduces_losses(data: Path, tmp_path: Path) -> None:
     args = ["--data", str(data), "--no-progress", "--val-split", "",
             *sets("train.max_steps=5", "train.checkpoint_every=1", "optim.batch_size=2",
@@ -223,6 +224,7 @@ torch.save(t.model.state_dict(), f"{sys.argv[2]}/rank{t.info.rank}.pt")
 """
 
 
+@pytest.mark.slow  # the reductions and the global batch plan are tested in make test
 def test_ddp_two_gloo_ranks_match_one_process(data: Path, tmp_path: Path) -> None:
     script = tmp_path / "ddp_train.py"
     script.write_text(DDP_SCRIPT)

@@ -15,6 +15,12 @@ from coocc.synth.scene import SceneGrid, generate_scene_and_markings
 from coocc.synth.sensors import Camera, CameraImage, Lidar, Sweep, render, scan
 from coocc.synth.visibility import visibility_masks
 
+GENERATOR_VERSION = 1
+"""The version of what the generator writes: bump it whenever the bytes ``coocc synth``
+writes for a seed change. The README's demo table names the version it was measured on
+(``tests/test_readme.py`` compares the two), so a generator change flags the numbers that
+must be measured again."""
+
 
 @dataclass(frozen=True)
 class TargetGrid:
