@@ -30,7 +30,6 @@ import _compat_pickle
 import pickle
 import re
 import struct
-import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, ClassVar
@@ -568,8 +567,6 @@ def load_restricted(path: Path) -> Any:
 
 
 def _first_line(e: BaseException) -> str:
+    """The first line of ``e``'s message, unprintable characters escaped, cut short."""
     text = str(e).splitlines()[0] if str(e) else ""
-    return shown_text(text, 120)[1:-1] if text else ""
-
-
-assert sys.version_info >= (3, 11)
+    return ascii(text[:120])[1:-1]
