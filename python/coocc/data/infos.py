@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from coocc.data.errors import DataFormatError
+from coocc.data.errors import DataFormatError, describe
 from coocc.data.formats.nuscenes_index import (
     GT_LAYOUTS,
     CameraInfo,
@@ -45,7 +45,7 @@ from coocc.data.formats.nuscenes_index import (
     SampleInfo,
     SweepInfo,
     is_safe_name,
-    rigid,
+    rigid_problem,
 )
 from coocc.data.images import image_size
 from coocc.data.nuscenes_tables import quaternion_matrix
@@ -67,16 +67,6 @@ class _EntryError(ValueError):
         self.where = where
 
 
-def _what(value: Any) -> str:
-    """A value named for a message: its type, and its length where it has one."""
-    kind = type(value).__name__
-    if isinstance(value, (str, bytes, bytearray, list, tuple, dict)):
-        return f"a {kind} of length {len(value)}"
-    if isinstance(value, np.ndarray):
-        return f"a {value.dtype.str} array of shape {value.shape}"
-    return f"a {kind}"
-
-
 def load_infos(path: str | Path) -> Any:
     """The plain data in an info pickle, read by the restricted unpickler."""
     p = Path(path)
@@ -90,7 +80,7 @@ def load_infos(path: str | Path) -> Any:
 
 def _get(record: Any, key: str, where: str) -> Any:
     if not isinstance(record, dict):
-        raise _EntryError(where, f"expected a dict, got {_what(record)}")
+        raise _EntryError(where, f"expected a dict, got {describe(record)}")
     if key not in record:
         raise _EntryError(f"{where}.{key}" if where else key, "missing")
     return record[key]
@@ -98,14 +88,14 @@ def _get(record: Any, key: str, where: str) -> Any:
 
 def _text(value: Any, where: str) -> str:
     if not isinstance(value, str) or not value:  # np.str_ is a str
-        raise _EntryError(where, f"expected non-empty text, got {_what(value)}")
+        raise _EntryError(where, f"expected non-empty text, got {describe(value)}")
     return str(value)
 
 
 def _path_text(value: Any, where: str) -> str:
     text = _text(value, where)
     if len(text) > _MAX_PATH or any(c in text for c in "\0\n\r"):
-        raise _EntryError(where, f"not a usable path ({_what(value)}, or control characters)")
+        raise _EntryError(where, f"not a usable path ({describe(value)}, or control characters)")
     return text
 
 
@@ -113,7 +103,7 @@ def _number(value: Any, where: str) -> float:
     if isinstance(value, (bool, np.bool_)) or not isinstance(
         value, (int, float, np.integer, np.floating)
     ):
-        raise _EntryError(where, f"expected a number, got {_what(value)}")
+        raise _EntryError(where, f"expected a number, got {describe(value)}")
     try:
         out = float(value)
     except OverflowError:
@@ -147,9 +137,9 @@ def _array(value: Any, shape: tuple[int, ...], where: str) -> np.ndarray:
                 where, f"expected a {shape} array of numbers, got a ragged list"
             ) from None
     else:
-        raise _EntryError(where, f"expected a {shape} array of numbers, got {_what(value)}")
+        raise _EntryError(where, f"expected a {shape} array of numbers, got {describe(value)}")
     if raw.dtype.kind not in "iuf" or raw.shape != shape:
-        raise _EntryError(where, f"expected a {shape} array of numbers, got {_what(raw)}")
+        raise _EntryError(where, f"expected a {shape} array of numbers, got {describe(raw)}")
     out = raw.astype(np.float64)
     if not np.isfinite(out).all():
         raise _EntryError(where, "holds a value that is not finite")
@@ -157,11 +147,13 @@ def _array(value: Any, shape: tuple[int, ...], where: str) -> np.ndarray:
 
 
 def _rigid(value: Any, where: str) -> np.ndarray:
+    """A rigid 4×4 (the index's rule, :func:`rigid_problem`), bottom row snapped."""
     m = _array(value, (4, 4), where)
-    try:
-        return np.asarray(rigid(Path("."), where, m.tolist()))
-    except DataFormatError as e:
-        raise _EntryError(where, str(e).split(": ", 2)[-1]) from None
+    problem = rigid_problem(m)
+    if problem is not None:
+        raise _EntryError(f"{where}{problem[0]}", problem[1])
+    m[3] = (0.0, 0.0, 0.0, 1.0)
+    return m
 
 
 def _rigid_from(record: Any, name: str, where: str) -> np.ndarray:
@@ -187,7 +179,7 @@ def _quaternion_pose(record: dict[str, Any], name: str, where: str) -> np.ndarra
 
 def _camera_name(name: Any, where: str) -> str:
     if not isinstance(name, str) or not is_safe_name(name):
-        raise _EntryError(where, f"a camera name must be a plain folder name, got {_what(name)}")
+        raise _EntryError(where, f"a camera name must be a plain folder name, got {describe(name)}")
     return str(name)
 
 
@@ -314,13 +306,13 @@ def _old_info(r: dict[str, Any], paths: _Paths, occ: _Occ) -> SampleInfo:
 
 def _list(value: Any, where: str) -> list[Any]:
     if not isinstance(value, list):
-        raise _EntryError(where, f"expected a list, got {_what(value)}")
+        raise _EntryError(where, f"expected a list, got {describe(value)}")
     return value
 
 
 def _dict(value: Any, where: str) -> dict[Any, Any]:
     if not isinstance(value, dict):
-        raise _EntryError(where, f"expected a dict, got {_what(value)}")
+        raise _EntryError(where, f"expected a dict, got {describe(value)}")
     return value
 
 
@@ -410,15 +402,17 @@ def _rows(p: Path, doc: Any) -> tuple[list[Any], Callable[..., SampleInfo], str]
         rows, convert, what = doc, _old_info, "infos"
     else:
         if isinstance(doc, dict):
-            names = [shown_text(k, 20) if isinstance(k, str) else _what(k) for k in list(doc)[:5]]
+            names = [
+                shown_text(k, 20) if isinstance(k, str) else describe(k) for k in list(doc)[:5]
+            ]
             found = f"a dict with keys {', '.join(names)}{', ...' if len(doc) > 5 else ''}"
         else:
-            found = _what(doc)
+            found = describe(doc)
         raise DataFormatError(
             p, "infos", f"neither 'data_list' (mmdet3d >= 1.x) nor 'infos': {found}"
         )
     if not isinstance(rows, list):
-        raise DataFormatError(p, what, f"expected a list, got {_what(rows)}")
+        raise DataFormatError(p, what, f"expected a list, got {describe(rows)}")
     return rows, convert, what
 
 

@@ -10,6 +10,8 @@ import math
 from pathlib import Path
 from typing import Any
 
+from coocc.data.errors import describe
+
 # A committed table is a few MB; /dev/zero or a stray dump is refused by its size.
 MAX_RESULTS_BYTES = 256 << 20
 _SCORE_FIELDS = ("miou", "geometry_iou")
@@ -20,33 +22,27 @@ class _FieldError(ValueError):
         super().__init__(f"{where}: {problem}")
 
 
-def _what(value: Any) -> str:
-    if isinstance(value, (str, list, dict)):
-        return f"a {type(value).__name__} of length {len(value)}"
-    return "null" if value is None else f"a {type(value).__name__}"
-
-
 def _dict(value: Any, where: str) -> dict[str, Any]:
     if not isinstance(value, dict):
-        raise _FieldError(where, f"expected an object, got {_what(value)}")
+        raise _FieldError(where, f"expected an object, got {describe(value)}")
     return value
 
 
 def _text(value: Any, where: str) -> str:
     if not isinstance(value, str):
-        raise _FieldError(where, f"expected a string, got {_what(value)}")
+        raise _FieldError(where, f"expected a string, got {describe(value)}")
     return value
 
 
 def _whole(value: Any, where: str) -> int:
     if not isinstance(value, int) or isinstance(value, bool) or value < 0:
-        raise _FieldError(where, f"expected a whole number >= 0, got {_what(value)}")
+        raise _FieldError(where, f"expected a whole number >= 0, got {describe(value)}")
     return value
 
 
 def _finite(value: Any, where: str, low: float = -math.inf, high: float = math.inf) -> float:
     if not isinstance(value, (int, float)) or isinstance(value, bool):
-        raise _FieldError(where, f"expected a number, got {_what(value)}")
+        raise _FieldError(where, f"expected a number, got {describe(value)}")
     x = float(value)
     if not (math.isfinite(x) and low <= x <= high):
         raise _FieldError(where, f"{x!r} is not a finite number in [{low:g}, {high:g}]")
@@ -139,7 +135,7 @@ def load_results(path: Path) -> dict[str, Any]:
         results = _dict(doc, "results")
         runs = results.get("runs")
         if not isinstance(runs, list):
-            raise _FieldError("runs", f"expected a list, got {_what(runs)}")
+            raise _FieldError("runs", f"expected a list, got {describe(runs)}")
         _text(results.get("data", ""), "data")
         _text(results.get("val_split", ""), "val_split")
         for i, run in enumerate(runs):

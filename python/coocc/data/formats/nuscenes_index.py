@@ -201,27 +201,31 @@ def _numbers(path: Path, where: str, value: Any, shape: tuple[int, int]) -> np.n
     return out
 
 
-def rigid(path: Path, where: str, value: Any) -> list[list[float]]:
-    """A 4x4 rigid transform: finite, rotation block orthonormal with det +1, bottom row
-    (0, 0, 0, 1)."""
-    m = _numbers(path, where, value, (4, 4))
+def rigid_problem(m: np.ndarray) -> tuple[str, str] | None:
+    """What keeps the finite 4×4 ``m`` from being a rigid transform (rotation block
+    orthonormal with det +1, bottom row (0, 0, 0, 1)): the sub-field (``"[3]"`` or ``""``)
+    and the problem, or None when it is one."""
     bottom = m[3]
     if np.abs(bottom - (0.0, 0.0, 0.0, 1.0)).max() > _ROW_TOL:
-        raise DataFormatError(
-            path, f"{where}[3]", f"the bottom row must be [0, 0, 0, 1], got {bottom.tolist()}"
-        )
-    m[3] = (0.0, 0.0, 0.0, 1.0)
+        return "[3]", f"the bottom row must be [0, 0, 0, 1], got {bottom.tolist()}"
     r = m[:3, :3]
     error = float(np.abs(r.T @ r - np.eye(3)).max())
     if error > _ROTATION_TOL or np.linalg.det(r) < 0:
         problem = (
             f"max |R^T R - I| = {error:.3g}" if error > _ROTATION_TOL else "det(R) < 0, a mirror"
         )
-        raise DataFormatError(
-            path,
-            where,
-            f"the upper-left 3x3 is not a rotation ({problem}); the transform must be rigid",
-        )
+        return "", f"the upper-left 3x3 is not a rotation ({problem}); the transform must be rigid"
+    return None
+
+
+def _rigid(path: Path, where: str, value: Any) -> list[list[float]]:
+    """A 4x4 rigid transform (:func:`rigid_problem`), its bottom row snapped to
+    (0, 0, 0, 1) (the ray kernels want it exact)."""
+    m = _numbers(path, where, value, (4, 4))
+    problem = rigid_problem(m)
+    if problem is not None:
+        raise DataFormatError(path, f"{where}{problem[0]}", problem[1])
+    m[3] = (0.0, 0.0, 0.0, 1.0)
     out: list[list[float]] = m.tolist()
     return out
 
@@ -303,7 +307,7 @@ def _camera(path: Path, where: str, value: Any) -> CameraInfo:
     return CameraInfo(
         _relative(path, f"{where}.path", _get(path, where, c, "path")),
         _intrinsics(path, f"{where}.intrinsics", _get(path, where, c, "intrinsics"), image_size),
-        rigid(path, f"{where}.cam_to_lidar", _get(path, where, c, "cam_to_lidar")),
+        _rigid(path, f"{where}.cam_to_lidar", _get(path, where, c, "cam_to_lidar")),
         image_size,
     )
 
@@ -317,7 +321,7 @@ def _sweep(path: Path, where: str, value: Any) -> SweepInfo:
         )
     return SweepInfo(
         _relative(path, f"{where}.path", _get(path, where, w, "path")),
-        rigid(path, f"{where}.sweep_to_lidar", _get(path, where, w, "sweep_to_lidar")),
+        _rigid(path, f"{where}.sweep_to_lidar", _get(path, where, w, "sweep_to_lidar")),
         time,
     )
 
@@ -348,7 +352,7 @@ def _sample(path: Path, where: str, s: dict[str, Any]) -> SampleInfo:
 
 
 def _pose(path: Path, where: str, value: Any) -> list[list[float]] | None:
-    return None if value is None else rigid(path, where, value)
+    return None if value is None else _rigid(path, where, value)
 
 
 def _non_finite(name: str) -> _NonFinite:
