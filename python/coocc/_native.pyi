@@ -30,6 +30,7 @@ __all__ = [
     "num_threads",
     "ray_samples",
     "raycast",
+    "raycast_traversed",
     "sparse_kernel_map",
     "voxelize",
 ]
@@ -155,6 +156,14 @@ def raycast(
     directions: npt.NDArray[np.float32],
     max_distance: float = ...,
 ) -> RaycastResult: ...
+def raycast_traversed(
+    labels: npt.NDArray[np.uint8],
+    grid_origin: Sequence[float],
+    voxel_size: Sequence[float],
+    origins: npt.NDArray[np.float32],
+    directions: npt.NDArray[np.float32],
+    max_distance: float = ...,
+) -> npt.NDArray[np.uint8]: ...
 
 @final
 class KernelMapResult:

@@ -123,10 +123,11 @@ def entry() -> None:
 @main.command()
 @click.option(
     "--preset",
-    type=click.Choice(["nusc-tiny", "occ3d-tiny", "kitti"]),
+    type=click.Choice(["nusc-tiny", "occ3d-tiny", "kitti", "nusc-sim"]),
     default="nusc-tiny",
     show_default=True,
-    help="Sensor rig, grids and output layout (occ3d-tiny: Occ3D-nuScenes GT with masks).",
+    help="Sensor rig, grids and output layout (occ3d-tiny: Occ3D-nuScenes GT with masks; "
+    "nusc-sim: the test bed, with per-point panoptic labels, per-pixel classes and masks).",
 )
 @click.option(
     "--out",
@@ -163,9 +164,8 @@ def synth(
     ignore_interior: bool,
 ) -> None:
     """Generate a synthetic multi-sensor dataset in the nuScenes or SemanticKITTI layout."""
-    from coocc.synth.presets import LAYOUTS
+    from coocc.synth.presets import LAYOUTS, generate
     from coocc.synth.presets import preset as make_preset
-    from coocc.synth.sample import make_sample
 
     overrides: dict[str, object] = {
         "miscalib_rot_deg": miscalib_rot,
@@ -182,7 +182,7 @@ def synth(
 
         def made() -> Iterator[SynthSample]:  # one at a time: each is written, then freed
             for i in range(samples):
-                yield make_sample(seed + i, cfg)
+                yield generate(seed + i, cfg)
                 progress.advance(task)
 
         where = _write_synth(LAYOUTS[preset], out, made(), split)

@@ -7,7 +7,7 @@ same semantics for CUDA tensors (``engine="torch"`` forces the twin anywhere).
 - :func:`ray_samples` — pixel-centre ray samples for volume rendering, and
   :func:`sample_volume`, the trilinear lookup of a (B, C, X, Y, Z) volume at them.
 - :func:`raycast` — first solid voxel along rays through a label volume (DDA), for
-  the synthetic sensors.
+  the synthetic sensors; :func:`traversed`, the voxels rays observe (numpy only).
 - :func:`argsort_descending` — row-wise descending argsort (radix).
 - :func:`lovasz_weights` — the Lovasz-softmax loss's per-element weights (its gradient).
 - :func:`kernel_map` — the rulebook of a sparse 3D convolution (:mod:`coocc.sparse`).
@@ -24,7 +24,7 @@ from coocc.ops._arrays import InvalidArgumentError, RequestTooLargeError
 from coocc.ops.knn import Neighbours, knn_radius
 from coocc.ops.lovasz import lovasz_weights
 from coocc.ops.pool import PoolPlan, frustum_pool, frustum_pool_plan
-from coocc.ops.raycast import RayHits, raycast
+from coocc.ops.raycast import RayHits, raycast, traversed
 from coocc.ops.rays import RaySamples, ray_samples, sample_volume
 from coocc.ops.sort import argsort_descending
 from coocc.ops.sparse_map import KernelMap, kernel_map
@@ -50,5 +50,6 @@ __all__ = [
     "ray_samples",
     "raycast",
     "sample_volume",
+    "traversed",
     "voxelize",
 ]

@@ -184,3 +184,36 @@ def _raycast_torch(
             t_exit[keep],
         )
     return RayHits(distance=out_t, label=out_label, voxel=out_voxel, face=out_face)
+
+
+def traversed(
+    labels: np.ndarray,
+    origins: np.ndarray,
+    directions: np.ndarray,
+    *,
+    voxel_size: Sequence[float] | float,
+    pc_range: Sequence[float],
+    max_distance: float = math.inf,
+) -> np.ndarray:
+    """Which voxels rays observe (Occ3D's ray-traversal visibility): (X, Y, Z) bool, True
+    for every voxel some ray passes through from its origin up to and including the first
+    solid voxel it enters, within ``max_distance`` metres. Arguments as :func:`raycast`;
+    numpy only (the synthetic generator's tool: it runs where the data is written)."""
+    vs = arr.check_floats("voxel_size", voxel_size, 3)
+    shape = grid_shape(vs, pc_range)
+    rng = arr.check_range("pc_range", pc_range)
+    if not all(isinstance(a, np.ndarray) for a in (labels, origins, directions)):
+        raise TypeError("arguments 'labels', 'origins', 'directions': expected numpy arrays")
+    lab = arr.check_array("labels", labels, np.uint8, shape)
+    o = arr.check_array("origins", origins, np.float32, (None, 3), finite=True)
+    d = arr.check_array("directions", directions, np.float32, (o.shape[0], 3), finite=True)
+    if isinstance(max_distance, bool) or not isinstance(max_distance, int | float):
+        raise TypeError("argument 'max_distance': expected a number")
+    if not max_distance > 0:
+        raise arr.InvalidArgumentError(f"argument 'max_distance': must be > 0, got {max_distance}")
+    seen = _native.raycast_traversed(
+        np.asarray(lab), (rng[0], rng[1], rng[2]), vs, np.asarray(o), np.asarray(d),
+        float(max_distance),
+    )  # fmt: skip
+    out: np.ndarray = seen.astype(bool)
+    return out

@@ -3,14 +3,17 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 
 import numpy as np
 
 from coocc.data.formats import occ3d
 from coocc.data.formats import semantickitti as kitti
-from coocc.synth.sample import SynthConfig, TargetGrid
+from coocc.synth.sample import SynthConfig, SynthSample, TargetGrid, make_sample
 from coocc.synth.scene import SceneGrid
-from coocc.synth.sensors import Lidar, kitti_camera, nuscenes_rig
+from coocc.synth.sensors import Lidar, kitti_camera, nuscenes_mounted_rig, nuscenes_rig
+from coocc.synth.sim_sample import SimConfig, make_sim_sample
+from coocc.synth.sim_sensors import PhysicalLidar
 
 NUSC_RANGE = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)
 OCC3D_LIDAR_IN_EGO = (0.8, 0.0, 1.8)
@@ -59,14 +62,41 @@ def kitti_like() -> SynthConfig:
     )
 
 
-PRESETS = {"nusc-tiny": nusc_tiny, "occ3d-tiny": occ3d_tiny, "kitti": kitti_like}
-LAYOUTS = {"nusc-tiny": "surroundocc", "occ3d-tiny": "occ3d", "kitti": "kitti"}
-"""The GT layout each preset writes (the first two in the nuScenes layout)."""
+def nusc_sim() -> SimConfig:
+    """The test bed (docs/design.md §10): nuScenes' layout, six cameras at 400×225 where
+    nuScenes mounts them, a physical 32-beam LiDAR on the roof, 3 sweeps, a 0.25 m world,
+    SurroundOcc-style surface GT (0.5 m) scored where the sensors look, and Occ3D-style
+    visibility masks."""
+    return SimConfig(
+        scene=SceneGrid(NUSC_RANGE, 0.25, -1.8),
+        target=TargetGrid(NUSC_RANGE, 0.5),
+        cameras=nuscenes_mounted_rig(0.25),
+        lidar=PhysicalLidar(),
+        sweeps=3,
+    )
 
 
-def preset(name: str, **overrides: object) -> SynthConfig:
+PRESETS: dict[str, Callable[[], SynthConfig | SimConfig]] = {
+    "nusc-tiny": nusc_tiny, "occ3d-tiny": occ3d_tiny, "kitti": kitti_like, "nusc-sim": nusc_sim,
+}  # fmt: skip
+LAYOUTS = {
+    "nusc-tiny": "surroundocc", "occ3d-tiny": "occ3d", "kitti": "kitti",
+    "nusc-sim": "surroundocc",
+}  # fmt: skip
+"""The GT layout each preset writes (all but kitti in the nuScenes layout)."""
+
+
+def generate(seed: int, cfg: SynthConfig | SimConfig) -> SynthSample:
+    """One sample of a preset's config."""
+    if isinstance(cfg, SimConfig):
+        return make_sim_sample(seed, cfg)
+    return make_sample(seed, cfg)
+
+
+def preset(name: str, **overrides: object) -> SynthConfig | SimConfig:
     if name not in PRESETS:
         raise ValueError(
             f"argument 'preset': unknown preset {name!r}; choose from {sorted(PRESETS)}"
         )
-    return dataclasses.replace(PRESETS[name](), **overrides)  # type: ignore[arg-type]
+    base: SynthConfig | SimConfig = PRESETS[name]()
+    return dataclasses.replace(base, **overrides)  # type: ignore[arg-type]

@@ -66,12 +66,14 @@ class SceneGrid:
         return grid_shape([self.voxel_size] * 3, self.pc_range)
 
 
-class _Canvas:
+class Canvas:
     """The volume with helpers that draw in metric coordinates."""
 
-    def __init__(self, grid: SceneGrid) -> None:
+    def __init__(self, grid: SceneGrid, with_instances: bool = False) -> None:
         self.grid = grid
         self.labels = np.zeros(grid.shape, dtype=np.uint8)
+        # Which object each solid voxel belongs to (0: none), when the caller tracks them.
+        self.instance = np.zeros(grid.shape, dtype=np.uint16) if with_instances else None
         vs = grid.voxel_size
         lo = np.array(grid.pc_range[:3])
         self.lo, self.vs = lo, vs
@@ -100,14 +102,19 @@ class _Canvas:
         inside = (np.abs(u) <= length / 2) & (np.abs(v) <= width / 2)
         return slice(ix[0], ix[-1] + 1), slice(iy[0], iy[-1] + 1), inside
 
-    def box(self, cx: float, cy: float, yaw: float, size: Size, z0: float, label: int) -> None:
+    def box(
+        self, cx: float, cy: float, yaw: float, size: Size, z0: float, label: int, instance: int = 0
+    ) -> None:
         """An upright box of (length, width, height) centred at (cx, cy), base at z0."""
         length, width, height = size
         fp = self.footprint(cx, cy, yaw, length, width)
         if fp is None:
             return
         sx, sy, inside = fp
-        self.labels[sx, sy, self.z_slice(z0, z0 + height)][inside] = label
+        sz = self.z_slice(z0, z0 + height)
+        self.labels[sx, sy, sz][inside] = label
+        if self.instance is not None:
+            self.instance[sx, sy, sz][inside] = instance
 
     def is_free(
         self, cx: float, cy: float, yaw: float, size: Size, z0: float, margin: float
@@ -120,7 +127,9 @@ class _Canvas:
         sx, sy, inside = fp
         return not bool(self.labels[sx, sy, self.z_slice(z0, z0 + height)][inside].any())
 
-    def ellipsoid(self, cx: float, cy: float, cz: float, radii: Size, label: int) -> None:
+    def ellipsoid(
+        self, cx: float, cy: float, cz: float, radii: Size, label: int, instance: int = 0
+    ) -> None:
         rx, ry, rz = radii
         ix = np.nonzero(np.abs(self.xc - cx) <= rx)[0]
         iy = np.nonzero(np.abs(self.yc - cy) <= ry)[0]
@@ -132,8 +141,10 @@ class _Canvas:
             + ((self.yc[iy] - cy) / ry)[None, :, None] ** 2
             + ((self.zc[iz] - cz) / rz)[None, None, :] ** 2
         )
-        sub = self.labels[ix[0] : ix[-1] + 1, iy[0] : iy[-1] + 1, iz[0] : iz[-1] + 1]
-        sub[d <= 1.0] = label
+        window = (slice(ix[0], ix[-1] + 1), slice(iy[0], iy[-1] + 1), slice(iz[0], iz[-1] + 1))
+        self.labels[window][d <= 1.0] = label
+        if self.instance is not None:
+            self.instance[window][d <= 1.0] = instance
 
 
 def generate_scene(seed: int, grid: SceneGrid | None = None) -> np.ndarray:
@@ -142,7 +153,7 @@ def generate_scene(seed: int, grid: SceneGrid | None = None) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class _RoadLayout:
+class RoadLayout:
     """The road network in a frame rotated by ``yaw``: u along the main road, v across it."""
 
     yaw: float
@@ -173,7 +184,7 @@ def _clear_of_ego(px: float, py: float, margin: float) -> bool:
     return bool(np.hypot(px, py) > margin)
 
 
-def _draw_road_layout(rng: np.random.Generator) -> _RoadLayout:
+def _draw_road_layout(rng: np.random.Generator) -> RoadLayout:
     """Draws the road network: its heading, road and sidewalk widths, and (usually) a crossing."""
     yaw = rng.uniform(-np.pi, np.pi)
     road_width = rng.uniform(7.0, 12.0)
@@ -181,10 +192,10 @@ def _draw_road_layout(rng: np.random.Generator) -> _RoadLayout:
     has_crossing = rng.random() < 0.8
     crossing_at = rng.uniform(-25.0, 25.0)
     crossing_width = rng.uniform(6.0, 10.0)
-    return _RoadLayout(yaw, road_width, walk_width, has_crossing, crossing_at, crossing_width)
+    return RoadLayout(yaw, road_width, walk_width, has_crossing, crossing_at, crossing_width)
 
 
-def _road_masks(layout: _RoadLayout, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def road_masks(layout: RoadLayout, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The (X, Y) masks of the roads (main road, crossing, junction) and of their sidewalks."""
     roads = np.abs(v) <= layout.road_width / 2
     sidewalks = (np.abs(v) <= layout.sidewalk_edge) & ~roads
@@ -200,7 +211,7 @@ def _road_masks(layout: _RoadLayout, u: np.ndarray, v: np.ndarray) -> tuple[np.n
 
 
 def _draw_ground(
-    cv: _Canvas,
+    cv: Canvas,
     rng: np.random.Generator,
     x: np.ndarray,
     y: np.ndarray,
@@ -219,8 +230,8 @@ def _draw_ground(
     cv.labels[:, :, gz] = ground[:, :, None]
 
 
-def _lane_markings(
-    layout: _RoadLayout, u: np.ndarray, v: np.ndarray, roads: np.ndarray, voxel_size: float
+def lane_markings(
+    layout: RoadLayout, u: np.ndarray, v: np.ndarray, roads: np.ndarray, voxel_size: float
 ) -> np.ndarray:
     """The (X, Y) mask of painted dashed centre lines and solid edge lines, none in the junction."""
     line = 0.6 * voxel_size
@@ -239,7 +250,7 @@ def _lane_markings(
 
 
 def _draw_buildings(
-    cv: _Canvas, rng: np.random.Generator, layout: _RoadLayout, ground_top: float
+    cv: Canvas, rng: np.random.Generator, layout: RoadLayout, ground_top: float
 ) -> None:
     """Draws rows of buildings and other man-made structures behind both sidewalks."""
     crossing_reach = layout.crossing_width / 2 + layout.walk_width
@@ -262,9 +273,9 @@ def _draw_buildings(
 
 
 def _draw_trees(
-    cv: _Canvas,
+    cv: Canvas,
     rng: np.random.Generator,
-    layout: _RoadLayout,
+    layout: RoadLayout,
     roads: np.ndarray,
     ground_top: float,
 ) -> None:
@@ -290,7 +301,7 @@ def _draw_trees(
 
 
 def _draw_bushes(
-    cv: _Canvas,
+    cv: Canvas,
     rng: np.random.Generator,
     roads: np.ndarray,
     sidewalks: np.ndarray,
@@ -304,7 +315,7 @@ def _draw_bushes(
 
 
 def _draw_vehicles(
-    cv: _Canvas, rng: np.random.Generator, layout: _RoadLayout, ground_top: float
+    cv: Canvas, rng: np.random.Generator, layout: RoadLayout, ground_top: float
 ) -> None:
     """Draws road vehicles, every class at least once, in the main road's two lanes."""
     lanes = [-layout.road_width / 4, layout.road_width / 4]
@@ -326,7 +337,7 @@ def _draw_vehicles(
 
 
 def _draw_two_wheelers(
-    cv: _Canvas, rng: np.random.Generator, layout: _RoadLayout, ground_top: float
+    cv: Canvas, rng: np.random.Generator, layout: RoadLayout, ground_top: float
 ) -> None:
     """Draws motorcycles and bicycles in pairs at the main road's kerbs."""
     for kind in [MOTORCYCLE, BICYCLE] * int(rng.integers(1, 4)):
@@ -337,7 +348,7 @@ def _draw_two_wheelers(
 
 
 def _draw_pedestrians(
-    cv: _Canvas, rng: np.random.Generator, layout: _RoadLayout, ground_top: float
+    cv: Canvas, rng: np.random.Generator, layout: RoadLayout, ground_top: float
 ) -> None:
     """Draws pedestrians, randomly turned, on the main road's sidewalks."""
     for _ in range(int(rng.integers(5, 20))):
@@ -350,7 +361,7 @@ def _draw_pedestrians(
 
 
 def _draw_barriers(
-    cv: _Canvas, rng: np.random.Generator, layout: _RoadLayout, ground_top: float
+    cv: Canvas, rng: np.random.Generator, layout: RoadLayout, ground_top: float
 ) -> None:
     """Draws short rows of barriers along the main road's kerbs."""
     for _ in range(int(rng.integers(2, 6))):
@@ -362,7 +373,7 @@ def _draw_barriers(
 
 
 def _draw_cones(
-    cv: _Canvas, rng: np.random.Generator, layout: _RoadLayout, ground_top: float
+    cv: Canvas, rng: np.random.Generator, layout: RoadLayout, ground_top: float
 ) -> None:
     """Draws traffic cones on the main road near its kerbs."""
     for _ in range(int(rng.integers(4, 12))):
@@ -381,7 +392,7 @@ def generate_scene_and_markings(
     centre lines and solid edge lines), which the cameras see and the labels do not."""
     grid = grid or SceneGrid()
     rng = np.random.default_rng(seed)
-    cv = _Canvas(grid)
+    cv = Canvas(grid)
     # The ground surface on a voxel boundary: ground below it, objects from it upward.
     lo_z = grid.pc_range[2]
     ground_top = lo_z + round((grid.ground_z - lo_z) / grid.voxel_size) * grid.voxel_size
@@ -389,9 +400,9 @@ def generate_scene_and_markings(
     layout = _draw_road_layout(rng)
     x, y = np.meshgrid(cv.xc, cv.yc, indexing="ij")
     u, v = layout.to_uv(x, y)
-    roads, sidewalks = _road_masks(layout, u, v)
+    roads, sidewalks = road_masks(layout, u, v)
     _draw_ground(cv, rng, x, y, roads, sidewalks, ground_top)
-    markings = _lane_markings(layout, u, v, roads, grid.voxel_size)
+    markings = lane_markings(layout, u, v, roads, grid.voxel_size)
     _draw_buildings(cv, rng, layout, ground_top)
     _draw_trees(cv, rng, layout, roads, ground_top)
     _draw_bushes(cv, rng, roads, sidewalks, ground_top)

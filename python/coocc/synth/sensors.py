@@ -86,6 +86,7 @@ class Sweep:
     labels: np.ndarray  # (N,) uint8 class of the surface each point hit
     time: float = 0.0  # seconds relative to the key frame
     beams: np.ndarray | None = None  # (N,) int16 beam of each point, 0 the top one
+    instances: np.ndarray | None = None  # (N,) uint16 instance each point hit (0: ground)
 
 
 @dataclass(frozen=True)
@@ -111,6 +112,30 @@ def nuscenes_rig(scale: float = 1.0) -> list[Camera]:
         f = (800.0 if name == "CAM_BACK" else 1266.0) * scale
         k = np.array([[f, 0, 816.0 * scale], [0, f, 491.0 * scale], [0, 0, 1]], np.float32)
         cams.append(Camera(k, camera_pose(yaw_deg, height=-0.3), (h, w), name))
+    return cams
+
+
+# nuScenes' camera positions relative to its LIDAR_TOP (ego-frame calibration, LiDAR at
+# 0.94, 0, 1.84 m): metres forward, left, up of the LiDAR, and the yaw in degrees.
+NUSCENES_CAMERA_MOUNTS = {
+    "CAM_FRONT": ((0.76, 0.02, -0.33), 0),
+    "CAM_FRONT_LEFT": ((0.56, 0.49, -0.33), 55),
+    "CAM_FRONT_RIGHT": ((0.56, -0.49, -0.34), -55),
+    "CAM_BACK_LEFT": ((0.10, 0.48, -0.28), 110),
+    "CAM_BACK_RIGHT": ((0.08, -0.48, -0.27), -110),
+    "CAM_BACK": ((-0.91, 0.0, -0.27), 180),
+}
+
+
+def nuscenes_mounted_rig(scale: float) -> list[Camera]:
+    """:func:`nuscenes_rig`'s cameras where nuScenes mounts them around and below its roof
+    LiDAR (``NUSCENES_CAMERA_MOUNTS``), so the two see past different occluders."""
+    cams = []
+    for cam in nuscenes_rig(scale):
+        where, yaw = NUSCENES_CAMERA_MOUNTS[cam.name]
+        pose = camera_pose(yaw, height=0.0, forward=0.0)
+        pose[:3, 3] = where
+        cams.append(Camera(cam.intrinsics, pose, cam.image_size, cam.name))
     return cams
 
 

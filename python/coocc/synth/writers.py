@@ -41,6 +41,47 @@ NUSC_TO_KITTI = np.array(
 )
 
 
+# nuScenes-lidarseg's general classes for each of our 16 (a representative of each), and
+# the challenge's learning map back (docs/design.md §4).
+NUSC_TO_GENERAL = np.array(
+    [0, 9, 14, 16, 17, 18, 21, 2, 12, 22, 23, 24, 25, 26, 27, 28, 30], np.uint16
+)
+GENERAL_TO_NUSC = np.zeros(32, np.uint8)
+for _general, _ours in (
+    (9, 1), (14, 2), (15, 3), (16, 3), (17, 4), (18, 5), (21, 6), (2, 7), (3, 7), (4, 7),
+    (6, 7), (12, 8), (22, 9), (23, 10), (24, 11), (25, 12), (26, 13), (27, 14), (28, 15),
+    (30, 16),
+):  # fmt: skip
+    GENERAL_TO_NUSC[_general] = _ours
+
+
+def panoptic_path(token: str) -> str:
+    """nuScenes-panoptic's file of a key frame's point labels."""
+    return f"panoptic/{token}_panoptic.npz"
+
+
+def semantic_path(image_path: str) -> str:
+    """The per-pixel class image (uint8 PNG, 0 sky) beside ``samples/CAM/x.png``."""
+    return "semantic/" + image_path.removeprefix("samples/")
+
+
+def masks_path(occ_path: str) -> str:
+    """The Occ3D-style masks file (``mask_lidar``, ``mask_camera``) beside a GT file."""
+    return occ_path.removesuffix(".npy") + "_masks.npz"
+
+
+def write_panoptic(path: Path, sweep: Sweep) -> None:
+    """nuScenes-panoptic's per-point ``data``: general class × 1000 + instance (uint16)."""
+    import io
+
+    assert sweep.instances is not None
+    general = NUSC_TO_GENERAL[sweep.labels].astype(np.uint32)
+    data = (general * 1000 + sweep.instances % 1000).astype(np.uint16)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, data=data)
+    write_atomic(path, buf.getvalue())
+
+
 def _write_png(path: Path, image: np.ndarray) -> None:
     import io
 
@@ -103,6 +144,10 @@ def write_nuscenes(
                 written.astype(np.float64).tolist(),
                 cam.image_size,
             )
+        if key.instances is not None:  # nusc-sim: the labels the audit and the oracle read
+            write_panoptic(root / panoptic_path(token), key)
+            for cam, img in zip(s.cameras, s.images, strict=True):
+                _write_png(root / semantic_path(f"samples/{cam.name}/{token}.png"), img.labels)
         if gt_layout == "occ3d":
             occ_rel = f"gts/{scene}/{token}/labels.npz"
             semantics = np.where(s.occupancy == IGNORE, 0, s.occupancy).astype(np.uint8)
@@ -110,7 +155,10 @@ def write_nuscenes(
             occ3d.write_labels(root / occ_rel, semantics, s.mask_lidar, s.mask_camera)
         else:
             occ_rel = f"gts/{scene}/{token}.npy"
-            occ.write_sparse(root / occ_rel, s.occupancy, occ.SURROUNDOCC)
+            compact = np.int16 if key.instances is not None else np.int64
+            occ.write_sparse(root / occ_rel, s.occupancy, occ.SURROUNDOCC, compact)
+            if s.mask_lidar is not None and s.mask_camera is not None:
+                occ3d.write_masks(root / masks_path(occ_rel), s.mask_lidar, s.mask_camera)
         infos.append(
             SampleInfo(
                 token, scene, 1_000_000 * i, lidar_rel, sweeps, cams, occ_rel,

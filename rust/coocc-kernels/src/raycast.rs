@@ -7,6 +7,8 @@
 //! the face it came through. All geometry is f64; ties between axes (a ray through an
 //! edge or corner) step the lowest axis first, so results are deterministic.
 
+use std::sync::atomic::{AtomicU8, Ordering};
+
 use rayon::prelude::*;
 
 use crate::alloc::filled;
@@ -85,6 +87,22 @@ pub type Hit = (f64, u8, [i64; 3], i8);
 /// Casts one ray. Distances (`t`, `max_distance`) are in units of `|dir|`, so they are
 /// metric for a unit `dir`. `None` on a miss.
 pub fn cast(vol: &LabelVolume, origin: [f64; 3], dir: [f64; 3], max_distance: f64) -> Option<Hit> {
+    walk(vol, origin, dir, max_distance, |i| vol.label(i) != 0)
+        .map(|(t, i, f)| (t, vol.label(i), i, f))
+}
+
+/// Walks the voxels a ray passes through, in order, from where it enters the volume,
+/// calling `stop` on each: returns (entry distance, voxel, face entered) of the first
+/// voxel `stop` accepts, `None` when the ray leaves the volume or passes `max_distance`
+/// first. Distances are in units of `|dir|`.
+#[inline]
+fn walk(
+    vol: &LabelVolume,
+    origin: [f64; 3],
+    dir: [f64; 3],
+    max_distance: f64,
+    mut stop: impl FnMut([i64; 3]) -> bool,
+) -> Option<(f64, [i64; 3], i8)> {
     // Slab test against the whole volume box.
     let mut t_enter = 0.0f64;
     let mut t_exit = max_distance;
@@ -129,9 +147,8 @@ pub fn cast(vol: &LabelVolume, origin: [f64; 3], dir: [f64; 3], max_distance: f6
     let mut t = t_enter;
     let mut face = enter_face;
     loop {
-        let label = vol.label(idx);
-        if label != 0 {
-            return Some((t, label, idx, face));
+        if stop(idx) {
+            return Some((t, idx, face));
         }
         // Step across the nearest boundary; ties go to the lowest axis.
         let mut a = 0;
@@ -154,14 +171,8 @@ pub fn cast(vol: &LabelVolume, origin: [f64; 3], dir: [f64; 3], max_distance: f6
     }
 }
 
-/// Casts `R` rays: `origins` and `directions` are `(R, 3)` row-major (directions need not
-/// be unit length, but must be non-zero).
-pub fn raycast(
-    vol: &LabelVolume,
-    origins: &[f32],
-    directions: &[f32],
-    max_distance: f32,
-) -> Result<RayHits> {
+/// Checks `R` rays' `(R, 3)` origins and directions and `max_distance`; returns `R`.
+fn check_rays(origins: &[f32], directions: &[f32], max_distance: f32) -> Result<usize> {
     let n = require_rows("origins", origins.len(), 3)?;
     let m = require_rows("directions", directions.len(), 3)?;
     if n != m {
@@ -187,6 +198,43 @@ pub fn raycast(
             format!("ray {i} has a zero direction"),
         ));
     }
+    Ok(n)
+}
+
+/// Which voxels `R` rays observe: every voxel each ray passes through from its origin
+/// up to and including the first solid one, within `max_distance` (metric). Returns one
+/// flag (0/1) per voxel in the volume's order — Occ3D's ray-traversal visibility.
+pub fn traversed(
+    vol: &LabelVolume,
+    origins: &[f32],
+    directions: &[f32],
+    max_distance: f32,
+) -> Result<Vec<u8>> {
+    let n = check_rays(origins, directions, max_distance)?;
+    let seen: Vec<AtomicU8> = (0..vol.labels.len()).map(|_| AtomicU8::new(0)).collect();
+    let [_, ny, nz] = vol.dims;
+    (0..n).into_par_iter().with_min_len(256).for_each(|r| {
+        let o: [f64; 3] = std::array::from_fn(|a| origins[r * 3 + a] as f64);
+        let d: [f64; 3] = std::array::from_fn(|a| directions[r * 3 + a] as f64);
+        let norm = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        walk(vol, o, d, max_distance as f64 / norm, |i| {
+            let flat = (i[0] as usize * ny + i[1] as usize) * nz + i[2] as usize;
+            seen[flat].store(1, Ordering::Relaxed);
+            vol.labels[flat] != 0
+        });
+    });
+    Ok(seen.into_iter().map(AtomicU8::into_inner).collect())
+}
+
+/// Casts `R` rays: `origins` and `directions` are `(R, 3)` row-major (directions need not
+/// be unit length, but must be non-zero).
+pub fn raycast(
+    vol: &LabelVolume,
+    origins: &[f32],
+    directions: &[f32],
+    max_distance: f32,
+) -> Result<RayHits> {
+    let n = check_rays(origins, directions, max_distance)?;
     let mut distance = filled(n, f32::INFINITY);
     let mut label = filled(n, 0u8);
     let mut voxel = filled(n * 3, -1i32);
@@ -351,5 +399,56 @@ mod tests {
                 .argument(),
             "labels"
         );
+    }
+
+    #[test]
+    fn traversed_marks_exactly_the_voxels_before_and_at_the_first_hit() {
+        let dims = [10usize, 8, 6];
+        let mut s = 7u64;
+        let mut rnd = move || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let labels: Vec<u8> = (0..dims.iter().product::<usize>())
+            .map(|_| u8::from(rnd() < 0.05))
+            .collect();
+        let vs = [0.5, 0.5, 0.25];
+        let lo = [-2.5, -2.0, -0.75];
+        let vol = LabelVolume::new(&labels, dims, lo, vs).unwrap();
+        for _ in 0..400 {
+            let o = [rnd() * 5.0 - 2.5, rnd() * 4.0 - 2.0, rnd() * 1.5 - 0.75];
+            let d = [rnd() - 0.5, rnd() - 0.5, rnd() - 0.5];
+            let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+            let d = d.map(|v| v / n);
+            let of = [o[0] as f32, o[1] as f32, o[2] as f32];
+            let df = [d[0] as f32, d[1] as f32, d[2] as f32];
+            let (o, d) = (of.map(f64::from), df.map(f64::from));
+            let max = 4.0;
+            let seen = traversed(&vol, &of, &df, max as f32).unwrap();
+            let stop = brute(&vol, o, d, max).map_or(max, |(t, _)| t);
+            for x in 0..dims[0] {
+                for y in 0..dims[1] {
+                    for z in 0..dims[2] {
+                        let i = [x, y, z];
+                        let (mut t0, mut t1) = (0.0f64, max);
+                        for a in 0..3 {
+                            let l = lo[a] + i[a] as f64 * vs[a];
+                            let (u, v) = ((l - o[a]) / d[a], (l + vs[a] - o[a]) / d[a]);
+                            t0 = t0.max(u.min(v));
+                            t1 = t1.min(u.max(v));
+                        }
+                        let flat = (x * dims[1] + y) * dims[2] + z;
+                        // Voxels the ray only grazes (an edge or corner) may go either way.
+                        if (t1 - t0).abs() < 1e-9 || (t0 - stop).abs() < 1e-9 {
+                            continue;
+                        }
+                        let want = t0 < t1 && t0 < stop;
+                        assert_eq!(seen[flat] == 1, want, "voxel {i:?} o={o:?} d={d:?}");
+                    }
+                }
+            }
+        }
     }
 }

@@ -532,6 +532,38 @@ fn raycast<'py>(
     })
 }
 
+/// Which voxels of an `(X, Y, Z)` uint8 label volume rays observe: (X, Y, Z) uint8 flags,
+/// 1 for every voxel a ray passes through up to and including its first solid one.
+#[pyfunction]
+#[pyo3(signature = (labels, grid_origin, voxel_size, origins, directions, max_distance=f32::INFINITY))]
+fn raycast_traversed<'py>(
+    py: Python<'py>,
+    labels: PyReadonlyArrayDyn<'py, u8>,
+    grid_origin: [f64; 3],
+    voxel_size: [f64; 3],
+    origins: PyReadonlyArrayDyn<'py, f32>,
+    directions: PyReadonlyArrayDyn<'py, f32>,
+    max_distance: f32,
+) -> PyResult<Py<PyArrayDyn<u8>>> {
+    if labels.ndim() != 3 {
+        return Err(invalid(format!(
+            "argument 'labels': expected shape (X, Y, Z), got {:?}",
+            labels.shape()
+        )));
+    }
+    let dims = [labels.shape()[0], labels.shape()[1], labels.shape()[2]];
+    require_shape("origins", &origins, 2, &[3])?;
+    require_shape("directions", &directions, 2, &[3])?;
+    let l = slice_of("labels", &labels)?;
+    let o = slice_of("origins", &origins)?;
+    let d = slice_of("directions", &directions)?;
+    let seen = detached(py, || {
+        let vol = LabelVolume::new(l, dims, grid_origin, voxel_size)?;
+        raycast_core::traversed(&vol, o, d, max_distance)
+    })?;
+    array(py, &dims, seen)
+}
+
 /// Per row of a (R, N) float32 array, the column indices (int64) by descending value,
 /// ties in ascending index order.
 #[pyfunction]
@@ -787,6 +819,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(knn_radius, m)?)?;
     m.add_function(wrap_pyfunction!(ray_samples, m)?)?;
     m.add_function(wrap_pyfunction!(raycast, m)?)?;
+    m.add_function(wrap_pyfunction!(raycast_traversed, m)?)?;
     m.add_function(wrap_pyfunction!(argsort_descending, m)?)?;
     m.add_function(wrap_pyfunction!(sparse_kernel_map, m)?)?;
     m.add_function(wrap_pyfunction!(lovasz_weights, m)?)?;

@@ -61,17 +61,21 @@ _MAX_MEMBER = int(np.prod(GRID)) * 8
 _LABEL_MEMBERS = (("semantics", "iu"), ("mask_lidar", "biu"), ("mask_camera", "biu"))
 
 
-def _volume(path: Path, arrays: dict[str, np.ndarray], key: str) -> np.ndarray:
+def _volume(
+    path: Path, arrays: dict[str, np.ndarray], key: str, shape: tuple[int, ...] = GRID
+) -> np.ndarray:
     if key not in arrays:
         raise DataFormatError(path, key, "missing")
     a = arrays[key]
-    if a.shape != GRID:
-        raise DataFormatError(path, key, f"expected shape {GRID}, got {a.shape}")
+    if a.shape != shape:
+        raise DataFormatError(path, key, f"expected shape {shape}, got {a.shape}")
     return a
 
 
-def _mask(path: Path, arrays: dict[str, np.ndarray], key: str) -> np.ndarray:
-    m = _volume(path, arrays, key)
+def _mask(
+    path: Path, arrays: dict[str, np.ndarray], key: str, shape: tuple[int, ...] = GRID
+) -> np.ndarray:
+    m = _volume(path, arrays, key, shape)
     if m.dtype == np.bool_:
         return m
     if not np.issubdtype(m.dtype, np.integer):
@@ -95,6 +99,22 @@ def read_labels(path: str | Path) -> Occ3DFrame:
         occ3d_to_coocc(sem.astype(np.uint8)), _mask(p, arrays, "mask_lidar"),
         _mask(p, arrays, "mask_camera"),
     )  # fmt: skip
+
+
+def write_masks(path: str | Path, mask_lidar: np.ndarray, mask_camera: np.ndarray) -> None:
+    """Occ3D's two visibility masks (uint8, its member names) alone, on any grid: the
+    masks file beside a SurroundOcc-style GT file (``coocc synth --preset nusc-sim``)."""
+    if mask_lidar.shape != mask_camera.shape or mask_lidar.ndim != 3:
+        raise ValueError("arguments 'mask_lidar', 'mask_camera': one (X, Y, Z) shape")
+    _savez(path, mask_lidar=mask_lidar.astype(np.uint8), mask_camera=mask_camera.astype(np.uint8))
+
+
+def read_masks(path: str | Path, shape: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """A masks file → (mask_lidar, mask_camera) bool, each checked to be ``shape``."""
+    p = Path(path)
+    limit = int(np.prod(shape)) * 8
+    arrays = read_npz(p, "masks", _LABEL_MEMBERS[1:], limit)
+    return _mask(p, arrays, "mask_lidar", shape), _mask(p, arrays, "mask_camera", shape)
 
 
 def _check_labels(argument: str, labels: np.ndarray) -> None:

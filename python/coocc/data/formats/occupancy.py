@@ -79,8 +79,11 @@ def read_sparse(path: str | Path, layout: SparseLayout) -> np.ndarray:
     return dense
 
 
-def write_sparse(path: str | Path, dense: np.ndarray, layout: SparseLayout) -> None:
-    """Dense (X, Y, Z) uint8 → the layout's sparse file (255 written as label 0)."""
+def write_sparse(
+    path: str | Path, dense: np.ndarray, layout: SparseLayout, dtype: type = np.int64
+) -> None:
+    """Dense (X, Y, Z) uint8 → the layout's sparse file (255 written as label 0), rows of
+    ``dtype`` (int16 keeps a GT with large unknown regions small; readers take any int)."""
     if dense.shape != layout.grid:
         raise ValueError(f"argument 'dense': expected shape {layout.grid}, got {dense.shape}")
     bad = (dense > layout.num_classes) & (dense != IGNORE)
@@ -90,7 +93,7 @@ def write_sparse(path: str | Path, dense: np.ndarray, layout: SparseLayout) -> N
     label = dense[tuple(idx.T)].astype(np.int64)
     label[label == IGNORE] = 0
     cols = idx[:, [2, 1, 0]] if layout.zyx else idx
-    save_npy_atomic(path, np.concatenate([cols, label[:, None]], axis=1).astype(np.int64))
+    save_npy_atomic(path, np.concatenate([cols, label[:, None]], axis=1).astype(dtype))
 
 
 # Far above any automotive LiDAR sweep (a 128-beam sensor gives about 2.6 M points a
