@@ -222,3 +222,37 @@ def test_files_read_back(tmp_path, samples):
         np.testing.assert_array_equal(panoptic % 1000, s.sweeps[0].instances % 1000)
         front = np.asarray(Image.open(tmp_path / f"semantic/CAM_FRONT/{info.token}.png"))
         np.testing.assert_array_equal(front, s.images[0].labels)
+
+
+def test_audit_needs_enough_samples(tmp_path, samples):
+    from click.testing import CliRunner
+
+    from coocc.cli import main
+
+    write_nuscenes(tmp_path, samples, split="train")
+    result = CliRunner().invoke(main, ["synth", "audit", "--data", str(tmp_path)])
+    assert result.exit_code == 1
+    assert result.output.strip().count("\n") == 0
+    assert "argument 'data': 2 samples; the audit needs 8" in result.output
+
+
+@pytest.mark.slow
+def test_audit_prints_every_diagnostic(tmp_path):
+    import json
+
+    from click.testing import CliRunner
+
+    from coocc.cli import main
+
+    runner = CliRunner()
+    data = tmp_path / "sim"
+    made = runner.invoke(
+        main, ["synth", "--preset", "nusc-sim", "--out", str(data), "--samples", "8"]
+    )
+    assert made.exit_code == 0, made.output
+    out = tmp_path / "audit.json"
+    result = runner.invoke(main, ["synth", "audit", "--data", str(data), "--json", str(out)])
+    assert result.exit_code == 0, result.output
+    rows = json.loads(out.read_text())
+    assert len(rows) == 7
+    assert all(np.isfinite(row["value"]) and isinstance(row["met"], bool) for row in rows)

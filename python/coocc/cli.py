@@ -75,6 +75,7 @@ class _Group(click.Group):
 # The errors that report a user's mistake or a bad file, by module: a module that was never
 # imported raised none of them, so a command that needs no torch never imports it here.
 _USER_ERRORS = (
+    ("coocc.audit", "AuditError"),
     ("coocc.config", "ConfigError"),
     ("coocc.data.errors", "DataFormatError"),
     ("coocc.distributed", "DeviceError"),
@@ -120,7 +121,7 @@ def entry() -> None:
     main()
 
 
-@main.command()
+@main.group(cls=_Group, invoke_without_command=True)
 @click.option(
     "--preset",
     type=click.Choice(["nusc-tiny", "occ3d-tiny", "kitti", "nusc-sim"]),
@@ -132,8 +133,7 @@ def entry() -> None:
 @click.option(
     "--out",
     type=click.Path(file_okay=False, path_type=Path),
-    required=True,
-    help="Dataset root to write.",
+    help="Dataset root to write (required unless a subcommand is given).",
 )
 @click.option("--samples", type=click.IntRange(1), default=8, show_default=True)
 @click.option(
@@ -152,9 +152,11 @@ def entry() -> None:
     help="Mark solid voxels without a free face neighbour 255 (surface-only GT, like GT "
     "built from accumulated LiDAR).",
 )
+@click.pass_context
 def synth(
+    ctx: click.Context,
     preset: str,
-    out: Path,
+    out: Path | None,
     samples: int,
     seed: int,
     split: str,
@@ -163,7 +165,12 @@ def synth(
     miscalib_trans: float,
     ignore_interior: bool,
 ) -> None:
-    """Generate a synthetic multi-sensor dataset in the nuScenes or SemanticKITTI layout."""
+    """Generate a synthetic multi-sensor dataset in the nuScenes or SemanticKITTI layout
+    (``coocc synth audit``: the test bed's diagnostics)."""
+    if ctx.invoked_subcommand is not None:
+        return
+    if out is None:
+        raise click.UsageError("Missing option '--out'.")
     from coocc.synth.presets import LAYOUTS, generate
     from coocc.synth.presets import preset as make_preset
 
@@ -191,6 +198,39 @@ def synth(
         f"wrote {samples} samples to {where} in {elapsed:.1f} s "
         f"({elapsed / samples:.2f} s per sample)"
     )
+
+
+@synth.command("audit")
+@click.option(
+    "--data",
+    type=click.Path(exists=True, file_okay=False, path_type=Path),
+    required=True,
+    help="A set written by coocc synth --preset nusc-sim.",
+)
+@click.option(
+    "--split", default="train", show_default=True, callback=lambda c, p, v: _file_token(p, v)
+)
+@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path),
+              help="Also write the diagnostics here.")  # fmt: skip
+def synth_audit(data: Path, split: str, json_path: Path | None) -> None:
+    """Measure the test bed's diagnostics on a generated set, each beside its target."""
+    import json
+
+    from rich.table import Table
+
+    from coocc.atomic import replace_atomic
+    from coocc.audit import as_json, audit
+
+    diagnostics = audit(data, split)
+    table = Table(title=f"test bed audit: {data}")
+    for column in ("diagnostic", "value", "target", "met"):
+        table.add_column(column)
+    for d in diagnostics:
+        table.add_row(d.name, f"{d.value:.3f}", d.target, "yes" if d.met else "NO")
+    console.print(table)
+    if json_path is not None:
+        text = json.dumps(as_json(diagnostics), indent=2, allow_nan=False)
+        replace_atomic(json_path, lambda f: f.write(text.encode()))
 
 
 def _write_synth(layout: str, out: Path, made: Iterator[SynthSample], split: str) -> Path:

@@ -1,0 +1,247 @@
+"""``coocc synth audit``: measured diagnostics of a generated nusc-sim set (docs/design.md
+§10), each beside the target the test bed is built to meet.
+
+The set's samples are split in index order: the first three quarters fit the probes
+(classifiers, the trivial baseline), the last quarter scores them — whole samples apart,
+so no instance is on both sides.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+
+from coocc.data.formats import occ3d
+from coocc.data.formats import occupancy as occ
+from coocc.data.formats.nuscenes_index import SampleInfo, load_index
+from coocc.data.labels import IGNORE
+from coocc.evaluation import ColumnModeBaseline
+from coocc.metrics.confusion import ConfusionMatrix
+from coocc.synth.sim_scene import OBJECTS, VEHICLES
+from coocc.synth.writers import GENERAL_TO_NUSC, masks_path, panoptic_path, semantic_path
+
+MIN_SAMPLES = 8
+
+
+class AuditError(ValueError):
+    """The set cannot be audited (a user error: one line, no traceback)."""
+
+
+@dataclass(frozen=True)
+class Diagnostic:
+    """One measured number, its target and whether it meets it."""
+
+    name: str
+    value: float
+    target: str
+    met: bool
+
+
+@dataclass(frozen=True)
+class _Frame:
+    points: np.ndarray  # (N, 5) key-frame points
+    labels: np.ndarray  # (N,) classes
+    instances: np.ndarray  # (N,) panoptic instance ids
+    all_points: np.ndarray  # (M, 3) every sweep's points in the key frame
+    gt: np.ndarray
+    mask_lidar: np.ndarray
+    mask_camera: np.ndarray
+    images: list[np.ndarray]
+    semantics: list[np.ndarray]
+
+
+def _read(root: Path, info: SampleInfo) -> _Frame:
+    key = occ.read_nuscenes_points(root / info.lidar_path)
+    everything = [key[:, :3]]
+    for sweep in info.sweeps:
+        pts = occ.read_nuscenes_points(root / sweep.path)
+        t = np.asarray(sweep.sweep_to_lidar)
+        everything.append(pts[:, :3] @ t[:3, :3].T + t[:3, 3])
+    arrays = np.load(root / panoptic_path(info.token))  # written by coocc synth
+    panoptic = arrays["data"].astype(np.int64)
+    assert info.occ_path is not None
+    gt = occ.read_sparse(root / info.occ_path, occ.SURROUNDOCC)
+    lidar, camera = occ3d.read_masks(root / masks_path(info.occ_path), gt.shape)
+    images, semantics = [], []
+    for cam in info.cameras.values():
+        images.append(np.asarray(Image.open(root / cam.path).convert("RGB")))
+        semantics.append(np.asarray(Image.open(root / semantic_path(cam.path))))
+    return _Frame(
+        key, GENERAL_TO_NUSC[panoptic // 1000], panoptic % 1000, np.concatenate(everything), gt,
+        lidar, camera, images, semantics,
+    )  # fmt: skip
+
+
+def _balanced_accuracy(truth: np.ndarray, guess: np.ndarray) -> float:
+    classes = np.unique(truth)
+    return float(np.mean([(guess[truth == c] == c).mean() for c in classes]))
+
+
+def _probe(
+    train_x: np.ndarray,
+    train_y: np.ndarray,
+    test_x: np.ndarray,
+    test_y: np.ndarray,
+    hidden: int,
+    steps: int = 400,
+    seed: int = 0,
+) -> float:
+    """Balanced accuracy on the test rows of a class-balanced classifier fitted on the
+    train rows: linear when ``hidden`` is 0, else an MLP of two ``hidden``-wide layers."""
+    torch.manual_seed(seed)
+    classes = np.unique(train_y)
+    lookup = {int(c): i for i, c in enumerate(classes)}
+    y = torch.tensor([lookup[int(c)] for c in train_y])
+    mean, std = train_x.mean(0), train_x.std(0) + 1e-6
+    x = torch.tensor((train_x - mean) / std, dtype=torch.float32)
+    width = x.shape[1]
+    model: torch.nn.Module
+    if hidden:
+        model = torch.nn.Sequential(
+            torch.nn.Linear(width, hidden), torch.nn.ReLU(), torch.nn.Linear(hidden, hidden),
+            torch.nn.ReLU(), torch.nn.Linear(hidden, len(classes)),
+        )  # fmt: skip
+    else:
+        model = torch.nn.Linear(width, len(classes))
+    weights = torch.tensor(
+        1.0 / np.bincount(y.numpy(), minlength=len(classes)), dtype=torch.float32
+    )
+    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    for _ in range(steps):
+        opt.zero_grad()
+        torch.nn.functional.cross_entropy(model(x), y, weight=weights).backward()
+        opt.step()
+    with torch.no_grad():
+        tx = torch.tensor((test_x - mean) / std, dtype=torch.float32)
+        guess = classes[model(tx).argmax(1).numpy()]
+    return _balanced_accuracy(test_y, guess)
+
+
+def _point_rows(frames: list[_Frame]) -> tuple[np.ndarray, np.ndarray]:
+    x, y = [], []
+    for f in frames:
+        keep = np.isin(f.labels, OBJECTS)
+        r = np.linalg.norm(f.points[keep, :3], axis=1)
+        x.append(np.stack([f.points[keep, 3], np.log(r)], 1))
+        y.append(f.labels[keep])
+    return np.concatenate(x), np.concatenate(y)
+
+
+def _cluster_rows(frames: list[_Frame]) -> tuple[np.ndarray, np.ndarray]:
+    """Per vehicle instance with ≥ 5 key-frame returns: log count, log range, extents along
+    the cluster's principal axes, height span, lowest z, mean intensity."""
+    x, y = [], []
+    for f in frames:
+        for inst in np.unique(f.instances[np.isin(f.labels, VEHICLES)]):
+            rows = (f.instances == inst) & np.isin(f.labels, VEHICLES)
+            if rows.sum() < 5:
+                continue
+            p = f.points[rows]
+            xy = p[:, :2] - p[:, :2].mean(0)
+            _, _, axes = np.linalg.svd(xy, full_matrices=False)
+            extent = np.ptp(xy @ axes.T, axis=0)
+            x.append([np.log(rows.sum()), np.log(np.linalg.norm(p[:, :3].mean(0))), *extent,
+                      np.ptp(p[:, 2]), p[:, 2].min(), p[:, 3].mean()])  # fmt: skip
+            y.append(np.bincount(f.labels[rows]).argmax())
+    return np.asarray(x, np.float64), np.asarray(y)
+
+
+def _pixel_rows(frames: list[_Frame], per_class: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    x, y = [], []
+    for f in frames:
+        rgb = np.concatenate([im.reshape(-1, 3) for im in f.images]).astype(np.float64) / 255
+        cls = np.concatenate([s.reshape(-1) for s in f.semantics])
+        for c in OBJECTS:
+            rows = np.flatnonzero(cls == c)
+            if len(rows):
+                pick = rng.choice(rows, min(per_class, len(rows)), replace=False)
+                x.append(rgb[pick])
+                y.append(cls[pick])
+    return np.concatenate(x), np.concatenate(y)
+
+
+def _voxel_index(points: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    lo = np.array(occ.SURROUNDOCC.pc_range[:3])
+    idx = np.floor((points - lo) / occ.SURROUNDOCC.voxel_size).astype(int)
+    return idx[np.all((idx >= 0) & (idx < shape), axis=1)]
+
+
+def audit(data: str | Path, split: str = "train") -> list[Diagnostic]:
+    """The diagnostics of ``data``'s ``index_SPLIT.json`` (a nusc-sim set)."""
+    root = Path(data)
+    index = load_index(root / f"index_{split}.json")
+    if len(index.samples) < MIN_SAMPLES:
+        raise AuditError(
+            f"argument 'data': {len(index.samples)} samples; the audit needs {MIN_SAMPLES}"
+        )
+    frames = [_read(root, info) for info in index.samples]
+    cut = (3 * len(frames)) // 4
+    fit, test = frames[:cut], frames[cut:]
+    out = []
+    tx, ty = _point_rows(fit)
+    vx, vy = _point_rows(test)
+    bound = 1.0 / len(np.unique(vy)) + 0.1
+    acc = _probe(tx, ty, vx, vy, hidden=32)
+    out.append(Diagnostic("intensity + range → class, balanced accuracy (object points)", acc,
+                          f"≤ chance + 0.10 = {bound:.3f}", acc <= bound))  # fmt: skip
+    cx, cy = _cluster_rows(fit)
+    ux, uy = _cluster_rows(test)
+    acc = _probe(cx, cy, ux, uy, hidden=32)
+    out.append(Diagnostic("point-cluster features → vehicle class, balanced accuracy", acc,
+                          "≤ 0.60", acc <= 0.6))  # fmt: skip
+    px, py = _pixel_rows(fit, 400, 0)
+    qx, qy = _pixel_rows(test, 400, 1)
+    acc = _probe(px, py, qx, qy, hidden=0)
+    out.append(Diagnostic("per-pixel RGB → class, linear, balanced accuracy (object pixels)",
+                          acc, "≤ 0.40", acc <= 0.4))  # fmt: skip
+    few, total = 0, 0
+    unseen, visible = 0, 0
+    for f in frames:
+        counts = np.bincount(f.instances[np.isin(f.labels, OBJECTS)], minlength=1000)
+        # Instances the cameras see: those with object pixels are not identified by id, so
+        # count every instance with a return and every camera-visible object voxel below.
+        total += int((counts > 0).sum())
+        few += int(((counts > 0) & (counts < 10)).sum())
+        hit = np.zeros(f.gt.shape, bool)
+        idx = _voxel_index(f.all_points, f.gt.shape)
+        hit[tuple(idx.T)] = True
+        near = hit.copy()
+        for axis in range(3):
+            for step in (-1, 1):
+                near |= np.roll(hit, step, axis=axis)
+        objects = np.isin(f.gt, OBJECTS) & f.mask_camera
+        visible += int(objects.sum())
+        unseen += int((objects & ~near).sum())
+    share = few / max(total, 1)
+    out.append(Diagnostic("object instances with returns: share under 10 (key frame)", share,
+                          "≥ 0.30", share >= 0.3))  # fmt: skip
+    share = unseen / max(visible, 1)
+    out.append(Diagnostic("camera-visible object voxels with no return within one voxel",
+                          share, "≥ 0.30", share >= 0.3))  # fmt: skip
+    scored = seen = 0
+    for f in frames:
+        keep = f.gt != IGNORE
+        scored += int(keep.sum())
+        seen += int((keep & (f.mask_lidar | f.mask_camera)).sum())
+    share = seen / max(scored, 1)
+    out.append(Diagnostic("scored voxels some sensor sees", share, "≥ 0.90", share >= 0.9))
+    baseline = ColumnModeBaseline(16, fit[0].gt.shape)
+    for f in fit:
+        baseline.add(f.gt)
+    guess = baseline.prediction()
+    confusion = ConfusionMatrix(16)
+    for f in test:
+        confusion.update(guess, f.gt)
+    miou = 100 * confusion.miou()
+    out.append(Diagnostic("trivial baseline mIoU (per-voxel mode of the fit samples)", miou,
+                          "≤ 3", miou <= 3))  # fmt: skip
+    return out
+
+
+def as_json(diagnostics: list[Diagnostic]) -> list[dict[str, object]]:
+    return [asdict(d) for d in diagnostics]
