@@ -113,7 +113,8 @@ def _probe(
     opt = torch.optim.Adam(model.parameters(), lr=1e-2)
     for _ in range(steps):
         opt.zero_grad()
-        torch.nn.functional.cross_entropy(model(x), y, weight=weights).backward()
+        loss = torch.nn.functional.cross_entropy(model(x), y, weight=weights)
+        loss.backward()  # type: ignore[no-untyped-call]
         opt.step()
     with torch.no_grad():
         tx = torch.tensor((test_x - mean) / std, dtype=torch.float32)
@@ -168,7 +169,8 @@ def _pixel_rows(frames: list[_Frame], per_class: int, seed: int) -> tuple[np.nda
 def _voxel_index(points: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
     lo = np.array(occ.SURROUNDOCC.pc_range[:3])
     idx = np.floor((points - lo) / occ.SURROUNDOCC.voxel_size).astype(int)
-    return idx[np.all((idx >= 0) & (idx < shape), axis=1)]
+    inside: np.ndarray = idx[np.all((idx >= 0) & (idx < shape), axis=1)]
+    return inside
 
 
 def audit(data: str | Path, split: str = "train") -> list[Diagnostic]:
