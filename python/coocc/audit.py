@@ -13,11 +13,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from PIL import Image
 
+from coocc.data.errors import DataFormatError
 from coocc.data.formats import occ3d
 from coocc.data.formats import occupancy as occ
+from coocc.data.formats._io import read_npz
 from coocc.data.formats.nuscenes_index import SampleInfo, load_index
+from coocc.data.formats.occupancy import MAX_SCAN_POINTS
+from coocc.data.images import load_image
 from coocc.data.labels import IGNORE
 from coocc.evaluation import ColumnModeBaseline
 from coocc.metrics.confusion import ConfusionMatrix
@@ -61,15 +64,21 @@ def _read(root: Path, info: SampleInfo) -> _Frame:
         pts = occ.read_nuscenes_points(root / sweep.path)
         t = np.asarray(sweep.sweep_to_lidar)
         everything.append(pts[:, :3] @ t[:3, :3].T + t[:3, 3])
-    arrays = np.load(root / panoptic_path(info.token))  # written by coocc synth
+    # Two bytes a point, at most one label a point of the scan.
+    arrays = read_npz(root / panoptic_path(info.token), "panoptic", [("data", "u")],
+                      2 * MAX_SCAN_POINTS)  # fmt: skip
+    if "data" not in arrays or arrays["data"].shape != (len(key),):
+        raise DataFormatError(root / panoptic_path(info.token), "data", "not one label a point")
     panoptic = arrays["data"].astype(np.int64)
     assert info.occ_path is not None
     gt = occ.read_sparse(root / info.occ_path, occ.SURROUNDOCC)
     lidar, camera = occ3d.read_masks(root / masks_path(info.occ_path), gt.shape)
     images, semantics = [], []
     for cam in info.cameras.values():
-        images.append(np.asarray(Image.open(root / cam.path).convert("RGB")))
-        semantics.append(np.asarray(Image.open(root / semantic_path(cam.path))))
+        images.append(load_image(root / cam.path, cam.image_size, "image_size"))
+        semantics.append(
+            load_image(root / semantic_path(cam.path), cam.image_size, "image_size", mode="L")
+        )
     return _Frame(
         key, GENERAL_TO_NUSC[panoptic // 1000], panoptic % 1000, np.concatenate(everything), gt,
         lidar, camera, images, semantics,
@@ -205,8 +214,7 @@ def audit(data: str | Path, split: str = "train") -> list[Diagnostic]:
     unseen, visible = 0, 0
     for f in frames:
         counts = np.bincount(f.instances[np.isin(f.labels, OBJECTS)], minlength=1000)
-        # Instances the cameras see: those with object pixels are not identified by id, so
-        # count every instance with a return and every camera-visible object voxel below.
+        # The panoptic file lists the instances that returned at least one point.
         total += int((counts > 0).sum())
         few += int(((counts > 0) & (counts < 10)).sum())
         hit = np.zeros(f.gt.shape, bool)

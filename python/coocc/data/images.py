@@ -41,10 +41,12 @@ def image_size(path: Path) -> tuple[int, int]:
     return int(h), int(w)
 
 
-def load_image(path: Path, expected: tuple[int, ...] | None = None, what: str = "") -> np.ndarray:
-    """(H, W, 3) uint8 RGB. With ``expected`` (H, W) a header of another size is an
-    error (naming ``what``, the field that records the size) before any pixel is
-    decoded."""
+def load_image(
+    path: Path, expected: tuple[int, ...] | None = None, what: str = "", mode: str = "RGB"
+) -> np.ndarray:
+    """(H, W, 3) uint8 RGB (``mode`` "L": (H, W) uint8, e.g. a per-pixel class image).
+    With ``expected`` (H, W) a header of another size is an error (naming ``what``, the
+    field that records the size) before any pixel is decoded."""
     with _open(path) as img:
         h, w = img.size[1], img.size[0]
         if expected is not None and (h, w) != tuple(expected):
@@ -53,7 +55,7 @@ def load_image(path: Path, expected: tuple[int, ...] | None = None, what: str = 
                 "(the intrinsics are for that size)",
             )  # fmt: skip
         try:
-            return np.asarray(img.convert("RGB"))
+            return np.asarray(img.convert(mode))
         except Exception as e:  # a truncated or corrupt body
             raise DataFormatError(path, "image", f"unreadable ({type(e).__name__}: "
                                   f"{str(e)[:80]})") from None  # fmt: skip

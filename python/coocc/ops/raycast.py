@@ -67,6 +67,39 @@ def raycast(
         max_distance: hits farther than this along the ray are misses.
         engine: "auto" (Rust for numpy/CPU tensors, torch for CUDA), "native" or "torch".
     """
+    rays = _checked_rays(labels, origins, directions, voxel_size, pc_range, max_distance)
+    return dispatch(
+        RayHits,
+        engine,
+        {"labels": rays.labels, "origins": rays.origins, "directions": rays.directions},
+        native=_native.raycast,
+        twin=_raycast_torch,
+        grid_origin=rays.grid_origin,
+        voxel_size=rays.voxel_size,
+        max_distance=rays.max_distance,
+    )
+
+
+@dataclass(frozen=True)
+class _Rays(Generic[ArrayT]):
+    """The checked arguments of the ray kernels."""
+
+    labels: ArrayT
+    origins: ArrayT
+    directions: ArrayT
+    grid_origin: tuple[float, float, float]
+    voxel_size: tuple[float, ...]
+    max_distance: float
+
+
+def _checked_rays(
+    labels: ArrayT,
+    origins: ArrayT,
+    directions: ArrayT,
+    voxel_size: Sequence[float] | float,
+    pc_range: Sequence[float],
+    max_distance: float,
+) -> _Rays[ArrayT]:
     vs = arr.check_floats("voxel_size", voxel_size, 3)
     shape = grid_shape(vs, pc_range)
     rng = arr.check_range("pc_range", pc_range)
@@ -83,16 +116,7 @@ def raycast(
     if bool(zero.any()):
         ray = int(zero.nonzero()[0][0])  # numpy: a tuple of index arrays; torch: (k, 1)
         raise arr.InvalidArgumentError(f"argument 'directions': ray {ray} has a zero direction")
-    return dispatch(
-        RayHits,
-        engine,
-        {"labels": lab, "origins": o, "directions": d},
-        native=_native.raycast,
-        twin=_raycast_torch,
-        grid_origin=(rng[0], rng[1], rng[2]),
-        voxel_size=vs,
-        max_distance=float(max_distance),
-    )
+    return _Rays(lab, o, d, (rng[0], rng[1], rng[2]), vs, float(max_distance))  # type: ignore[arg-type]
 
 
 def _raycast_torch(
@@ -199,21 +223,12 @@ def traversed(
     for every voxel some ray passes through from its origin up to and including the first
     solid voxel it enters, within ``max_distance`` metres. Arguments as :func:`raycast`;
     numpy only (the synthetic generator's tool: it runs where the data is written)."""
-    vs = arr.check_floats("voxel_size", voxel_size, 3)
-    shape = grid_shape(vs, pc_range)
-    rng = arr.check_range("pc_range", pc_range)
     if not all(isinstance(a, np.ndarray) for a in (labels, origins, directions)):
         raise TypeError("arguments 'labels', 'origins', 'directions': expected numpy arrays")
-    lab = arr.check_array("labels", labels, np.uint8, shape)
-    o = arr.check_array("origins", origins, np.float32, (None, 3), finite=True)
-    d = arr.check_array("directions", directions, np.float32, (o.shape[0], 3), finite=True)
-    if isinstance(max_distance, bool) or not isinstance(max_distance, int | float):
-        raise TypeError("argument 'max_distance': expected a number")
-    if not max_distance > 0:
-        raise arr.InvalidArgumentError(f"argument 'max_distance': must be > 0, got {max_distance}")
+    rays = _checked_rays(labels, origins, directions, voxel_size, pc_range, max_distance)
     seen = _native.raycast_traversed(
-        np.asarray(lab), (rng[0], rng[1], rng[2]), vs, np.asarray(o), np.asarray(d),
-        float(max_distance),
+        np.asarray(rays.labels), rays.grid_origin, rays.voxel_size, np.asarray(rays.origins),
+        np.asarray(rays.directions), rays.max_distance,
     )  # fmt: skip
     out: np.ndarray = seen.astype(bool)
     return out

@@ -35,11 +35,13 @@ from coocc.synth.sim_scene import (
     DIRT,
     GRASS,
     GRAVEL,
+    LUMA,
     PAVING,
     POLE,
     VEHICLES,
     WALL,
     SimScene,
+    axle_positions,
     truck_cab,
 )
 
@@ -80,19 +82,9 @@ def value_noise(x: np.ndarray, y: np.ndarray, scale: float, salt: int) -> np.nda
     return (2 * out - 1).astype(np.float32)
 
 
-def axle_positions(label: np.ndarray, length: np.ndarray) -> np.ndarray:
-    """(R, 3) along-length wheel positions of R vehicles (NaN: no third axle), as
-    :func:`coocc.synth.sim_scene.axles` places them."""
-    out = np.stack([length / 2 - 0.9, -length / 2 + 0.9, -length / 2 + 2.2], axis=1)
-    third = np.isin(label, (BUS, TRUCK)) & (length > 7.5)
-    trailer = label == TRAILER
-    out[~third & ~trailer, 2] = np.nan
-    out[trailer, 0] = np.nan
-    return out
-
-
 def _luminance(c: np.ndarray) -> np.ndarray:
-    return c @ np.array([0.3, 0.59, 0.11], np.float32)
+    out: np.ndarray = c @ LUMA.astype(np.float32)
+    return out
 
 
 def _ground(scene: SimScene, voxel: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -148,6 +140,7 @@ def surfaces(scene: SimScene, voxel: np.ndarray, point: np.ndarray, face: np.nda
     out = col.copy()
     is_glass = np.zeros(len(rows), bool)
     is_lamp = np.zeros(len(rows), bool)
+    is_retro = np.zeros(len(rows), bool)  # retro-reflective: bright to the LiDAR, not glowing
     dark = np.zeros(len(rows), bool)
     # Which way the face looks in the instance frame: along its length or across it.
     fr = face[rows]
@@ -174,7 +167,7 @@ def surfaces(scene: SimScene, voxel: np.ndarray, point: np.ndarray, face: np.nda
             & (np.abs(cab_u) > 0.06)
         )
         truck = label[k] == TRUCK
-        cab = np.array([truck_cab(float(x)) for x in lk])
+        cab = truck_cab(lk)
         in_cab = uk > lk / 2 - cab
         glass_k |= truck & in_cab & (rel > 0.52) & (rel < 0.8)
         ribs = truck & ~in_cab & (np.mod(uk, 0.8) < 0.08)
@@ -256,7 +249,7 @@ def surfaces(scene: SimScene, voxel: np.ndarray, point: np.ndarray, face: np.nda
         ok[band] = col2[k][band]
         ok[rel < 0.1] = np.array([0.06, 0.06, 0.06])
         out[k] = ok
-        is_lamp[k] = band  # retro-reflective: bright to the LiDAR, not glowing
+        is_retro[k] = band
     man = label == MANMADE
     if man.any():
         k = np.nonzero(man)[0]
@@ -306,8 +299,8 @@ def surfaces(scene: SimScene, voxel: np.ndarray, point: np.ndarray, face: np.nda
     part = t.reflectivity[ids] * _luminance(out) / inst_lum
     part[is_glass] = GLASS_REFLECTIVITY
     part[dark] = np.minimum(part[dark], 0.04)
-    part[is_lamp] = BAND_REFLECTIVITY
+    part[is_lamp | is_retro] = BAND_REFLECTIVITY
     refl[rows] = part
     glass[rows] = is_glass
-    lamp[rows] = is_lamp & ~cone
+    lamp[rows] = is_lamp
     return Surface(np.clip(albedo, 0.0, 1.0), np.clip(refl, 0.0, 1.0), glass, lamp)

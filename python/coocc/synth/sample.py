@@ -101,6 +101,16 @@ def mask_interior(labels: np.ndarray) -> np.ndarray:
     return out
 
 
+def written_calibration(
+    cameras: list[Camera], rng: np.random.Generator, rot_deg: float, trans_cm: float
+) -> np.ndarray:
+    """(N, 4, 4) the cam_to_lidar poses to write: the true ones, each perturbed by a
+    rotation error of std ``rot_deg`` and a translation error of std ``trans_cm``."""
+    if not cameras:
+        return np.zeros((0, 4, 4), np.float32)
+    return np.stack([perturb_pose(c.cam_to_lidar, rng, rot_deg, trans_cm) for c in cameras])
+
+
 def make_sample(seed: int, cfg: SynthConfig) -> SynthSample:
     rng = np.random.default_rng(seed)
     scene, markings = generate_scene_and_markings(seed, cfg.scene)
@@ -123,16 +133,7 @@ def make_sample(seed: int, cfg: SynthConfig) -> SynthSample:
         origins[k, 0] = cfg.ego_speed * t  # the ego drove forward: earlier sweeps behind
         sweeps.append(scan(scene, cfg.scene, cfg.lidar, rng, origin=tuple(origins[k]), time=t))
     images = [render(scene, cfg.scene, cam, rng, markings=markings) for cam in cfg.cameras]
-    written = (
-        np.stack(
-            [
-                perturb_pose(c.cam_to_lidar, rng, cfg.miscalib_rot_deg, cfg.miscalib_trans_cm)
-                for c in cfg.cameras
-            ]
-        )
-        if cfg.cameras
-        else np.zeros((0, 4, 4), np.float32)
-    )
+    written = written_calibration(cfg.cameras, rng, cfg.miscalib_rot_deg, cfg.miscalib_trans_cm)
     masks: tuple[np.ndarray | None, np.ndarray | None] = (None, None)
     if cfg.visibility_masks:
         masks = visibility_masks(

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from coocc.ops import ray_samples, raycast
+from coocc.ops import RaySamples, ray_samples, raycast
 from coocc.synth.scene import SceneGrid
 
 # Per-class surface albedo (RGB in [0, 1]) for the cameras and LiDAR intensity in [0, 1].
@@ -61,11 +61,22 @@ class Lidar:
 
     def directions(self) -> np.ndarray:
         """(azimuth_steps × beams, 3) unit ray directions in scan order (azimuth, beam)."""
-        el = np.deg2rad(np.linspace(*self.elevation_deg, self.beams))
-        az = np.linspace(-np.pi, np.pi, self.azimuth_steps, endpoint=False)
-        a, e = np.meshgrid(az, el, indexing="ij")
-        d = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], axis=-1)
-        return d.reshape(-1, 3).astype(np.float32)
+        return beam_directions(self.beams, self.elevation_deg, self.azimuth_steps).astype(
+            np.float32
+        )
+
+
+def beam_directions(
+    beams: int, elevation_deg: tuple[float, float], azimuth_steps: int
+) -> np.ndarray:
+    """(azimuth_steps × beams, 3) float64 unit directions of a spinning LiDAR's beams in
+    scan order (azimuth from −π, then beam from the first elevation to the last)."""
+    el = np.deg2rad(np.linspace(*elevation_deg, beams))
+    az = np.linspace(-np.pi, np.pi, azimuth_steps, endpoint=False)
+    a, e = np.meshgrid(az, el, indexing="ij")
+    d = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], axis=-1)
+    out: np.ndarray = d.reshape(-1, 3)
+    return out
 
 
 @dataclass(frozen=True)
@@ -199,6 +210,22 @@ def scan(
     return Sweep(out, lab, time, beam)
 
 
+def pixel_rays(camera: Camera) -> RaySamples[np.ndarray]:
+    """The ray through every pixel centre of ``camera`` (origins, directions and the
+    depth-to-distance factor; the samples along them are not used)."""
+    rays: RaySamples[np.ndarray] = ray_samples(
+        camera.intrinsics[None],
+        camera.cam_to_lidar[None],
+        camera.image_size,
+        downsample=1,
+        n_samples=2,
+        near=1.0,
+        far=2.0,
+        with_grid=False,
+    )
+    return rays
+
+
 def render(
     labels: np.ndarray,
     grid: SceneGrid,
@@ -209,16 +236,7 @@ def render(
 ) -> CameraImage:
     """Renders one camera: per-class albedo, Lambert shading from the face normals,
     per-voxel texture noise, and a sky gradient where nothing is hit."""
-    rays = ray_samples(
-        camera.intrinsics[None],
-        camera.cam_to_lidar[None],
-        camera.image_size,
-        downsample=1,
-        n_samples=2,
-        near=1.0,
-        far=2.0,
-        with_grid=False,
-    )
+    rays = pixel_rays(camera)
     h, w = camera.image_size
     o = rays.origins.reshape(-1, 3)
     d = rays.directions.reshape(-1, 3)

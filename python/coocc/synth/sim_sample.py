@@ -8,12 +8,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from coocc.data.geometry import perturb_pose
 from coocc.data.labels import IGNORE
-from coocc.ops import ray_samples, raycast, traversed
-from coocc.synth.sample import SynthSample, TargetGrid, downsample_labels, mask_interior
+from coocc.ops import raycast, traversed
+from coocc.synth.sample import (
+    SynthSample,
+    TargetGrid,
+    downsample_labels,
+    mask_interior,
+    written_calibration,
+)
 from coocc.synth.scene import SceneGrid
-from coocc.synth.sensors import Camera, Sweep
+from coocc.synth.sensors import Camera, Sweep, pixel_rays
 from coocc.synth.sim_scene import generate_sim_scene
 from coocc.synth.sim_sensors import (
     PhysicalLidar,
@@ -78,12 +83,7 @@ def make_sim_sample(seed: int, cfg: SimConfig) -> SynthSample:
         render_physical(scene, cfg.scene, cam, rng, draw_exposure(rng, scene.lighting.dusk))
         for cam in cfg.cameras
     ]
-    written = np.stack(
-        [
-            perturb_pose(c.cam_to_lidar, rng, cfg.miscalib_rot_deg, cfg.miscalib_trans_cm)
-            for c in cfg.cameras
-        ]
-    )
+    written = written_calibration(cfg.cameras, rng, cfg.miscalib_rot_deg, cfg.miscalib_trans_cm)
     mask_lidar, mask_camera = observed(solid, cfg.target, sweeps, origins, cfg.cameras)
     path = np.zeros((len(cfg.gt_sequence), 3), np.float32)
     path[:, 0] = speed * np.asarray(cfg.gt_sequence)
@@ -140,10 +140,7 @@ def observed(
                            voxel_size=vs, pc_range=rng, max_distance=reach)  # fmt: skip
     camera = np.zeros(volume.shape, bool)
     for cam in cameras:
-        rays = ray_samples(
-            cam.intrinsics[None], cam.cam_to_lidar[None], cam.image_size, downsample=1,
-            n_samples=2, near=1.0, far=2.0, with_grid=False,
-        )  # fmt: skip
+        rays = pixel_rays(cam)
         camera |= traversed(
             volume, np.ascontiguousarray(rays.origins.reshape(-1, 3)),
             np.ascontiguousarray(rays.directions.reshape(-1, 3)), voxel_size=vs, pc_range=rng,

@@ -56,6 +56,8 @@ MATERIAL_ALBEDO = np.array(
 )  # fmt: skip
 MATERIAL_REFLECTIVITY = np.array([0.09, 0.60, 0.28, 0.32, 0.20, 0.25], np.float32)
 
+LUMA = np.array([0.3, 0.59, 0.11])  # the weights of a colour's brightness
+
 # One palette for the paint, clothing and plastic of every object class.
 PALETTE = np.array(
     [[0.85, 0.85, 0.83], [0.07, 0.07, 0.08], [0.60, 0.61, 0.63], [0.38, 0.38, 0.40],
@@ -140,7 +142,7 @@ def _colour(rng: np.random.Generator) -> np.ndarray:
 def reflectivity_of(colour: np.ndarray, rng: np.random.Generator) -> float:
     """A surface's LiDAR reflectivity from its colour's brightness (near-infrared tracks the
     visible loosely): dark paint returns weakly, white strongly, for every class alike."""
-    luminance = float(colour @ np.array([0.3, 0.59, 0.11]))
+    luminance = float(colour @ LUMA)
     return float(np.clip((0.04 + 0.7 * luminance) * rng.uniform(0.7, 1.3), 0.02, 0.9))
 
 
@@ -263,12 +265,20 @@ def _noise2d(x: np.ndarray, y: np.ndarray, scale: float, rng: np.random.Generato
     return out
 
 
-def _draw_ground(
-    b: _Builder, streets: _Streets
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The height field (slopes, undulation, kerbs) and the ground's classes and materials;
-    returns the (X, Y) masks of roads and sidewalks, the other-flat patches (cx, cy, half
-    extents, material), and the (X, Y) albedo, reflectivity and material of the ground."""
+class _Ground(NamedTuple):
+    """What the ground drawing leaves for the objects and the sensors."""
+
+    roads: np.ndarray  # (X, Y) bool
+    sidewalks: np.ndarray  # (X, Y) bool
+    patches: np.ndarray  # (P, 5) other-flat patches: cx, cy, half extents, material
+    albedo: np.ndarray  # (X, Y, 3) float32
+    reflectivity: np.ndarray  # (X, Y) float32
+    material: np.ndarray  # (X, Y) uint8
+
+
+def _draw_ground(b: _Builder, streets: _Streets) -> _Ground:
+    """The height field (slopes, undulation, kerbs) and the ground's classes and materials,
+    drawn into the canvas (the builder keeps the surface heights)."""
     cv, rng, grid = b.cv, b.rng, b.cv.grid
     x, y = np.meshgrid(cv.xc, cv.yc, indexing="ij")
     u, v = streets.to_uv(x, y)
@@ -310,22 +320,28 @@ def _draw_ground(
     cv.labels[solid] = np.broadcast_to(classes[..., None], solid.shape)[solid]
     b.surface = lo_z + top * grid.voxel_size
     b.ground_top = top
-    return roads, sidewalks, np.asarray(patches), albedo.astype(np.float32), refl, material
+    return _Ground(
+        roads, sidewalks, np.asarray(patches), albedo.astype(np.float32),
+        refl.astype(np.float32), material,
+    )  # fmt: skip
 
 
-def axles(label: int, length: float) -> list[float]:
-    """Along-length positions (instance frame) of a vehicle's wheels."""
-    if label == TRAILER:
-        return [-length / 2 + 0.9, -length / 2 + 2.2]
-    out = [length / 2 - 0.9, -length / 2 + 0.9]
-    if label in (BUS, TRUCK) and length > 7.5:
-        out.append(-length / 2 + 2.2)
+def axle_positions(label: np.ndarray, length: np.ndarray) -> np.ndarray:
+    """(R, 3) along-length wheel positions (instance frame) of R vehicles, NaN where a
+    vehicle has no such axle: front and rear, a third for long buses and trucks; a trailer
+    has its two at the rear."""
+    out = np.stack([length / 2 - 0.9, -length / 2 + 0.9, -length / 2 + 2.2], axis=1)
+    third = np.isin(label, (BUS, TRUCK)) & (length > 7.5)
+    trailer = label == TRAILER
+    out[~third & ~trailer, 2] = np.nan
+    out[trailer, 0] = np.nan
     return out
 
 
-def truck_cab(length: float) -> float:
-    """The length of a truck's cab."""
-    return min(2.2, 0.35 * length)
+def truck_cab(length: np.ndarray) -> np.ndarray:
+    """The length of a truck's cab (of each length)."""
+    out: np.ndarray = np.minimum(2.2, 0.35 * np.asarray(length))
+    return out
 
 
 def _size(rng: np.random.Generator, label: int) -> Size:
@@ -340,7 +356,8 @@ def _vehicle(b: _Builder, label: int, x: float, y: float, yaw: float, size: Size
     wheel = (0.6, 0.25, 0.6)
     if label == TRAILER:
         b.part(inst, length / 2 - 1.0, 0.0, (0.25, 0.25, 1.1), 0.0)  # the landing legs
-    for du in axles(label, length):
+    wheels = axle_positions(np.array([label]), np.array([length]))[0]
+    for du in wheels[np.isfinite(wheels)]:
         for side in (-1, 1):
             b.part(inst, du, side * (width / 2 - 0.15), wheel, 0.0)
     if label == CAR:
@@ -349,7 +366,7 @@ def _vehicle(b: _Builder, label: int, x: float, y: float, yaw: float, size: Size
             inst, -0.05 * length, 0.0, (0.55 * length, width - 0.25, 0.45 * height), 0.55 * height
         )
     elif label == TRUCK:
-        cab = truck_cab(length)
+        cab = float(truck_cab(np.array(length)))
         b.part(inst, length / 2 - cab / 2, 0.0, (cab, width, 0.85 * height - 0.4), 0.4)
         b.part(inst, -cab / 2 - 0.15, 0.0, (length - cab - 0.3, width, height - 0.6), 0.6)
     elif label == BUS:
@@ -495,7 +512,8 @@ def generate_sim_scene(seed: int, grid: SceneGrid) -> SimScene:
     b = _Builder(grid, rng)
     streets = _draw_streets(rng)
     lay = streets.layout
-    roads, sidewalks, patches, albedo, refl, material = _draw_ground(b, streets)
+    ground = _draw_ground(b, streets)
+    roads, sidewalks, patches = ground.roads, ground.sidewalks, ground.patches
     half_road, edge = lay.road_width / 2, lay.sidewalk_edge
 
     def on(uu: float, vv: float, heading: float = 0.0) -> Spot:
@@ -640,8 +658,8 @@ def generate_sim_scene(seed: int, grid: SceneGrid) -> SimScene:
     lighting = _lighting(rng)
     assert b.cv.instance is not None
     return SimScene(
-        b.cv.labels, b.cv.instance, b.instances(), b.ground_top, albedo, refl.astype(np.float32),
-        material, lighting,
+        b.cv.labels, b.cv.instance, b.instances(), b.ground_top, ground.albedo,
+        ground.reflectivity, ground.material, lighting,
     )  # fmt: skip
 
 

@@ -26,10 +26,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from coocc.ops import RayHits, ray_samples, raycast
+from coocc.ops import RayHits, raycast
 from coocc.synth.materials import GLASS_REFLECTIVITY, Surface, surfaces
 from coocc.synth.scene import SceneGrid
-from coocc.synth.sensors import FACE_NORMALS, Camera, CameraImage, Sweep
+from coocc.synth.sensors import (
+    FACE_NORMALS,
+    Camera,
+    CameraImage,
+    Sweep,
+    beam_directions,
+    pixel_rays,
+)
 from coocc.synth.sim_scene import SimScene
 
 
@@ -59,11 +66,7 @@ class PhysicalLidar:
 
     def directions(self) -> np.ndarray:
         """(azimuth_steps × beams, 3) unit beam axes in scan order (azimuth, beam)."""
-        el = np.deg2rad(np.linspace(*self.elevation_deg, self.beams))
-        az = np.linspace(-np.pi, np.pi, self.azimuth_steps, endpoint=False)
-        a, e = np.meshgrid(az, el, indexing="ij")
-        d = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], axis=-1)
-        return d.reshape(-1, 3)
+        return beam_directions(self.beams, self.elevation_deg, self.azimuth_steps)
 
     def subray_directions(self, axes: np.ndarray) -> np.ndarray:
         """(B, K, 3) unit sub-ray directions around (B, 3) unit beam axes: the axis, then
@@ -253,10 +256,7 @@ def render_physical(
     """One camera image: albedo × (ambient + sun × Lambert × not-in-shadow), glass mirroring
     the sky, lamps glowing at dusk, the sky where nothing is hit; then the camera's gain,
     vignetting and sensor noise."""
-    rays = ray_samples(
-        camera.intrinsics[None], camera.cam_to_lidar[None], camera.image_size, downsample=1,
-        n_samples=2, near=1.0, far=2.0, with_grid=False,
-    )  # fmt: skip
+    rays = pixel_rays(camera)
     h, w = camera.image_size
     o = rays.origins.reshape(-1, 3).astype(np.float64)
     d = rays.directions.reshape(-1, 3).astype(np.float64)

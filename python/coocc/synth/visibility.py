@@ -35,30 +35,12 @@ def _first_hits(
     voxel_size: float,
     pc_range: Sequence[float],
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Flat id of the first solid voxel (−1: none) and its entry distance, per target.
-
-    Only hits before the target matter, so the rays go out in bands of their targets'
-    distance, each cast no farther than its band reaches (a free ray would otherwise
-    walk on to the grid's edge)."""
+    """Flat id of the first solid voxel (−1: none) and its entry distance, per target."""
     d = (targets - origin).astype(np.float32)
-    reach = np.linalg.norm(d.astype(np.float64), axis=1)
-    flat = np.full(len(d), -1, np.int64)
-    distance = np.full(len(d), np.inf, np.float32)
-    edges = np.quantile(reach, np.linspace(0, 1, 5)[1:-1]) if len(reach) else []
-    band = np.searchsorted(edges, reach)
-    for b in range(len(edges) + 1):
-        rows = np.nonzero(band == b)[0]
-        if not len(rows):
-            continue
-        o = np.broadcast_to(origin.astype(np.float32), (len(rows), 3)).copy()
-        hits = raycast(
-            solid, o, np.ascontiguousarray(d[rows]), voxel_size=voxel_size, pc_range=pc_range,
-            max_distance=float(reach[rows].max()) + voxel_size,
-        )  # fmt: skip
-        ids = np.ravel_multi_index(tuple(np.maximum(hits.voxel, 0).T), solid.shape)
-        flat[rows] = np.where(hits.label > 0, ids, -1)
-        distance[rows] = hits.distance
-    return flat, distance
+    o = np.broadcast_to(origin.astype(np.float32), d.shape).copy()
+    hits = raycast(solid, o, d, voxel_size=voxel_size, pc_range=pc_range)
+    flat = np.ravel_multi_index(tuple(np.maximum(hits.voxel, 0).T), solid.shape)
+    return np.where(hits.label > 0, flat, -1), hits.distance
 
 
 def _unoccluded(

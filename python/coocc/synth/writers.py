@@ -20,7 +20,7 @@ from PIL import Image
 from coocc.data.formats import occ3d
 from coocc.data.formats import occupancy as occ
 from coocc.data.formats import semantickitti as kitti
-from coocc.data.formats._io import write_atomic
+from coocc.data.formats._io import write_atomic, write_npz
 from coocc.data.formats.nuscenes_index import (
     SAFE_NAME_RULE,
     CameraInfo,
@@ -72,14 +72,9 @@ def masks_path(occ_path: str) -> str:
 
 def write_panoptic(path: Path, sweep: Sweep) -> None:
     """nuScenes-panoptic's per-point ``data``: general class × 1000 + instance (uint16)."""
-    import io
-
     assert sweep.instances is not None
     general = NUSC_TO_GENERAL[sweep.labels].astype(np.uint32)
-    data = (general * 1000 + sweep.instances % 1000).astype(np.uint16)
-    buf = io.BytesIO()
-    np.savez_compressed(buf, data=data)
-    write_atomic(path, buf.getvalue())
+    write_npz(path, data=(general * 1000 + sweep.instances % 1000).astype(np.uint16))
 
 
 def _write_png(path: Path, image: np.ndarray) -> None:

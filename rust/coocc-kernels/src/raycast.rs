@@ -273,6 +273,32 @@ pub fn raycast(
 mod tests {
     use super::*;
 
+    /// The parameter interval [t0, t1] (within [0, max_distance]) over which the ray lies
+    /// in voxel `i`'s box; t0 > t1 when it misses the box.
+    fn box_interval(
+        vol: &LabelVolume,
+        i: [i64; 3],
+        o: [f64; 3],
+        d: [f64; 3],
+        max_distance: f64,
+    ) -> (f64, f64) {
+        let (mut t0, mut t1) = (0.0f64, max_distance);
+        for a in 0..3 {
+            let lo = vol.lo[a] + i[a] as f64 * vol.voxel_size[a];
+            let hi = lo + vol.voxel_size[a];
+            if d[a] == 0.0 {
+                if o[a] < lo || o[a] >= hi {
+                    t0 = f64::INFINITY;
+                }
+                continue;
+            }
+            let (u, v) = ((lo - o[a]) / d[a], (hi - o[a]) / d[a]);
+            t0 = t0.max(u.min(v));
+            t1 = t1.min(u.max(v));
+        }
+        (t0, t1)
+    }
+
     /// Exact naive reference: the smallest entry distance over every solid voxel's box.
     fn brute(
         vol: &LabelVolume,
@@ -288,20 +314,7 @@ mod tests {
                     if vol.label(i) == 0 {
                         continue;
                     }
-                    let (mut t0, mut t1) = (0.0f64, max_distance);
-                    for a in 0..3 {
-                        let lo = vol.lo[a] + i[a] as f64 * vol.voxel_size[a];
-                        let hi = lo + vol.voxel_size[a];
-                        if d[a] == 0.0 {
-                            if o[a] < lo || o[a] >= hi {
-                                t0 = f64::INFINITY;
-                            }
-                            continue;
-                        }
-                        let (u, v) = ((lo - o[a]) / d[a], (hi - o[a]) / d[a]);
-                        t0 = t0.max(u.min(v));
-                        t1 = t1.min(u.max(v));
-                    }
+                    let (t0, t1) = box_interval(vol, i, o, d, max_distance);
                     if t0 <= t1 && best.is_none_or(|b| t0 < b.0) {
                         best = Some((t0, i));
                     }
@@ -311,16 +324,28 @@ mod tests {
         best
     }
 
-    #[test]
-    fn dda_equals_brute_force_on_random_rays() {
-        let dims = [12usize, 9, 7];
-        let mut s = 99u64;
-        let mut rnd = move || {
+    /// A seeded xorshift stream of uniforms in [0, 1).
+    fn uniforms(seed: u64) -> impl FnMut() -> f64 {
+        let mut s = seed;
+        move || {
             s ^= s << 13;
             s ^= s >> 7;
             s ^= s << 17;
             (s >> 11) as f64 / (1u64 << 53) as f64
-        };
+        }
+    }
+
+    /// A random unit direction.
+    fn unit(rnd: &mut impl FnMut() -> f64) -> [f64; 3] {
+        let d = [rnd() - 0.5, rnd() - 0.5, rnd() - 0.5];
+        let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        d.map(|v| v / n)
+    }
+
+    #[test]
+    fn dda_equals_brute_force_on_random_rays() {
+        let dims = [12usize, 9, 7];
+        let mut rnd = uniforms(99);
         let labels: Vec<u8> = (0..dims.iter().product::<usize>())
             .map(|_| {
                 if rnd() < 0.08 {
@@ -334,9 +359,7 @@ mod tests {
         let mut compared = 0;
         for _ in 0..3000 {
             let o = [rnd() * 10.0 - 5.0, rnd() * 8.0 - 4.0, rnd() * 3.0 - 1.5];
-            let d = [rnd() - 0.5, rnd() - 0.5, rnd() - 0.5];
-            let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-            let d = d.map(|v| v / n);
+            let d = unit(&mut rnd);
             let got = cast(&vol, o, d, 20.0);
             let want = brute(&vol, o, d, 20.0);
             match (got, want) {
@@ -404,13 +427,7 @@ mod tests {
     #[test]
     fn traversed_marks_exactly_the_voxels_before_and_at_the_first_hit() {
         let dims = [10usize, 8, 6];
-        let mut s = 7u64;
-        let mut rnd = move || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut rnd = uniforms(7);
         let labels: Vec<u8> = (0..dims.iter().product::<usize>())
             .map(|_| u8::from(rnd() < 0.05))
             .collect();
@@ -419,9 +436,7 @@ mod tests {
         let vol = LabelVolume::new(&labels, dims, lo, vs).unwrap();
         for _ in 0..400 {
             let o = [rnd() * 5.0 - 2.5, rnd() * 4.0 - 2.0, rnd() * 1.5 - 0.75];
-            let d = [rnd() - 0.5, rnd() - 0.5, rnd() - 0.5];
-            let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-            let d = d.map(|v| v / n);
+            let d = unit(&mut rnd);
             let of = [o[0] as f32, o[1] as f32, o[2] as f32];
             let df = [d[0] as f32, d[1] as f32, d[2] as f32];
             let (o, d) = (of.map(f64::from), df.map(f64::from));
@@ -432,13 +447,7 @@ mod tests {
                 for y in 0..dims[1] {
                     for z in 0..dims[2] {
                         let i = [x, y, z];
-                        let (mut t0, mut t1) = (0.0f64, max);
-                        for a in 0..3 {
-                            let l = lo[a] + i[a] as f64 * vs[a];
-                            let (u, v) = ((l - o[a]) / d[a], (l + vs[a] - o[a]) / d[a]);
-                            t0 = t0.max(u.min(v));
-                            t1 = t1.min(u.max(v));
-                        }
+                        let (t0, t1) = box_interval(&vol, i.map(|v| v as i64), o, d, max);
                         let flat = (x * dims[1] + y) * dims[2] + z;
                         // Voxels the ray only grazes (an edge or corner) may go either way.
                         if (t1 - t0).abs() < 1e-9 || (t0 - stop).abs() < 1e-9 {

@@ -494,6 +494,32 @@ fn ray_samples<'py>(
     })
 }
 
+/// The checked arguments of the ray kernels: the volume's dims and the label, origin and
+/// direction slices.
+type VolumeAndRays<'a> = ([usize; 3], &'a [u8], &'a [f32], &'a [f32]);
+
+fn volume_and_rays<'a>(
+    labels: &'a PyReadonlyArrayDyn<'_, u8>,
+    origins: &'a PyReadonlyArrayDyn<'_, f32>,
+    directions: &'a PyReadonlyArrayDyn<'_, f32>,
+) -> PyResult<VolumeAndRays<'a>> {
+    if labels.ndim() != 3 {
+        return Err(invalid(format!(
+            "argument 'labels': expected shape (X, Y, Z), got {:?}",
+            labels.shape()
+        )));
+    }
+    let dims = [labels.shape()[0], labels.shape()[1], labels.shape()[2]];
+    require_shape("origins", origins, 2, &[3])?;
+    require_shape("directions", directions, 2, &[3])?;
+    Ok((
+        dims,
+        slice_of("labels", labels)?,
+        slice_of("origins", origins)?,
+        slice_of("directions", directions)?,
+    ))
+}
+
 /// First solid voxel along each ray of an `(X, Y, Z)` uint8 label volume whose grid
 /// starts at `grid_origin` with `voxel_size`.
 #[pyfunction]
@@ -507,18 +533,7 @@ fn raycast<'py>(
     directions: PyReadonlyArrayDyn<'py, f32>,
     max_distance: f32,
 ) -> PyResult<RaycastResult> {
-    if labels.ndim() != 3 {
-        return Err(invalid(format!(
-            "argument 'labels': expected shape (X, Y, Z), got {:?}",
-            labels.shape()
-        )));
-    }
-    let dims = [labels.shape()[0], labels.shape()[1], labels.shape()[2]];
-    require_shape("origins", &origins, 2, &[3])?;
-    require_shape("directions", &directions, 2, &[3])?;
-    let l = slice_of("labels", &labels)?;
-    let o = slice_of("origins", &origins)?;
-    let d = slice_of("directions", &directions)?;
+    let (dims, l, o, d) = volume_and_rays(&labels, &origins, &directions)?;
     let hits = detached(py, || {
         let vol = LabelVolume::new(l, dims, grid_origin, voxel_size)?;
         raycast_core::raycast(&vol, o, d, max_distance)
@@ -545,18 +560,7 @@ fn raycast_traversed<'py>(
     directions: PyReadonlyArrayDyn<'py, f32>,
     max_distance: f32,
 ) -> PyResult<Py<PyArrayDyn<u8>>> {
-    if labels.ndim() != 3 {
-        return Err(invalid(format!(
-            "argument 'labels': expected shape (X, Y, Z), got {:?}",
-            labels.shape()
-        )));
-    }
-    let dims = [labels.shape()[0], labels.shape()[1], labels.shape()[2]];
-    require_shape("origins", &origins, 2, &[3])?;
-    require_shape("directions", &directions, 2, &[3])?;
-    let l = slice_of("labels", &labels)?;
-    let o = slice_of("origins", &origins)?;
-    let d = slice_of("directions", &directions)?;
+    let (dims, l, o, d) = volume_and_rays(&labels, &origins, &directions)?;
     let seen = detached(py, || {
         let vol = LabelVolume::new(l, dims, grid_origin, voxel_size)?;
         raycast_core::traversed(&vol, o, d, max_distance)

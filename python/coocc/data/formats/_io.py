@@ -113,6 +113,13 @@ def read_npy(path: str | Path, field: str, kinds: str, max_bytes: int) -> np.nda
         return _npy(f, size, p, field, kinds, max_bytes)
 
 
+def write_npz(path: str | Path, **arrays: np.ndarray) -> None:
+    """A compressed ``.npz`` of ``arrays``, written atomically."""
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)  # type: ignore[arg-type]
+    write_atomic(path, buf.getvalue())
+
+
 def read_npz(
     path: str | Path, field: str, members: Iterable[tuple[str, str]], max_bytes: int
 ) -> dict[str, np.ndarray]:

@@ -16,14 +16,13 @@ In coocc the labels are swapped at the ends (:func:`coocc.data.labels.occ3d_to_c
 
 from __future__ import annotations
 
-import io
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from coocc.data.errors import DataFormatError
-from coocc.data.formats._io import read_npz, write_atomic
+from coocc.data.formats._io import read_npz, write_npz
 from coocc.data.formats.occupancy import SparseLayout
 from coocc.data.labels import OCC3D_CLASSES, OCC3D_FREE, coocc_to_occ3d, occ3d_to_coocc
 
@@ -106,7 +105,9 @@ def write_masks(path: str | Path, mask_lidar: np.ndarray, mask_camera: np.ndarra
     masks file beside a SurroundOcc-style GT file (``coocc synth --preset nusc-sim``)."""
     if mask_lidar.shape != mask_camera.shape or mask_lidar.ndim != 3:
         raise ValueError("arguments 'mask_lidar', 'mask_camera': one (X, Y, Z) shape")
-    _savez(path, mask_lidar=mask_lidar.astype(np.uint8), mask_camera=mask_camera.astype(np.uint8))
+    write_npz(
+        path, mask_lidar=mask_lidar.astype(np.uint8), mask_camera=mask_camera.astype(np.uint8)
+    )
 
 
 def read_masks(path: str | Path, shape: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray]:
@@ -126,12 +127,6 @@ def _check_labels(argument: str, labels: np.ndarray) -> None:
         raise ValueError(f"argument '{argument}': labels above {len(OCC3D_CLASSES)}")
 
 
-def _savez(path: str | Path, **arrays: np.ndarray) -> None:
-    buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)  # type: ignore[arg-type]
-    write_atomic(path, buf.getvalue())
-
-
 def write_labels(
     path: str | Path, semantics: np.ndarray, mask_lidar: np.ndarray, mask_camera: np.ndarray
 ) -> None:
@@ -140,7 +135,7 @@ def write_labels(
     for name, m in (("mask_lidar", mask_lidar), ("mask_camera", mask_camera)):
         if m.shape != GRID:
             raise ValueError(f"argument '{name}': expected shape {GRID}, got {m.shape}")
-    _savez(
+    write_npz(
         path,
         semantics=coocc_to_occ3d(semantics),
         mask_lidar=mask_lidar.astype(np.uint8),
@@ -153,7 +148,7 @@ def write_prediction(path: str | Path, labels: np.ndarray) -> None:
     scripts read (:data:`PREDICTION_KEYS`)."""
     _check_labels("labels", labels)
     volume = coocc_to_occ3d(labels)
-    _savez(path, **{key: volume for key in PREDICTION_KEYS})
+    write_npz(path, **{key: volume for key in PREDICTION_KEYS})
 
 
 def read_prediction(path: str | Path) -> np.ndarray:
