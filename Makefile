@@ -9,7 +9,7 @@ export PATH := $(abspath $(VENV))/bin:$(PATH)
 DEV_STAMP := $(VENV)/.dev-installed
 BENCH_STAMP := $(VENV)/.bench-installed
 
-.PHONY: all venv native test test-slow bench bench-model bench-step bench-gpu bench-rust profile lint format demo experiments clean
+.PHONY: all venv native test test-slow bench bench-model bench-step bench-gpu bench-rust profile lint format demo experiments testbed clean
 
 all: native
 
@@ -123,6 +123,25 @@ experiments: native
 	  coocc experiment $$table --config configs/demo.toml --data $(EXP_DATA) \
 	    --data-miscalib $(EXP_DATA)-miscalib --runs $(EXP_RUNS) --out $(EXP_OUT)/$$table \
 	    --seeds $(EXP_SEEDS) $(EXP_SETS) $$([ $$table = efficiency ] || echo $$reuse); \
+	done
+
+# The nusc-sim test bed (docs/results/testbed.md): its set (40 train, 16 val scenes), the
+# audit of the train split, and the positive controls on it: the oracle camera against
+# LiDAR-only (controls) and the RGB modalities, three seeds each, the test bed's model
+# (--config nusc-sim). Runs are kept in runs/testbed, so an interrupted run resumes.
+SIM_DATA ?= data/nusc-sim
+SIM_OUT ?= docs/results/testbed
+SIM_TABLES ?= controls modalities
+testbed: native
+	@set -e; \
+	if [ ! -f $(SIM_DATA)/index_val.json ]; then \
+	  coocc synth --preset nusc-sim --out $(SIM_DATA) --samples 40 --seed 1000 --split train; \
+	  coocc synth --preset nusc-sim --out $(SIM_DATA) --samples 16 --seed 5000 --split val; \
+	fi; \
+	coocc synth audit --data $(SIM_DATA) --json $(SIM_OUT)/audit.json; \
+	for table in $(SIM_TABLES); do \
+	  coocc experiment $$table --config nusc-sim --data $(SIM_DATA) --runs runs/testbed \
+	    --out $(SIM_OUT)/$$table --seeds 3; \
 	done
 
 clean:

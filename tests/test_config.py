@@ -17,6 +17,7 @@ from coocc.config import (
 def test_presets_validate_and_derive_the_papers_grids():
     assert set(PRESETS) == {
         "tiny-synth",
+        "nusc-sim",
         "nusc-r50-256x704",
         "nusc-r50-896x1600",
         "nusc-r101-896x1600",
@@ -45,7 +46,7 @@ def test_presets_validate_and_derive_the_papers_grids():
 
 
 def test_paper_presets_carry_the_authors_recipe_and_cite_it():
-    for name in set(PRESETS) - {"tiny-synth"}:
+    for name in set(PRESETS) - {"tiny-synth", "nusc-sim"}:
         c = load_config(name)
         assert name in PRESET_SOURCES
         assert c.decoder.kind == "openoccupancy" and c.decoder.fine_topk == 15_000

@@ -11,12 +11,14 @@ from PIL import Image
 from coocc.data.formats import occ3d
 from coocc.data.formats import occupancy as occ
 from coocc.data.formats.nuscenes_index import load_index
+from coocc.data.formats.testbed import boxes_path, masks_path
 from coocc.data.labels import IGNORE
 from coocc.ops import traversed
+from coocc.synth.annotations import read_boxes
 from coocc.synth.presets import generate, preset
 from coocc.synth.scene import MANMADE, SceneGrid
 from coocc.synth.sim_sample import under_ground
-from coocc.synth.sim_scene import PAINT, Instances, Lighting, SimScene
+from coocc.synth.sim_scene import OBJECTS, PAINT, Instances, Lighting, SimScene, generate_sim_scene
 from coocc.synth.sim_sensors import (
     PhysicalLidar,
     intensity_of,
@@ -24,7 +26,7 @@ from coocc.synth.sim_sensors import (
     scan_physical,
     select_echoes,
 )
-from coocc.synth.writers import GENERAL_TO_NUSC, masks_path, write_nuscenes
+from coocc.synth.writers import GENERAL_TO_NUSC, write_nuscenes
 
 GRID = SceneGrid((-20.0, -20.0, -4.0, 20.0, 20.0, 4.0), 0.25, -1.75)
 
@@ -222,6 +224,40 @@ def test_files_read_back(tmp_path, samples):
         np.testing.assert_array_equal(panoptic % 1000, s.sweeps[0].instances % 1000)
         front = np.asarray(Image.open(tmp_path / f"semantic/CAM_FRONT/{info.token}.png"))
         np.testing.assert_array_equal(front, s.images[0].labels)
+        boxes = read_boxes(tmp_path / boxes_path(info.token))
+        for name in ("instance", "label", "centre", "lidar_points", "camera_pixels"):
+            np.testing.assert_array_equal(getattr(boxes, name), getattr(s.boxes, name))
+
+
+def test_boxes_list_every_object_with_its_returns_and_pixels(samples):
+    for s in samples:
+        b = s.boxes
+        assert set(np.unique(b.label)) <= set(OBJECTS)
+        table = generate_sim_scene(s.seed, preset("nusc-sim").scene).instances
+        assert len(b) == int(np.isin(table.label, OBJECTS).sum())
+        key = s.sweeps[0].instances
+        for i, inst in enumerate(b.instance):
+            assert b.lidar_points[i] == int((key == inst).sum())
+            assert b.camera_pixels[i] == sum(int((im.instances == inst).sum()) for im in s.images)
+        # Some objects no sensor reaches, some only the cameras: the audit counts both.
+        assert (b.camera_pixels == 0).any()
+        assert ((b.camera_pixels > 0) & (b.lidar_points == 0)).any()
+
+
+def test_a_malformed_boxes_file_is_named(tmp_path):
+    from coocc.data.errors import DataFormatError
+    from coocc.data.formats._io import write_npz
+
+    path = tmp_path / "x_boxes.npz"
+    n = np.zeros(3, np.int32)
+    write_npz(path, instance=n, label=n.astype(np.uint8), centre=np.zeros((3, 2), np.float32),
+              size=np.zeros((3, 3), np.float32), yaw=np.zeros(3, np.float32), lidar_points=n,
+              camera_pixels=n)  # fmt: skip
+    with pytest.raises(DataFormatError, match=r"x_boxes\.npz.*centre.*shape \(3, 2\)"):
+        read_boxes(path)
+    write_npz(path, instance=n)
+    with pytest.raises(DataFormatError, match=r"label.*missing"):
+        read_boxes(path)
 
 
 def test_audit_needs_enough_samples(tmp_path, samples):
@@ -254,5 +290,5 @@ def test_audit_prints_every_diagnostic(tmp_path):
     result = runner.invoke(main, ["synth", "audit", "--data", str(data), "--json", str(out)])
     assert result.exit_code == 0, result.output
     rows = json.loads(out.read_text())
-    assert len(rows) == 7
+    assert len(rows) == 8
     assert all(np.isfinite(row["value"]) and isinstance(row["met"], bool) for row in rows)

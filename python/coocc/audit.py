@@ -8,6 +8,7 @@ so no instance is on both sides.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -20,12 +21,14 @@ from coocc.data.formats import occupancy as occ
 from coocc.data.formats._io import read_npz
 from coocc.data.formats.nuscenes_index import SampleInfo, load_index
 from coocc.data.formats.occupancy import MAX_SCAN_POINTS
+from coocc.data.formats.testbed import boxes_path, masks_path, panoptic_path, semantic_path
 from coocc.data.images import load_image
 from coocc.data.labels import IGNORE
 from coocc.evaluation import ColumnModeBaseline
 from coocc.metrics.confusion import ConfusionMatrix
+from coocc.synth.annotations import ObjectBoxes, read_boxes
 from coocc.synth.sim_scene import OBJECTS, VEHICLES
-from coocc.synth.writers import GENERAL_TO_NUSC, masks_path, panoptic_path, semantic_path
+from coocc.synth.writers import GENERAL_TO_NUSC
 
 MIN_SAMPLES = 8
 
@@ -42,6 +45,7 @@ class Diagnostic:
     value: float
     target: str
     met: bool
+    breakdown: tuple[tuple[str, float], ...] = ()  # the value by range band or by class
 
 
 @dataclass(frozen=True)
@@ -55,6 +59,7 @@ class _Frame:
     mask_camera: np.ndarray
     images: list[np.ndarray]
     semantics: list[np.ndarray]
+    boxes: ObjectBoxes
 
 
 def _read(root: Path, info: SampleInfo) -> _Frame:
@@ -81,7 +86,7 @@ def _read(root: Path, info: SampleInfo) -> _Frame:
         )
     return _Frame(
         key, GENERAL_TO_NUSC[panoptic // 1000], panoptic % 1000, np.concatenate(everything), gt,
-        lidar, camera, images, semantics,
+        lidar, camera, images, semantics, read_boxes(root / boxes_path(info.token)),
     )  # fmt: skip
 
 
@@ -182,6 +187,135 @@ def _voxel_index(points: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
     return inside
 
 
+BANDS = (0.0, 10.0, 20.0, 30.0, 40.0, np.inf)  # metres from the LiDAR, in the ground plane
+
+
+def _band_names() -> list[str]:
+    return [f"{lo:.0f}–{hi:.0f} m" if np.isfinite(hi) else f"≥ {lo:.0f} m"
+            for lo, hi in itertools.pairwise(BANDS)]  # fmt: skip
+
+
+def _by_band(ranges: np.ndarray, flags: np.ndarray) -> tuple[tuple[str, float], ...]:
+    """The share of ``flags`` in each range band (NaN where a band is empty)."""
+    band = np.digitize(ranges, BANDS[1:-1])
+    return tuple(
+        (name, float(flags[band == b].mean()) if (band == b).any() else float("nan"))
+        for b, name in enumerate(_band_names())
+    )
+
+
+def _lidar_sparsity(frames: list[_Frame]) -> list[Diagnostic]:
+    """Object instances a camera sees (nuScenes counts ``num_lidar_pts`` per box) with under
+    10 key-frame returns; camera-visible object voxels with no return of any sweep in them
+    or in a face-adjacent voxel."""
+    lo = np.array(occ.SURROUNDOCC.pc_range)
+    few, few_range = [], []
+    unseen, unseen_range = [], []
+    for f in frames:
+        b = f.boxes
+        inside = np.all((b.centre[:, :2] > lo[:2]) & (b.centre[:, :2] < lo[3:5]), axis=1)
+        keep = inside & (b.camera_pixels > 0)
+        few.append(b.lidar_points[keep] < 10)
+        few_range.append(np.linalg.norm(b.centre[keep, :2], axis=1))
+        hit = np.zeros(f.gt.shape, bool)
+        hit[tuple(_voxel_index(f.all_points, f.gt.shape).T)] = True
+        near = hit.copy()
+        for axis in range(3):
+            for step in (-1, 1):
+                near |= np.roll(hit, step, axis=axis)
+        objects = np.argwhere(np.isin(f.gt, OBJECTS) & f.mask_camera)
+        unseen.append(~near[tuple(objects.T)])
+        centres = (objects + 0.5) * occ.SURROUNDOCC.voxel_size + lo[:3]
+        unseen_range.append(np.linalg.norm(centres[:, :2], axis=1))
+    flags, ranges = np.concatenate(few), np.concatenate(few_range)
+    share = float(flags.mean()) if len(flags) else 0.0
+    name = "camera-seen object instances under 10 key-frame returns"
+    instances = Diagnostic(name, share, "≥ 0.30", share >= 0.3, _by_band(ranges, flags))
+    flags, ranges = np.concatenate(unseen), np.concatenate(unseen_range)
+    share = float(flags.mean()) if len(flags) else 0.0
+    name = "camera-visible object voxels with no return within one voxel"
+    voxels = Diagnostic(name, share, "≥ 0.30", share >= 0.3, _by_band(ranges, flags))
+    return [instances, voxels]
+
+
+PATCH = 32  # pixels: the patch around each probed pixel, at the written image size
+
+
+def _patches(frames: list[_Frame], per_class: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3, PATCH, PATCH) float32 patches centred on object pixels, ≤ ``per_class`` a
+    class spread over the frames, and their centre pixels' classes."""
+    rng = np.random.default_rng(seed)
+    per_frame = max(1, per_class // len(frames))
+    x, y = [], []
+    half = PATCH // 2
+    for f in frames:
+        for im, sem in zip(f.images, f.semantics, strict=True):
+            padded = np.pad(im, ((half, half), (half, half), (0, 0)), mode="edge")
+            for c in OBJECTS:
+                rows = np.argwhere(sem == c)
+                if not len(rows):
+                    continue
+                pick = rows[rng.choice(len(rows), min(per_frame, len(rows)), replace=False)]
+                for u, v in pick:
+                    x.append(padded[u : u + PATCH, v : v + PATCH])
+                    y.append(c)
+    patches = np.stack(x).transpose(0, 3, 1, 2).astype(np.float32) / 255.0
+    return patches, np.asarray(y)
+
+
+def _patch_probe(fit: list[_Frame], test: list[_Frame], steps: int = 1500) -> Diagnostic:
+    """A small CNN on object-pixel patches: the class is visible, as structure."""
+    torch.manual_seed(0)
+    tx, ty = _patches(fit, 3000, 2)
+    vx, vy = _patches(test, 600, 3)
+    classes = np.unique(ty)
+    lookup = np.full(256, -1)
+    lookup[classes] = np.arange(len(classes))
+    y = torch.tensor(lookup[ty])
+
+    def block(cin: int, cout: int) -> list[torch.nn.Module]:
+        return [torch.nn.Conv2d(cin, cout, 3, padding=1), torch.nn.BatchNorm2d(cout),
+                torch.nn.ReLU(), torch.nn.MaxPool2d(2)]  # fmt: skip
+
+    model = torch.nn.Sequential(
+        *block(3, 32), *block(32, 64), *block(64, 96), *block(96, 128),
+        torch.nn.AdaptiveAvgPool2d(1), torch.nn.Flatten(), torch.nn.Linear(128, len(classes)),
+    )  # fmt: skip
+    weights = torch.tensor(
+        1.0 / np.bincount(lookup[ty], minlength=len(classes)), dtype=torch.float32
+    )
+    opt = torch.optim.AdamW(model.parameters(), lr=2e-3, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=2e-3, total_steps=steps)
+    x = torch.from_numpy(tx)
+    gen = torch.Generator().manual_seed(0)
+    model.train()
+    for _ in range(steps):
+        pick = torch.randint(len(x), (128,), generator=gen)
+        batch = x[pick]
+        flip = torch.rand(len(batch), generator=gen) < 0.5
+        batch[flip] = batch[flip].flip(-1)
+        # Colours are per instance: permuted channels and gains make colour useless, so
+        # what the probe learns is structure.
+        order = torch.stack([torch.randperm(3, generator=gen) for _ in range(len(batch))])
+        batch = torch.gather(batch, 1, order[:, :, None, None].expand_as(batch))
+        batch = batch * torch.empty(len(batch), 3, 1, 1).uniform_(0.6, 1.4, generator=gen)
+        opt.zero_grad()
+        loss = torch.nn.functional.cross_entropy(model(batch), y[pick], weight=weights)
+        loss.backward()  # type: ignore[no-untyped-call]
+        opt.step()
+        sched.step()
+    model.eval()
+    with torch.no_grad():
+        logits = torch.cat(
+            [model(torch.from_numpy(vx[i : i + 512])) for i in range(0, len(vx), 512)]
+        )
+    guess = classes[logits.argmax(1).numpy()]
+    acc = _balanced_accuracy(vy, guess)
+    per_class = tuple((str(int(c)), float((guess[vy == c] == c).mean())) for c in np.unique(vy))
+    return Diagnostic("patch CNN (32 × 32 px) → class, balanced accuracy (object pixels)", acc,
+                      "≥ 0.80", acc >= 0.8, per_class)  # fmt: skip
+
+
 def audit(data: str | Path, split: str = "train") -> list[Diagnostic]:
     """The diagnostics of ``data``'s ``index_SPLIT.json`` (a nusc-sim set)."""
     root = Path(data)
@@ -210,29 +344,8 @@ def audit(data: str | Path, split: str = "train") -> list[Diagnostic]:
     acc = _probe(px, py, qx, qy, hidden=0)
     out.append(Diagnostic("per-pixel RGB → class, linear, balanced accuracy (object pixels)",
                           acc, "≤ 0.40", acc <= 0.4))  # fmt: skip
-    few, total = 0, 0
-    unseen, visible = 0, 0
-    for f in frames:
-        counts = np.bincount(f.instances[np.isin(f.labels, OBJECTS)], minlength=1000)
-        # The panoptic file lists the instances that returned at least one point.
-        total += int((counts > 0).sum())
-        few += int(((counts > 0) & (counts < 10)).sum())
-        hit = np.zeros(f.gt.shape, bool)
-        idx = _voxel_index(f.all_points, f.gt.shape)
-        hit[tuple(idx.T)] = True
-        near = hit.copy()
-        for axis in range(3):
-            for step in (-1, 1):
-                near |= np.roll(hit, step, axis=axis)
-        objects = np.isin(f.gt, OBJECTS) & f.mask_camera
-        visible += int(objects.sum())
-        unseen += int((objects & ~near).sum())
-    share = few / max(total, 1)
-    out.append(Diagnostic("object instances with returns: share under 10 (key frame)", share,
-                          "≥ 0.30", share >= 0.3))  # fmt: skip
-    share = unseen / max(visible, 1)
-    out.append(Diagnostic("camera-visible object voxels with no return within one voxel",
-                          share, "≥ 0.30", share >= 0.3))  # fmt: skip
+    out.append(_patch_probe(fit, test))
+    out.extend(_lidar_sparsity(frames))
     scored = seen = 0
     for f in frames:
         keep = f.gt != IGNORE
@@ -248,8 +361,11 @@ def audit(data: str | Path, split: str = "train") -> list[Diagnostic]:
     for f in test:
         confusion.update(guess, f.gt)
     miou = 100 * confusion.miou()
+    scoring = tuple(
+        (str(c + 1), float(100 * v)) for c, v in enumerate(confusion.iou()[1:]) if v > 0
+    )
     out.append(Diagnostic("trivial baseline mIoU (per-voxel mode of the fit samples)", miou,
-                          "≤ 3", miou <= 3))  # fmt: skip
+                          "≤ 3", miou <= 3, scoring))  # fmt: skip
     return out
 
 

@@ -227,6 +227,9 @@ def synth_audit(data: Path, split: str, json_path: Path | None) -> None:
         table.add_column(column)
     for d in diagnostics:
         table.add_row(d.name, f"{d.value:.3f}", d.target, "yes" if d.met else "NO")
+        if d.breakdown:
+            parts = ", ".join(f"{key} {value:.2f}" for key, value in d.breakdown)
+            table.add_row(f"  [dim]{parts}[/dim]", "", "", "")
     console.print(table)
     if json_path is not None:
         text = json.dumps(as_json(diagnostics), indent=2, allow_nan=False)

@@ -95,7 +95,7 @@ class CameraConfig(_Section):
     """``fpn``: a top-down FPN over C3–C5 at one level; ``secondfpn``: C2–C5 each resampled
     to the feature stride and concatenated (4 × fpn_channels, the authors' neck)."""
     fpn_channels: Positive = 256
-    feature_stride: Literal[8, 16] = 16  # the level the view transform lifts
+    feature_stride: Literal[4, 8, 16] = 16  # the level the view transform lifts (4: secondfpn)
     depthnet: Literal["simple", "bevdepth"] = "simple"
     """``simple``: 3×3 conv-BN-ReLU + 1×1; ``bevdepth``: BEVDepth's DepthNet (camera-parameter
     MLP and SE gates, residual blocks, ASPP, deformable conv), the authors' choice."""
@@ -103,6 +103,19 @@ class CameraConfig(_Section):
     depth_bins: tuple[float, float, float] = (2.0, 58.0, 0.5)  # (min, max, step) metres
     channels: Positive = 128
     volume_layers: NonNegative = 0  # 3³ conv-BN-ReLU blocks on the camera volume
+    depth_topk: NonNegative = 0
+    """Splat only each ray's k most likely depth bins (0: the whole distribution, the
+    paper's LSS): the camera volume is then empty where no ray puts a surface, and
+    GSFusion's radius can bind (docs/design.md §10)."""
+    input: Literal["rgb", "oracle"] = "rgb"
+    """``oracle``: the test bed's per-pixel GT classes (``semantic/CAM/*.png``), one-hot,
+    in place of RGB — the positive control's camera (docs/design.md §10)."""
+
+    @model_validator(mode="after")
+    def _stride_needs_neck(self) -> CameraConfig:
+        if self.feature_stride == 4 and self.neck != "secondfpn":
+            raise ValueError("feature_stride: 4 needs neck = 'secondfpn' (the FPN has no C2)")
+        return self
 
     @property
     def num_depth_bins(self) -> int:
@@ -445,6 +458,25 @@ def _preset_dicts() -> dict[str, dict[str, Any]]:
             "render": {"n_samples": 32},
             "optim": {"lr": 1e-3, "epochs": 40, "milestones": (30, 36), "batch_size": 2,
                       "amp": False},
+        },
+        # The test bed's experiment model (docs/design.md §10): the demo's recipe at the
+        # written image size, lifted at stride 4 so a pedestrian at 20 m spans ≥ 2 × 2
+        # feature cells in the front cameras; each ray splats its 4 likeliest depth bins,
+        # so the camera volume is sparse and GSFusion's radius can bind.
+        "nusc-sim": {
+            "name": "nusc-sim",
+            "grid": {"dataset": "nuscenes", "occ_voxel_size": 0.5},
+            "camera": {"backbone": "resnet18", "image_size": (225, 400), "neck": "secondfpn",
+                       "fpn_channels": 16, "feature_stride": 4, "depth_bins": (2.0, 58.0, 1.0),
+                       "channels": 16, "depth_topk": 4},
+            "lidar": {"voxel_size": 0.25, "max_voxels_train": 40_000, "max_voxels_test": 40_000,
+                      "sweeps": 3, "channels": 16},
+            "decoder": {"channels": 16, "cascade_ratio": 2},
+            "render": {"n_samples": 16},
+            "loss": {"sem_scal": 1.0, "geo_scal": 1.0},
+            "optim": {"lr": 3e-3, "epochs": 6, "milestones": (5,), "batch_size": 1,
+                      "amp": False},
+            "train": {"eval_every": 0},
         },
         "nusc-r50-256x704": _paper(
             "nusc-r50-256x704", nusc,

@@ -39,11 +39,13 @@ class ImageAug:
             m = np.array([[-1.0, 0, w - 1], [0, 1, 0], [0, 0, 1]]) @ m
         return m
 
-    def apply(self, image: np.ndarray) -> np.ndarray:
-        """(H0, W0, 3) uint8 → (H, W, 3) uint8."""
+    def apply(self, image: np.ndarray, nearest: bool = False) -> np.ndarray:
+        """(H0, W0, 3) or (H0, W0) uint8 → (H, W, 3) or (H, W) uint8; ``nearest`` resamples
+        without blending (class images)."""
         h0, w0 = image.shape[:2]
         size = (round(w0 * self.scale), round(h0 * self.scale))
-        img = Image.fromarray(image).resize(size, Image.Resampling.BILINEAR)
+        mode = Image.Resampling.NEAREST if nearest else Image.Resampling.BILINEAR
+        img = Image.fromarray(image).resize(size, mode)
         left, top = self.offset
         h, w = self.out_size
         img = img.crop((left, top, left + w, top + h))

@@ -55,6 +55,11 @@ def open_dataset(
     )
     ds: Dataset
     if cfg.grid.dataset == "kitti":
+        if cfg.camera.input == "oracle":
+            raise ConfigError(
+                "camera.input: 'oracle' reads the nusc-sim test bed's class images; "
+                "SemanticKITTI has none"
+            )
         if split.startswith("seq:"):
             seqs: tuple[str, ...] = tuple(s.strip() for s in split[4:].split(",") if s.strip())
         elif split in KITTI_SPLITS:
@@ -82,6 +87,7 @@ def open_dataset(
             seed=cfg.train.seed,
             require_gt=require_gt,
             gt_mask=d.train_mask if train else "camera",
+            oracle_classes=cfg.grid.num_classes if cfg.camera.input == "oracle" else 0,
         )
         check_layout(cfg, ds.layout, index)
         if (cfg.grid.dataset == "occ3d") != ds.ego_frame:

@@ -19,6 +19,7 @@ from coocc.data.formats import occ3d
 from coocc.data.formats import occupancy as occ
 from coocc.data.formats import semantickitti as kitti
 from coocc.data.formats.nuscenes_index import load_index
+from coocc.data.formats.testbed import semantic_path
 from coocc.data.geometry import depth_map
 from coocc.data.images import load_image
 from coocc.data.labels import IGNORE
@@ -49,14 +50,22 @@ def _finish(
     rng: np.random.Generator | None,
     meta: dict[str, Any],
     beams: np.ndarray | None = None,
+    classes: list[np.ndarray] | None = None,
+    num_classes: int = 0,
 ) -> Sample:
-    """The sample's tensors; ``beams`` (P,) the ring of each point (None: unknown, −1)."""
-    outs, posts = [], []
-    for img in images:
+    """The sample's tensors; ``beams`` (P,) the ring of each point (None: unknown, −1).
+    With ``classes`` (one (H, W) class image per camera: the oracle camera) the network
+    input is their one-hot encoding over 0..``num_classes`` (resampled like the images,
+    nearest), and the RGB images stay the rendering target."""
+    outs, posts, hots = [], [], []
+    for c, img in enumerate(images):
         size = aug.image_size or img.shape[:2]
         a = sample_image_aug(rng, img.shape[:2], size, aug.scale_jitter, aug.image_flip)
         outs.append(a.apply(img))
         posts.append(a.matrix())
+        if classes is not None:
+            seen = a.apply(classes[c], nearest=True).astype(np.int64)
+            hots.append(np.eye(num_classes + 1, dtype=np.float32)[np.minimum(seen, num_classes)])
     post = np.stack(posts).astype(np.float32)
     if aug.bev_flip and rng is not None:
         fx, fy = bool(rng.random() < 0.5), bool(rng.random() < 0.5)
@@ -71,9 +80,9 @@ def _finish(
             for c in range(len(images))
         ]
     )
-    normalised = (raw - IMAGENET_MEAN) / IMAGENET_STD
+    network = (raw - IMAGENET_MEAN) / IMAGENET_STD if classes is None else np.stack(hots)
     return Sample(
-        images=torch.from_numpy(np.ascontiguousarray(normalised.transpose(0, 3, 1, 2))),
+        images=torch.from_numpy(np.ascontiguousarray(network.transpose(0, 3, 1, 2))),
         images_raw=torch.from_numpy(np.ascontiguousarray(raw.transpose(0, 3, 1, 2))),
         intrinsics=torch.from_numpy(intrinsics.astype(np.float32)),
         post_transform=torch.from_numpy(post),
@@ -113,6 +122,7 @@ class NuScenesOccupancy(Dataset[Sample]):
         seed: int = 0,
         require_gt: bool = True,
         gt_mask: str = "camera",
+        oracle_classes: int = 0,
     ) -> None:
         self.index_path = Path(index_path)
         self.root = self.index_path.parent
@@ -136,6 +146,7 @@ class NuScenesOccupancy(Dataset[Sample]):
             if missing:
                 self._no_gt(missing[0], len(missing) - 1)
         self.sweeps = sweeps
+        self.oracle_classes = oracle_classes
         self.aug = aug or AugConfig()
         self.seed = seed
         self.epoch = 0
@@ -224,6 +235,7 @@ class NuScenesOccupancy(Dataset[Sample]):
             )
         names = sorted(info.cameras)
         images = [self._image(i, n) for n in names]
+        classes = [self._classes(i, n) for n in names] if self.oracle_classes else None
         intr = np.stack([np.asarray(info.cameras[n].intrinsics) for n in names])
         poses = np.stack([np.asarray(info.cameras[n].cam_to_lidar) for n in names])
         if self.ego_frame:
@@ -241,8 +253,18 @@ class NuScenesOccupancy(Dataset[Sample]):
         }
         return _finish(
             images, intr, poses, np.concatenate(parts), key5, occupancy, self.aug, rng, meta,
-            np.concatenate(rings).astype(np.int64),
+            np.concatenate(rings).astype(np.int64), classes, self.oracle_classes,
         )  # fmt: skip
+
+    def _classes(self, i: int, name: str) -> np.ndarray:
+        """The test bed's per-pixel class image of camera ``name`` (the oracle camera)."""
+        cam = self.index.samples[i].cameras[name]
+        where = f"samples[{i}].cameras.{name}"
+        out = load_image(
+            self._file(semantic_path(cam.path), f"{where}.path (its class image)"),
+            tuple(cam.image_size), f"{self.index_path} {where}.image_size", mode="L",
+        )  # fmt: skip
+        return out
 
     def _image(self, i: int, name: str) -> np.ndarray:
         """Camera ``name`` of sample i, which must have the size its index records: the

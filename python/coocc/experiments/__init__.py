@@ -11,6 +11,7 @@ TABLE_NAMES = (
     "ranges",
     "robustness",
     "miscalib-training",
+    "controls",
     "efficiency",
 )
 """Every ``coocc experiment`` table; ``efficiency`` trains nothing

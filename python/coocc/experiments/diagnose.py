@@ -18,8 +18,11 @@ For every fused model (``fusion``; forward hooks, eval mode, clean input):
   (GSFusion) the gated LiDAR F_L·ω. For VisFuser, the mean visibility weight w on the
   camera side instead.
 - GSFusion's gate: ``neighbours`` (fraction of LiDAR voxels with 0..k camera neighbours in
-  the radius), ``omega_zero`` (fraction of ω entries exactly 0, closed by the ReLU or by a
-  missing neighbour), ``omega_mean`` and ``omega_p90``.
+  the radius), ``radius_binds`` (the fraction with fewer than k: where the radius, not k,
+  decides), ``neighbour_distance`` (the histogram of the distance from each LiDAR voxel to
+  its k-th nearest non-empty camera voxel, in fused voxels, over :data:`DISTANCE_EDGES`,
+  the radius not applied), ``omega_zero`` (fraction of ω entries exactly 0, closed by the
+  ReLU or by a missing neighbour), ``omega_mean`` and ``omega_p90``.
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ from coocc.data.batch import collate, to_device
 from coocc.data.build import Dataset
 from coocc.data.labels import IGNORE
 from coocc.models.fusion import ConvFuser, GSFusion, VisFuser, occupied, scatter_voxels
-from coocc.ops import voxelize
+from coocc.ops import knn_radius, voxelize
 
 
 @torch.no_grad()
@@ -57,6 +60,33 @@ def block_rms(conv: nn.Conv3d, parts: list[torch.Tensor]) -> list[float]:
 def _shares(values: list[float]) -> list[float]:
     total = sum(values)
     return [v / total if total > 0 else float("nan") for v in values]
+
+
+DISTANCE_EDGES = (1.8, 2.5, 4.0, 6.0, 8.0, 16.0)
+"""Upper edges (fused voxels) of ``neighbour_distance``'s bins: ≤ 1.8 is adjacent (the 26
+neighbours), the last bin is "farther than 16 or none"."""
+
+
+def kth_neighbour_distance(
+    query_idx: torch.Tensor, source_idx: torch.Tensor, k: int
+) -> torch.Tensor:
+    """(Q,) distance (voxels) from each (b, x, y, z) query to its k-th nearest source of the
+    same batch element, +inf beyond the last edge or with fewer than k sources."""
+    res = knn_radius(
+        query_idx[:, 1:].to(torch.float32).contiguous(),
+        source_idx[:, 1:].to(torch.float32).contiguous(), k, DISTANCE_EDGES[-1],
+        query_batch=query_idx[:, 0].contiguous(), ref_batch=source_idx[:, 0].contiguous(),
+    )  # fmt: skip
+    out: torch.Tensor = res.distances[:, -1]
+    return out
+
+
+def distance_histogram(distance: torch.Tensor) -> list[float]:
+    """Fractions of ``distance`` in each bin of :data:`DISTANCE_EDGES` and beyond."""
+    edges = torch.tensor(DISTANCE_EDGES, dtype=distance.dtype)
+    bins = torch.bucketize(distance.contiguous(), edges)  # right edge inclusive
+    counts = torch.bincount(bins, minlength=len(DISTANCE_EDGES) + 1).double()
+    return (counts / max(len(distance), 1)).tolist()
 
 
 class _Probe:
@@ -107,6 +137,10 @@ class _Probe:
             row["neighbours"] = [
                 float((counts == j).float().mean()) for j in range(nb.shape[1] + 1)
             ]
+            row["radius_binds"] = float((counts < nb.shape[1]).float().mean())
+            cam_idx = torch.nonzero(occupied(camera))
+            distance = kth_neighbour_distance(query_idx, cam_idx, nb.shape[1])
+            row["neighbour_distance"] = distance_histogram(distance)
             if omega.numel():  # no LiDAR voxel in the sample: no gate to describe
                 flat = omega.flatten().float()
                 # torch.quantile takes at most 2^24 values: an even subsample beyond that.

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from coocc.atomic import write_bytes_atomic, write_text_atomic
+from coocc.data.labels import NUSCENES_OBJECTS
 from coocc.experiments.diagnose import average_dicts
 from coocc.experiments.runner import Experiment, RunRecord
 from coocc.experiments.tables import (
@@ -149,11 +150,12 @@ class Report:
         cells = ["trivial baseline", self.baseline_value(), self.baseline_value("geometry_iou")]
         return _md_row(cells + [""] * (columns - 3))
 
-    def per_class(self, label: str) -> dict[str, float]:
-        """Class name → the row's clean per-class IoU (percent), mean over its seeds."""
+    def per_class(self, label: str, condition: str = "clean") -> dict[str, float]:
+        """Class name → the row's per-class IoU (percent) under ``condition``, mean over
+        its seeds."""
         values: dict[str, list[float]] = {}
         for r in self.by_row[label]:
-            per_class = r.evals.get("clean", {}).get("all", {}).get("per_class", {})
+            per_class = r.evals.get(condition, {}).get("all", {}).get("per_class", {})
             for name, v in per_class.items():
                 if v is not None:
                     values.setdefault(name, []).append(100 * v)
@@ -312,6 +314,44 @@ class Report:
             b = (self.baseline or {}).get("all", {}).get("per_class", {}).get(name)
             cells.append("—" if b is None else f"{100 * b:.1f}")
             out.append(_md_row(cells))
+        return out
+
+    def object_stat(self, row: str, condition: str = "clean") -> Stat:
+        """Per seed, the mean IoU over the object classes
+        (:data:`coocc.data.labels.NUSCENES_OBJECTS`)."""
+        vals = []
+        for r in self.by_row[row]:
+            per_class = r.evals.get(condition, {}).get("all", {}).get("per_class", {})
+            ious = [per_class[c] for c in NUSCENES_OBJECTS if per_class.get(c) is not None]
+            if ious:
+                vals.append(100 * statistics.fmean(ious))
+        return Stat(tuple(vals), self.x.seeds)
+
+    def _md_controls(self) -> list[str]:
+        perturbed = [c for c in self.table.conditions if c.name != "clean"]
+        head = ["row", "mIoU", "object mIoU"]
+        for c in perturbed:
+            head += [f"{c.name}: mIoU", f"{c.name}: object mIoU", "object mIoU kept"]
+        out = [_md_row(head), _md_rule(len(head))]
+        first = self.table.rows[0].label
+        for row in self.table.rows:
+            clean = self.object_stat(row.label)
+            cells = [row.label, str(self.stat(row.label)), str(clean)]
+            for c in perturbed:
+                if not self.applies(row.label, c):
+                    cells += ["n/a"] * 3
+                    continue
+                moved = self.object_stat(row.label, c.name)
+                kept = moved.mean / clean.mean if clean.values and moved.values else math.nan
+                cells += [str(self.stat(row.label, c.name)), str(moved),
+                          "—" if math.isnan(kept) else f"{100 * kept:.0f} %"]  # fmt: skip
+            out.append(_md_row(cells))
+        out.append(self._baseline_row(len(head)))
+        for row in self.table.rows[1:]:
+            out += ["", f"{row.label} vs {first} (clean): mIoU "
+                    f"{self.stat(row.label).delta(self.stat(first))}, object mIoU "
+                    f"{self.object_stat(row.label).delta(self.object_stat(first))}."]  # fmt: skip
+        out += ["", "Per-class IoU (clean input, mean over seeds):", "", *self._md_per_class()]
         return out
 
     def _md_ranges(self) -> list[str]:

@@ -122,6 +122,8 @@ class Experiment:
 KEYS_ADDED_WITH_NEUTRAL_DEFAULTS = (
     ("data", "train_mask"),
     ("data", "kitti_pre2020_voxels"),
+    ("camera", "depth_topk"),
+    ("camera", "input"),
 )
 
 

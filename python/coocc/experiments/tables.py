@@ -110,6 +110,7 @@ LIDAR_ONLY = Row("LiDAR-only", ("camera.enabled=false",))
 FUSED = Row("fused (GSFusion)")
 CONCAT = Row("concatenated", ("fusion.kind=concat",))
 WEIGHTED = Row("weighted", ("fusion.kind=weighted",))
+ORACLE_FUSED = Row("fused, oracle camera", ("camera.input=oracle",))
 
 ROT_LEVELS = (0.25, 0.5, 1.0, 2.0)
 TRANS_LEVELS = (2.0, 5.0, 10.0, 20.0)
@@ -204,6 +205,16 @@ TABLES: dict[str, Table] = {
             ),
             tuple(c for c in ROBUSTNESS_CONDITIONS if c.degrade is None),
             diagnose=True,  # what training on a perturbed calibration does to the gate
+        ),
+        Table(
+            "controls",
+            "Positive control on the nusc-sim test bed (docs/design.md §10): a fused model "
+            "whose camera sees the GT classes (one-hot, in place of RGB) against the "
+            "LiDAR-only model, and the same model under a 2° + 20 cm calibration error "
+            "(the RGB control is the modalities table on the same data)",
+            (LIDAR_ONLY, ORACLE_FUSED),
+            (CLEAN, miscalib(2.0, 20.0)),
+            diagnose=True,
         ),
     )
 }

@@ -81,9 +81,10 @@ def _imagenet_weights(name: str) -> dict[str, torch.Tensor]:
 
 class _ResNetStages(nn.Module):
     """A torchvision ResNet's stages C2–C5 (strides 4, 8, 16, 32; :attr:`widths` channels),
-    the part both necks share; ``pretrained`` is ``"imagenet"``, a state-dict path or None."""
+    the part both necks share; ``pretrained`` is ``"imagenet"``, a state-dict path or None;
+    ``in_channels`` other than 3 replaces the stem's first conv (randomly initialised)."""
 
-    def __init__(self, name: str, pretrained: str | None) -> None:
+    def __init__(self, name: str, pretrained: str | None, in_channels: int = 3) -> None:
         super().__init__()
         if name not in _RESNETS:
             raise ValueError(
@@ -94,6 +95,8 @@ class _ResNetStages(nn.Module):
             net.load_state_dict(_imagenet_weights(name))
         elif pretrained is not None:
             net.load_state_dict(_read_weights(Path(pretrained)))  # strict: no half-load
+        if in_channels != 3:  # not RGB (the oracle camera's one-hot classes): a new stem conv
+            net.conv1 = nn.Conv2d(in_channels, 64, 7, stride=2, padding=3, bias=False)
         self.widths = _WIDTHS[name]
         # `stem` ends with layer1 (C2): the parameter names of existing checkpoints.
         self.stem = nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool, net.layer1)
@@ -114,11 +117,20 @@ class ResNetFPN(_ResNetStages):
     level, refined with C3 brought down) or 8 (C3's level, with C4–C5 brought up)."""
 
     def __init__(
-        self, name: str, out_channels: int, pretrained: str | None = None, *, stride: int = 16
+        self,
+        name: str,
+        out_channels: int,
+        pretrained: str | None = None,
+        *,
+        stride: int = 16,
+        in_channels: int = 3,
     ) -> None:
-        super().__init__(name, pretrained)
+        super().__init__(name, pretrained, in_channels)
         if stride not in (8, 16):
-            raise ValueError(f"argument 'stride': {stride}; the FPN output is at stride 8 or 16")
+            raise ValueError(
+                f"argument 'stride': {stride}; the FPN output is at stride 8 or 16 (secondfpn: "
+                "also 4)"
+            )
         self.stride, self.out_channels = stride, out_channels
         _, w3, w4, w5 = self.widths
         self.lat3 = nn.Conv2d(w3, out_channels, 1)
@@ -150,10 +162,13 @@ class ResNetSECONDFPN(_ResNetStages):
         pretrained: str | None = None,
         *,
         stride: int = 16,
+        in_channels: int = 3,
     ) -> None:
-        super().__init__(name, pretrained)
-        if stride not in (8, 16):
-            raise ValueError(f"argument 'stride': {stride}; the neck output is at stride 8 or 16")
+        super().__init__(name, pretrained, in_channels)
+        if stride not in (4, 8, 16):
+            raise ValueError(
+                f"argument 'stride': {stride}; the neck output is at stride 4, 8 or 16"
+            )
         self.stride, self.out_channels = stride, 4 * level_channels
         self.resample = nn.ModuleList()
         for width, level_stride in zip(self.widths, (4, 8, 16, 32), strict=True):
@@ -197,6 +212,11 @@ class CameraOutputs:
     features: torch.Tensor
 
 
+def input_channels(cfg: CoOccConfig) -> int:
+    """Channels of the camera input: RGB, or the oracle's one-hot classes 0..N."""
+    return 3 if cfg.camera.input == "rgb" else cfg.grid.num_classes + 1
+
+
 class CameraBranch(nn.Module):
     """Images → ResNet + neck features at ``feature_stride`` → DepthNet → LSS volume on
     the fused grid."""
@@ -216,14 +236,18 @@ class CameraBranch(nn.Module):
         neck: str = "fpn",
         depthnet: str = "simple",
         depthnet_channels: int = 512,
+        in_channels: int = 3,
+        depth_topk: int = 0,
     ) -> None:
         super().__init__()
         self.encoder: ResNetFPN | ResNetSECONDFPN
         if neck == "fpn":
-            self.encoder = ResNetFPN(backbone, fpn_channels, pretrained, stride=feature_stride)
+            self.encoder = ResNetFPN(
+                backbone, fpn_channels, pretrained, stride=feature_stride, in_channels=in_channels
+            )
         elif neck == "secondfpn":
             self.encoder = ResNetSECONDFPN(
-                backbone, fpn_channels, pretrained, stride=feature_stride
+                backbone, fpn_channels, pretrained, stride=feature_stride, in_channels=in_channels
             )
         else:
             raise ValueError(f"argument 'neck': {neck!r}; choose 'fpn' or 'secondfpn'")
@@ -236,6 +260,7 @@ class CameraBranch(nn.Module):
             pc_range=pc_range,
             depthnet=depthnet,
             depthnet_channels=depthnet_channels,
+            depth_topk=depth_topk,
         )
         # 3³ conv + BN + ReLU blocks on the splatted volume: they bring its scale (a context
         # vector split over D depth bins) to the LiDAR volume's, and spread each frustum
@@ -262,6 +287,8 @@ class CameraBranch(nn.Module):
             neck=c.neck,
             depthnet=c.depthnet,
             depthnet_channels=c.depthnet_channels,
+            in_channels=input_channels(cfg),
+            depth_topk=c.depth_topk,
         )
 
     def forward(

@@ -308,9 +308,10 @@ class LSSViewTransform(nn.Module):
         pc_range: tuple[float, ...],
         depthnet: str = "simple",
         depthnet_channels: int = 512,
+        depth_topk: int = 0,
     ) -> None:
         super().__init__()
-        self.depth_bins, self.stride = depth_bins, stride
+        self.depth_bins, self.stride, self.depth_topk = depth_bins, stride, depth_topk
         self.voxel_size, self.pc_range = voxel_size, pc_range
         self._last_plan: (
             tuple[
@@ -345,8 +346,19 @@ class LSSViewTransform(nn.Module):
         else:
             logits, context = self.depthnet(feats.flatten(0, 1))
         plan, dims = self._plan(intrinsics, post, cam_to_lidar, (hf, wf))
-        volume = pool_volume(logits.softmax(dim=1), context, plan, dims)
+        volume = pool_volume(self._depth_weights(logits), context, plan, dims)
         return volume, logits.view(b, n, *logits.shape[1:])
+
+    def _depth_weights(self, logits: torch.Tensor) -> torch.Tensor:
+        """(M, D, Hf, Wf) logits → the depth distribution; with ``depth_topk`` only each
+        ray's k most likely bins keep their probability (the rest 0, not renormalised), so
+        the splatted volume is empty where no ray places its surface."""
+        probs = logits.softmax(dim=1)
+        if not self.depth_topk or self.depth_topk >= probs.shape[1]:
+            return probs
+        top = probs.topk(self.depth_topk, dim=1).indices
+        keep = torch.zeros_like(probs).scatter_(1, top, 1.0)
+        return probs * keep
 
     def _plan(
         self,

@@ -11,6 +11,7 @@ import numpy as np
 from coocc.data.geometry import perturb_pose
 from coocc.data.labels import IGNORE
 from coocc.ops.voxelize import grid_shape
+from coocc.synth.annotations import ObjectBoxes
 from coocc.synth.scene import SceneGrid, generate_scene_and_markings
 from coocc.synth.sensors import Camera, CameraImage, Lidar, Sweep, render, scan
 from coocc.synth.visibility import visibility_masks
@@ -63,6 +64,7 @@ class SynthSample:
     written_cam_to_lidar: np.ndarray  # (N, 4, 4) the calibration to write
     mask_lidar: np.ndarray | None = None  # (X', Y', Z') bool, with visibility_masks
     mask_camera: np.ndarray | None = None
+    boxes: ObjectBoxes | None = None  # nusc-sim: every object instance's box and counts
 
 
 def downsample_labels(fine: np.ndarray, factor: int) -> np.ndarray:

@@ -105,6 +105,7 @@ class CameraImage:
     image: np.ndarray  # (H, W, 3) uint8
     depth: np.ndarray  # (H, W) float32 camera-z depth of the hit, 0 where sky
     labels: np.ndarray  # (H, W) uint8 class seen by each pixel (0 sky)
+    instances: np.ndarray | None = None  # (H, W) uint16 instance seen (0: ground or sky)
 
 
 def nuscenes_rig(scale: float = 1.0) -> list[Camera]:

@@ -10,6 +10,7 @@ import numpy as np
 
 from coocc.data.labels import IGNORE
 from coocc.ops import raycast, traversed
+from coocc.synth.annotations import ObjectBoxes
 from coocc.synth.sample import (
     SynthSample,
     TargetGrid,
@@ -18,8 +19,8 @@ from coocc.synth.sample import (
     written_calibration,
 )
 from coocc.synth.scene import SceneGrid
-from coocc.synth.sensors import Camera, Sweep, pixel_rays
-from coocc.synth.sim_scene import generate_sim_scene
+from coocc.synth.sensors import Camera, CameraImage, Sweep, pixel_rays
+from coocc.synth.sim_scene import OBJECTS, SimScene, generate_sim_scene
 from coocc.synth.sim_sensors import (
     PhysicalLidar,
     draw_exposure,
@@ -91,7 +92,24 @@ def make_sim_sample(seed: int, cfg: SimConfig) -> SynthSample:
     occupancy[~(accumulated | mask_camera)] = IGNORE
     return SynthSample(
         seed, scene.labels, occupancy, sweeps, origins, images, cfg.cameras, written,
-        mask_lidar, mask_camera,
+        mask_lidar, mask_camera, object_boxes(scene, sweeps[0], images),
+    )  # fmt: skip
+
+
+def object_boxes(scene: SimScene, key: Sweep, images: list[CameraImage]) -> ObjectBoxes:
+    """Every object instance of ``scene`` with its key-frame returns and camera pixels."""
+    t = scene.instances
+    ids = np.flatnonzero(np.isin(t.label, OBJECTS))
+    assert key.instances is not None
+    points = np.bincount(key.instances, minlength=len(t))
+    pixels = np.zeros(len(t), np.int64)
+    for img in images:
+        assert img.instances is not None
+        pixels += np.bincount(img.instances.reshape(-1), minlength=len(t))
+    return ObjectBoxes(
+        ids.astype(np.int32), t.label[ids].astype(np.uint8), t.centre[ids].astype(np.float32),
+        t.size[ids].astype(np.float32), t.yaw[ids].astype(np.float32),
+        points[ids].astype(np.int32), pixels[ids].astype(np.int32),
     )  # fmt: skip
 
 

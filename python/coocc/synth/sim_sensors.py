@@ -288,4 +288,9 @@ def render_physical(
         colour = colour + rng.normal(0.0, exposure.noise, colour.shape)
     image = (np.clip(colour, 0, 1) * 255 + 0.5).astype(np.uint8).reshape(h, w, 3)
     depth = np.where(hit, hits.distance / rays.depth_to_distance.reshape(-1), 0.0)
-    return CameraImage(image, depth.reshape(h, w).astype(np.float32), hits.label.reshape(h, w))
+    v = hits.voxel
+    instance = np.where(hit, scene.instance[v[:, 0], v[:, 1], v[:, 2]], 0).astype(np.uint16)
+    return CameraImage(
+        image, depth.reshape(h, w).astype(np.float32), hits.label.reshape(h, w),
+        instance.reshape(h, w),
+    )  # fmt: skip

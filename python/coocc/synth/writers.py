@@ -30,7 +30,9 @@ from coocc.data.formats.nuscenes_index import (
     is_safe_name,
     save_index,
 )
+from coocc.data.formats.testbed import boxes_path, masks_path, panoptic_path, semantic_path
 from coocc.data.labels import IGNORE
+from coocc.synth.annotations import write_boxes
 from coocc.synth.sample import SynthSample
 from coocc.synth.sensors import Sweep
 
@@ -53,21 +55,6 @@ for _general, _ours in (
     (30, 16),
 ):  # fmt: skip
     GENERAL_TO_NUSC[_general] = _ours
-
-
-def panoptic_path(token: str) -> str:
-    """nuScenes-panoptic's file of a key frame's point labels."""
-    return f"panoptic/{token}_panoptic.npz"
-
-
-def semantic_path(image_path: str) -> str:
-    """The per-pixel class image (uint8 PNG, 0 sky) beside ``samples/CAM/x.png``."""
-    return "semantic/" + image_path.removeprefix("samples/")
-
-
-def masks_path(occ_path: str) -> str:
-    """The Occ3D-style masks file (``mask_lidar``, ``mask_camera``) beside a GT file."""
-    return occ_path.removesuffix(".npy") + "_masks.npz"
 
 
 def write_panoptic(path: Path, sweep: Sweep) -> None:
@@ -143,6 +130,8 @@ def write_nuscenes(
             write_panoptic(root / panoptic_path(token), key)
             for cam, img in zip(s.cameras, s.images, strict=True):
                 _write_png(root / semantic_path(f"samples/{cam.name}/{token}.png"), img.labels)
+        if s.boxes is not None:
+            write_boxes(root / boxes_path(token), s.boxes)
         if gt_layout == "occ3d":
             occ_rel = f"gts/{scene}/{token}/labels.npz"
             semantics = np.where(s.occupancy == IGNORE, 0, s.occupancy).astype(np.uint8)
