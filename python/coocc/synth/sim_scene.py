@@ -227,6 +227,12 @@ class _Streets:
     layout: RoadLayout
     ego_u: float
     ego_v: float
+    ego_lot: bool = False  # the ego drives through a car park beside the road
+
+    @property
+    def lot_far_edge(self) -> float:
+        """|v| of the car park's far edge (it spans from the sidewalk, the ego mid-way)."""
+        return 2 * abs(self.ego_v) - self.layout.sidewalk_edge if self.ego_lot else 0.0
 
     def to_uv(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         u, v = self.layout.to_uv(x, y)
@@ -238,16 +244,21 @@ class _Streets:
 
 def _draw_streets(rng: np.random.Generator) -> _Streets:
     """The ego drives along the main road (either way) in one of its lanes, or turns at the
-    junction, or stands in a car park: its place and heading relative to the road vary."""
-    road_width = rng.uniform(7.0, 14.0)
-    if rng.random() < 0.8:
-        yaw = rng.choice([0.0, np.pi]) + rng.normal(0.0, 0.08)
+    junction, or drives through a car park beside the road: its place and heading
+    relative to the road vary."""
+    road_width = rng.uniform(6.0, 20.0)  # two to five lanes
+    if rng.random() < 0.55:
+        yaw = rng.choice([0.0, np.pi]) + rng.normal(0.0, 0.12)
     else:
         yaw = rng.uniform(-np.pi, np.pi)
     layout = RoadLayout(
-        yaw, road_width, rng.uniform(2.0, 5.0), rng.random() < 0.7, rng.uniform(-35.0, 35.0),
-        rng.uniform(6.0, 11.0),
+        yaw, road_width, rng.uniform(1.5, 6.0), rng.random() < 0.7, rng.uniform(-35.0, 35.0),
+        rng.uniform(6.0, 14.0),
     )  # fmt: skip
+    if rng.random() < 0.15:
+        side = rng.choice([-1.0, 1.0])
+        offset = side * (layout.sidewalk_edge + rng.uniform(6.0, 14.0))
+        return _Streets(layout, rng.uniform(-10.0, 10.0), offset, ego_lot=True)
     return _Streets(layout, rng.uniform(-10.0, 10.0), rng.uniform(-0.4, 0.4) * road_width)
 
 
@@ -283,11 +294,19 @@ def _draw_ground(b: _Builder, streets: _Streets) -> _Ground:
     x, y = np.meshgrid(cv.xc, cv.yc, indexing="ij")
     u, v = streets.to_uv(x, y)
     roads, sidewalks = road_masks(streets.layout, u, v)
+    lot = np.zeros(x.shape, bool)
+    if streets.ego_lot:  # the car park the ego drives through, up to the sidewalk
+        half_v = abs(streets.ego_v) - streets.layout.sidewalk_edge
+        lot = (np.abs(u - streets.ego_u) <= rng.uniform(12.0, 30.0)) & (
+            np.abs(v - streets.ego_v) <= half_v
+        )
+        lot &= ~roads & ~sidewalks
     # Slopes along and across the road, undulation, and mounds off the road.
     grade = rng.uniform(-0.04, 0.04)
     cross = rng.uniform(-0.015, 0.015)
     height = grade * u + cross * v + rng.uniform(0.0, 0.5) * _noise2d(x, y, 40.0, rng)
-    height += np.where(roads | sidewalks, 0.0, rng.uniform(0, 0.6) * _noise2d(x, y, 12.0, rng))
+    flat = roads | sidewalks | lot
+    height += np.where(flat, 0.0, rng.uniform(0, 0.6) * _noise2d(x, y, 12.0, rng))
     height -= height[np.argmin(np.abs(cv.xc)), np.argmin(np.abs(cv.yc))]
     lo_z = grid.pc_range[2]
     base = round((grid.ground_z - lo_z) / grid.voxel_size)
@@ -305,6 +324,12 @@ def _draw_ground(b: _Builder, streets: _Streets) -> _Ground:
         kind = rng.choice([ASPHALT, PAVING, GRAVEL], p=[0.5, 0.3, 0.2])
         material[inside] = kind
         patches.append((px, py, ax, ay, kind))
+    if lot.any():
+        classes[lot] = OTHER_FLAT
+        material[lot] = ASPHALT
+        xs, ys = x[lot], y[lot]
+        patches.append(((xs.max() + xs.min()) / 2, (ys.max() + ys.min()) / 2,
+                        (xs.max() - xs.min()) / 2, (ys.max() - ys.min()) / 2, ASPHALT))  # fmt: skip
     classes[sidewalks] = SIDEWALK
     material[sidewalks] = PAVING
     classes[roads] = DRIVEABLE
@@ -526,6 +551,8 @@ def generate_sim_scene(seed: int, grid: SceneGrid) -> SimScene:
         while uu < 70.0:
             length, depth = rng.uniform(8, 28), rng.uniform(8, 18)
             setback = rng.uniform(0.5, 8.0)
+            if streets.ego_lot and side == np.sign(streets.ego_v):  # behind the car park
+                setback += streets.lot_far_edge - edge
             cu = uu + length / 2
             near_crossing = lay.has_crossing and abs(cu - lay.crossing_at) < (
                 lay.crossing_width / 2 + lay.walk_width + length / 2
