@@ -148,3 +148,43 @@ def test_the_controls_report_shows_the_object_iou_a_calibration_error_keeps(
     oracle = next(line for line in text.splitlines() if line.startswith("| fused, oracle"))
     assert "40.5 ± 0.7" in oracle and "10.5 ± 0.7" in oracle and "26 %" in oracle
     assert "vs LiDAR-only (clean): mIoU +20.0" in text
+
+
+def test_diagnose_measures_the_radius_at_each_top_k(tmp_path: Path) -> None:
+    import json
+
+    from click.testing import CliRunner
+
+    from coocc.cli import main
+    from tests.test_training import FAST, write_tiny_nuscenes
+
+    data = write_tiny_nuscenes(tmp_path / "data")
+    run = tmp_path / "run"
+    args = ["train", "--config", "tiny-synth", "--data", str(data), "--out", str(run),
+            "--val-split", "", "--set", "train.max_steps=1"]  # fmt: skip
+    for item in FAST:
+        args += ["--set", item]
+    trained = CliRunner().invoke(main, args)
+    assert trained.exit_code == 0, trained.output
+    out = tmp_path / "diagnosis.json"
+    result = CliRunner().invoke(main, [
+        "diagnose", "--ckpt", str(run / "last.pt"), "--data", str(data), "--split", "val",
+        "--depth-topk", "0", "--depth-topk", "1", "--json", str(out),
+    ])  # fmt: skip
+    assert result.exit_code == 0, result.output
+    dense, sparse = (row["fusion"] for row in json.loads(out.read_text()))
+    assert sparse["camera_nonempty"] < dense["camera_nonempty"]
+    assert sparse["radius_binds"] >= dense["radius_binds"]
+    for f in (dense, sparse):
+        assert sum(f["neighbour_distance"]) == pytest.approx(1.0)
+        assert f["radius_binds"] == pytest.approx(sum(f["neighbours"][:-1]))
+
+
+def test_the_oracle_refuses_image_degradations(sim_set: Path) -> None:
+    from coocc.data.degrade import parse_degradation
+    from coocc.evaluation import AblationError, score_model
+
+    cfg = load_config("nusc-sim", ["camera.input=oracle"])
+    ds = open_dataset(sim_set, "train", cfg, train=False)
+    with pytest.raises(AblationError, match="oracle"):
+        score_model(None, ds, cfg, torch.device("cpu"), degrade=parse_degradation("dark=0.3"))  # type: ignore[arg-type]

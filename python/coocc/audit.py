@@ -196,11 +196,12 @@ def _band_names() -> list[str]:
 
 
 def _by_band(ranges: np.ndarray, flags: np.ndarray) -> tuple[tuple[str, float], ...]:
-    """The share of ``flags`` in each range band (NaN where a band is empty)."""
+    """The share of ``flags`` in each range band that holds any."""
     band = np.digitize(ranges, BANDS[1:-1])
     return tuple(
-        (name, float(flags[band == b].mean()) if (band == b).any() else float("nan"))
+        (name, float(flags[band == b].mean()))
         for b, name in enumerate(_band_names())
+        if (band == b).any()
     )
 
 
@@ -245,7 +246,7 @@ def _patches(frames: list[_Frame], per_class: int, seed: int) -> tuple[np.ndarra
     """(N, 3, PATCH, PATCH) float32 patches centred on object pixels, ≤ ``per_class`` a
     class spread over the frames, and their centre pixels' classes."""
     rng = np.random.default_rng(seed)
-    per_frame = max(1, per_class // len(frames))
+    per_image = max(1, per_class // sum(len(f.images) for f in frames))
     x, y = [], []
     half = PATCH // 2
     for f in frames:
@@ -255,7 +256,7 @@ def _patches(frames: list[_Frame], per_class: int, seed: int) -> tuple[np.ndarra
                 rows = np.argwhere(sem == c)
                 if not len(rows):
                     continue
-                pick = rows[rng.choice(len(rows), min(per_frame, len(rows)), replace=False)]
+                pick = rows[rng.choice(len(rows), min(per_image, len(rows)), replace=False)]
                 for u, v in pick:
                     x.append(padded[u : u + PATCH, v : v + PATCH])
                     y.append(c)

@@ -459,6 +459,75 @@ def _terminated(signum: int, frame: object) -> None:
     raise TerminatedError
 
 
+@main.command()
+@click.option("--ckpt", type=click.Path(path_type=Path), required=True)
+@_ckpt_config
+@_data
+@click.option("--split", default="val", show_default=True)
+@click.option("--samples", type=click.IntRange(1), default=4, show_default=True)
+@click.option(
+    "--depth-topk", "topks", multiple=True, type=click.IntRange(0),
+    help="Measure with the camera splatting each ray's k likeliest depth bins (repeat; 0: "
+    "the whole distribution; default: the model's own setting).",
+)  # fmt: skip
+@click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path))
+@_device
+def diagnose(
+    ckpt: Path,
+    config: str | None,
+    data: Path,
+    split: str,
+    samples: int,
+    topks: tuple[int, ...],
+    json_out: Path | None,
+    device: str,
+) -> None:
+    """What a model does with its inputs (coocc.experiments.diagnose): predictions where
+    the LiDAR returns and where it does not; for a fused model the camera volume's
+    occupancy, GSFusion's neighbour counts, the share of LiDAR voxels whose radius binds
+    and the distance to their k-th camera neighbour."""
+    import json
+
+    from rich.table import Table
+
+    from coocc.data.build import open_dataset
+    from coocc.distributed import resolve_device
+    from coocc.experiments.diagnose import DISTANCE_EDGES, model_statistics
+    from coocc.predict import load_model
+
+    if json_out is not None:
+        check_writable(json_out, directory=False)
+    dev = resolve_device(device)
+    cfg, model = load_model(ckpt, config=config, device=dev)
+    if topks and model.camera is None:
+        raise click.UsageError("--depth-topk: the model has no camera branch")
+    ds = open_dataset(data, split, cfg, train=False)
+    settings = topks or (cfg.camera.depth_topk,)
+    rows: list[dict[str, Any]] = []
+    for k in settings:
+        if model.camera is not None:
+            model.camera.view.depth_topk = k
+        rows.append({"depth_topk": k} | model_statistics(model, ds, cfg, dev, samples))
+    bins = [f"≤ {e:g}" for e in DISTANCE_EDGES] + ["farther"]
+    table = Table(title=f"{ckpt} on {split} ({min(samples, len(ds))} samples)")
+    for column in ("depth top-k", "camera non-empty", "LiDAR non-empty", "radius binds",
+                   "k-th neighbour distance (voxels): " + " / ".join(bins)):  # fmt: skip
+        table.add_column(column)
+    for row in rows:
+        f = row.get("fusion", {})
+        if "radius_binds" not in f:
+            table.add_row(str(row["depth_topk"]), "—", "—", "—", "not a GSFusion model")
+            continue
+        table.add_row(
+            str(row["depth_topk"]), f"{f['camera_nonempty']:.3f}", f"{f['lidar_nonempty']:.3f}",
+            f"{f['radius_binds']:.3f}", " / ".join(f"{v:.2f}" for v in f["neighbour_distance"]),
+        )  # fmt: skip
+    console.print(table)
+    if json_out is not None:
+        write_text_atomic(json_out, json.dumps(rows, indent=2, allow_nan=False))
+        console.print(f"wrote {json_out}")
+
+
 @main.command("eval")
 @click.option("--ckpt", type=click.Path(path_type=Path), required=True)
 @_ckpt_config

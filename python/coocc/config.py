@@ -460,8 +460,8 @@ def _preset_dicts() -> dict[str, dict[str, Any]]:
                       "amp": False},
         },
         # The test bed's experiment model (docs/design.md §10): the demo's recipe at the
-        # written image size, lifted at stride 4 so a pedestrian at 20 m spans ≥ 2 × 2
-        # feature cells in the front cameras; each ray splats its 4 likeliest depth bins,
+        # written image size, lifted at stride 4 so a pedestrian 0.6 m wide at 20 m spans
+        # 2.4 × 6 feature cells in the front cameras; each ray splats its 4 likeliest bins,
         # so the camera volume is sparse and GSFusion's radius can bind.
         "nusc-sim": {
             "name": "nusc-sim",

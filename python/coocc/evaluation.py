@@ -303,6 +303,10 @@ def score_model(
         raise ValueError("argument 'ds': opened with require_gt=False; evaluation needs GT")
     if ablate is not None:
         check_ablation(ablate, cfg)
+    if degrade is not None and degrade.sensor == "camera" and cfg.camera.input == "oracle":
+        raise AblationError(
+            degrade.name, "the oracle camera's input is classes, not an image to darken or noise"
+        )
     if ray_iou and not isinstance(ds, NuScenesOccupancy):
         raise ValueError("argument 'ray_iou': RayIoU needs a nuScenes-layout dataset (poses)")
     evaluator = Evaluator.for_grid(cfg.grid, ray_iou=ray_iou)

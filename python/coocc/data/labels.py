@@ -15,9 +15,10 @@ NUSCENES_CLASSES = (
 )  # fmt: skip
 """Classes 1..16 of the nuScenes occupancy benchmarks, in label order."""
 
-NUSCENES_LABEL: dict[str, int] = {name: i + 1 for i, name in enumerate(NUSCENES_CLASSES)}
 NUSCENES_OBJECTS = NUSCENES_CLASSES[:10]
 """The object (thing) classes 1..10; the rest are surfaces and structures."""
+
+NUSCENES_LABEL: dict[str, int] = {name: i + 1 for i, name in enumerate(NUSCENES_CLASSES)}
 """nuScenes class name → label id (1..16), derived from `NUSCENES_CLASSES`."""
 
 OCC3D_CLASSES = (*NUSCENES_CLASSES, "others")

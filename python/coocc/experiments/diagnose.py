@@ -72,6 +72,8 @@ def kth_neighbour_distance(
 ) -> torch.Tensor:
     """(Q,) distance (voxels) from each (b, x, y, z) query to its k-th nearest source of the
     same batch element, +inf beyond the last edge or with fewer than k sources."""
+    # On the CPU (the Rust kernel): the search radius is wide, the camera volume may be dense.
+    query_idx, source_idx = query_idx.cpu(), source_idx.cpu()
     res = knn_radius(
         query_idx[:, 1:].to(torch.float32).contiguous(),
         source_idx[:, 1:].to(torch.float32).contiguous(), k, DISTANCE_EDGES[-1],
@@ -83,7 +85,7 @@ def kth_neighbour_distance(
 
 def distance_histogram(distance: torch.Tensor) -> list[float]:
     """Fractions of ``distance`` in each bin of :data:`DISTANCE_EDGES` and beyond."""
-    edges = torch.tensor(DISTANCE_EDGES, dtype=distance.dtype)
+    edges = torch.tensor(DISTANCE_EDGES, dtype=distance.dtype, device=distance.device)
     bins = torch.bucketize(distance.contiguous(), edges)  # right edge inclusive
     counts = torch.bincount(bins, minlength=len(DISTANCE_EDGES) + 1).double()
     return (counts / max(len(distance), 1)).tolist()
@@ -137,10 +139,11 @@ class _Probe:
             row["neighbours"] = [
                 float((counts == j).float().mean()) for j in range(nb.shape[1] + 1)
             ]
-            row["radius_binds"] = float((counts < nb.shape[1]).float().mean())
-            cam_idx = torch.nonzero(occupied(camera))
-            distance = kth_neighbour_distance(query_idx, cam_idx, nb.shape[1])
-            row["neighbour_distance"] = distance_histogram(distance)
+            if counts.numel():  # no LiDAR voxel in the sample: no radius to describe
+                row["radius_binds"] = float((counts < nb.shape[1]).float().mean())
+                cam_idx = torch.nonzero(occupied(camera))
+                distance = kth_neighbour_distance(query_idx, cam_idx, nb.shape[1])
+                row["neighbour_distance"] = distance_histogram(distance)
             if omega.numel():  # no LiDAR voxel in the sample: no gate to describe
                 flat = omega.flatten().float()
                 # torch.quantile takes at most 2^24 values: an even subsample beyond that.

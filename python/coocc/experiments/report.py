@@ -342,7 +342,7 @@ class Report:
                     cells += ["n/a"] * 3
                     continue
                 moved = self.object_stat(row.label, c.name)
-                kept = moved.mean / clean.mean if clean.values and moved.values else math.nan
+                kept = moved.mean / clean.mean if moved.values and clean.mean > 0 else math.nan
                 cells += [str(self.stat(row.label, c.name)), str(moved),
                           "—" if math.isnan(kept) else f"{100 * kept:.0f} %"]  # fmt: skip
             out.append(_md_row(cells))

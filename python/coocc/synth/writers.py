@@ -6,6 +6,8 @@ point reads them through the same code as real data.
   sweep's own sensor frame), ``samples/<CAM>/*.png``, and the GT: SurroundOcc-style
   ``gts/<scene>/<token>.npy``, or Occ3D's ``gts/<scene>/<token>/labels.npz`` (ego frame,
   with the visibility masks; the index records the LiDAR → ego pose).
+- nusc-sim's extra files (``coocc.data.formats.testbed``): panoptic point labels, object
+  boxes with their LiDAR and camera counts, per-pixel class images, visibility masks.
 - SemanticKITTI layout: ``sequences/SS/{velodyne,image_2,voxels}`` and ``calib.txt``.
 """
 
