@@ -346,7 +346,11 @@ class Report:
                 cells += [str(self.stat(row.label, c.name)), str(moved),
                           "—" if math.isnan(kept) else f"{100 * kept:.0f} %"]  # fmt: skip
             out.append(_md_row(cells))
-        out.append(self._baseline_row(len(head)))
+        per_class = (self.baseline or {}).get("all", {}).get("per_class", {})
+        ious = [per_class[c] for c in NUSCENES_OBJECTS if per_class.get(c) is not None]
+        objects = f"{100 * statistics.fmean(ious):.1f}" if ious else "—"
+        out.append(_md_row(["trivial baseline", self.baseline_value(), objects]
+                           + [""] * (len(head) - 3)))  # fmt: skip
         for row in self.table.rows[1:]:
             out += ["", f"{row.label} vs {first} (clean): mIoU "
                     f"{self.stat(row.label).delta(self.stat(first))}, object mIoU "
