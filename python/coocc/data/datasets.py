@@ -258,24 +258,20 @@ class NuScenesOccupancy(Dataset[Sample]):
 
     def _classes(self, i: int, name: str) -> np.ndarray:
         """The test bed's per-pixel class image of camera ``name`` (the oracle camera)."""
-        cam = self.index.samples[i].cameras[name]
-        where = f"samples[{i}].cameras.{name}"
-        out = load_image(
-            self._file(semantic_path(cam.path), f"{where}.path (its class image)"),
-            tuple(cam.image_size), f"{self.index_path} {where}.image_size", mode="L",
-        )  # fmt: skip
-        return out
+        return self._image(i, name, classes=True)
 
-    def _image(self, i: int, name: str) -> np.ndarray:
-        """Camera ``name`` of sample i, which must have the size its index records: the
-        intrinsics hold for that size, so another one (a resized copy) would project
-        every point to the wrong pixel. (Resizing to the network input happens later, in
-        the augmentation, with the intrinsics adjusted.)"""
+    def _image(self, i: int, name: str, classes: bool = False) -> np.ndarray:
+        """Camera ``name`` of sample i (``classes``: its class image beside it), which must
+        have the size its index records: the intrinsics hold for that size, so another one
+        (a resized copy) would project every point to the wrong pixel. (Resizing to the
+        network input happens later, in the augmentation, with the intrinsics adjusted.)"""
         cam = self.index.samples[i].cameras[name]
         where = f"samples[{i}].cameras.{name}"
+        path = semantic_path(cam.path) if classes else cam.path
         return load_image(
-            self._file(cam.path, f"{where}.path"), tuple(cam.image_size),
-            f"{self.index_path} {where}.image_size",
+            self._file(path, f"{where}.path" + (" (its class image)" if classes else "")),
+            tuple(cam.image_size), f"{self.index_path} {where}.image_size",
+            mode="L" if classes else "RGB",
         )  # fmt: skip
 
     def _file(self, rel: str, field: str) -> Path:

@@ -95,6 +95,13 @@ class Stat:
         return text + (" (measurable)" if measurable else " (no measurable difference)")
 
 
+def _object_miou(results: dict[str, Any]) -> float | None:
+    """The mean IoU (percent) over the object classes in one scoring's ``all`` box, or None."""
+    per_class = results.get("all", {}).get("per_class", {})
+    ious = [per_class[c] for c in NUSCENES_OBJECTS if per_class.get(c) is not None]
+    return 100 * statistics.fmean(ious) if ious else None
+
+
 def metric(record: RunRecord, condition: str, key: str = "miou", box: str = "all") -> float | None:
     """A run's metric in percent under ``condition``, or None (not run, failed, n/a)."""
     entry = record.evals.get(condition, {}).get(box)
@@ -319,13 +326,8 @@ class Report:
     def object_stat(self, row: str, condition: str = "clean") -> Stat:
         """Per seed, the mean IoU over the object classes
         (:data:`coocc.data.labels.NUSCENES_OBJECTS`)."""
-        vals = []
-        for r in self.by_row[row]:
-            per_class = r.evals.get(condition, {}).get("all", {}).get("per_class", {})
-            ious = [per_class[c] for c in NUSCENES_OBJECTS if per_class.get(c) is not None]
-            if ious:
-                vals.append(100 * statistics.fmean(ious))
-        return Stat(tuple(vals), self.x.seeds)
+        vals = [_object_miou(r.evals.get(condition, {})) for r in self.by_row[row]]
+        return Stat(tuple(v for v in vals if v is not None), self.x.seeds)
 
     def _md_controls(self) -> list[str]:
         perturbed = [c for c in self.table.conditions if c.name != "clean"]
@@ -346,9 +348,8 @@ class Report:
                 cells += [str(self.stat(row.label, c.name)), str(moved),
                           "—" if math.isnan(kept) else f"{100 * kept:.0f} %"]  # fmt: skip
             out.append(_md_row(cells))
-        per_class = (self.baseline or {}).get("all", {}).get("per_class", {})
-        ious = [per_class[c] for c in NUSCENES_OBJECTS if per_class.get(c) is not None]
-        objects = f"{100 * statistics.fmean(ious):.1f}" if ious else "—"
+        base = _object_miou(self.baseline or {})
+        objects = "—" if base is None else f"{base:.1f}"
         out.append(_md_row(["trivial baseline", self.baseline_value(), objects]
                            + [""] * (len(head) - 3)))  # fmt: skip
         for row in self.table.rows[1:]:
