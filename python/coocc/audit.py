@@ -264,10 +264,13 @@ def _patches(frames: list[_Frame], per_class: int, seed: int) -> tuple[np.ndarra
     return patches, np.asarray(y)
 
 
-def _patch_probe(fit: list[_Frame], test: list[_Frame], steps: int = 1500) -> Diagnostic:
-    """A small CNN on object-pixel patches: the class is visible, as structure."""
+def _patch_probe(
+    fit: list[_Frame], test: list[_Frame], steps: int = 1500, per_class: int = 3000
+) -> Diagnostic:
+    """A small CNN on object-pixel patches (at most ``per_class`` a class from the fit
+    frames): the class is visible, as structure."""
     torch.manual_seed(0)
-    tx, ty = _patches(fit, 3000, 2)
+    tx, ty = _patches(fit, per_class, 2)
     vx, vy = _patches(test, 600, 3)
     classes = np.unique(ty)
     lookup = np.full(256, -1)
