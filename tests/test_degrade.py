@@ -1,5 +1,5 @@
-"""Test-time sensor degradations (coocc.data.degrade): beam reduction finds every point's
-beam on the synthetic LiDAR and keeps exactly the chosen ones, point dropout keeps the
+"""Test-time sensor degradations (coocc.evaluation.perturbations): beam reduction finds
+every point's beam on the synthetic LiDAR and keeps exactly the chosen ones, point dropout keeps the
 expected share, image degradations keep the normalised and raw images consistent, the
 input batch is never changed, and the evaluation applies them to every batch."""
 
@@ -16,8 +16,8 @@ from hypothesis import strategies as st
 from coocc.data.batch import Batch
 from coocc.data.build import open_dataset
 from coocc.data.datasets import IMAGENET_MEAN, IMAGENET_STD
-from coocc.data.degrade import SPINNING_LIDAR, Degradation, parse_degradation
-from coocc.evaluation import score_model
+from coocc.evaluation import Condition, score_model
+from coocc.evaluation.perturbations import SPINNING_LIDAR, Degradation, parse_degradation
 from coocc.synth.presets import preset
 from coocc.synth.sample import make_sample
 from coocc.synth.sensors import Lidar
@@ -175,9 +175,11 @@ def test_score_model_degrades_every_batch_the_model_sees(tmp_path: Path) -> None
     score_model(plain, ds, cfg, torch.device("cpu"))
     for degrade in (Degradation("beams", 8), Degradation("dark", 0.3)):
         model = _Recorder(cfg)
-        score_model(model, ds, cfg, torch.device("cpu"), degrade=degrade, seed=2)
+        score_model(
+            model, ds, cfg, torch.device("cpu"), Condition(degrade.name, (degrade,)), seed=2
+        )
         expected = degrade.apply(plain.seen[0], np.random.default_rng([2, 1]))
         for key in ("images", "images_raw", "points", "points_batch"):
             assert torch.equal(model.seen[0][key], expected[key]), (degrade, key)  # type: ignore[literal-required]
-        changed = "points" if degrade.sensor == "lidar" else "images"
+        changed = "points" if degrade.needs == "lidar" else "images"
         assert not torch.equal(model.seen[0][changed], plain.seen[0][changed])  # type: ignore[literal-required]

@@ -23,10 +23,10 @@ from coocc.data.build import open_dataset
 from coocc.data.datasets import IMAGENET_MEAN, IMAGENET_STD
 from coocc.evaluation import (
     ABLATIONS,
-    AblationError,
-    ablate_batch,
+    Ablation,
+    PerturbationError,
+    ablated,
     camera_derangement,
-    check_ablation,
     score_model,
 )
 from coocc.models.coocc import CoOcc
@@ -67,6 +67,10 @@ def checkpoints(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     return out
 
 
+def _ablate(batch: Batch, kind: str, seed: int = 0) -> Batch:
+    return Ablation(kind, seed).apply(batch, np.random.default_rng(0))  # type: ignore[arg-type]
+
+
 def _copy(batch: Batch) -> dict[str, object]:
     return {k: v.clone() if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
 
@@ -79,7 +83,7 @@ def _unchanged(before: dict[str, object], batch: Batch) -> None:
 
 def test_images_ablation_gives_every_camera_the_mean_image(batch: Batch) -> None:
     before = _copy(batch)
-    out = ablate_batch(batch, "images")
+    out = _ablate(batch, "images")
     assert out["images"].shape == batch["images"].shape and out["images"].dtype == torch.float32
     assert (out["images"] == 0).all() and (batch["images"] != 0).any()
     # images_raw is the same picture: normalising it gives the network input.
@@ -101,13 +105,13 @@ def test_derangement_has_no_fixed_point_and_follows_its_seed() -> None:
             np.testing.assert_array_equal(camera_derangement(n, seed), perm)
     # Seeded, not one fixed choice: both derangements of 3 cameras occur.
     assert {tuple(camera_derangement(3, seed)) for seed in range(20)} == {(1, 2, 0), (2, 0, 1)}
-    with pytest.raises(AblationError, match=r"ablate 'cameras': .*at least 2 cameras.*got 1"):
+    with pytest.raises(PerturbationError, match=r"ablate 'cameras': .*at least 2 cameras.*got 1"):
         camera_derangement(1, 0)
 
 
 def test_cameras_ablation_swaps_images_and_keeps_the_calibration(batch: Batch) -> None:
     before = _copy(batch)
-    out = ablate_batch(batch, "cameras", seed=5)
+    out = _ablate(batch, "cameras", seed=5)
     perm = camera_derangement(6, 5)
     for b in range(2):
         for j in range(6):
@@ -122,13 +126,13 @@ def test_cameras_ablation_swaps_images_and_keeps_the_calibration(batch: Batch) -
         assert torch.equal(out[key], batch[key]), key  # type: ignore[literal-required]
     _unchanged(before, batch)
     one_camera = {**batch, "images": batch["images"][:, :1]}
-    with pytest.raises(AblationError, match="got 1"):
-        ablate_batch(one_camera, "cameras")  # type: ignore[arg-type]
+    with pytest.raises(PerturbationError, match="got 1"):
+        _ablate(one_camera, "cameras")  # type: ignore[arg-type]
 
 
 def test_lidar_ablation_leaves_no_points_and_the_model_still_runs(batch: Batch) -> None:
     before = _copy(batch)
-    out = ablate_batch(batch, "lidar")
+    out = _ablate(batch, "lidar")
     assert out["points"].shape == (0, 5) and out["points"].dtype == torch.float32
     assert out["points_batch"].shape == (0,) and out["points_batch"].dtype == torch.int64
     assert (out["depth"] == 0).all() and (batch["depth"] > 0).any()  # projected LiDAR too
@@ -137,7 +141,7 @@ def test_lidar_ablation_leaves_no_points_and_the_model_still_runs(batch: Batch) 
     _unchanged(before, batch)
 
     model = CoOcc(_cfg()).eval()
-    one = ablate_batch(random_batch(_cfg(), 1, (48, 80), n_points=600), "lidar")
+    one = _ablate(random_batch(_cfg(), 1, (48, 80), n_points=600), "lidar")
     with torch.no_grad():
         assert model.lidar is not None
         volume, occupied = model.lidar(one["points"], one["points_batch"], 1)
@@ -153,7 +157,7 @@ def test_every_ablation_changes_what_the_model_computes() -> None:
     with torch.no_grad():
         reference = model(batch).logits
         for ablate in ABLATIONS:
-            logits = model(ablate_batch(batch, ablate)).logits
+            logits = model(_ablate(batch, ablate)).logits
             assert torch.isfinite(logits).all(), ablate
             assert not torch.allclose(logits, reference, rtol=0, atol=1e-6), ablate
 
@@ -182,31 +186,31 @@ def test_score_model_ablates_every_batch_the_model_sees(nusc: Path) -> None:
     sample = plain.seen[0]
     for ablate in ABLATIONS:
         model = _Recorder(cfg)
-        results = score_model(model, ds, cfg, torch.device("cpu"), ablate=ablate, seed=3)
+        results = score_model(model, ds, cfg, torch.device("cpu"), ablated(ablate, 3), seed=3)
         assert len(model.seen) == len(ds) == 1
         seen = model.seen[0]
-        expected = ablate_batch(sample, ablate, seed=3)
+        expected = _ablate(sample, ablate, seed=3)
         for key in ("images", "images_raw", "points", "points_batch", "depth", *CALIBRATION):
             assert torch.equal(seen[key], expected[key]), (ablate, key)  # type: ignore[literal-required]
         assert results == reference  # same predictions, same GT: the scores agree
     with pytest.raises(ValueError, match=r"argument 'ablate': unknown 'radar'; choose from"):
-        score_model(_Recorder(cfg), ds, cfg, torch.device("cpu"), ablate="radar")
+        ablated("radar")
     with pytest.raises(ValueError, match=r"argument 'ablate': unknown 'radar'"):
-        ablate_batch(sample, "radar")
+        _ablate(sample, "radar")
 
 
 def test_an_ablation_the_model_cannot_see_is_refused() -> None:
-    with pytest.raises(AblationError, match=r"ablate 'lidar': the model has no LiDAR branch"):
-        check_ablation("lidar", _cfg("lidar.enabled=false"))
+    with pytest.raises(PerturbationError, match=r"ablate 'lidar': the model has no LiDAR branch"):
+        Ablation("lidar").check(_cfg("lidar.enabled=false"))
     for ablate in ("images", "cameras"):
-        with pytest.raises(AblationError, match=rf"ablate '{ablate}': .*no camera branch"):
-            check_ablation(ablate, _cfg("camera.enabled=false"))
+        with pytest.raises(PerturbationError, match=rf"ablate '{ablate}': .*no camera branch"):
+            Ablation(ablate).check(_cfg("camera.enabled=false"))
     kitti = load_config("kitti-r50")
-    with pytest.raises(AblationError, match=r"ablate 'cameras': SemanticKITTI has one camera"):
-        check_ablation("cameras", kitti)
+    with pytest.raises(PerturbationError, match=r"ablate 'cameras': SemanticKITTI has one camera"):
+        Ablation("cameras").check(kitti)
     for ablate in ABLATIONS:
-        check_ablation(ablate, _cfg())  # the fused model reads every input
-    check_ablation("images", kitti)
+        Ablation(ablate).check(_cfg())  # the fused model reads every input
+    Ablation("images").check(kitti)
 
 
 def _delta(line: str) -> tuple[float, float, float, float]:

@@ -7,7 +7,7 @@ import torch
 
 from coocc.config import GridConfig
 from coocc.data.labels import IGNORE
-from coocc.evaluation import ColumnModeBaseline, Evaluator, perturb_batch_calibration, range_masks
+from coocc.evaluation import CalibrationError, ColumnModeBaseline, Evaluator, range_masks
 
 
 def naive_iou(pred, gt, k, mask):
@@ -60,9 +60,11 @@ def test_evaluator_matches_naive_loops_with_ignore_and_boxes():
     for name, mask in [("all", np.ones(shape, bool)), *ev.masks.items()]:
         m = np.broadcast_to(mask, gt.shape)
         miou, iou = naive_iou(pred, gt, 5, m)
-        assert res[name]["miou"] == pytest.approx(miou)
-        assert res[name]["geometry_iou"] == pytest.approx(iou)
-    assert res["all"]["voxels"] == int((gt != IGNORE).sum())
+        box = res.box(name)
+        assert box is not None
+        assert box.miou == pytest.approx(miou)
+        assert box.geometry_iou == pytest.approx(iou)
+    assert res.voxels == int((gt != IGNORE).sum())
 
 
 def test_evaluator_for_grid_takes_the_config_grid():
@@ -81,8 +83,8 @@ def test_empty_classes_are_left_out_of_the_mean():
     ev = Evaluator(3, (4, 4, 2), 1.0, (0, 0, 0, 4, 4, 2))
     ev.update(pred, gt)
     res = ev.results(names=("a", "b", "c"))
-    assert res["all"]["miou"] == 1.0  # only class 1 is present
-    assert res["all"]["per_class"] == {"a": 1.0, "b": None, "c": None}
+    assert res.miou == 1.0  # only class 1 is present
+    assert res.per_class == {"a": 1.0, "b": None, "c": None}
 
 
 def test_column_mode_baseline_is_the_per_voxel_mode():
@@ -103,7 +105,7 @@ def test_column_mode_baseline_is_the_per_voxel_mode():
 def test_calibration_noise_moves_only_the_poses():
     poses = torch.eye(4).repeat(2, 3, 1, 1)
     batch = {"cam_to_lidar": poses, "images": torch.zeros(2, 3, 3, 4, 4)}
-    noisy = perturb_batch_calibration(batch, np.random.default_rng(0), 2.0, 10.0)
+    noisy = CalibrationError(2.0, 10.0).apply(batch, np.random.default_rng(0))  # type: ignore[arg-type]
     assert noisy["images"] is batch["images"]
     assert torch.equal(batch["cam_to_lidar"], poses)  # the input batch is untouched
     d = noisy["cam_to_lidar"] - poses

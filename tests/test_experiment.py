@@ -21,6 +21,7 @@ from torch import nn
 
 from coocc.cli import main
 from coocc.config import dump_config, load_config
+from coocc.evaluation import CLEAN, Scores, ablated
 from coocc.experiments import TABLE_NAMES
 from coocc.experiments.diagnose import block_rms
 from coocc.experiments.efficiency import efficiency_markdown, run_efficiency
@@ -33,13 +34,13 @@ from coocc.experiments.runner import (
     reuse_results,
     run_digest,
 )
-from coocc.experiments.tables import CLEAN, TABLES, Row, Table, ablation
+from coocc.experiments.tables import TABLES, Row, Table
 from coocc.training.run_dir import RunDirLock
 from tests.test_output_paths import one_line_error
 from tests.test_training import FAST, write_tiny_nuscenes
 
 ROWS = (Row("camera-only", ("lidar.enabled=false",)), Row("fused"))
-TINY = Table("tiny", "A tiny table", ROWS, (CLEAN, ablation("lidar")), compare="fused")
+TINY = Table("tiny", "A tiny table", ROWS, (CLEAN, ablated("lidar")), compare="fused")
 
 
 @pytest.fixture(scope="module")
@@ -77,12 +78,13 @@ def test_a_tiny_table_trains_scores_resumes_and_reports(data: Path, tmp_path: Pa
         assert set(r.train["loss_terms"]) >= {"loss", "loss_ce", "loss_lovasz"}
         expected = {"clean"} | ({"ablate:lidar"} if r.row == "fused" else set())
         assert set(r.evals) == expected  # the camera-only model is not scored without LiDAR
-        assert 0 <= r.evals["clean"]["all"]["miou"] <= 1
+        clean = r.scores("clean")
+        assert clean is not None and 0 <= clean.miou <= 1
     assert "ETA" in log and "[4/4] tiny · fused · seed 1: train" in log
 
     saved = json.loads((x.out / "results.json").read_text())
     assert [r["run"] for r in saved["runs"]] == [r.run for r in records]
-    assert saved["runs"][1]["evals"]["clean"] == records[1].evals["clean"]
+    assert Scores.from_json(saved["runs"][1]["evals"]["clean"]) == records[1].evals["clean"]
     assert saved["baseline"]["all"]["voxels"] > 0
     table = (x.out / "table.md").read_text()
     for r in ROWS:
@@ -90,7 +92,9 @@ def test_a_tiny_table_trains_scores_resumes_and_reports(data: Path, tmp_path: Pa
         assert stat.n == 2
         assert f"| {r.label} | {stat} |" in table and " ± " in str(stat)
     assert "| trivial baseline |" in table and "## Every seed" in table
-    miou = 100 * records[0].evals["clean"]["all"]["miou"]
+    first = records[0].scores("clean")
+    assert first is not None
+    miou = 100 * first.miou
     assert f"{miou:.2f} /" in table  # seed 0's own value
     assert "Errors" not in table
     assert (x.out / "miou.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -109,7 +113,7 @@ def test_a_tiny_table_trains_scores_resumes_and_reports(data: Path, tmp_path: Pa
     finally:
         holder.release()
     assert [c.as_json() for c in collected] == [r.as_json() for r in records]
-    assert baseline == saved["baseline"]
+    assert baseline == Scores.from_json(saved["baseline"])
 
     # Another table's failure on a shared model is not this table's error.
     (x.runs / str(records[0].run) / "error.txt").write_text("beams=16: out of memory\n")
@@ -143,7 +147,8 @@ def test_a_broken_row_reports_its_error_without_losing_the_others(
     x = _experiment(data, tmp_path / "out", seeds=1)
     records, _, report = _run(x, table)
     by_row = {r.row: r for r in records}
-    assert by_row["good"].error is None and by_row["good"].evals["clean"]["all"]["voxels"] > 0
+    good = by_row["good"].scores("clean")
+    assert by_row["good"].error is None and good is not None and good.voxels > 0
     assert by_row["bad key"].error is not None and "fusion.k" in by_row["bad key"].error
     assert by_row["bad data"].error is not None and "num_classes" in by_row["bad data"].error
     err = by_row["no miscalibrated data"].error
@@ -172,7 +177,7 @@ def test_a_fresh_store_reuses_committed_results_without_training(
     assert reuse_results(committed, fresh) == 0  # what the store holds is never overwritten
 
     # A condition the reused runs were never scored under needs their model: a clear error.
-    wider = Table("wider", "One more condition", ROWS, (CLEAN, ablation("images")))
+    wider = Table("wider", "One more condition", ROWS, (CLEAN, ablated("images")))
     scored, _ = TableRunner(fresh, wider, Console(quiet=True)).run()
     assert all(s.error is not None and "reused from" in s.error for s in scored)
     assert all(s.evals["clean"] == r.evals["clean"] for s, r in zip(scored, records, strict=True))
@@ -181,7 +186,9 @@ def test_a_fresh_store_reuses_committed_results_without_training(
     saved = json.loads(committed.read_text())
     for run in saved["runs"]:
         run["evals"]["ablate:images"] = run["evals"]["clean"]
-        run["evals"]["clean"] = {"all": {"miou": 0.5, "geometry_iou": 0.5}}  # first file's stand
+        run["evals"]["clean"] = {
+            "all": {"miou": 0.5, "geometry_iou": 0.5}
+        }  # the first file's stand
     wider_results = tmp_path / "wider.json"
     wider_results.write_text(json.dumps(saved))
     assert reuse_results(wider_results, fresh) == 2
@@ -213,8 +220,7 @@ def test_the_calibration_tables_plot_curves_and_robustness_its_sensors(tmp_path:
         table = TABLES[name]
         records = [
             RunRecord(row.label, seed, evals={
-                c.name: {"all": {"miou": 0.1 + 0.01 * seed, "geometry_iou": 0.8}}
-                for c in table.conditions
+                c.name: Scores(0.1 + 0.01 * seed, 0.8, {}, 1) for c in table.conditions
             })
             for seed in range(2) for row in table.rows
         ]  # fmt: skip

@@ -249,7 +249,7 @@ def test_the_masked_miou_is_the_challenges(data: Path):
         preds.append(pred)
         ev.update(pred, ds.occupancy(i))
     expected = _occ3d_challenge_miou(preds, [data / s.occ_path for s in index.samples])
-    assert ev.results()["all"]["miou"] == pytest.approx(expected, rel=1e-12)
+    assert ev.results().miou == pytest.approx(expected, rel=1e-12)
 
 
 # --- the commands --------------------------------------------------------------------------

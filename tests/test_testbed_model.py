@@ -18,6 +18,7 @@ from coocc.data.datasets import NuScenesOccupancy
 from coocc.data.errors import DataFormatError
 from coocc.data.formats.testbed import semantic_path
 from coocc.data.labels import NUSCENES_OBJECTS
+from coocc.evaluation import Outcome, Scores
 from coocc.experiments.diagnose import (
     DISTANCE_EDGES,
     distance_histogram,
@@ -132,10 +133,10 @@ def test_the_controls_report_shows_the_object_iou_a_calibration_error_keeps(
     x = Experiment(base="nusc-sim", data=tmp_path, out=tmp_path, runs=tmp_path, seeds=2)
     perturbed = table.conditions[1].name
 
-    def evals(objects: float, moved: float) -> dict[str, object]:
-        def entry(value: float) -> dict[str, object]:
+    def evals(objects: float, moved: float) -> dict[str, Outcome]:
+        def entry(value: float) -> Scores:
             per_class = dict.fromkeys(NUSCENES_OBJECTS, value) | {"manmade": 0.5}
-            return {"all": {"miou": value, "geometry_iou": 0.5, "per_class": per_class}}
+            return Scores(value, 0.5, per_class, 1000)
 
         return {"clean": entry(objects), perturbed: entry(moved)}
 
@@ -181,10 +182,9 @@ def test_diagnose_measures_the_radius_at_each_top_k(tmp_path: Path) -> None:
 
 
 def test_the_oracle_refuses_image_degradations(sim_set: Path) -> None:
-    from coocc.data.degrade import parse_degradation
-    from coocc.evaluation import AblationError, score_model
+    from coocc.evaluation import PerturbationError, degraded, score_model
 
     cfg = load_config("nusc-sim", ["camera.input=oracle"])
     ds = open_dataset(sim_set, "train", cfg, train=False)
-    with pytest.raises(AblationError, match="oracle"):
-        score_model(None, ds, cfg, torch.device("cpu"), degrade=parse_degradation("dark=0.3"))  # type: ignore[arg-type]
+    with pytest.raises(PerturbationError, match="oracle"):
+        score_model(None, ds, cfg, torch.device("cpu"), degraded("dark=0.3"))  # type: ignore[arg-type]

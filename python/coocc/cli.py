@@ -7,13 +7,14 @@ import os
 import signal
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import click
 from rich.console import Console
 from rich.progress import Progress
+from rich.table import Table
 
 from coocc.atomic import check_writable, write_text_atomic
 from coocc.data.errors import error_line
@@ -22,6 +23,7 @@ from coocc.experiments import TABLE_NAMES
 console = Console()
 
 if TYPE_CHECKING:
+    from coocc.evaluation import Scores
     from coocc.synth.sample import SynthSample
 
 
@@ -215,8 +217,6 @@ def synth(
 def synth_audit(data: Path, split: str, json_path: Path | None) -> None:
     """Measure the test bed's diagnostics on a generated set, each beside its target."""
     import json
-
-    from rich.table import Table
 
     from coocc.atomic import replace_atomic
     from coocc.audit import as_json, audit
@@ -426,7 +426,6 @@ def train(
     from coocc.config import load_config
     from coocc.data.labels import class_names
     from coocc.distributed import resolve_device, teardown
-    from coocc.evaluation import results_table
     from coocc.training.trainer import Trainer
 
     resolve_device(device)  # a device error before anything is read (each rank sets its own)
@@ -439,9 +438,9 @@ def train(
             cfg, data, out, resume=resume, device=device, train_split=train_split,
             val_split=val_split or None, progress=not no_progress,
         )  # fmt: skip
-        results = trainer.fit()
-        if trainer.info.is_main and results:
-            console.print(results_table(results, class_names(cfg.grid.dataset), f"{out} (val)"))
+        scores = trainer.fit()
+        if trainer.info.is_main and scores is not None:
+            console.print(_scores_table(scores, class_names(cfg.grid.dataset), f"{out} (val)"))
     except TerminatedError:
         raise SystemExit(128 + signal.SIGTERM) from None  # saved; the trainer said how to resume
     finally:
@@ -487,8 +486,6 @@ def diagnose(
     occupancy, GSFusion's neighbour counts, the share of LiDAR voxels whose radius binds
     and the distance to their k-th camera neighbour."""
     import json
-
-    from rich.table import Table
 
     from coocc.data.build import open_dataset
     from coocc.distributed import resolve_device
@@ -582,10 +579,10 @@ def eval_cmd(
     from coocc.data.labels import class_names
     from coocc.distributed import resolve_device
     from coocc.evaluation import (
-        AblationError,
-        ablation_line,
-        check_ablation,
-        results_table,
+        Condition,
+        PerturbationError,
+        ablated,
+        miscalibrated,
         score_baseline,
         score_model,
     )
@@ -596,47 +593,52 @@ def eval_cmd(
 
     dev = resolve_device(device)
     cfg, model = load_model(ckpt, config=config, device=dev)
-    ablations = tuple(dict.fromkeys(ablations))  # each once, in the order given
-    try:
-        for name in ablations:
-            check_ablation(name, cfg)  # before any scoring
-    except AblationError as e:
-        raise click.ClickException(f"--ablate {e.ablate}: {e.reason}") from None
+    base = miscalibrated(miscalib_rot, miscalib_trans)
+    # the same calibration noise in every ablated scoring, so its Δ is the ablation's alone
+    conditions = {
+        name: Condition(name, (*base.perturbations, *ablated(name, seed).perturbations))
+        for name in dict.fromkeys(ablations)  # each once, in the order given
+    }
+    try:  # before any scoring
+        base.check(cfg)
+    except PerturbationError as e:
+        raise click.ClickException(f"--miscalib-rot / --miscalib-trans: {e.reason}") from None
+    for name, condition in conditions.items():
+        try:
+            condition.check(cfg)
+        except PerturbationError as e:
+            raise click.ClickException(f"--ablate {name}: {e.reason}") from None
     ds = open_dataset(data, split, cfg, train=False)
     if ray_iou and cfg.grid.dataset == "kitti":
         raise click.UsageError("--ray-iou: needs nuScenes-layout data (the scenes' poses)")
     names = class_names(cfg.grid.dataset)
-    miscalib = (miscalib_rot, miscalib_trans)
-    model_results = score_model(model, ds, cfg, dev, miscalib=miscalib, seed=seed, ray_iou=ray_iou)
-    results: dict[str, object] = {"model": model_results}
-    console.print(results_table(model_results, names, f"{ckpt} on {split} ({len(ds)} samples)"))
-    if ray_iou:
-        r, m = model_results["ray_iou"], model_results["all"]
+    scores = score_model(model, ds, cfg, dev, base, seed=seed, ray_iou=ray_iou)
+    results: dict[str, object] = {"model": scores.to_json()}
+    console.print(_scores_table(scores, names, f"{ckpt} on {split} ({len(ds)} samples)"))
+    if scores.rays is not None:
+        r, at = scores.rays, scores.rays.at
         console.print(
-            f"mIoU {100 * m['miou']:.1f}   RayIoU {100 * r['ray_iou']:.1f} (@1 m "
-            f"{100 * r['ray_iou@1']:.1f}, @2 m {100 * r['ray_iou@2']:.1f}, @4 m "
-            f"{100 * r['ray_iou@4']:.1f}; depth error {r['depth_error']:.2f} m over "
-            f"{r['rays']} rays)"
+            f"mIoU {100 * scores.miou:.1f}   RayIoU {100 * r.ray_iou:.1f} ("
+            + ", ".join(f"@{tau:g} m {100 * v:.1f}" for tau, v in at.items())
+            + f"; depth error {r.depth_error:.2f} m over {r.rays} rays)"
         )
-    if ablations:
-        ablated: dict[str, dict[str, Any]] = {}
-        for name in ablations:
-            try:  # the same noise as the model's row, so the Δ is the ablation's alone
-                ablated[name] = score_model(
-                    model, ds, cfg, dev, miscalib=miscalib, seed=seed, ablate=name
-                )
-            except AblationError as e:  # e.g. a one-camera index under 'cameras'
-                raise click.ClickException(f"--ablate {e.ablate}: {e.reason}") from None
-            console.print(ablation_line(name, ablated[name], model_results))
-        results["ablate"] = ablated
+    if conditions:
+        ablated_scores = {}
+        for name, condition in conditions.items():
+            try:
+                ablated_scores[name] = score_model(model, ds, cfg, dev, condition, seed=seed)
+            except PerturbationError as e:  # e.g. a one-camera index under 'cameras'
+                raise click.ClickException(f"--ablate {name}: {e.reason}") from None
+            console.print(_ablation_line(name, ablated_scores[name], scores))
+        results["ablate"] = {name: s.to_json() for name, s in ablated_scores.items()}
     if baseline_split:
-        baseline_results = score_baseline(data, baseline_split, split, cfg)
-        results["baseline"] = baseline_results
-        console.print(results_table(baseline_results, names, "trivial baseline"))
-        m, b = model_results["all"], baseline_results["all"]
+        baseline = score_baseline(data, baseline_split, split, cfg)
+        results["baseline"] = baseline.to_json()
+        console.print(_scores_table(baseline, names, "trivial baseline"))
         console.print(
-            f"model: mIoU {100 * m['miou']:.1f} / IoU {100 * m['geometry_iou']:.1f}   "
-            f"trivial baseline: mIoU {100 * b['miou']:.1f} / IoU {100 * b['geometry_iou']:.1f}"
+            f"model: mIoU {100 * scores.miou:.1f} / IoU {100 * scores.geometry_iou:.1f}   "
+            f"trivial baseline: mIoU {100 * baseline.miou:.1f} / "
+            f"IoU {100 * baseline.geometry_iou:.1f}"
         )
     results["miscalibration"] = {"rot_deg": miscalib_rot, "trans_cm": miscalib_trans}
     if json_out is not None:
@@ -943,6 +945,43 @@ def viz_prediction(
         path = output_path(out, sample_name(sample["meta"]), ".png")
         fig.save(path)
         console.print(f"wrote {path}")
+
+
+def _signed(points: float) -> str:
+    """``+1.2`` / ``−1.2`` (a minus sign, not a hyphen), one decimal."""
+    shown = round(points, 1)
+    return f"{'−' if shown < 0 else '+'}{abs(shown):.1f}"
+
+
+def _ablation_line(ablate: str, ablated: Scores, reference: Scores) -> str:
+    """``ablate images: mIoU 12.3 (Δ −4.5) geometry IoU 30.1 (Δ −2.0)``: the ablated
+    scores beside the unablated ``reference``, in percent."""
+    miou, iou = 100 * ablated.miou, 100 * ablated.geometry_iou
+    d_miou, d_iou = miou - 100 * reference.miou, iou - 100 * reference.geometry_iou
+    return (
+        f"ablate {ablate}: mIoU {miou:.1f} (Δ {_signed(d_miou)}) "
+        f"geometry IoU {iou:.1f} (Δ {_signed(d_iou)})"
+    )
+
+
+def _scores_table(scores: Scores, names: Sequence[str], title: str) -> Table:
+    """The per-class IoU table in the dataset's class order, then the summary rows."""
+    table = Table(title=title)
+    table.add_column("class")
+    table.add_column("IoU %", justify="right")
+    for name in names:
+        v = scores.per_class.get(name)
+        table.add_row(name, "—" if v is None else f"{100 * v:.1f}")
+    table.add_section()
+    table.add_row("geometry IoU", f"{100 * scores.geometry_iou:.1f}")
+    table.add_row("mIoU", f"{100 * scores.miou:.1f}")
+    for key, box in scores.boxes.items():
+        table.add_row(f"mIoU / IoU @ {key}", f"{100 * box.miou:.1f} / {100 * box.geometry_iou:.1f}")
+    if scores.rays is not None:
+        table.add_row("RayIoU", f"{100 * scores.rays.ray_iou:.1f}")
+        for tau, v in scores.rays.at.items():
+            table.add_row(f"RayIoU @ {tau:g} m", f"{100 * v:.1f}")
+    return table
 
 
 if __name__ == "__main__":

@@ -22,15 +22,10 @@ from typing import Any
 
 from coocc.atomic import write_bytes_atomic, write_text_atomic
 from coocc.data.labels import NUSCENES_OBJECTS
+from coocc.evaluation import Condition, Metric, NotApplicable, Scores, miscalibrated
 from coocc.experiments.diagnose import average_dicts
-from coocc.experiments.runner import Experiment, RunRecord
-from coocc.experiments.tables import (
-    ROT_LEVELS,
-    TRANS_LEVELS,
-    Condition,
-    Table,
-    miscalib,
-)
+from coocc.experiments.runner import Baseline, BaselineFailure, Experiment, RunRecord
+from coocc.experiments.tables import ROT_LEVELS, TRANS_LEVELS, Table
 
 T_975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228,
          2.201, 2.179, 2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086,
@@ -95,20 +90,24 @@ class Stat:
         return text + (" (measurable)" if measurable else " (no measurable difference)")
 
 
-def _object_miou(results: dict[str, Any]) -> float | None:
-    """The mean IoU (percent) over the object classes in one scoring's ``all`` box, or None."""
-    per_class = results.get("all", {}).get("per_class", {})
-    ious = [per_class[c] for c in NUSCENES_OBJECTS if per_class.get(c) is not None]
-    return 100 * statistics.fmean(ious) if ious else None
+def _object_miou(scores: Scores | None) -> float | None:
+    """The mean IoU (percent) over the object classes of the whole grid, or None."""
+    value = None if scores is None else scores.mean_iou(NUSCENES_OBJECTS)
+    return None if value is None else 100 * value
 
 
-def metric(record: RunRecord, condition: str, key: str = "miou", box: str = "all") -> float | None:
-    """A run's metric in percent under ``condition``, or None (not run, failed, n/a)."""
-    entry = record.evals.get(condition, {}).get(box)
-    if not isinstance(entry, dict) or entry.get(key) is None:
+def _percent(scores: Scores | None, key: Metric = "miou", box: str = "all") -> float | None:
+    region = None if scores is None else scores.box(box)
+    if region is None or math.isnan(region.metric(key)):
         return None
-    value = float(entry[key])
-    return None if math.isnan(value) else 100 * value
+    return 100 * region.metric(key)
+
+
+def metric(
+    record: RunRecord, condition: str, key: Metric = "miou", box: str = "all"
+) -> float | None:
+    """A run's metric in percent under ``condition``, or None (not run, failed, n/a)."""
+    return _percent(record.scores(condition), key, box)
 
 
 class Report:
@@ -119,14 +118,18 @@ class Report:
         experiment: Experiment,
         table: Table,
         records: Sequence[RunRecord],
-        baseline: dict[str, Any] | None,
+        baseline: Baseline,
         command: str,
     ) -> None:
-        self.x, self.table, self.records, self.baseline = experiment, table, records, baseline
+        self.x, self.table, self.records = experiment, table, records
+        self.baseline = baseline if isinstance(baseline, Scores) else None
+        self.baseline_error = baseline.message if isinstance(baseline, BaselineFailure) else None
         self.command = command
         self.by_row = {r.label: [x for x in records if x.row == r.label] for r in table.rows}
 
-    def stat(self, row: str, condition: str = "clean", key: str = "miou", box: str = "all") -> Stat:
+    def stat(
+        self, row: str, condition: str = "clean", key: Metric = "miou", box: str = "all"
+    ) -> Stat:
         vals = [metric(r, condition, key, box) for r in self.by_row[row]]
         return Stat(tuple(v for v in vals if v is not None), self.x.seeds)
 
@@ -137,9 +140,9 @@ class Report:
 
     def applies(self, row: str, condition: Condition) -> bool:
         """False when the row's model lacks the branch the condition changes, or the
-        scoring found it does not apply (stored as ``{"n/a": reason}``)."""
+        scoring found it does not apply (:class:`~coocc.evaluation.NotApplicable`)."""
         for r in self.by_row[row]:
-            if "n/a" in r.evals.get(condition.name, {}):
+            if isinstance(r.evals.get(condition.name), NotApplicable):
                 return False
             if r.config is not None:
                 return condition.applies(
@@ -147,10 +150,9 @@ class Report:
                 )
         return True
 
-    def baseline_value(self, key: str = "miou", box: str = "all") -> str:
-        if self.baseline is None or box not in self.baseline:
-            return "—"
-        return f"{100 * self.baseline[box][key]:.1f}"
+    def baseline_value(self, key: Metric = "miou", box: str = "all") -> str:
+        value = _percent(self.baseline, key, box)
+        return "—" if value is None else f"{value:.1f}"
 
     def _baseline_row(self, columns: int) -> str:
         """The trivial baseline's mIoU and geometry IoU under a table of ``columns``."""
@@ -162,17 +164,17 @@ class Report:
         its seeds."""
         values: dict[str, list[float]] = {}
         for r in self.by_row[label]:
-            per_class = r.evals.get(condition, {}).get("all", {}).get("per_class", {})
-            for name, v in per_class.items():
+            scores = r.scores(condition)
+            for name, v in (scores.per_class if scores else {}).items():
                 if v is not None:
                     values.setdefault(name, []).append(100 * v)
         return {name: statistics.fmean(v) for name, v in values.items()}
 
     def class_names(self) -> list[str]:
         for r in self.records:
-            per_class = r.evals.get("clean", {}).get("all", {}).get("per_class")
-            if per_class:
-                return list(per_class)
+            scores = r.scores("clean")
+            if scores is not None and scores.per_class:
+                return list(scores.per_class)
         return []
 
     # --- outputs -----------------------------------------------------------------------
@@ -196,7 +198,9 @@ class Report:
             "seeds": list(range(x.seeds)), "budget_steps": x.budget_steps,
             "budget_minutes": x.budget_minutes, "val_split": x.val_split,
             "conditions": [c.name for c in self.table.conditions],
-            "baseline": self.baseline, "runs": [r.as_json() for r in self.records],
+            "baseline": self.baseline.to_json() if self.baseline is not None
+            else {"error": self.baseline_error} if self.baseline_error is not None else None,
+            "runs": [r.as_json() for r in self.records],
         }  # fmt: skip
 
     def markdown(self) -> str:
@@ -233,8 +237,8 @@ class Report:
             for r in self.records
             if r.diagnosis and "error" in r.diagnosis
         ]
-        if self.baseline is not None and "error" in self.baseline:
-            errors.append(f"- trivial baseline: {self.baseline['error']}")
+        if self.baseline_error is not None:
+            errors.append(f"- trivial baseline: {self.baseline_error}")
         if errors:
             lines += ["", "## Errors", "", *errors]
         return "\n".join(lines) + "\n"
@@ -264,9 +268,9 @@ class Report:
         return out
 
     def _md_modalities(self) -> list[str]:
-        ablations = [c for c in self.table.conditions if c.ablate]
+        ablations = [(c, a) for c in self.table.conditions if (a := c.ablation) is not None]
         head = ["row", "mIoU", "geometry IoU"] + [
-            f"{_ABLATION_NAMES[c.ablate or '']}: mIoU / IoU" for c in ablations
+            f"{_ABLATION_NAMES[a.kind]}: mIoU / IoU" for _, a in ablations
         ]
         if self.table.paper:
             head.append("paper mIoU")
@@ -274,7 +278,7 @@ class Report:
         for row in self.table.rows:
             cells = [row.label, str(self.stat(row.label)),
                      str(self.stat(row.label, key="geometry_iou"))]  # fmt: skip
-            for c in ablations:
+            for c, _ in ablations:
                 cells.append(self.pair(row.label, c.name) if self.applies(row.label, c) else "n/a")
             if self.table.paper:
                 cells.append(self.table.paper.get(row.label, "—"))
@@ -318,7 +322,7 @@ class Report:
             cells = [name] + [
                 f"{means[label][name]:.1f}" if name in means[label] else "—" for label in means
             ]
-            b = (self.baseline or {}).get("all", {}).get("per_class", {}).get(name)
+            b = None if self.baseline is None else self.baseline.per_class.get(name)
             cells.append("—" if b is None else f"{100 * b:.1f}")
             out.append(_md_row(cells))
         return out
@@ -326,7 +330,7 @@ class Report:
     def object_stat(self, row: str, condition: str = "clean") -> Stat:
         """Per seed, the mean IoU over the object classes
         (:data:`coocc.data.labels.NUSCENES_OBJECTS`)."""
-        vals = [_object_miou(r.evals.get(condition, {})) for r in self.by_row[row]]
+        vals = [_object_miou(r.scores(condition)) for r in self.by_row[row]]
         return Stat(tuple(v for v in vals if v is not None), self.x.seeds)
 
     def _md_controls(self) -> list[str]:
@@ -348,7 +352,7 @@ class Report:
                 cells += [str(self.stat(row.label, c.name)), str(moved),
                           "—" if math.isnan(kept) else f"{100 * kept:.0f} %"]  # fmt: skip
             out.append(_md_row(cells))
-        base = _object_miou(self.baseline or {})
+        base = _object_miou(self.baseline)
         objects = "—" if base is None else f"{base:.1f}"
         out.append(_md_row(["trivial baseline", self.baseline_value(), objects]
                            + [""] * (len(head) - 3)))  # fmt: skip
@@ -372,14 +376,14 @@ class Report:
 
     def _boxes(self) -> list[str]:
         for r in self.records:
-            entry = r.evals.get("clean")
-            if entry:
-                return [k for k in entry if k != "all"]
+            scores = r.scores("clean")
+            if scores is not None:
+                return list(scores.boxes)
         return ["25m", "50m", "100m"]
 
     def _md_robustness(self) -> list[str]:
         out: list[str] = []
-        for key, name in (("miou", "mIoU"), ("geometry_iou", "geometry IoU")):
+        for key, name in _METRICS:
             for title, conditions in self._robustness_groups():
                 if len(conditions) < 2:
                     continue  # the table has no condition of this group
@@ -403,12 +407,13 @@ class Report:
             return clean + [by_name[n] for n in names if n in by_name]
 
         return [
-            ("rotation error (°)", pick([miscalib(r, 0).name for r in ROT_LEVELS])),
-            ("translation error (cm)", pick([miscalib(0, t).name for t in TRANS_LEVELS])),
+            ("rotation error (°)", pick([miscalibrated(r, 0).name for r in ROT_LEVELS])),
+            ("translation error (cm)", pick([miscalibrated(0, t).name for t in TRANS_LEVELS])),
             ("rotation and translation",
-             pick([miscalib(r, t).name for r, t in zip(ROT_LEVELS, TRANS_LEVELS, strict=True)])),
+             pick([miscalibrated(r, t).name
+                   for r, t in zip(ROT_LEVELS, TRANS_LEVELS, strict=True)])),
             ("sensor degradations",
-             pick([c.name for c in self.table.conditions if c.degrade is not None])),
+             pick([c.name for c in self.table.conditions if c.degradation is not None])),
         ]  # fmt: skip
 
     def _md_diagnosis(self) -> list[str]:
@@ -490,7 +495,7 @@ class Report:
             return {}
         if self.table.name in ("robustness", "miscalib-training"):
             out = {"calibration.png": self._plot_calibration()}
-            if any(c.degrade is not None for c in self.table.conditions):
+            if any(c.degradation is not None for c in self.table.conditions):
                 out["sensors.png"] = self._plot_sensors()
             return out
         out = {"miou.png": self._plot_bars()}
@@ -501,13 +506,13 @@ class Report:
     def _plot_bars(self) -> bytes:
         fig, axes = _figure(1, 2, (10, 3.6))
         labels = list(self.by_row)
-        for ax, (key, name) in zip(axes, _METRICS, strict=False):
+        for ax, (key, name) in zip(axes, _PLOT_METRICS, strict=False):
             stats = [self.stat(label, key=key) for label in labels]
             means = [s.mean for s in stats]
             errs = [s.err for s in stats]
             ax.bar(range(len(labels)), means, yerr=errs, capsize=4, color="#4C72B0")
-            if self.baseline is not None and "all" in self.baseline:
-                ax.axhline(100 * self.baseline["all"][key], color="#C44E52", ls="--",
+            if self.baseline is not None:
+                ax.axhline(100 * self.baseline.whole.metric(key), color="#C44E52", ls="--",
                            label="trivial baseline")  # fmt: skip
                 ax.legend(loc="lower right", fontsize=8)
             ax.set_xticks(range(len(labels)), labels, rotation=20, ha="right", fontsize=8)
@@ -524,8 +529,8 @@ class Report:
             means = self.per_class(label)
             ax.bar([j + i * width for j in range(len(names))],
                    [means.get(n, 0.0) for n in names], width, label=label)  # fmt: skip
-        if self.baseline is not None and "all" in self.baseline:
-            vals = [100 * (self.baseline["all"]["per_class"].get(n) or 0.0) for n in names]
+        if self.baseline is not None:
+            vals = [100 * (self.baseline.per_class.get(n) or 0.0) for n in names]
             ax.bar([j + len(self.by_row) * width for j in range(len(names))], vals, width,
                    label="trivial baseline", color="#999999")  # fmt: skip
         ax.set_xticks([j + 0.4 for j in range(len(names))], names, rotation=45, ha="right",
@@ -539,9 +544,7 @@ class Report:
         fig, axes = _figure(2, 3, (14, 7))
         for col, (title, conditions) in enumerate(groups):
             levels = list(range(len(conditions)))
-            for r, (key, name) in enumerate(
-                (("miou", "mIoU %"), ("geometry_iou", "geometry IoU %"))
-            ):
+            for r, (key, name) in enumerate(_PLOT_METRICS):
                 ax = axes[r * 3 + col]
                 for row in self.table.rows:
                     if not all(self.applies(row.label, c) for c in conditions[1:]):
@@ -562,7 +565,7 @@ class Report:
         fig, axes = _figure(1, 2, (14, 4))
         rows = [r.label for r in self.table.rows]
         width = 0.8 / len(rows)
-        for ax, (key, name) in zip(axes, _METRICS, strict=False):
+        for ax, (key, name) in zip(axes, _PLOT_METRICS, strict=False):
             for i, label in enumerate(rows):
                 xs, ys, es = [], [], []
                 for j, c in enumerate(conditions):
@@ -580,7 +583,8 @@ class Report:
         return _png(fig)
 
 
-_METRICS = (("miou", "mIoU %"), ("geometry_iou", "geometry IoU %"))
+_METRICS: tuple[tuple[Metric, str], ...] = (("miou", "mIoU"), ("geometry_iou", "geometry IoU"))
+_PLOT_METRICS: tuple[tuple[Metric, str], ...] = tuple((k, f"{n} %") for k, n in _METRICS)
 _ABLATION_NAMES = {
     "images": "images zeroed",
     "cameras": "cameras permuted",

@@ -11,10 +11,10 @@ from pathlib import Path
 from typing import Any
 
 from coocc.data.errors import describe
+from coocc.evaluation.scores import ScoresFormatError, outcomes_from_json
 
 # A committed table is a few MB; /dev/zero or a stray dump is refused by its size.
 MAX_RESULTS_BYTES = 256 << 20
-_SCORE_FIELDS = ("miou", "geometry_iou")
 
 
 class _FieldError(ValueError):
@@ -49,26 +49,6 @@ def _finite(value: Any, where: str, low: float = -math.inf, high: float = math.i
     return x
 
 
-def _scores(value: Any, where: str) -> None:
-    """One region's Evaluator scores: mIoU and geometry IoU in [0, 1], per-class IoUs in
-    [0, 1], voxel counts whole; other fields (RayIoU, depth errors) finite numbers."""
-    region = _dict(value, where)
-    for key in _SCORE_FIELDS:
-        if key not in region:
-            raise _FieldError(f"{where}.{key}", "missing")
-    for key, v in region.items():
-        w = f"{where}.{key}"
-        if key == "per_class":
-            for name, iou in _dict(v, w).items():
-                _finite(iou, f"{w}.{name}", 0.0, 1.0)
-        elif key == "voxels":
-            _whole(v, w)
-        elif key in _SCORE_FIELDS:
-            _finite(v, w, 0.0, 1.0)
-        else:
-            _finite(v, w)
-
-
 def _free_form(value: Any, where: str, depth: int = 0) -> None:
     """A diagnosis: nested objects and lists of strings and finite numbers."""
     if depth > 16:
@@ -101,16 +81,7 @@ def _run(run: Any, where: str) -> None:
     _text(train.get("data"), f"{where}.train.data")
     for key, v in _dict(train.get("loss_terms", {}), f"{where}.train.loss_terms").items():
         _finite(v, f"{where}.train.loss_terms.{key}")
-    for condition, regions in _dict(r["evals"], f"{where}.evals").items():
-        w = f"{where}.evals.{condition}"
-        regions = _dict(regions, w)
-        if "all" not in regions:
-            raise _FieldError(f"{w}.all", "missing")
-        for region, scores in regions.items():
-            if region == "ray_iou":  # RayIoU's own fields (per threshold, depth error)
-                _free_form(_dict(scores, f"{w}.{region}"), f"{w}.{region}")
-            else:
-                _scores(scores, f"{w}.{region}")
+    outcomes_from_json(r["evals"], f"{where}.evals")
     if r.get("diagnosis") is not None:
         _free_form(_dict(r["diagnosis"], f"{where}.diagnosis"), f"{where}.diagnosis")
 
@@ -140,6 +111,6 @@ def load_results(path: Path) -> dict[str, Any]:
         _text(results.get("val_split", ""), "val_split")
         for i, run in enumerate(runs):
             _run(run, f"runs[{i}]")
-    except _FieldError as e:
+    except (_FieldError, ScoresFormatError) as e:
         raise ValueError(f"{path}: not a table's results.json: {e}") from None
     return results

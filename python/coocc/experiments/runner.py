@@ -8,7 +8,7 @@ tables with the same configuration share one model::
     RUNS/.lock                  held by the experiment using the store
     RUNS/<digest>/              a `coocc train` run directory (config.json, last.pt, ...)
                   train.json    written when training finished: steps, seconds, loss terms
-                  evals-<e>.json condition name → Evaluator results on evaluation set e
+                  evals-<e>.json condition name → its Scores on evaluation set e
                   diagnosis-<e>.json what the model does with what its sensors see there
                   error.txt, error.log  the last error of this run (removed on success)
     RUNS/baseline-<digest>.json the trivial baseline on the evaluation split
@@ -49,10 +49,20 @@ from coocc.config import CoOccConfig, dump_config, load_config
 from coocc.data.build import open_dataset
 from coocc.data.errors import error_line
 from coocc.distributed import resolve_device
-from coocc.evaluation import AblationError, score_baseline, score_model
+from coocc.evaluation import (
+    Condition,
+    NotApplicable,
+    Outcome,
+    PerturbationError,
+    Scores,
+    ScoresFormatError,
+    score_baseline,
+    score_model,
+)
+from coocc.evaluation.scores import outcomes_from_json, outcomes_to_json
 from coocc.experiments.diagnose import model_statistics
 from coocc.experiments.results_file import load_results
-from coocc.experiments.tables import Condition, Row, Table
+from coocc.experiments.tables import Row, Table
 from coocc.training.run_dir import RunDirLock, read_jsonl
 from coocc.training.trainer import Trainer
 
@@ -153,16 +163,32 @@ class RunRecord:
     run: str | None = None
     config: dict[str, Any] | None = None
     train: dict[str, Any] | None = None
-    evals: dict[str, Any] = field(default_factory=dict)
+    evals: dict[str, Outcome] = field(default_factory=dict)
     diagnosis: dict[str, Any] | None = None
     error: str | None = None
+
+    def scores(self, condition: str) -> Scores | None:
+        """The run's scores under ``condition``, or None (not run, failed, n/a)."""
+        outcome = self.evals.get(condition)
+        return outcome if isinstance(outcome, Scores) else None
 
     def as_json(self) -> dict[str, Any]:
         return {
             "row": self.row, "seed": self.seed, "run": self.run, "config": self.config,
-            "train": self.train, "evals": self.evals, "diagnosis": self.diagnosis,
-            "error": self.error,
+            "train": self.train, "evals": outcomes_to_json(self.evals),
+            "diagnosis": self.diagnosis, "error": self.error,
         }  # fmt: skip
+
+
+@dataclass(frozen=True)
+class BaselineFailure:
+    """The trivial baseline could not be scored; a table shows why."""
+
+    message: str
+
+
+Baseline = Scores | BaselineFailure | None
+"""The trivial baseline of a table's evaluation set (None: not computed)."""
 
 
 def loss_summary(run_dir: Path, tail: float = 0.25) -> dict[str, float]:
@@ -187,9 +213,9 @@ class TableRunner:
         self.reuse = reuse
         self.device = resolve_device(experiment.device)
 
-    def run(self) -> tuple[list[RunRecord], dict[str, Any] | None]:
+    def run(self) -> tuple[list[RunRecord], Baseline]:
         """Every row × seed (seed-major: the first seed of every row before the second),
-        then the trivial baseline; returns the records and the baseline's results."""
+        then the trivial baseline; returns the records and the baseline's scores."""
         self.x.runs.mkdir(parents=True, exist_ok=True)
         lock = RunDirLock(self.x.runs, option="--runs")
         try:
@@ -217,7 +243,7 @@ class TableRunner:
             lock.release()
         return records, baseline
 
-    def collect(self) -> tuple[list[RunRecord], dict[str, Any] | None]:
+    def collect(self) -> tuple[list[RunRecord], Baseline]:
         """What the store already holds for every row × seed, training and scoring
         nothing and taking no lock (a report while another table runs); the baseline
         only if it was computed."""
@@ -235,8 +261,7 @@ class TableRunner:
                     self._load(record, self.x.runs / digest)
                 records.append(record)
         configs = [r.config for r in records if r.config is not None]
-        cached = _read_json(self._baseline_path(configs[0])) if configs else None
-        return records, cached
+        return records, self._cached_baseline(configs[0]) if configs else None
 
     # --- one row × seed ----------------------------------------------------------------
 
@@ -305,7 +330,7 @@ class TableRunner:
         return self.table.diagnose and not self._diagnosis_path(run_dir).is_file()
 
     def _pending(self, cfg: CoOccConfig, run_dir: Path) -> list[Condition]:
-        done = _read_json(self._evals_path(run_dir)) or {}
+        done = self._read_evals(self._evals_path(run_dir))
         branches = (cfg.camera.enabled, cfg.lidar.enabled)
         return [c for c in self.table.conditions if c.applies(*branches) and c.name not in done]
 
@@ -313,7 +338,7 @@ class TableRunner:
         """What the run dir holds for this table (its own error, if any, is set already:
         an error file left by another table sharing the model is not this table's)."""
         record.train = _read_json(run_dir / "train.json")
-        record.evals = _read_json(self._evals_path(run_dir)) or {}
+        record.evals = self._read_evals(self._evals_path(run_dir))
         record.diagnosis = _read_json(self._diagnosis_path(run_dir))
 
     def _train(self, cfg: CoOccConfig, data: Path, run_dir: Path) -> None:
@@ -351,17 +376,15 @@ class TableRunner:
         cfg, model = load_model(run_dir / "last.pt", device=self.device)
         ds = open_dataset(self.x.data, self.x.val_split, cfg, train=False)
         path = self._evals_path(run_dir)
-        evals = _read_json(path) or {}
+        evals = self._read_evals(path)
         for condition in todo:
+            outcome: Outcome
             try:
-                results = score_model(
-                    model, ds, cfg, self.device, miscalib=(condition.rot_deg, condition.trans_cm),
-                    seed=EVAL_SEED, ablate=condition.ablate, degrade=condition.degrade,
-                )  # fmt: skip
-            except AblationError as e:  # e.g. 'cameras' on a one-camera dataset
-                results = {"n/a": e.reason}
-            evals[condition.name] = results
-            write_text_atomic(path, json.dumps(evals, indent=2))
+                outcome = score_model(model, ds, cfg, self.device, condition, seed=EVAL_SEED)
+            except PerturbationError as e:  # e.g. 'cameras' on a one-camera dataset
+                outcome = NotApplicable(e.reason)
+            evals[condition.name] = outcome
+            write_text_atomic(path, json.dumps(outcomes_to_json(evals), indent=2))
         if diagnose:
             try:
                 stats = model_statistics(model, ds, cfg, self.device)
@@ -378,24 +401,38 @@ class TableRunner:
                           self.x.train_split, self.x.val_split])  # fmt: skip
         return self.x.runs / f"baseline-{hashlib.sha256(key.encode()).hexdigest()[:16]}.json"
 
-    def _baseline(self, records: list[RunRecord]) -> dict[str, Any] | None:
+    def _read_evals(self, path: Path) -> dict[str, Outcome]:
+        """A run's scores on this evaluation set; an unreadable file holds none (the store
+        is scratch: its conditions are scored again)."""
+        try:
+            return outcomes_from_json(_read_json(path) or {}, str(path))
+        except ScoresFormatError:
+            return {}
+
+    def _cached_baseline(self, config: dict[str, Any]) -> Scores | None:
+        try:
+            stored = _read_json(self._baseline_path(config))
+            return None if stored is None else Scores.from_json(stored)
+        except ScoresFormatError:
+            return None
+
+    def _baseline(self, records: list[RunRecord]) -> Baseline:
         """The trivial baseline on the evaluation split, fitted on the training split."""
         configs = [r.config for r in records if r.config is not None]
         if not configs:
             return None
-        cfg = CoOccConfig.model_validate(configs[0])
-        path = self._baseline_path(configs[0])
-        cached: dict[str, Any] | None = _read_json(path)
+        cached = self._cached_baseline(configs[0])
         if cached is not None:
             return cached
+        cfg = CoOccConfig.model_validate(configs[0])
         try:
-            results = score_baseline(self.x.data, self.x.train_split, self.x.val_split, cfg)
+            scores = score_baseline(self.x.data, self.x.train_split, self.x.val_split, cfg)
         except Exception as e:  # the runs' results are written without it
             message = error_line(e) or type(e).__name__
             self.console.print(f"trivial baseline: [red]error[/] {message}", soft_wrap=True)
-            return {"error": message}
-        write_text_atomic(path, json.dumps(results, indent=2))
-        return results
+            return BaselineFailure(message)
+        write_text_atomic(self._baseline_path(configs[0]), json.dumps(scores.to_json(), indent=2))
+        return scores
 
 
 def reuse_results(path: Path, x: Experiment) -> int:
@@ -423,13 +460,18 @@ def reuse_results(path: Path, x: Experiment) -> int:
             continue
         evals_path = run_dir / f"evals-{x.eval_key}.json"
         diagnosis_path = run_dir / f"diagnosis-{x.eval_key}.json"
-        known = _read_json(evals_path) or {}
+        try:
+            known = outcomes_from_json(_read_json(evals_path) or {}, str(evals_path))
+        except ScoresFormatError:
+            known = {}
         new_diagnosis = bool(run.get("diagnosis")) and not diagnosis_path.is_file()
         if held and set(evals) <= set(known) and not new_diagnosis:
             continue
         run_dir.mkdir(parents=True, exist_ok=True)
-        scores = {**evals, **known}  # a condition once scored keeps its first scores
-        write_text_atomic(evals_path, json.dumps(scores, indent=2))
+        # load_results checked the file: its scores read; a condition once scored keeps
+        # its first scores
+        scores = {**outcomes_from_json(evals, str(path)), **known}
+        write_text_atomic(evals_path, json.dumps(outcomes_to_json(scores), indent=2))
         if new_diagnosis:
             write_text_atomic(diagnosis_path, json.dumps(run["diagnosis"], indent=2))
         if not held:

@@ -14,58 +14,8 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Literal
 
-from coocc.data.degrade import Degradation, parse_degradation
-from coocc.evaluation import ABLATIONS
+from coocc.evaluation import ABLATIONS, CLEAN, Condition, ablated, degraded, miscalibrated
 from coocc.experiments import TABLE_NAMES
-
-
-@dataclass(frozen=True)
-class Condition:
-    """How the test data is given to a model: the clean input, a calibration error
-    (``rot_deg`` / ``trans_cm`` Gaussian std per camera), an input taken away
-    (``ablate``, :data:`coocc.evaluation.ABLATIONS`) or a sensor degradation."""
-
-    name: str
-    rot_deg: float = 0.0
-    trans_cm: float = 0.0
-    ablate: str | None = None
-    degrade: Degradation | None = None
-
-    @property
-    def needs(self) -> Literal["camera", "lidar"] | None:
-        """The branch a model must have for the condition to change its input."""
-        if self.ablate is not None:
-            return "lidar" if self.ablate == "lidar" else "camera"
-        if self.degrade is not None:
-            return self.degrade.sensor
-        if self.rot_deg or self.trans_cm:
-            return "camera"
-        return None
-
-    def applies(self, camera: bool, lidar: bool) -> bool:
-        """Whether the condition changes what a model with these branches reads (a
-        camera-only model is not scored with its LiDAR removed: the table says n/a)."""
-        return {"camera": camera, "lidar": lidar, None: True}[self.needs]
-
-
-CLEAN = Condition("clean")
-
-
-def ablation(name: str) -> Condition:
-    assert name in ABLATIONS
-    return Condition(f"ablate:{name}", ablate=name)
-
-
-def miscalib(rot_deg: float, trans_cm: float) -> Condition:
-    parts = ([f"rot={rot_deg:g}"] if rot_deg else []) + (
-        [f"trans={trans_cm:g}"] if trans_cm else []
-    )
-    return Condition("+".join(parts) or "clean", rot_deg=rot_deg, trans_cm=trans_cm)
-
-
-def degraded(text: str) -> Condition:
-    d = parse_degradation(text)
-    return Condition(d.name, degrade=d)
 
 
 @dataclass(frozen=True)
@@ -116,9 +66,9 @@ ROT_LEVELS = (0.25, 0.5, 1.0, 2.0)
 TRANS_LEVELS = (2.0, 5.0, 10.0, 20.0)
 ROBUSTNESS_CONDITIONS = (
     CLEAN,
-    *(miscalib(r, 0.0) for r in ROT_LEVELS),
-    *(miscalib(0.0, t) for t in TRANS_LEVELS),
-    *(miscalib(r, t) for r, t in zip(ROT_LEVELS, TRANS_LEVELS, strict=True)),
+    *(miscalibrated(r, 0.0) for r in ROT_LEVELS),
+    *(miscalibrated(0.0, t) for t in TRANS_LEVELS),
+    *(miscalibrated(r, t) for r, t in zip(ROT_LEVELS, TRANS_LEVELS, strict=True)),
     degraded("beams=16"),
     degraded("beams=8"),
     degraded("points=0.5"),
@@ -134,7 +84,7 @@ TABLES: dict[str, Table] = {
             "Modalities (the main table's camera-only / LiDAR-only / fused rows), each "
             "also scored with an input taken away at test time",
             (CAMERA_ONLY, LIDAR_ONLY, FUSED),
-            (CLEAN, *(ablation(a) for a in ABLATIONS)),
+            (CLEAN, *(ablated(a) for a in ABLATIONS)),
             {"fused (GSFusion)": "27.1"},  # nuScenes val, SurroundOcc GT, R101 896×1600
             diagnose=True,
         ),
@@ -203,7 +153,7 @@ TABLES: dict[str, Table] = {
                 CONCAT,
                 Row("concatenated, trained miscalibrated", CONCAT.overrides, "miscalib"),
             ),
-            tuple(c for c in ROBUSTNESS_CONDITIONS if c.degrade is None),
+            tuple(c for c in ROBUSTNESS_CONDITIONS if c.degradation is None),
             diagnose=True,  # what training on a perturbed calibration does to the gate
         ),
         Table(
@@ -213,7 +163,7 @@ TABLES: dict[str, Table] = {
             "LiDAR-only model, and the same model under a 2° + 20 cm calibration error "
             "(the RGB control is the modalities table on the same data)",
             (LIDAR_ONLY, ORACLE_FUSED),
-            (CLEAN, miscalib(2.0, 20.0)),
+            (CLEAN, miscalibrated(2.0, 20.0)),
             diagnose=True,
         ),
     )

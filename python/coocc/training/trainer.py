@@ -48,7 +48,7 @@ from coocc.data.batch import Batch, collate, to_device
 from coocc.data.build import Dataset, open_dataset
 from coocc.data.labels import IGNORE
 from coocc.distributed import DistInfo, all_sum, any_rank, setup
-from coocc.evaluation import score_model
+from coocc.evaluation import Scores, score_model
 from coocc.models.coocc import CoOcc
 from coocc.runtime import intra_op_threads
 from coocc.training import checkpoint as ckpt
@@ -419,18 +419,18 @@ class Trainer:
         running = 0.0 if self._fit_started is None else time.perf_counter() - self._fit_started
         return self._seconds_before + running
 
-    def fit(self) -> dict[str, Any]:
+    def fit(self) -> Scores | None:
         """Trains to the end (or ``train.max_steps`` / ``train.time_limit_s``) and returns the
-        last evaluation; the run directory is released when it returns or raises."""
+        last evaluation (None without a validation split); the run directory is released
+        when it returns or raises."""
         try:
             return self._fit()
         finally:
             self.close()
 
-    def _fit(self) -> dict[str, Any]:
+    def _fit(self) -> Scores | None:
         started = time.perf_counter()
         self._fit_started = started
-        results: dict[str, Any] = {}
         progress = Progress(
             TextColumn("[bold]train[/] epoch {task.fields[epoch]}"),
             BarColumn(),
@@ -457,7 +457,7 @@ class Trainer:
                     self.batch_in_epoch = 0
                     every = self.cfg.train.eval_every
                     if every and self.epoch % every == 0 and self.epoch < self.cfg.optim.epochs:
-                        results = self._evaluate()
+                        self._evaluate()
                     self.save()
             except KeyboardInterrupt:
                 self.save()
@@ -468,10 +468,11 @@ class Trainer:
                     )
                 raise
         self.save()
-        results = self._evaluate()
+        scores = self._evaluate()
         if self.info.is_main:
-            write_text_atomic(self.out / "final_metrics.json", json.dumps(results, indent=2))
-        return results
+            final = {} if scores is None else scores.to_json()
+            write_text_atomic(self.out / "final_metrics.json", json.dumps(final, indent=2))
+        return scores
 
     def _done(self, started: float) -> bool:
         """Whether ``train.max_steps`` is reached or ``train.time_limit_s`` has passed
@@ -572,25 +573,25 @@ class Trainer:
             f"without saving; {kept}"
         )
 
-    def _evaluate(self) -> dict[str, Any]:
+    def _evaluate(self) -> Scores | None:
         if self.val_ds is None:
-            return {}
-        results = score_model(self.model, self.val_ds, self.cfg, self.info.device, info=self.info)
+            return None
+        scores = score_model(self.model, self.val_ds, self.cfg, self.info.device, info=self.info)
         if self.info.is_main:
-            miou = results["all"]["miou"]
+            miou = scores.miou
             if self.log is not None:
-                self.log.write({"step": self.step, "epoch": self.epoch, "eval": results})
+                self.log.write({"step": self.step, "epoch": self.epoch, "eval": scores.to_json()})
             if self.tb is not None:
                 self.tb.add_scalar("val/miou", miou, self.step)
-                self.tb.add_scalar("val/geometry_iou", results["all"]["geometry_iou"], self.step)
+                self.tb.add_scalar("val/geometry_iou", scores.geometry_iou, self.step)
             if np.isfinite(miou) and miou > self.best:
                 self.best = miou
                 self.save("best.pt")
             self.console.print(
                 f"epoch {self.epoch} step {self.step}: val mIoU {100 * miou:.1f}, "
-                f"geometry IoU {100 * results['all']['geometry_iou']:.1f}"
+                f"geometry IoU {100 * scores.geometry_iou:.1f}"
             )
-        return results
+        return scores
 
 
 def _non_finite_terms(terms: dict[str, torch.Tensor]) -> str:

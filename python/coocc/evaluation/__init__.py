@@ -1,0 +1,34 @@
+"""Evaluation's typed ends: in, a :class:`Condition` (a name and its
+:class:`Perturbation` s); out, :class:`Scores`."""
+
+from coocc.evaluation.baseline import ColumnModeBaseline, score_baseline
+from coocc.evaluation.condition import CLEAN, Condition, ablated, degraded, miscalibrated
+from coocc.evaluation.evaluator import Evaluator, evaluate, range_masks, score_model
+from coocc.evaluation.perturbations import (
+    ABLATIONS,
+    Ablation,
+    CalibrationError,
+    Degradation,
+    Perturbation,
+    PerturbationError,
+    camera_derangement,
+    parse_degradation,
+)
+from coocc.evaluation.scores import (
+    METRICS,
+    BoxScores,
+    Metric,
+    NotApplicable,
+    Outcome,
+    RayScores,
+    Scores,
+    ScoresFormatError,
+)
+
+__all__ = [
+    "ABLATIONS", "CLEAN", "METRICS", "Ablation", "BoxScores", "CalibrationError",
+    "ColumnModeBaseline", "Condition", "Degradation", "Evaluator", "Metric", "NotApplicable",
+    "Outcome", "Perturbation", "PerturbationError", "RayScores", "Scores", "ScoresFormatError",
+    "ablated", "camera_derangement", "degraded", "evaluate", "miscalibrated",
+    "parse_degradation", "range_masks", "score_baseline", "score_model",
+]  # fmt: skip
