@@ -19,8 +19,8 @@ from pathlib import Path
 import torch
 from rich.console import Console
 from rich.table import Table
-from tests.model_batches import random_batch
 
+from benchmarks.batches import random_batch
 from coocc.config import load_config
 from coocc.data.batch import to_device
 from coocc.models.coocc import CoOcc

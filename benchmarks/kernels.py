@@ -15,7 +15,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -25,44 +25,13 @@ from rich.console import Console
 from rich.table import Table
 
 from benchmarks import cases
+from benchmarks.harness import Report, Row, median_ms
 from benchmarks.lss import bench_lss
 from benchmarks.sparse import bench_sparse
 from coocc import _native
 from coocc.ops import Voxelizer, knn_radius, ray_samples, raycast, voxelize
 
 console = Console(width=None if sys.stdout.isatty() else 180)
-
-
-@dataclass
-class Row:
-    job: str
-    case: str
-    impl: str
-    median_ms: float
-    ratio: float | None = None  # this row's time / coocc's time
-    agrees: str = ""
-    note: str = ""
-
-
-@dataclass
-class Report:
-    rows: list[Row] = field(default_factory=list)
-    targets: list[dict[str, Any]] = field(default_factory=list)
-
-    def add(self, row: Row) -> Row:
-        self.rows.append(row)
-        return row
-
-
-def median_ms(fn: Callable[[], Any], repeat: int, warmup: int = 1) -> float:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return float(np.median(times) * 1e3)
 
 
 def finite_sorted(d: np.ndarray) -> np.ndarray:
@@ -613,7 +582,7 @@ THREAD_PROBE = """
 import json, sys
 from benchmarks import cases
 from benchmarks.sparse import bench_sparse
-from benchmarks.kernels import median_ms
+from benchmarks.harness import median_ms
 from coocc.ops import knn_radius
 out = {}
 for case in cases.KNN_CASES[: int(sys.argv[1])]:
@@ -625,10 +594,9 @@ print(json.dumps(out))
 
 def bench_ray_iou(report: Report, repeat: int, quick: bool) -> None:
     """RayIoU of one Occ3D-sized sample: SparseOcc's full query set (14040 rays from each
-    of 8 origins) through the GT and a prediction, against the per-ray Python marcher of
-    the tests (timed on a subset, reported per ray)."""
-    from tests.reference import first_hit_loop
-
+    of 8 origins) through the GT and a prediction, against the per-ray Python marcher
+    (benchmarks/marcher.py, the tests' reference) (timed on a subset, reported per ray)."""
+    from benchmarks.marcher import first_hit_loop
     from coocc.metrics import RayIoU, query_directions
 
     gt, vs, rng = cases.occ3d_volume()

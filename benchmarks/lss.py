@@ -20,7 +20,7 @@ from coocc.models.lss import depth_values, frustum_points, splat
 from coocc.ops.voxelize import grid_shape
 
 if TYPE_CHECKING:
-    from benchmarks.kernels import Report
+    from benchmarks.harness import Report
 
 RANGE = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)
 VOXEL = 1.0
@@ -103,7 +103,7 @@ report(before)
 
 
 def bench_lss(report: Report, repeat: int, quick: bool) -> None:
-    from benchmarks.kernels import Row, median_ms
+    from benchmarks.harness import Row, median_ms
 
     for setting in ("256x704",) if quick else ("256x704", "896x1600"):
         prob, context, points, upstream = inputs(setting)

@@ -57,7 +57,7 @@ _PROBE = textwrap.dedent(
     else:
         from coocc.config import load_config
         from coocc.models.coocc import CoOcc
-        from tests.model_batches import random_batch
+        from benchmarks.batches import random_batch
         cfg = load_config("tiny-synth", ["lidar.encoder=" + kind.split(":")[1]])
         model = CoOcc(cfg).train()
         batch = random_batch(cfg, 2, (128, 224))

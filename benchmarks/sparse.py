@@ -20,7 +20,7 @@ from coocc.ops import kernel_map, voxelize
 from coocc.sparse import SparseConv3d, SparseTensor, SubMConv3d
 
 if TYPE_CHECKING:
-    from benchmarks.kernels import Report
+    from benchmarks.harness import Report
 
 RANGE = [-50.0, -50.0, -5.0, 50.0, 50.0, 3.0]
 VOXEL = 0.125
@@ -49,7 +49,7 @@ report(before)
 
 
 def bench_sparse(report: Report, repeat: int, quick: bool) -> None:
-    from benchmarks.kernels import Row, median_ms
+    from benchmarks.harness import Row, median_ms
 
     n_points = 60_000 if quick else 340_000
     sites, shape = lidar_sites(n_points)
@@ -142,7 +142,7 @@ def _bench_conv(
     the dense conv3d's lower bound, for one convolution on the LiDAR sites."""
     import spconv.pytorch as sp
 
-    from benchmarks.kernels import Row, median_ms
+    from benchmarks.harness import Row, median_ms
 
     cin, cout, stride = conv_args
     sites, shape = lidar_sites(n_points)

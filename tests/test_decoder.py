@@ -4,7 +4,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from coocc.data.labels import IGNORE
+from coocc.labels import IGNORE
 from coocc.losses import children_ce
 from coocc.models.decoder import OccupancyDecoder, upsample_nearest
 

@@ -13,6 +13,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
+from benchmarks.batches import random_batch
 from click.testing import CliRunner
 from torch import nn
 
@@ -31,7 +32,6 @@ from coocc.evaluation import (
 )
 from coocc.models.coocc import CoOcc
 from coocc.training import checkpoint as ckpt
-from tests.model_batches import random_batch
 from tests.test_output_paths import one_line_error, write_checkpoint, write_dataset
 from tests.test_training import FAST
 

@@ -6,8 +6,8 @@ import pytest
 import torch
 
 from coocc.config import GridConfig
-from coocc.data.labels import IGNORE
 from coocc.evaluation import CalibrationError, ColumnModeBaseline, Evaluator, range_masks
+from coocc.labels import IGNORE
 
 
 def naive_iou(pred, gt, k, mask):

@@ -10,7 +10,7 @@ from hypothesis.extra.numpy import arrays
 from coocc.data import DataFormatError
 from coocc.data.formats import occupancy as occ
 from coocc.data.formats import semantickitti as kitti
-from coocc.data.labels import (
+from coocc.labels import (
     KITTI_CLASSES,
     KITTI_LEARNING_MAP,
     NUSCENES_CLASSES,

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from coocc.data.formats import semantickitti as kitti
-from coocc.data.labels import IGNORE
+from coocc.labels import IGNORE
 
 N = int(np.prod(kitti.GRID))
 

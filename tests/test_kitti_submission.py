@@ -23,7 +23,7 @@ from coocc.data.build import open_dataset
 from coocc.data.datasets import SemanticKittiSSC
 from coocc.data.errors import DataFormatError
 from coocc.data.formats import semantickitti as kitti
-from coocc.data.labels import IGNORE, KITTI_LEARNING_MAP
+from coocc.labels import IGNORE, KITTI_LEARNING_MAP
 from coocc.models.coocc import CoOcc
 from coocc.predict import load_model, write_semantickitti_prediction
 from coocc.synth.presets import preset

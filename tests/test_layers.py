@@ -99,3 +99,93 @@ def test_only_the_command_line_imports_the_experiments():
         in {t if not t.startswith("coocc.experiments.") else "coocc.experiments" for t in GRAPH[m]}
     }
     assert importers == {"coocc.cli"}, sorted(importers)
+
+
+def _package(module: str) -> str:
+    """The top-level part of coocc a module belongs to (``coocc.data``, ``coocc.config``)."""
+    return ".".join(module.split(".")[:2])
+
+
+def test_no_package_imports_one_that_imports_it_back():
+    packages: dict[str, set[str]] = {}
+    for m, targets in GRAPH.items():
+        packages.setdefault(_package(m), set()).update(
+            _package(t) for t in targets if _package(t) != _package(m)
+        )
+
+    def reachable(start: str) -> set[str]:
+        seen: set[str] = set()
+        todo = list(packages[start])
+        while todo:
+            p = todo.pop()
+            if p not in seen:
+                seen.add(p)
+                todo.extend(packages.get(p, ()))
+        return seen
+
+    cycles = sorted(p for p in packages if p in reachable(p))
+    assert not cycles, cycles
+
+
+@pytest.mark.parametrize(
+    ("module", "above"),
+    [
+        ("coocc.config", "coocc.data"),  # labels and benchmark grids sit below both
+        ("coocc.viz", "coocc.synth"),  # pictures read data, not the generator
+        ("coocc.labels", "coocc.data"),
+        ("coocc.grids", "coocc.data"),
+    ],
+)
+def test_a_module_does_not_reach_up(module: str, above: str):
+    upward = sorted(t for t in _reachable(module) | GRAPH[module] if t.startswith(above))
+    assert not upward, upward
+
+
+def test_private_modules_stay_in_their_package():
+    """``pkg._mod`` is imported from inside ``pkg`` only; the native module by ``coocc.ops``."""
+    leaks = []
+    for m, targets in GRAPH.items():
+        for t in targets:
+            name = t.rpartition(".")[2]
+            if not name.startswith("_"):
+                continue
+            owner = "coocc.ops" if t == "coocc._native" else t.rpartition(".")[0]
+            if not (m == owner or m.startswith(owner + ".")):
+                leaks.append((m, t))
+    assert not leaks, sorted(leaks)
+
+
+BENCHMARKS = PACKAGE.parents[1] / "benchmarks"
+
+
+def _benchmark_imports(path: Path) -> set[str]:
+    found: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            found.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            found.add(node.module)
+            found.update(f"{node.module}.{a.name}" for a in node.names)
+    return found
+
+
+def test_benchmarks_import_no_test_and_no_benchmark_imports_one_back():
+    graph = {f"benchmarks.{p.stem}": _benchmark_imports(p) for p in BENCHMARKS.glob("*.py")}
+    from_tests = sorted(
+        (m, t) for m, ts in graph.items() for t in ts if t == "tests" or t.startswith("tests.")
+    )
+    assert not from_tests, from_tests
+    edges = {m: {t for t in ts if t in graph and t != m} for m, ts in graph.items()}
+
+    def reachable(start: str) -> set[str]:
+        seen: set[str] = set()
+        todo = list(edges[start])
+        while todo:
+            b = todo.pop()
+            if b not in seen:
+                seen.add(b)
+                todo.extend(edges[b])
+        return seen
+
+    cycles = sorted(m for m in edges if m in reachable(m))
+    assert not cycles, cycles

@@ -3,11 +3,11 @@ parameter, marks the fused voxels it covers, and takes an empty sweep."""
 
 import pytest
 import torch
+from benchmarks.batches import random_batch
 
 from coocc.config import PRESETS, load_config
 from coocc.models.coocc import CoOcc
 from coocc.models.lidar_sparse import SparseLidarBranch
-from tests.model_batches import random_batch
 
 
 def _points(cfg, n=4000, seed=0):

@@ -18,8 +18,8 @@ from coocc.config import load_config
 from coocc.data.build import open_dataset
 from coocc.data.datasets import NuScenesOccupancy
 from coocc.data.errors import DataFormatError
-from coocc.data.labels import IGNORE
 from coocc.evaluation import score_baseline, score_model
+from coocc.labels import IGNORE
 from tests.test_output_paths import (
     TOKEN,
     one_line_error,

@@ -20,8 +20,8 @@ from coocc.data.datasets import NuScenesOccupancy
 from coocc.data.errors import DataFormatError
 from coocc.data.formats import occ3d
 from coocc.data.formats.nuscenes_index import load_index
-from coocc.data.labels import IGNORE, OCC3D_CLASSES, coocc_to_occ3d, occ3d_to_coocc
 from coocc.evaluation import Evaluator
+from coocc.labels import IGNORE, OCC3D_CLASSES, coocc_to_occ3d, occ3d_to_coocc
 from coocc.models.coocc import CoOcc
 from coocc.synth.presets import OCC3D_LIDAR_IN_EGO, preset
 from coocc.synth.sample import make_sample

@@ -5,6 +5,7 @@ reference, and a whole model with it training every parameter."""
 import numpy as np
 import pytest
 import torch
+from benchmarks.batches import random_batch
 
 from coocc.config import load_config
 from coocc.models.coocc import CoOcc
@@ -18,7 +19,6 @@ from coocc.models.openoccupancy import (
     group_norm,
     project_to_images,
 )
-from tests.model_batches import random_batch
 
 RANGE = (-8.0, -8.0, -2.0, 8.0, 8.0, 2.0)
 

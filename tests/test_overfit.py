@@ -21,7 +21,7 @@ from coocc.class_weights import inverse_log_frequency
 from coocc.config import load_config
 from coocc.data.batch import collate
 from coocc.data.datasets import AugConfig, NuScenesOccupancy
-from coocc.data.labels import IGNORE
+from coocc.labels import IGNORE
 from coocc.metrics import ConfusionMatrix
 from coocc.models.coocc import CoOcc
 from coocc.synth.presets import preset

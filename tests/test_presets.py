@@ -2,10 +2,10 @@
 
 import pytest
 import torch
+from benchmarks.batches import random_batch
 
 from coocc.config import PRESETS, load_config
 from coocc.models.coocc import CoOcc
-from tests.model_batches import random_batch
 
 
 @pytest.mark.slow

@@ -12,7 +12,7 @@ from coocc.data.formats import occ3d
 from coocc.data.formats import occupancy as occ
 from coocc.data.formats.nuscenes_index import load_index
 from coocc.data.formats.testbed import boxes_path, masks_path
-from coocc.data.labels import IGNORE
+from coocc.labels import IGNORE
 from coocc.ops import traversed
 from coocc.synth.annotations import read_boxes
 from coocc.synth.presets import generate, preset
@@ -246,7 +246,7 @@ def test_boxes_list_every_object_with_its_returns_and_pixels(samples):
 
 def test_a_malformed_boxes_file_is_named(tmp_path):
     from coocc.data.errors import DataFormatError
-    from coocc.data.formats._io import write_npz
+    from coocc.data.formats.files import write_npz
 
     path = tmp_path / "x_boxes.npz"
     n = np.zeros(3, np.int32)

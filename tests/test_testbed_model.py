@@ -17,7 +17,6 @@ from coocc.data.build import open_dataset
 from coocc.data.datasets import NuScenesOccupancy
 from coocc.data.errors import DataFormatError
 from coocc.data.formats.testbed import semantic_path
-from coocc.data.labels import NUSCENES_OBJECTS
 from coocc.evaluation import Outcome, Scores
 from coocc.experiments.diagnose import (
     DISTANCE_EDGES,
@@ -27,6 +26,7 @@ from coocc.experiments.diagnose import (
 from coocc.experiments.report import Report
 from coocc.experiments.runner import Experiment, RunRecord
 from coocc.experiments.tables import TABLES
+from coocc.labels import NUSCENES_OBJECTS
 from coocc.models.camera import CameraBranch, ResNetSECONDFPN
 from coocc.models.lss import LSSViewTransform
 from coocc.synth.presets import generate, preset

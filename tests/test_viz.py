@@ -5,7 +5,7 @@ from click.testing import CliRunner
 from PIL import Image
 
 from coocc.cli import main
-from coocc.data.labels import NUSCENES_PALETTE
+from coocc.labels import NUSCENES_PALETTE
 from coocc.synth.presets import preset
 from coocc.synth.sample import make_sample
 from coocc.synth.writers import write_nuscenes

@@ -18,13 +18,13 @@ import torch
 from coocc.data.errors import DataFormatError
 from coocc.data.formats import occ3d
 from coocc.data.formats import occupancy as occ
-from coocc.data.formats._io import read_npz
+from coocc.data.formats.files import read_npz
 from coocc.data.formats.nuscenes_index import SampleInfo, load_index
 from coocc.data.formats.occupancy import MAX_SCAN_POINTS
 from coocc.data.formats.testbed import boxes_path, masks_path, panoptic_path, semantic_path
 from coocc.data.images import load_image
-from coocc.data.labels import IGNORE
 from coocc.evaluation import ColumnModeBaseline
+from coocc.labels import IGNORE
 from coocc.metrics.confusion import ConfusionMatrix
 from coocc.synth.annotations import ObjectBoxes, read_boxes
 from coocc.synth.sim_scene import OBJECTS, VEHICLES

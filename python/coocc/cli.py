@@ -424,8 +424,8 @@ def train(
 ) -> None:
     """Train a model (alone, or under torchrun --nproc_per_node=N for DDP)."""
     from coocc.config import load_config
-    from coocc.data.labels import class_names
     from coocc.distributed import resolve_device, teardown
+    from coocc.labels import class_names
     from coocc.training.trainer import Trainer
 
     resolve_device(device)  # a device error before anything is read (each rank sets its own)
@@ -576,7 +576,6 @@ def eval_cmd(
     import json
 
     from coocc.data.build import open_dataset
-    from coocc.data.labels import class_names
     from coocc.distributed import resolve_device
     from coocc.evaluation import (
         Condition,
@@ -586,6 +585,7 @@ def eval_cmd(
         score_baseline,
         score_model,
     )
+    from coocc.labels import class_names
     from coocc.predict import load_model
 
     if json_out is not None:
@@ -885,8 +885,8 @@ def viz_sample(data: Path, sequence: str, out: Path, count: int) -> None:
     """One PNG per sample: cameras with projected LiDAR depth, BEV and 3D view of the GT."""
     from coocc.data.datasets import NuScenesOccupancy, SemanticKittiSSC
     from coocc.data.formats import semantickitti as kitti
-    from coocc.data.labels import KITTI_PALETTE
-    from coocc.data.labels import palette as palette_of
+    from coocc.labels import KITTI_PALETTE
+    from coocc.labels import palette as palette_of
     from coocc.predict import output_path
     from coocc.viz import sample_figure
 
@@ -922,8 +922,8 @@ def viz_prediction(
 ) -> None:
     """One PNG per sample: GT and prediction (BEV, 3D), inputs and rendered colour/depth."""
     from coocc.data.build import open_dataset
-    from coocc.data.labels import palette as palette_of
     from coocc.distributed import resolve_device
+    from coocc.labels import palette as palette_of
     from coocc.predict import load_model, output_path, predictions, sample_name
     from coocc.viz import prediction_figure
 

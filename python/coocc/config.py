@@ -18,9 +18,9 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from coocc import grids
 from coocc.class_weights import official_table_error
-from coocc.data.formats import occ3d
-from coocc.data.labels import OCC3D_CLASSES
+from coocc.labels import KITTI_CLASSES, OCC3D_CLASSES
 from coocc.ops.voxelize import grid_shape
 
 Range6 = tuple[float, float, float, float, float, float]
@@ -65,8 +65,8 @@ class GridConfig(_Section):
     dataset: Literal["nuscenes", "occ3d", "kitti"] = "nuscenes"
     """``nuscenes``: SurroundOcc / nuScenes-Occupancy GT (LiDAR frame, 16 classes);
     ``occ3d``: Occ3D-nuScenes (ego frame, 17 classes: "others" is 17); ``kitti``."""
-    pc_range: Range6 = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)
-    occ_voxel_size: PositiveFloat = 0.5
+    pc_range: Range6 = grids.SURROUNDOCC.pc_range
+    occ_voxel_size: PositiveFloat = grids.SURROUNDOCC.voxel_size
     num_classes: Annotated[int, Field(ge=1, le=254)] = 16  # 1..N; 0 is free, 255 ignore
 
     @model_validator(mode="after")
@@ -491,14 +491,14 @@ def _preset_dicts() -> dict[str, dict[str, Any]]:
         "nusc-lidar": _paper("nusc-lidar", nusc, lidar_only),
         "openocc-r101": _paper(
             "openocc-r101", r101_full,
-            {"grid": {"dataset": "nuscenes", "pc_range": (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0),
-                      "occ_voxel_size": 0.2},
+            {"grid": {"dataset": "nuscenes", "pc_range": grids.NUSC_OCCUPANCY.pc_range,
+                      "occ_voxel_size": grids.NUSC_OCCUPANCY.voxel_size},
              "lidar": {"voxel_size": 0.1}, "decoder": {"cascade_ratio": 4}},
         ),
         "occ3d-r50-256x704": _paper(
             "occ3d-r50-256x704",
-            {"grid": {"dataset": "occ3d", "pc_range": occ3d.PC_RANGE,
-                      "occ_voxel_size": occ3d.VOXEL_SIZE, "num_classes": len(OCC3D_CLASSES)},
+            {"grid": {"dataset": "occ3d", "pc_range": grids.OCC3D.pc_range,
+                      "occ_voxel_size": grids.OCC3D.voxel_size, "num_classes": len(OCC3D_CLASSES)},
              "camera": {"backbone": "resnet50", "image_size": (256, 704)},
              # The sparse encoder's three stride-2 stages end on the 0.8 m fused grid.
              "lidar": {"voxel_size": 0.1},
@@ -507,8 +507,9 @@ def _preset_dicts() -> dict[str, dict[str, Any]]:
         ),
         "kitti-r50": _paper(
             "kitti-r50",
-            {"grid": {"dataset": "kitti", "pc_range": (0.0, -25.6, -2.0, 51.2, 25.6, 4.4),
-                      "occ_voxel_size": 0.2, "num_classes": 19},
+            {"grid": {"dataset": "kitti", "pc_range": grids.SEMANTICKITTI.pc_range,
+                      "occ_voxel_size": grids.SEMANTICKITTI.voxel_size,
+                      "num_classes": len(KITTI_CLASSES)},
              "camera": {"backbone": "resnet50", "image_size": (384, 1280)},
              "lidar": {"voxel_size": 0.1, "sweeps": 1},
              # Two images per rank: BEVDepth's DepthNet normalises over the batch of cameras.

@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from coocc.data.labels import IGNORE
+from coocc.labels import IGNORE
 from coocc.ops.lovasz import lovasz_weights, lovasz_weights_torch
 
 

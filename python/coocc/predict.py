@@ -23,7 +23,7 @@ from coocc.data.errors import DataFormatError
 from coocc.data.formats import occ3d
 from coocc.data.formats import occupancy as occ
 from coocc.data.formats import semantickitti as kitti
-from coocc.data.formats._io import save_npy_atomic
+from coocc.data.formats.files import save_npy_atomic
 from coocc.data.formats.nuscenes_index import SAFE_NAME_RULE, is_safe_name
 from coocc.models.coocc import CoOcc, Outputs
 from coocc.training import checkpoint as ckpt

@@ -11,9 +11,13 @@ from PIL import Image, ImageDraw
 
 from coocc.data.batch import Sample
 from coocc.data.geometry import project_points
-from coocc.data.labels import IGNORE, NUSCENES_PALETTE
+from coocc.labels import IGNORE, NUSCENES_PALETTE
 from coocc.ops import raycast
-from coocc.synth.sensors import FACE_NORMALS, SUN
+from coocc.ops.raycast import FACE_NORMALS
+
+# The 3D view's light: from above, ahead and to the left, so the three visible faces of a
+# voxel take three shades.
+LIGHT = np.array([0.4, 0.3, 0.866], dtype=np.float32) / np.linalg.norm([0.4, 0.3, 0.866])
 
 # A perceptual-ish depth ramp: near = red, far = blue.
 _RAMP = np.array(
@@ -93,7 +97,7 @@ def voxel_view(
     o = np.broadcast_to(eye.astype(np.float32), d.shape).copy()
     hits = raycast(labels, o, d, voxel_size=voxel_size, pc_range=pc_range)
     normal = FACE_NORMALS[np.clip(hits.face, 0, 5)]
-    shade = 0.45 + 0.55 * np.clip(normal @ SUN, 0, 1)
+    shade = 0.45 + 0.55 * np.clip(normal @ LIGHT, 0, 1)
     colour = palette[np.minimum(hits.label, len(palette) - 1)] * shade[:, None]
     colour[~hits.hit] = 245
     out: np.ndarray = colour.reshape(h, w, 3).astype(np.uint8)

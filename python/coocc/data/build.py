@@ -18,7 +18,7 @@ from coocc.data.datasets import AugConfig, NuScenesOccupancy, SemanticKittiSSC
 from coocc.data.errors import DataFormatError
 from coocc.data.formats import semantickitti as kitti
 from coocc.data.formats.occupancy import SparseLayout
-from coocc.data.labels import KITTI_CLASSES
+from coocc.labels import KITTI_CLASSES
 
 KITTI_SPLITS = kitti.SPLITS
 """SemanticKITTI split name → its sequences (the format module's table)."""

@@ -22,8 +22,8 @@ from coocc.data.formats.nuscenes_index import load_index
 from coocc.data.formats.testbed import semantic_path
 from coocc.data.geometry import depth_map
 from coocc.data.images import load_image
-from coocc.data.labels import IGNORE
 from coocc.data.paths import contained
+from coocc.labels import IGNORE
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)

@@ -10,9 +10,9 @@ import numpy as np
 
 from coocc.config import CoOccConfig
 from coocc.data.build import open_dataset
-from coocc.data.labels import IGNORE, class_names
 from coocc.evaluation.evaluator import Evaluator
 from coocc.evaluation.scores import Scores
+from coocc.labels import IGNORE, class_names
 
 
 class ColumnModeBaseline:

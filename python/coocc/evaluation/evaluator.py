@@ -19,11 +19,11 @@ from coocc.config import CoOccConfig, GridConfig
 from coocc.data.batch import Batch, collate, to_device
 from coocc.data.build import Dataset
 from coocc.data.datasets import NuScenesOccupancy
-from coocc.data.labels import IGNORE, class_names
 from coocc.distributed import DistInfo, all_sum
 from coocc.evaluation.condition import CLEAN, Condition
 from coocc.evaluation.perturbations import generator
 from coocc.evaluation.scores import BoxScores, RayScores, Scores
+from coocc.labels import IGNORE, class_names
 from coocc.metrics import ConfusionMatrix, RayIoU, query_origins
 
 RANGE_FRACTIONS = (0.25, 0.5, 1.0)

@@ -39,7 +39,7 @@ from torch import nn
 from coocc.config import CoOccConfig
 from coocc.data.batch import collate, to_device
 from coocc.data.build import Dataset
-from coocc.data.labels import IGNORE
+from coocc.labels import IGNORE
 from coocc.models.fusion import ConvFuser, GSFusion, VisFuser, occupied, scatter_voxels
 from coocc.ops import knn_radius, voxelize
 

@@ -21,11 +21,11 @@ from pathlib import Path
 from typing import Any
 
 from coocc.atomic import write_bytes_atomic, write_text_atomic
-from coocc.data.labels import NUSCENES_OBJECTS
 from coocc.evaluation import Condition, Metric, NotApplicable, Scores, miscalibrated
 from coocc.experiments.diagnose import average_dicts
 from coocc.experiments.runner import Baseline, BaselineFailure, Experiment, RunRecord
 from coocc.experiments.tables import ROT_LEVELS, TRANS_LEVELS, Table
+from coocc.labels import NUSCENES_OBJECTS
 
 T_975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228,
          2.201, 2.179, 2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086,
@@ -329,7 +329,7 @@ class Report:
 
     def object_stat(self, row: str, condition: str = "clean") -> Stat:
         """Per seed, the mean IoU over the object classes
-        (:data:`coocc.data.labels.NUSCENES_OBJECTS`)."""
+        (:data:`coocc.labels.NUSCENES_OBJECTS`)."""
         vals = [_object_miou(r.scores(condition)) for r in self.by_row[row]]
         return Stat(tuple(v for v in vals if v is not None), self.x.seeds)
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from coocc.data.labels import IGNORE
+from coocc.labels import IGNORE
 
 
 class ConfusionMatrix:

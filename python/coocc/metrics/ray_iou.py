@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from coocc.data.labels import FREE, IGNORE
+from coocc.labels import FREE, IGNORE
 from coocc.ops import raycast
 
 THRESHOLDS = (1.0, 2.0, 4.0)

@@ -17,7 +17,7 @@ from torch import nn
 
 from coocc.config import CoOccConfig
 from coocc.data.batch import Batch
-from coocc.data.labels import IGNORE
+from coocc.labels import IGNORE
 from coocc.losses import block_mode_target, children_ce, normalise_terms, occupancy_loss
 from coocc.models.camera import CameraBranch, CameraOutputs
 from coocc.models.decoder import OccupancyDecoder

@@ -7,7 +7,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from coocc.data.labels import IGNORE
+from coocc.labels import IGNORE
 from coocc.models.blocks import ResBlock3d
 
 

@@ -22,6 +22,11 @@ from coocc.ops._arrays import ArrayT
 from coocc.ops._dispatch import dispatch
 from coocc.ops.voxelize import grid_shape
 
+FACE_NORMALS = np.array(
+    [[-1, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0], [0, 0, -1], [0, 0, 1]], dtype=np.float32
+)
+"""(6, 3) outward normal of each face :func:`raycast` reports (:attr:`RayHits.face`)."""
+
 
 @dataclass(frozen=True)
 class RayHits(Generic[ArrayT]):

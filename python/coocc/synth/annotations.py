@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from coocc.data.errors import DataFormatError
-from coocc.data.formats._io import read_npz, write_npz
+from coocc.data.formats.files import read_npz, write_npz
 
 MAX_BOXES = 65_535  # instance ids are uint16
 _FIELDS = ("instance", "label", "centre", "size", "yaw", "lidar_points", "camera_pixels")

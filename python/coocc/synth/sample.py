@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from coocc.data.geometry import perturb_pose
-from coocc.data.labels import IGNORE
+from coocc.labels import IGNORE
 from coocc.ops.voxelize import grid_shape
 from coocc.synth.annotations import ObjectBoxes
 from coocc.synth.scene import SceneGrid, generate_scene_and_markings

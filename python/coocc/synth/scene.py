@@ -15,7 +15,7 @@ from typing import TypeAlias
 
 import numpy as np
 
-from coocc.data.labels import NUSCENES_LABEL
+from coocc.labels import NUSCENES_LABEL
 from coocc.ops.voxelize import grid_shape
 
 BARRIER = NUSCENES_LABEL["barrier"]

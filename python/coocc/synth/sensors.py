@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from coocc.ops import RaySamples, ray_samples, raycast
+from coocc.ops.raycast import FACE_NORMALS
 from coocc.synth.scene import SceneGrid
 
 # Per-class surface albedo (RGB in [0, 1]) for the cameras and LiDAR intensity in [0, 1].
@@ -40,10 +41,6 @@ ALBEDO = np.array(
 INTENSITY = np.array(
     [0, 0.9, 0.4, 0.5, 0.5, 0.6, 0.4, 0.2, 0.95, 0.5, 0.5, 0.1, 0.15, 0.2, 0.12, 0.3, 0.08],
     dtype=np.float32,
-)
-# Outward normals of the faces raycast reports (0 -x, 1 +x, 2 -y, 3 +y, 4 -z, 5 +z).
-FACE_NORMALS = np.array(
-    [[-1, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0], [0, 0, -1], [0, 0, 1]], dtype=np.float32
 )
 SUN = np.array([0.4, 0.3, 0.866], dtype=np.float32) / np.linalg.norm([0.4, 0.3, 0.866])
 

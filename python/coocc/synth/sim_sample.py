@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from coocc.data.labels import IGNORE
+from coocc.labels import IGNORE
 from coocc.ops import raycast, traversed
 from coocc.synth.annotations import ObjectBoxes
 from coocc.synth.sample import (

@@ -27,10 +27,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from coocc.ops import RayHits, raycast
+from coocc.ops.raycast import FACE_NORMALS
 from coocc.synth.materials import GLASS_REFLECTIVITY, Surface, surfaces
 from coocc.synth.scene import SceneGrid
 from coocc.synth.sensors import (
-    FACE_NORMALS,
     Camera,
     CameraImage,
     Sweep,

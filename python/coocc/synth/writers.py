@@ -22,7 +22,7 @@ from PIL import Image
 from coocc.data.formats import occ3d
 from coocc.data.formats import occupancy as occ
 from coocc.data.formats import semantickitti as kitti
-from coocc.data.formats._io import write_atomic, write_npz
+from coocc.data.formats.files import write_atomic, write_npz
 from coocc.data.formats.nuscenes_index import (
     SAFE_NAME_RULE,
     CameraInfo,
@@ -33,7 +33,7 @@ from coocc.data.formats.nuscenes_index import (
     save_index,
 )
 from coocc.data.formats.testbed import boxes_path, masks_path, panoptic_path, semantic_path
-from coocc.data.labels import IGNORE
+from coocc.labels import IGNORE
 from coocc.synth.annotations import write_boxes
 from coocc.synth.sample import SynthSample
 from coocc.synth.sensors import Sweep

@@ -46,9 +46,9 @@ from coocc.class_weights import inverse_log_frequency, official_class_weights
 from coocc.config import ConfigError, CoOccConfig, OptimConfig, dump_config
 from coocc.data.batch import Batch, collate, to_device
 from coocc.data.build import Dataset, open_dataset
-from coocc.data.labels import IGNORE
 from coocc.distributed import DistInfo, all_sum, any_rank, setup
 from coocc.evaluation import Scores, score_model
+from coocc.labels import IGNORE
 from coocc.models.coocc import CoOcc
 from coocc.runtime import intra_op_threads
 from coocc.training import checkpoint as ckpt

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from coocc.data.errors import DataFormatError
-from coocc.data.formats._io import read_bytes, write_atomic
+from coocc.data.formats.files import read_bytes, write_atomic
 from coocc.data.paths import leads_out
 
 FORMAT = "coocc-nuscenes-index"

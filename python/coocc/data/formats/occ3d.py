@@ -10,7 +10,7 @@ labels twice, as ``arr_0`` (what the challenge devkit's and SparseOcc's ``format
 write and their scoring reads) and ``pred`` (what SparseOcc's standalone ``ray_metrics.py``
 and ``old_metrics.py`` read).
 
-In coocc the labels are swapped at the ends (:func:`coocc.data.labels.occ3d_to_coocc`):
+In coocc the labels are swapped at the ends (:func:`coocc.labels.occ3d_to_coocc`):
 0 free, 1..16 nuScenes, 17 others.
 """
 
@@ -21,14 +21,15 @@ from pathlib import Path
 
 import numpy as np
 
+from coocc import grids
 from coocc.data.errors import DataFormatError
-from coocc.data.formats._io import read_npz, write_npz
+from coocc.data.formats.files import read_npz, write_npz
 from coocc.data.formats.occupancy import SparseLayout
-from coocc.data.labels import OCC3D_CLASSES, OCC3D_FREE, coocc_to_occ3d, occ3d_to_coocc
+from coocc.labels import OCC3D_CLASSES, OCC3D_FREE, coocc_to_occ3d, occ3d_to_coocc
 
-GRID = (200, 200, 16)
-VOXEL_SIZE = 0.4
-PC_RANGE = (-40.0, -40.0, -1.0, 40.0, 40.0, 5.4)
+GRID = grids.OCC3D.shape
+VOXEL_SIZE = grids.OCC3D.voxel_size
+PC_RANGE = grids.OCC3D.pc_range
 LAYOUT = SparseLayout("Occ3D-nuScenes", GRID, VOXEL_SIZE, PC_RANGE, False, len(OCC3D_CLASSES))
 """Occ3D's grid described like the other layouts (the config checks read it)."""
 

@@ -16,9 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
+from coocc import grids
 from coocc.data.errors import DataFormatError
-from coocc.data.formats._io import read_npy, read_records, save_npy_atomic
-from coocc.data.labels import FREE, IGNORE
+from coocc.data.formats.files import read_npy, read_records, save_npy_atomic
+from coocc.labels import FREE, IGNORE
 
 
 @dataclass(frozen=True)
@@ -33,10 +34,14 @@ class SparseLayout:
     num_classes: int = 16
 
 
-SURROUNDOCC = SparseLayout("SurroundOcc", (200, 200, 16), 0.5, (-50, -50, -5, 50, 50, 3), False)
+SURROUNDOCC = SparseLayout(
+    "SurroundOcc", grids.SURROUNDOCC.shape, grids.SURROUNDOCC.voxel_size,
+    grids.SURROUNDOCC.pc_range, False,
+)  # fmt: skip
 NUSC_OCCUPANCY = SparseLayout(
-    "nuScenes-Occupancy", (512, 512, 40), 0.2, (-51.2, -51.2, -5, 51.2, 51.2, 3), True
-)
+    "nuScenes-Occupancy", grids.NUSC_OCCUPANCY.shape, grids.NUSC_OCCUPANCY.voxel_size,
+    grids.NUSC_OCCUPANCY.pc_range, True,
+)  # fmt: skip
 
 
 def read_sparse(path: str | Path, layout: SparseLayout) -> np.ndarray:

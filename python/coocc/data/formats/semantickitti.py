@@ -23,15 +23,16 @@ from pathlib import Path
 
 import numpy as np
 
+from coocc import grids
 from coocc.data.errors import DataFormatError
-from coocc.data.formats._io import read_bytes, read_records, write_atomic
+from coocc.data.formats.files import read_bytes, read_records, write_atomic
 from coocc.data.formats.occupancy import MAX_SCAN_POINTS, check_scan
-from coocc.data.labels import IGNORE, kitti_learning_lut
+from coocc.labels import IGNORE, kitti_learning_lut
 
-GRID = (256, 256, 32)
-VOXEL_SIZE = 0.2
-ORIGIN = (0.0, -25.6, -2.0)
-PC_RANGE = (0.0, -25.6, -2.0, 51.2, 25.6, 4.4)
+GRID = grids.SEMANTICKITTI.shape
+VOXEL_SIZE = grids.SEMANTICKITTI.voxel_size
+PC_RANGE = grids.SEMANTICKITTI.pc_range
+ORIGIN = PC_RANGE[:3]
 SPLITS = {
     "train": ("00", "01", "02", "03", "04", "05", "06", "07", "09", "10"),
     "val": ("08",),

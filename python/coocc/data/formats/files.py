@@ -1,4 +1,5 @@
-"""Small helpers shared by the format modules: reads whose size is checked against the
+"""The checked file helpers every reader and writer of a dataset format uses (the format
+modules, the synthetic writers, predictions): reads whose size is checked against the
 format before anything is read (a hostile file cannot ask for more memory than its
 format allows), ``.npy`` / ``.npz`` arrays read member by member with their headers
 checked first, and the atomic writer."""

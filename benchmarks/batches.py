@@ -1,11 +1,12 @@
-"""Random but well-formed model batches for any preset (shared by tests and benchmarks)."""
+"""Random but well-formed model batches for any preset (shared by the benchmarks and the
+tests)."""
 
 from __future__ import annotations
 
 import numpy as np
 import torch
-from benchmarks.cases import lidar_sweeps, nuscenes_like_rig
 
+from benchmarks.cases import lidar_sweeps, nuscenes_like_rig
 from coocc.config import CoOccConfig
 from coocc.data.batch import Batch
 from coocc.synth.sensors import kitti_camera
