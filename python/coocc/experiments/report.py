@@ -121,7 +121,7 @@ class Report:
         baseline: Baseline,
         command: str,
     ) -> None:
-        self.x, self.table, self.records = experiment, table, records
+        self.experiment, self.table, self.records = experiment, table, records
         self.baseline = baseline if isinstance(baseline, Scores) else None
         self.baseline_error = baseline.message if isinstance(baseline, BaselineFailure) else None
         self.command = command
@@ -131,7 +131,7 @@ class Report:
         self, row: str, condition: str = "clean", key: Metric = "miou", box: str = "all"
     ) -> Stat:
         vals = [metric(r, condition, key, box) for r in self.by_row[row]]
-        return Stat(tuple(v for v in vals if v is not None), self.x.seeds)
+        return Stat(tuple(v for v in vals if v is not None), self.experiment.seeds)
 
     def pair(self, row: str, condition: str = "clean", box: str = "all") -> str:
         """``mIoU / geometry IoU`` cell, each mean ± std."""
@@ -190,7 +190,7 @@ class Report:
         return written
 
     def as_json(self) -> dict[str, Any]:
-        x = self.x
+        x = self.experiment
         return {
             "table": self.table.name, "title": self.table.title, "command": self.command,
             "base": x.base, "sets": list(x.sets), "data": str(x.data),
@@ -204,7 +204,7 @@ class Report:
         }  # fmt: skip
 
     def markdown(self) -> str:
-        t, x = self.table, self.x
+        t, x = self.table, self.experiment
         budget = (
             f"{x.budget_steps} steps" if x.budget_steps is not None
             else f"{x.budget_minutes} min" if x.budget_minutes is not None
@@ -331,7 +331,7 @@ class Report:
         """Per seed, the mean IoU over the object classes
         (:data:`coocc.labels.NUSCENES_OBJECTS`)."""
         vals = [_object_miou(r.scores(condition)) for r in self.by_row[row]]
-        return Stat(tuple(v for v in vals if v is not None), self.x.seeds)
+        return Stat(tuple(v for v in vals if v is not None), self.experiment.seeds)
 
     def _md_controls(self) -> list[str]:
         perturbed = [c for c in self.table.conditions if c.name != "clean"]
@@ -472,7 +472,7 @@ class Report:
         return out
 
     def _md_seeds(self) -> list[str]:
-        seeds = list(range(self.x.seeds))
+        seeds = list(range(self.experiment.seeds))
         head = ["row"] + [f"seed {s}: mIoU / IoU" for s in seeds]
         out = [_md_row(head), _md_rule(len(head))]
         for label, runs in self.by_row.items():
@@ -517,7 +517,9 @@ class Report:
                 ax.legend(loc="lower right", fontsize=8)
             ax.set_xticks(range(len(labels)), labels, rotation=20, ha="right", fontsize=8)
             ax.set_ylabel(name)
-        fig.suptitle(f"{self.table.name}: mean ± std over {self.x.seeds} seeds", fontsize=10)
+        fig.suptitle(
+            f"{self.table.name}: mean ± std over {self.experiment.seeds} seeds", fontsize=10
+        )
         return _png(fig)
 
     def _plot_per_class(self) -> bytes:

@@ -99,9 +99,9 @@ class Experiment:
     def config(self, row: Row, seed: int) -> CoOccConfig:
         """The row's resolved configuration for ``seed`` (a ConfigError names a bad key)."""
         halved = []
-        if row.halve:
+        if row.halved_keys:
             base = json.loads(dump_config(load_config(self.base, self.sets)))
-            for key in row.halve:
+            for key in row.halved_keys:
                 value: Any = base
                 for part in key.split("."):
                     value = value[part]
@@ -209,20 +209,22 @@ class TableRunner:
         self, experiment: Experiment, table: Table, console: Console,
         reuse: tuple[Path, ...] = (),
     ) -> None:  # fmt: skip
-        self.x, self.table, self.console = experiment, table, console
+        self.experiment, self.table, self.console = experiment, table, console
         self.reuse = reuse
         self.device = resolve_device(experiment.device)
 
     def run(self) -> tuple[list[RunRecord], Baseline]:
         """Every row × seed (seed-major: the first seed of every row before the second),
         then the trivial baseline; returns the records and the baseline's scores."""
-        self.x.runs.mkdir(parents=True, exist_ok=True)
-        lock = RunDirLock(self.x.runs, option="--runs")
+        self.experiment.runs.mkdir(parents=True, exist_ok=True)
+        lock = RunDirLock(self.experiment.runs, option="--runs")
         try:
             for path in self.reuse:
-                count = reuse_results(path, self.x)
+                count = reuse_results(path, self.experiment)
                 self.console.print(f"reused {count} finished run(s) from {path}", soft_wrap=True)
-            tasks = [(row, seed) for seed in range(self.x.seeds) for row in self.table.rows]
+            tasks = [
+                (row, seed) for seed in range(self.experiment.seeds) for row in self.table.rows
+            ]
             records, durations = [], []
             started = time.perf_counter()
             for i, (row, seed) in enumerate(tasks, 1):
@@ -248,17 +250,17 @@ class TableRunner:
         nothing and taking no lock (a report while another table runs); the baseline
         only if it was computed."""
         records = []
-        for seed in range(self.x.seeds):
+        for seed in range(self.experiment.seeds):
             for row in self.table.rows:
                 record = RunRecord(row.label, seed)
                 try:
-                    cfg = self.x.config(row, seed)
-                    digest = run_digest(cfg, self.x.train_data(row))
+                    cfg = self.experiment.config(row, seed)
+                    digest = run_digest(cfg, self.experiment.train_data(row))
                 except ValueError as e:
                     record.error = str(e)
                 else:
                     record.run, record.config = digest, json.loads(dump_config(cfg))
-                    self._load(record, self.x.runs / digest)
+                    self._load(record, self.experiment.runs / digest)
                 records.append(record)
         configs = [r.config for r in records if r.config is not None]
         return records, self._cached_baseline(configs[0]) if configs else None
@@ -269,14 +271,14 @@ class TableRunner:
         record = RunRecord(row.label, seed)
         where = f"{tag} {self.table.name} · {row.label} · seed {seed}"
         try:
-            cfg = self.x.config(row, seed)
-            data = self.x.train_data(row)
+            cfg = self.experiment.config(row, seed)
+            data = self.experiment.train_data(row)
         except ValueError as e:  # ConfigError included
             record.error = str(e)
             self.console.print(f"{where}: [red]error[/] {record.error}", soft_wrap=True)
             return record, False
         digest = run_digest(cfg, data)
-        run_dir = self.x.runs / digest
+        run_dir = self.experiment.runs / digest
         record.run, record.config = digest, json.loads(dump_config(cfg))
         todo = self._pending(cfg, run_dir)
         trained = (run_dir / "train.json").is_file()
@@ -306,8 +308,8 @@ class TableRunner:
 
     def _finished(self, row: Row, seed: int) -> bool:
         try:
-            cfg = self.x.config(row, seed)
-            run_dir = self.x.runs / run_digest(cfg, self.x.train_data(row))
+            cfg = self.experiment.config(row, seed)
+            run_dir = self.experiment.runs / run_digest(cfg, self.experiment.train_data(row))
         except ValueError:
             return True  # it fails at once
         return self._is_done(cfg, run_dir)
@@ -321,10 +323,10 @@ class TableRunner:
         )
 
     def _evals_path(self, run_dir: Path) -> Path:
-        return run_dir / f"evals-{self.x.eval_key}.json"
+        return run_dir / f"evals-{self.experiment.eval_key}.json"
 
     def _diagnosis_path(self, run_dir: Path) -> Path:
-        return run_dir / f"diagnosis-{self.x.eval_key}.json"
+        return run_dir / f"diagnosis-{self.experiment.eval_key}.json"
 
     def _wants_diagnosis(self, run_dir: Path) -> bool:
         return self.table.diagnose and not self._diagnosis_path(run_dir).is_file()
@@ -346,8 +348,8 @@ class TableRunner:
         if run_dir.exists() and not resume:
             shutil.rmtree(run_dir)  # killed before its first checkpoint: start again
         trainer = Trainer(
-            cfg, data, run_dir, resume=resume, device=self.x.device,
-            train_split=self.x.train_split, val_split=None, console=self.console,
+            cfg, data, run_dir, resume=resume, device=self.experiment.device,
+            train_split=self.experiment.train_split, val_split=None, console=self.console,
             progress=False,
         )  # fmt: skip
         trainer.fit()
@@ -374,7 +376,7 @@ class TableRunner:
                 "model; remove the folder to train it again"
             )
         cfg, model = load_model(run_dir / "last.pt", device=self.device)
-        ds = open_dataset(self.x.data, self.x.val_split, cfg, train=False)
+        ds = open_dataset(self.experiment.data, self.experiment.val_split, cfg, train=False)
         path = self._evals_path(run_dir)
         evals = self._read_evals(path)
         for condition in todo:
@@ -397,9 +399,11 @@ class TableRunner:
 
     def _baseline_path(self, config: dict[str, Any]) -> Path:
         """The cached baseline of this grid, data and pair of splits."""
-        key = json.dumps([config["grid"], os.path.realpath(self.x.data),
-                          self.x.train_split, self.x.val_split])  # fmt: skip
-        return self.x.runs / f"baseline-{hashlib.sha256(key.encode()).hexdigest()[:16]}.json"
+        key = json.dumps([config["grid"], os.path.realpath(self.experiment.data),
+                          self.experiment.train_split, self.experiment.val_split])  # fmt: skip
+        return (
+            self.experiment.runs / f"baseline-{hashlib.sha256(key.encode()).hexdigest()[:16]}.json"
+        )
 
     def _read_evals(self, path: Path) -> dict[str, Outcome]:
         """A run's scores on this evaluation set; an unreadable file holds none (the store
@@ -426,7 +430,9 @@ class TableRunner:
             return cached
         cfg = CoOccConfig.model_validate(configs[0])
         try:
-            scores = score_baseline(self.x.data, self.x.train_split, self.x.val_split, cfg)
+            scores = score_baseline(
+                self.experiment.data, self.experiment.train_split, self.experiment.val_split, cfg
+            )
         except Exception as e:  # the runs' results are written without it
             message = error_line(e) or type(e).__name__
             self.console.print(f"trivial baseline: [red]error[/] {message}", soft_wrap=True)

@@ -27,7 +27,7 @@ class Row:
     label: str
     overrides: tuple[str, ...] = ()
     data: Literal["main", "miscalib"] = "main"
-    halve: tuple[str, ...] = ()
+    halved_keys: tuple[str, ...] = ()
     """Integer keys set to half their value in the base config (after ``--set``), before
     ``overrides``: the paper's n_s = 56 beside its 112 whatever the base's n_s."""
 
@@ -110,7 +110,7 @@ TABLES: dict[str, Table] = {
             "Fusion strategy and parameters (Table IV): k neighbours, n_s rendering samples "
             "(the paper's 56 / 112 are the base config's n_s / 2 and n_s)",
             (
-                Row("k=1, n_s/2", ("fusion.k=1",), halve=("render.n_samples",)),
+                Row("k=1, n_s/2", ("fusion.k=1",), halved_keys=("render.n_samples",)),
                 Row("k=1, n_s", ("fusion.k=1",)),
                 Row("k=2, n_s", ()),
                 Row("k=3, n_s", ("fusion.k=3",)),

@@ -7,13 +7,27 @@ import torch.nn.functional as F
 from torch import nn
 
 
-def conv_block(cin: int, cout: int, stride: int = 1, kernel: int = 3) -> nn.Sequential:
-    """Conv3d (no bias) + BatchNorm3d + ReLU, padding that keeps the size at stride 1."""
+def conv_norm_act(
+    cin: int,
+    cout: int,
+    kernel: int = 3,
+    *,
+    dims: int = 3,
+    stride: int = 1,
+    dilation: int = 1,
+    eps: float = 1e-5,
+    momentum: float = 0.1,
+) -> nn.Sequential:
+    """Conv (no bias: BatchNorm follows) + BatchNorm + ReLU in 2D or 3D (``dims``), with
+    the padding that keeps the size at stride 1. Its three layers are the Sequential's
+    0, 1, 2 (unpack it, ``*conv_norm_act(...)``, to lay them into a larger one)."""
+    conv, norm = (nn.Conv2d, nn.BatchNorm2d) if dims == 2 else (nn.Conv3d, nn.BatchNorm3d)
     return nn.Sequential(
-        nn.Conv3d(cin, cout, kernel, stride=stride, padding=kernel // 2, bias=False),
-        nn.BatchNorm3d(cout),
+        conv(cin, cout, kernel, stride=stride, padding=dilation * (kernel // 2),
+             dilation=dilation, bias=False),
+        norm(cout, eps=eps, momentum=momentum),
         nn.ReLU(inplace=True),
-    )
+    )  # fmt: skip
 
 
 class ResBlock3d(nn.Module):

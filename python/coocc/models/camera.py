@@ -12,7 +12,7 @@ import torchvision
 from torch import nn
 
 from coocc.config import ConfigError, CoOccConfig
-from coocc.models.blocks import conv_block
+from coocc.models.blocks import conv_norm_act
 from coocc.models.lss import LSSViewTransform
 from coocc.torch_files import UnreadableTorchFileError, load_plain
 
@@ -266,7 +266,7 @@ class CameraBranch(nn.Module):
         # vector split over D depth bins) to the LiDAR volume's, and spread each frustum
         # point's feature to the voxels between the sparse frustum rays.
         self.volume_encoder = nn.Sequential(
-            *(conv_block(channels, channels) for _ in range(volume_layers))
+            *(conv_norm_act(channels, channels) for _ in range(volume_layers))
         )
 
     @classmethod

@@ -37,7 +37,8 @@ class Outputs:
         logits: (B, K + 1, X, Y, Z) class logits on the GT grid (class 0 = free).
         coarse_logits: (B, K + 1, X', Y', Z') logits on the fused grid (X = X'·r).
         fused: (B, C, X', Y', Z') the fused volume F_IL (the rendering head's input).
-        depth_logits: (B, N, D, H/16, W/16) DepthNet logits; None without cameras.
+        depth_logits: (B, N, D, H/f, W/f) DepthNet logits at the camera's feature stride
+            f (``camera.feature_stride``: 16, 8 or 4); None without cameras.
         render_colour: (B, N, H/s, W/s, 3) rendered colour, only ``with_render``.
         render_depth: (B, N, H/s, W/s) rendered depth (m), only ``with_render``.
         point_logits: (P, K + 1) logits of the fine voxels the OpenOccupancy head refined,

@@ -24,6 +24,7 @@ from typing import Literal
 import torch
 from torch import nn
 
+from coocc.models.blocks import conv_norm_act
 from coocc.ops import knn_radius
 
 Activation = Literal["none", "relu", "sigmoid"]
@@ -33,17 +34,6 @@ Reduce = Literal["linear", "conv"]
 def occupied(volume: torch.Tensor) -> torch.Tensor:
     """(B, C, X, Y, Z) → (B, X, Y, Z) bool: voxels with any non-zero feature."""
     return volume.detach().abs().sum(dim=1) > 0
-
-
-def _conv_bn_relu(
-    c_in: int, c_out: int, kernel: int, *, eps: float = 1e-5, momentum: float = 0.1
-) -> list[nn.Module]:
-    """Conv3d (no bias: BN follows) with 'same' padding, BatchNorm3d, ReLU."""
-    return [
-        nn.Conv3d(c_in, c_out, kernel, padding=kernel // 2, bias=False),
-        nn.BatchNorm3d(c_out, eps=eps, momentum=momentum),
-        nn.ReLU(inplace=True),
-    ]
 
 
 def _gate_activation(activation: str) -> nn.Module:
@@ -123,7 +113,7 @@ class GSFusion(nn.Module):
         if reduce == "conv":
             # BiFuser_N's con_enc (plain BatchNorm3d defaults).
             self.reduce = nn.Sequential(
-                *_conv_bn_relu(c_in, 2 * channels, 3), *_conv_bn_relu(2 * channels, channels, 3)
+                *conv_norm_act(c_in, 2 * channels, 3), *conv_norm_act(2 * channels, channels, 3)
             )
         elif reduce == "linear":
             # Layer layout (and so state-dict keys) of earlier checkpoints: keep as is.
@@ -163,7 +153,7 @@ class ConvFuser(nn.Module):
 
     def __init__(self, channels: int) -> None:
         super().__init__()
-        self.fuse = nn.Sequential(*_conv_bn_relu(2 * channels, channels, 3))
+        self.fuse = nn.Sequential(*conv_norm_act(2 * channels, channels, 3))
 
     def forward(
         self,
@@ -184,10 +174,10 @@ class VisFuser(nn.Module):
         super().__init__()
         # OpenOccupancy's fuser norm: BN3d with eps 1e-3, momentum 0.01.
         eps, mom = 1e-3, 0.01
-        self.img_enc = nn.Sequential(*_conv_bn_relu(channels, channels, 7, eps=eps, momentum=mom))
-        self.pts_enc = nn.Sequential(*_conv_bn_relu(channels, channels, 7, eps=eps, momentum=mom))
+        self.img_enc = nn.Sequential(*conv_norm_act(channels, channels, 7, eps=eps, momentum=mom))
+        self.pts_enc = nn.Sequential(*conv_norm_act(channels, channels, 7, eps=eps, momentum=mom))
         self.vis_enc = nn.Sequential(
-            *_conv_bn_relu(2 * channels, 16, 3, eps=eps, momentum=mom),
+            *conv_norm_act(2 * channels, 16, 3, eps=eps, momentum=mom),
             nn.Conv3d(16, 1, 1, bias=False),
             nn.Sigmoid(),
         )

@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from coocc.config import CoOccConfig
-from coocc.models.blocks import conv_block
+from coocc.models.blocks import conv_norm_act
 from coocc.ops import Voxels, voxelize
 from coocc.ops.voxelize import grid_shape
 
@@ -65,7 +65,9 @@ class LidarBranch(nn.Module):
             nn.ReLU(inplace=True),
             nn.Linear(channels, channels),
         )
-        self.encoder = nn.Sequential(conv_block(channels, channels), conv_block(channels, channels))
+        self.encoder = nn.Sequential(
+            conv_norm_act(channels, channels), conv_norm_act(channels, channels)
+        )
 
     @classmethod
     def from_config(cls, cfg: CoOccConfig) -> LidarBranch:

@@ -19,6 +19,7 @@ from torch import nn
 from torchvision.ops import DeformConv2d
 
 from coocc.config import ConfigError, depth_bin_count
+from coocc.models.blocks import conv_norm_act
 from coocc.ops.pool import PoolPlan, frustum_pool, frustum_pool_plan
 from coocc.ops.voxelize import grid_shape
 
@@ -153,22 +154,13 @@ def camera_parameters(
     )
 
 
-def _conv_bn_relu(cin: int, cout: int, kernel: int, *, dilation: int = 1) -> nn.Sequential:
-    return nn.Sequential(
-        nn.Conv2d(cin, cout, kernel, padding=dilation * (kernel // 2), dilation=dilation,
-                  bias=False),
-        nn.BatchNorm2d(cout),
-        nn.ReLU(inplace=True),
-    )  # fmt: skip
-
-
 class _BasicBlock(nn.Module):
     """ResNet basic block at constant width: (conv 3×3-BN-ReLU-conv 3×3-BN) + x, ReLU."""
 
     def __init__(self, channels: int) -> None:
         super().__init__()
         self.body = nn.Sequential(
-            _conv_bn_relu(channels, channels, 3),
+            conv_norm_act(channels, channels, 3, dims=2),
             nn.Conv2d(channels, channels, 3, padding=1, bias=False),
             nn.BatchNorm2d(channels),
         )
@@ -185,11 +177,15 @@ class _ASPP(nn.Module):
     def __init__(self, channels: int) -> None:
         super().__init__()
         self.branches = nn.ModuleList(
-            [_conv_bn_relu(channels, channels, 1)]
-            + [_conv_bn_relu(channels, channels, 3, dilation=d) for d in (6, 12, 18)]
+            [conv_norm_act(channels, channels, 1, dims=2)]
+            + [conv_norm_act(channels, channels, 3, dilation=d, dims=2) for d in (6, 12, 18)]
         )
-        self.pooled = nn.Sequential(nn.AdaptiveAvgPool2d(1), _conv_bn_relu(channels, channels, 1))
-        self.project = nn.Sequential(_conv_bn_relu(5 * channels, channels, 1), nn.Dropout(0.5))
+        self.pooled = nn.Sequential(
+            nn.AdaptiveAvgPool2d(1), conv_norm_act(channels, channels, 1, dims=2)
+        )
+        self.project = nn.Sequential(
+            conv_norm_act(5 * channels, channels, 1, dims=2), nn.Dropout(0.5)
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(M, C, H, W) → (M, C, H, W)."""

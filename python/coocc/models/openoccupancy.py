@@ -19,20 +19,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from coocc.models.blocks import ResBlock3d
+from coocc.models.blocks import ResBlock3d, conv_norm_act
 from coocc.ops import sample_volume
 
 FREE = 0
 # Non-free logits of fine voxels that are not refined: softmax gives free probability 1.
 _UNREFINED_LOGIT = -1e4
-
-
-def _conv_bn_relu(cin: int, cout: int, kernel: int) -> nn.Sequential:
-    return nn.Sequential(
-        nn.Conv3d(cin, cout, kernel, padding=kernel // 2, bias=False),
-        nn.BatchNorm3d(cout),
-        nn.ReLU(inplace=True),
-    )
 
 
 def group_norm(channels: int) -> nn.GroupNorm:
@@ -51,7 +43,7 @@ class ResNet3d(nn.Module):
 
     def __init__(self, in_channels: int, widths: Sequence[int], blocks: int) -> None:
         super().__init__()
-        self.stem = _conv_bn_relu(in_channels, widths[0], 1)
+        self.stem = conv_norm_act(in_channels, widths[0], 1)
         stages = []
         prev = widths[0]
         for i, w in enumerate(widths):
@@ -76,8 +68,8 @@ class FPN3d(nn.Module):
 
     def __init__(self, in_channels: Sequence[int], channels: int) -> None:
         super().__init__()
-        self.lateral = nn.ModuleList(_conv_bn_relu(c, channels, 1) for c in in_channels)
-        self.output = nn.ModuleList(_conv_bn_relu(channels, channels, 3) for _ in in_channels)
+        self.lateral = nn.ModuleList(conv_norm_act(c, channels, 1) for c in in_channels)
+        self.output = nn.ModuleList(conv_norm_act(channels, channels, 3) for _ in in_channels)
 
     def forward(self, levels: Sequence[torch.Tensor]) -> list[torch.Tensor]:
         lat = [conv(x) for conv, x in zip(self.lateral, levels, strict=True)]
@@ -163,12 +155,12 @@ class OccupancyHead(nn.Module):
         mid = in_channels // 2
         self.ratio, self.fine_topk = cascade_ratio, fine_topk
         self.refine = refine and cascade_ratio > 1
-        self.level_convs = nn.ModuleList(_conv_bn_relu(in_channels, mid, 3) for _ in range(levels))
+        self.level_convs = nn.ModuleList(conv_norm_act(in_channels, mid, 3) for _ in range(levels))
         self.soft_weights = nn.Sequential(
-            _conv_bn_relu(mid, mid // 2, 1), nn.Conv3d(mid // 2, levels, 1)
+            conv_norm_act(mid, mid // 2, 1), nn.Conv3d(mid // 2, levels, 1)
         )
         self.predict = nn.Sequential(
-            _conv_bn_relu(mid, mid // 2, 1), nn.Conv3d(mid // 2, num_classes, 1)
+            conv_norm_act(mid, mid // 2, 1), nn.Conv3d(mid // 2, num_classes, 1)
         )
         self.image_in: nn.Module | None = None
         self.image_out: nn.Module | None = None
