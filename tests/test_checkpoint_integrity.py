@@ -194,8 +194,8 @@ def test_resume_refuses_a_change_to_the_optimisation(
     assert proc.returncode == 1
     message = proc.stderr.strip()
     assert "\n" not in message and "['optim.lr']" in message, message
-    assert f"only {', '.join(RESUMABLE_KEYS)} may change on --resume" in message
-    assert "train.max_steps" in RESUMABLE_KEYS and "train.eval_every" in RESUMABLE_KEYS
+    assert f"only {', '.join(map(str, RESUMABLE_KEYS))} may change on --resume" in message
+    assert {"train.max_steps", "train.eval_every"} <= {k.path for k in RESUMABLE_KEYS}
     after = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
     assert after.keys() - {".lock"} == before.keys() - {".lock"}
     assert all(after[k] == v for k, v in before.items() if k != ".lock")

@@ -1,6 +1,7 @@
 """The typed configuration: presets, derived values, overrides, and errors."""
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -121,3 +122,39 @@ def test_files_start_from_a_preset_and_round_trip(tmp_path):
     with pytest.raises(ConfigError, match="not a preset"):
         load_config("nope")
     assert json.loads(dump_config(c))["name"] == "nusc-r50-256x704"
+
+
+def test_a_config_key_is_checked_when_it_is_written() -> None:
+    from coocc.config import ConfigKey, config_keys
+
+    key = ConfigKey("camera.depth_topk")
+    cfg = load_config("nusc-sim")
+    assert key.of(cfg) == cfg.camera.depth_topk == 4
+    dumped = json.loads(dump_config(cfg))
+    assert key.of_dict(dumped) == 4
+    key.remove_from(dumped)
+    assert "depth_topk" not in dumped["camera"] and "channels" in dumped["camera"]
+    keys = config_keys("train.seed", "grid.pc_range")
+    assert [str(k) for k in keys] == ["train.seed", "grid.pc_range"]
+    for bad, message in (
+        ("camera.depth_topc", r"camera has no key 'depth_topc'; its keys: \["),
+        ("kamera.x", r"the config has no key 'kamera'"),
+        ("camera", r"names a section, not a value"),
+        ("name.x", r"'name' is a value, not a section"),
+    ):
+        with pytest.raises(ConfigError, match=message):
+            ConfigKey(bad)
+
+
+def test_every_row_of_every_table_resolves_against_tiny_synth() -> None:
+    from coocc.experiments.runner import Experiment
+    from coocc.experiments.tables import TABLES, Row
+
+    x = Experiment(base="tiny-synth", data=Path("data"), out=Path("out"), runs=Path("runs"),
+                   data_miscalib=Path("data-miscalib"))  # fmt: skip
+    for table in TABLES.values():
+        for row in table.rows:
+            cfg = x.config(row, 0)
+            assert cfg.train.seed == 0, (table.name, row.label)
+    with pytest.raises(ConfigError, match="fusion has no key 'kk'"):
+        Row("typo", ("fusion.kk=3",))

@@ -273,8 +273,8 @@ def test_an_option_added_at_its_default_keeps_the_stored_models(tmp_path: Path) 
     text = dump_config(cfg)
     assert json.dumps(json.loads(text), indent=2) == text  # the key's text is the dump's
     before = json.loads(text)
-    for section, key in KEYS_ADDED_WITH_NEUTRAL_DEFAULTS:
-        del before[section][key]  # a configuration from before the option existed
+    for key in KEYS_ADDED_WITH_NEUTRAL_DEFAULTS:
+        key.remove_from(before)  # a configuration from before the option existed
     old_key = json.dumps(before, indent=2) + "\n" + os.path.realpath(tmp_path)
     assert run_digest(cfg, tmp_path) == hashlib.sha256(old_key.encode()).hexdigest()[:16]
     changed = load_config("tiny-synth", ["data.train_mask=lidar"])

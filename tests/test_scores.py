@@ -168,3 +168,14 @@ def test_a_committed_table_renders_again_from_its_scores(path: Path) -> None:
     )  # fmt: skip
     report = Report(x, TABLES[d["table"]], records, baseline, d["command"])
     assert report.markdown() == (path.parent / "table.md").read_text()
+
+
+def test_every_layout_and_plot_a_table_can_declare_has_a_renderer() -> None:
+    from coocc.experiments.tables import Layout, Plot
+
+    x = Experiment(base="tiny-synth", data=ROOT, out=ROOT, runs=ROOT)
+    report = Report(x, TABLES["modalities"], [], None, "coocc experiment modalities")
+    assert set(report._layouts()) == set(Layout)
+    assert set(report._plotters()) == set(Plot)
+    names = [name for name, _ in report._plotters().values()]
+    assert len(set(names)) == len(names)  # one file a figure

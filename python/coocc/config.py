@@ -13,8 +13,9 @@ import json
 import math
 import tomllib
 from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, cast
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
@@ -342,6 +343,66 @@ class CoOccConfig(_Section):
         if self.optim.milestones and max(self.optim.milestones) > self.optim.epochs:
             raise ValueError("optim.milestones: a milestone lies after the last epoch")
         return self
+
+
+@dataclass(frozen=True)
+class ConfigKey:
+    """One key of :class:`CoOccConfig` by its dotted path (``"camera.depth_topk"``), checked
+    against the schema when it is made: a misspelt key fails where it is written, not
+    when the code that reads it first runs."""
+
+    path: str
+
+    def __post_init__(self) -> None:
+        model: type[BaseModel] = CoOccConfig
+        parts = self.path.split(".")
+        for i, part in enumerate(parts):
+            field = model.model_fields.get(part)
+            if field is None:
+                raise ConfigError(
+                    f"config key {self.path!r}: {'.'.join(parts[:i]) or 'the config'} has no "
+                    f"key {part!r}; its keys: {sorted(model.model_fields)}"
+                )
+            kind = field.annotation
+            last = i == len(parts) - 1
+            is_section = isinstance(kind, type) and issubclass(kind, BaseModel)
+            if not last and not is_section:
+                raise ConfigError(f"config key {self.path!r}: {part!r} is a value, not a section")
+            if last and is_section:
+                raise ConfigError(f"config key {self.path!r}: names a section, not a value")
+            if is_section:
+                model = cast(type[BaseModel], kind)
+
+    @property
+    def parts(self) -> tuple[str, ...]:
+        return tuple(self.path.split("."))
+
+    def of(self, cfg: CoOccConfig) -> Any:
+        """The key's value in ``cfg``."""
+        value: Any = cfg
+        for part in self.parts:
+            value = getattr(value, part)
+        return value
+
+    def of_dict(self, dumped: dict[str, Any]) -> Any:
+        """The key's value in a dumped config (:func:`dump_config`'s JSON as a dict)."""
+        value: Any = dumped
+        for part in self.parts:
+            value = value[part]
+        return value
+
+    def remove_from(self, dumped: dict[str, Any]) -> None:
+        section = dumped
+        for part in self.parts[:-1]:
+            section = section[part]
+        del section[self.parts[-1]]
+
+    def __str__(self) -> str:
+        return self.path
+
+
+def config_keys(*paths: str) -> tuple[ConfigKey, ...]:
+    return tuple(ConfigKey(p) for p in paths)
 
 
 def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:

@@ -15,7 +15,7 @@ import io
 import json
 import math
 import statistics
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,7 +24,7 @@ from coocc.atomic import write_bytes_atomic, write_text_atomic
 from coocc.evaluation import Condition, Metric, NotApplicable, Scores, miscalibrated
 from coocc.experiments.diagnose import average_dicts
 from coocc.experiments.runner import Baseline, BaselineFailure, Experiment, RunRecord
-from coocc.experiments.tables import ROT_LEVELS, TRANS_LEVELS, Table
+from coocc.experiments.tables import ROT_LEVELS, TRANS_LEVELS, Layout, Plot, Table
 from coocc.labels import NUSCENES_OBJECTS
 
 T_975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228,
@@ -222,7 +222,7 @@ class Report:
             "measurable when Welch's t-test over the seeds rejects no difference at 5 %.",
             "",
         ]
-        lines += getattr(self, f"_md_{t.name.replace('-', '_')}", self._md_generic)()
+        lines += self._layouts()[t.layout]()
         if t.diagnose:
             lines += [
                 "",
@@ -242,6 +242,23 @@ class Report:
         if errors:
             lines += ["", "## Errors", "", *errors]
         return "\n".join(lines) + "\n"
+
+    def _layouts(self) -> dict[Layout, Callable[[], list[str]]]:
+        return {
+            Layout.GENERIC: self._md_generic,
+            Layout.MODALITIES: self._md_modalities,
+            Layout.CONTROLS: self._md_controls,
+            Layout.RANGES: self._md_ranges,
+            Layout.ROBUSTNESS: self._md_robustness,
+        }
+
+    def _plotters(self) -> dict[Plot, tuple[str, Callable[[], bytes]]]:
+        return {
+            Plot.BARS: ("miou.png", self._plot_bars),
+            Plot.PER_CLASS: ("per_class.png", self._plot_per_class),
+            Plot.CALIBRATION: ("calibration.png", self._plot_calibration),
+            Plot.SENSORS: ("sensors.png", self._plot_sensors),
+        }
 
     def _md_generic(self) -> list[str]:
         t = self.table
@@ -397,8 +414,6 @@ class Report:
                     ]))  # fmt: skip
         return out
 
-    _md_miscalib_training = _md_robustness
-
     def _robustness_groups(self) -> list[tuple[str, list[Condition]]]:
         by_name = {c.name: c for c in self.table.conditions}
         clean = [by_name["clean"]]
@@ -491,17 +506,11 @@ class Report:
     # --- plots -------------------------------------------------------------------------
 
     def plots(self) -> dict[str, bytes]:
+        """The table's declared figures, by file name (none before a run is scored)."""
         if not any(r.evals for r in self.records):
             return {}
-        if self.table.name in ("robustness", "miscalib-training"):
-            out = {"calibration.png": self._plot_calibration()}
-            if any(c.degradation is not None for c in self.table.conditions):
-                out["sensors.png"] = self._plot_sensors()
-            return out
-        out = {"miou.png": self._plot_bars()}
-        if self.table.name == "modalities":
-            out["per_class.png"] = self._plot_per_class()
-        return out
+        plotters = self._plotters()
+        return {name: draw() for name, draw in (plotters[p] for p in self.table.plots)}
 
     def _plot_bars(self) -> bytes:
         fig, axes = _figure(1, 2, (10, 3.6))

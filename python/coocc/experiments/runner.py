@@ -45,7 +45,7 @@ import torch
 from rich.console import Console
 
 from coocc.atomic import write_text_atomic
-from coocc.config import CoOccConfig, dump_config, load_config
+from coocc.config import CoOccConfig, config_keys, dump_config, load_config
 from coocc.data.build import open_dataset
 from coocc.data.errors import error_line
 from coocc.distributed import resolve_device
@@ -102,10 +102,7 @@ class Experiment:
         if row.halved_keys:
             base = json.loads(dump_config(load_config(self.base, self.sets)))
             for key in row.halved_keys:
-                value: Any = base
-                for part in key.split("."):
-                    value = value[part]
-                halved.append(f"{key}={int(value) // 2}")
+                halved.append(f"{key}={int(key.of_dict(base)) // 2}")
         overrides = [*self.sets, *halved, *row.overrides, *self.budget_overrides()]
         overrides += [f"train.seed={seed}", "train.eval_every=0"]
         return load_config(self.base, overrides)
@@ -129,11 +126,8 @@ class Experiment:
 # Options added to the configuration after a run store was first filled. While one holds
 # its default it stays out of the key: the stored models were trained as that default
 # behaves, so a new option does not orphan them; set to anything else it is part of the key.
-KEYS_ADDED_WITH_NEUTRAL_DEFAULTS = (
-    ("data", "train_mask"),
-    ("data", "kitti_pre2020_voxels"),
-    ("camera", "depth_topk"),
-    ("camera", "input"),
+KEYS_ADDED_WITH_NEUTRAL_DEFAULTS = config_keys(
+    "data.train_mask", "data.kitti_pre2020_voxels", "camera.depth_topk", "camera.input"
 )
 
 
@@ -141,9 +135,9 @@ def run_digest(cfg: CoOccConfig, data: Path) -> str:
     """The run store's key: the resolved configuration and the training data's path."""
     resolved = json.loads(dump_config(cfg))
     defaults = json.loads(dump_config(CoOccConfig()))
-    for section, key in KEYS_ADDED_WITH_NEUTRAL_DEFAULTS:
-        if resolved[section][key] == defaults[section][key]:
-            del resolved[section][key]
+    for key in KEYS_ADDED_WITH_NEUTRAL_DEFAULTS:
+        if key.of_dict(resolved) == key.of_dict(defaults):
+            key.remove_from(resolved)
     text = json.dumps(resolved, indent=2) + "\n" + os.path.realpath(data)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 

@@ -12,8 +12,10 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from enum import Enum
 from typing import Literal
 
+from coocc.config import ConfigKey, config_keys, parse_override
 from coocc.evaluation import ABLATIONS, CLEAN, Condition, ablated, degraded, miscalibrated
 from coocc.experiments import TABLE_NAMES
 
@@ -27,9 +29,32 @@ class Row:
     label: str
     overrides: tuple[str, ...] = ()
     data: Literal["main", "miscalib"] = "main"
-    halved_keys: tuple[str, ...] = ()
+    halved_keys: tuple[ConfigKey, ...] = ()
     """Integer keys set to half their value in the base config (after ``--set``), before
     ``overrides``: the paper's n_s = 56 beside its 112 whatever the base's n_s."""
+
+    def __post_init__(self) -> None:
+        for item in self.overrides:  # a misspelt key fails where the row is declared
+            ConfigKey(".".join(parse_override(item)[0]))
+
+
+class Layout(Enum):
+    """How ``table.md`` lays out a table's scores (each has its renderer in report.py)."""
+
+    GENERIC = "one row per model: mIoU, geometry IoU, the Δ and the paper's value"
+    MODALITIES = "each model also with an input taken away, loss terms, per-class IoU"
+    CONTROLS = "object mIoU clean and perturbed, the share a perturbation keeps"
+    RANGES = "mIoU / geometry IoU inside each range box"
+    ROBUSTNESS = "one column per test-time condition, grouped by kind"
+
+
+class Plot(Enum):
+    """A figure written beside ``table.md`` (each has its renderer in report.py)."""
+
+    BARS = "miou.png: mIoU and geometry IoU per row, mean ± std"
+    PER_CLASS = "per_class.png: per-class IoU of every row and the trivial baseline"
+    CALIBRATION = "calibration.png: each metric against each calibration error"
+    SENSORS = "sensors.png: each metric under each sensor degradation"
 
 
 @dataclass(frozen=True)
@@ -43,6 +68,18 @@ class Table:
     """Each row's Δ mIoU is against ``"previous"`` row (an ablation that adds one part at
     a time) or the row of this label; None: no Δ column."""
     diagnose: bool = False  # also measure what each model does with its inputs (diagnose.py)
+    layout: Layout = Layout.GENERIC
+    plots: tuple[Plot, ...] = (Plot.BARS,)
+
+    def __post_init__(self) -> None:
+        labels = [r.label for r in self.rows]
+        if len(set(labels)) != len(labels):
+            raise ValueError(f"table {self.name!r}: two rows share a label: {labels}")
+        if self.compare not in (None, "previous", *labels):
+            raise ValueError(f"table {self.name!r}: compare {self.compare!r} is not a row")
+        unknown = sorted(set(self.paper) - set(labels))
+        if unknown:
+            raise ValueError(f"table {self.name!r}: paper values for no row: {unknown}")
 
     def only(self, labels: tuple[str, ...]) -> Table:
         """This table with only the rows of ``labels`` (a ValueError names an unknown one)."""
@@ -52,7 +89,8 @@ class Table:
             raise ValueError(f"no row {unknown[0]!r} in {self.name}; its rows: {known}")
         rows = tuple(r for r in self.rows if r.label in labels)
         compare = self.compare if self.compare in (None, "previous", *labels) else None
-        return dataclasses.replace(self, rows=rows, compare=compare)
+        paper = {k: v for k, v in self.paper.items() if k in labels}
+        return dataclasses.replace(self, rows=rows, compare=compare, paper=paper)
 
 
 CAMERA_ONLY = Row("camera-only", ("lidar.enabled=false",))
@@ -87,6 +125,8 @@ TABLES: dict[str, Table] = {
             (CLEAN, *(ablated(a) for a in ABLATIONS)),
             {"fused (GSFusion)": "27.1"},  # nuScenes val, SurroundOcc GT, R101 896×1600
             diagnose=True,
+            layout=Layout.MODALITIES,
+            plots=(Plot.BARS, Plot.PER_CLASS),
         ),
         Table(
             "components",
@@ -110,7 +150,7 @@ TABLES: dict[str, Table] = {
             "Fusion strategy and parameters (Table IV): k neighbours, n_s rendering samples "
             "(the paper's 56 / 112 are the base config's n_s / 2 and n_s)",
             (
-                Row("k=1, n_s/2", ("fusion.k=1",), halved_keys=("render.n_samples",)),
+                Row("k=1, n_s/2", ("fusion.k=1",), halved_keys=config_keys("render.n_samples")),
                 Row("k=1, n_s", ("fusion.k=1",)),
                 Row("k=2, n_s", ()),
                 Row("k=3, n_s", ("fusion.k=3",)),
@@ -132,6 +172,7 @@ TABLES: dict[str, Table] = {
             "ranges",
             "Ranges (Table VI): mIoU / geometry IoU inside the 25 / 50 / 100 m boxes",
             (CAMERA_ONLY, LIDAR_ONLY, FUSED),
+            layout=Layout.RANGES,
         ),
         Table(
             "robustness",
@@ -139,6 +180,8 @@ TABLES: dict[str, Table] = {
             "translation cm, Gaussian std per camera), LiDAR and camera degradations",
             (FUSED, WEIGHTED, CONCAT, CAMERA_ONLY, LIDAR_ONLY),
             ROBUSTNESS_CONDITIONS,
+            layout=Layout.ROBUSTNESS,
+            plots=(Plot.CALIBRATION, Plot.SENSORS),
         ),
         Table(
             "miscalib-training",
@@ -155,6 +198,8 @@ TABLES: dict[str, Table] = {
             ),
             tuple(c for c in ROBUSTNESS_CONDITIONS if c.degradation is None),
             diagnose=True,  # what training on a perturbed calibration does to the gate
+            layout=Layout.ROBUSTNESS,
+            plots=(Plot.CALIBRATION,),
         ),
         Table(
             "controls",
@@ -165,6 +210,7 @@ TABLES: dict[str, Table] = {
             (LIDAR_ONLY, ORACLE_FUSED),
             (CLEAN, miscalibrated(2.0, 20.0)),
             diagnose=True,
+            layout=Layout.CONTROLS,
         ),
     )
 }

@@ -43,7 +43,7 @@ from torch.utils.data import DataLoader
 
 from coocc.atomic import temp_files, write_text_atomic
 from coocc.class_weights import inverse_log_frequency, official_class_weights
-from coocc.config import ConfigError, CoOccConfig, OptimConfig, dump_config
+from coocc.config import ConfigError, CoOccConfig, OptimConfig, config_keys, dump_config
 from coocc.data.batch import Batch, collate, to_device
 from coocc.data.build import Dataset, open_dataset
 from coocc.distributed import DistInfo, all_sum, any_rank, setup
@@ -62,7 +62,7 @@ class TrainingStoppedError(RuntimeError):
 
 
 # Config keys that --resume may change: run length and cadence, not the maths.
-RESUMABLE_KEYS = (
+RESUMABLE_KEYS = config_keys(
     "train.max_steps",
     "train.time_limit_s",
     "train.log_every",
@@ -237,11 +237,11 @@ class Trainer:
         saved = _with_defaults(saved, json.loads(dump_config(CoOccConfig())))
         now = json.loads(dump_config(self.cfg))
         diff = sorted(_diff_keys(saved, now))
-        refused = [k for k in diff if k not in RESUMABLE_KEYS]
+        refused = [k for k in diff if k not in {key.path for key in RESUMABLE_KEYS}]
         if refused:
             raise ConfigError(
                 f"--resume: the config differs from the run's {config_path} at {refused}; "
-                f"only {', '.join(RESUMABLE_KEYS)} may change on --resume"
+                f"only {', '.join(map(str, RESUMABLE_KEYS))} may change on --resume"
             )
         if self.info.is_main and (diff or not from_file):
             write_text_atomic(config_path, dump_config(self.cfg))
