@@ -44,15 +44,16 @@ _PROBE = textwrap.dedent(
         from coocc.config import load_config
         from coocc.models.coocc import CoOcc
         cfg = load_config("nusc-r50-256x704", ["lidar.encoder=" + kind.split(":")[1]])
-        branch = CoOcc(cfg, load_pretrained=False).lidar.train()
+        model = CoOcc(cfg, load_pretrained=False).train()
+        branch, voxelize = model.lidar, model.lidar_input
         pts = torch.from_numpy(lidar_sweeps(340_000))
         ids = torch.zeros(len(pts), dtype=torch.int64)
-        branch(pts, ids, 1)[0].square().mean().backward()  # warm-up
+        branch(voxelize(pts, ids, 1))[0].square().mean().backward()  # warm-up
         base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         t = time.perf_counter()
         for _ in range(2):
             branch.zero_grad()
-            branch(pts, ids, 1)[0].square().mean().backward()
+            branch(voxelize(pts, ids, 1))[0].square().mean().backward()
         elapsed = (time.perf_counter() - t) / 2
     else:
         from coocc.config import load_config

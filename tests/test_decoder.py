@@ -7,6 +7,13 @@ import torch.nn.functional as F
 from coocc.labels import IGNORE
 from coocc.losses import children_ce
 from coocc.models.decoder import OccupancyDecoder, upsample_nearest
+from coocc.models.decoding import DecoderInputs
+
+RANGE = (0.0, 0.0, 0.0, 8.0, 8.0, 4.0)
+
+
+def _inputs(target=None, counts=None):  # type: ignore[no-untyped-def]
+    return DecoderInputs(RANGE, refine_target=target, point_counts=counts)
 
 
 def test_cascade_refines_only_the_chosen_voxels():
@@ -16,8 +23,8 @@ def test_cascade_refines_only_the_chosen_voxels():
     target = torch.zeros(2, 8, 8, 4, dtype=torch.long)
     target[1, 2:4, 6:8, 0:2] = 3  # GT occupancy inside coarse voxel (1, 1, 3, 0)
     with torch.no_grad():
-        out = dec(x, target)
-    coarse, fine = out["coarse"], out["logits"]
+        out = dec(x, _inputs(target))
+    coarse, fine = out.coarse, out.logits
     assert coarse.shape == (2, 5, 4, 4, 2) and fine.shape == (2, 5, 8, 8, 4)
     parent = coarse.repeat_interleave(2, 2).repeat_interleave(2, 3).repeat_interleave(2, 4)
     changed = (fine != parent).any(dim=1)  # (B, X, Y, Z)
@@ -33,8 +40,8 @@ def test_gradients_reach_the_refine_head():
     dec = OccupancyDecoder(8, 5, cascade_ratio=2)
     x = torch.randn(1, 8, 4, 4, 2, requires_grad=True)
     target = torch.randint(0, 5, (1, 8, 8, 4))
-    out = dec(x, target)
-    out["logits"].square().mean().backward()
+    out = dec(x, _inputs(target))
+    out.logits.square().mean().backward()
     assert all(p.grad is not None for p in dec.refine.parameters())
     assert x.grad.abs().sum() > 0
 
@@ -84,15 +91,15 @@ def test_point_evidence_reaches_exactly_the_refined_children_that_hold_points():
     some[0, 3, 7, 1] = 5  # a child of the refined voxel
     some[0, 0, 0, 0] = 5  # a child of a voxel that may or may not be refined
     with torch.no_grad():
-        a = dec(x, target, none)
-        b = dec(x, target, some)
-    differs = (a["logits"] != b["logits"]).any(dim=1)[0]
+        a = dec(x, _inputs(target, none))
+        b = dec(x, _inputs(target, some))
+    differs = (a.logits != b.logits).any(dim=1)[0]
     assert differs[3, 7, 1]  # the refined child with points sees them
-    refined = (a["logits"] != upsample_nearest(a["coarse"], 2)).any(dim=1)[0]
+    refined = (a.logits != upsample_nearest(a.coarse, 2)).any(dim=1)[0]
     expect = torch.zeros_like(differs)
     expect[3, 7, 1] = True
     expect[0, 0, 0] = bool(refined[0, 0, 0])
     assert torch.equal(differs, expect)  # nothing else changes
-    torch.testing.assert_close(a["coarse"], b["coarse"])  # the coarse head reads no points
+    torch.testing.assert_close(a.coarse, b.coarse)  # the coarse head reads no points
     with pytest.raises(ValueError, match="argument 'point_counts': required"):
-        dec(x, target)
+        dec(x, _inputs(target))

@@ -144,7 +144,8 @@ def test_lidar_ablation_leaves_no_points_and_the_model_still_runs(batch: Batch) 
     one = _ablate(random_batch(_cfg(), 1, (48, 80), n_points=600), "lidar")
     with torch.no_grad():
         assert model.lidar is not None
-        volume, occupied = model.lidar(one["points"], one["points_batch"], 1)
+        assert model.lidar_input is not None
+        volume, occupied = model.lidar(model.lidar_input(one["points"], one["points_batch"], 1))
         logits = model(one).logits
     assert not occupied.any() and (volume == 0).all()  # an empty LiDAR volume, not an error
     assert logits.shape == (1, 17, 200, 200, 16) and torch.isfinite(logits).all()

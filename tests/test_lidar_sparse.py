@@ -7,7 +7,13 @@ from benchmarks.batches import random_batch
 
 from coocc.config import PRESETS, load_config
 from coocc.models.coocc import CoOcc
+from coocc.models.lidar_input import LidarPreprocessor
 from coocc.models.lidar_sparse import SparseLidarBranch
+
+
+def _voxels(cfg, pts, batch, b, *, training=False):  # type: ignore[no-untyped-def]
+    """The model's LiDAR input of these points (its one voxelization)."""
+    return LidarPreprocessor.from_config(cfg).train(training)(pts, batch, b)
 
 
 def _points(cfg, n=4000, seed=0):
@@ -26,7 +32,7 @@ def test_output_lands_on_the_fused_grid_of_every_preset(name):
     assert 2**stages == cfg.lidar_stride
     pts = _points(cfg)
     with torch.no_grad():
-        volume, mask = branch(pts, torch.zeros(len(pts), dtype=torch.int64), 1)
+        volume, mask = branch(_voxels(cfg, pts, torch.zeros(len(pts), dtype=torch.int64), 1))
     assert volume.shape == (1, cfg.lidar.channels, *cfg.fused_shape)
     assert mask.shape == (1, *cfg.fused_shape) and bool(mask.any())
     # Features only where the encoder has output sites.
@@ -39,7 +45,7 @@ def test_encoder_trains_every_parameter_and_covers_the_lidar_voxels():
     branch = SparseLidarBranch.from_config(cfg).train()
     pts = torch.cat([_points(cfg, seed=1), _points(cfg, seed=2)])
     batch = torch.arange(2).repeat_interleave(len(pts) // 2)
-    volume, mask = branch(pts, batch, 2)
+    volume, mask = branch(_voxels(cfg, pts, batch, 2, training=True))
     volume.square().mean().backward()
     missing = [n for n, p in branch.named_parameters() if p.grad is None]
     assert not missing, missing
@@ -52,7 +58,7 @@ def test_encoder_trains_every_parameter_and_covers_the_lidar_voxels():
 def test_no_points_give_an_empty_volume():
     cfg = load_config("tiny-synth", ["lidar.encoder=sparse"])
     branch = SparseLidarBranch.from_config(cfg).eval()
-    volume, mask = branch(torch.zeros(0, 5), torch.zeros(0, dtype=torch.int64), 2)
+    volume, mask = branch(_voxels(cfg, torch.zeros(0, 5), torch.zeros(0, dtype=torch.int64), 2))
     assert volume.shape == (2, cfg.lidar.channels, *cfg.fused_shape)
     assert not bool(volume.any()) and not bool(mask.any())
 

@@ -155,7 +155,7 @@ def test_model_with_openoccupancy_decoder_trains_every_parameter(branch):
     batch = random_batch(cfg, 1, (64, 112), n_points=5000)
     out = model(batch)
     assert out.logits.shape == (1, cfg.grid.num_classes + 1, *cfg.grid.occ_shape)
-    assert out.point_logits is not None and out.point_logits.shape[0] > 0
+    assert out.decoded.point_logits is not None and out.decoded.point_logits.shape[0] > 0
     terms = model.loss(out, batch)
     assert {"loss_coarse_ce", "loss_ce", "loss_coarse_lovasz", "loss_lovasz"} <= set(terms)
     normalised = [v for k, v in terms.items() if k != "loss" and "render" not in k]

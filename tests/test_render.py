@@ -40,9 +40,9 @@ def test_compositing_equals_a_per_ray_loop():
             d += w * float(depths[r, s])
             o += w
             t *= 1 - a
-        np.testing.assert_allclose(out["colour"][r].numpy(), c, rtol=1e-5)
-        assert float(out["depth"][r]) == pytest.approx(d, rel=1e-5)
-        assert float(out["opacity"][r]) == pytest.approx(o, rel=1e-5)
+        np.testing.assert_allclose(out.colour[r].numpy(), c, rtol=1e-5)
+        assert float(out.depth[r]) == pytest.approx(d, rel=1e-5)
+        assert float(out.opacity[r]) == pytest.approx(o, rel=1e-5)
 
 
 def test_forward_on_camera_rays_and_gradients():
@@ -65,9 +65,9 @@ def test_forward_on_camera_rays_and_gradients():
     volume = torch.randn(b, 8, 20, 20, 8, requires_grad=True)
     depth_z = rays.depths.expand(b, n * hd * wd, s)
     out = head(volume, grid, rays.deltas.reshape(b, -1, s), depth_z, rays.valid.reshape(b, -1, s))
-    assert out["colour"].shape == (1, n * hd * wd, 3)
-    assert ((out["opacity"] >= 0) & (out["opacity"] <= 1 + 1e-6)).all()
-    per_cam = {"colour": out["colour"].reshape(n, hd * wd, 3), "depth": out["depth"].reshape(n, -1)}
+    assert out.colour.shape == (1, n * hd * wd, 3)
+    assert ((out.opacity >= 0) & (out.opacity <= 1 + 1e-6)).all()
+    per_cam = {"colour": out.colour.reshape(n, hd * wd, 3), "depth": out.depth.reshape(n, -1)}
     image = torch.rand(n, 3, 224, 400)
     lidar_depth = torch.zeros(n, 224, 400)
     lidar_depth[:, 100:110, :50] = 10.0
@@ -78,7 +78,9 @@ def test_forward_on_camera_rays_and_gradients():
     }
     bounds = {"pc_range": rng, "near": 2.0, "far": 58.0}
     assert depth_supervision_mask(lidar_depth, **cams, **bounds).any()
-    losses = render_losses(per_cam, (hd, wd), image, lidar_depth, **cams, **bounds)
+    losses = render_losses(
+        per_cam["colour"], per_cam["depth"], (hd, wd), image, lidar_depth, **cams, **bounds
+    )
     (losses["colour"] + losses["depth"]).backward()
     for name, p in head.named_parameters():
         assert p.grad is not None and p.grad.abs().sum() > 0, name
@@ -98,9 +100,9 @@ def test_depth_loss_uses_only_pixels_with_lidar_depth():
         "near": 1.0,
         "far": 40.0,
     }
-    losses = render_losses(rendered, (2, 2), image, depth, **cams)
+    losses = render_losses(rendered["colour"], rendered["depth"], (2, 2), image, depth, **cams)
     assert float(losses["colour"]) == 0.0 and float(losses["depth"]) == 0.0
     depth[0, 1, 1] = 9.0
-    assert float(render_losses(rendered, (2, 2), image, depth, **cams)["depth"]) == pytest.approx(
-        1.0
-    )
+    assert float(
+        render_losses(rendered["colour"], rendered["depth"], (2, 2), image, depth, **cams)["depth"]
+    ) == pytest.approx(1.0)

@@ -118,13 +118,17 @@ def test_depth_loss_ignores_returns_no_sample_can_reach():
     image = torch.rand(b, 3, h, w)
     rendered = {"colour": image.permute(0, 2, 3, 1).reshape(b, h * w, 3)}
     rendered["depth"] = rendered_depth.reshape(b, h * w)
-    losses = render_losses(rendered, (h, w), image, depth, **cams, **bounds)  # 1 ray per pixel
+    losses = render_losses(
+        rendered["colour"], rendered["depth"], (h, w), image, depth, **cams, **bounds
+    )  # 1 ray per pixel
     assert float(losses["depth"]) < 1e-6
     assert float(losses["colour"]) == 0.0
     i = torch.nonzero(mask)[0]
     rendered_depth[tuple(i)] += 5.0
     rendered["depth"] = rendered_depth.reshape(b, h * w)
-    losses = render_losses(rendered, (h, w), image, depth, **cams, **bounds)
+    losses = render_losses(
+        rendered["colour"], rendered["depth"], (h, w), image, depth, **cams, **bounds
+    )
     assert float(losses["depth"]) == pytest.approx(5.0 / int(mask.sum()), rel=1e-4)
 
 
@@ -135,7 +139,8 @@ def test_no_reachable_pixel_gives_a_zero_loss_with_a_gradient():
         "depth": torch.rand(1, depth[0].numel(), requires_grad=True),
     }
     losses = render_losses(
-        rendered,
+        rendered["colour"],
+        rendered["depth"],
         tuple(depth.shape[1:]),
         torch.rand(1, 3, *depth.shape[1:]),
         depth,

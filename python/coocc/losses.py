@@ -7,6 +7,8 @@ Shapes: logits (B, C, X, Y, Z) (or any (B, C, ...)), targets (B, X, Y, Z) int64.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 import torch.nn.functional as F
 
@@ -179,6 +181,35 @@ def occupancy_loss(
         raise FloatingPointError(f"non-finite occupancy loss terms: {bad}")
     parts["total"] = total
     return parts
+
+
+@dataclass(frozen=True)
+class OccupancyTerms:
+    """The occupancy loss as a config weights it (``loss.ce`` / ``lovasz`` / ``sem_scal``
+    / ``geo_scal``), and whether the coarse prediction is supervised too (``loss.coarse``):
+    what every decoder's loss applies to its outputs."""
+
+    ce: float = 1.0
+    lovasz: float = 1.0
+    sem_scal: float = 0.0
+    geo_scal: float = 0.0
+    coarse: bool = True
+
+    def __call__(
+        self, logits: torch.Tensor, target: torch.Tensor, weights: torch.Tensor | None,
+        prefix: str = "",
+    ) -> dict[str, torch.Tensor]:  # fmt: skip
+        """``loss_{prefix}{ce,lovasz,sem_scal,geo_scal}`` of (B, K, ...) logits against
+        (B, ...) labels; zeros (same keys) when there is nothing to score. Non-finite values
+        are returned as they are: the trainer decides what a NaN means."""
+        scales = {"ce": self.ce, "lovasz": self.lovasz, "sem_scal": self.sem_scal,
+                  "geo_scal": self.geo_scal}  # fmt: skip
+        if not bool((target != IGNORE).any()):
+            zero = logits.sum() * 0.0
+            return {f"loss_{prefix}{k}": zero for k, v in scales.items() if v}
+        terms = occupancy_loss(logits, target, class_weights=weights, check_finite=False, **scales)
+        terms.pop("total")
+        return {f"loss_{prefix}{k}": v for k, v in terms.items()}
 
 
 def normalise_terms(terms: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

@@ -240,6 +240,7 @@ class CameraBranch(nn.Module):
         depth_topk: int = 0,
     ) -> None:
         super().__init__()
+        self.depth_bins = depth_bins
         self.encoder: ResNetFPN | ResNetSECONDFPN
         if neck == "fpn":
             self.encoder = ResNetFPN(
@@ -305,6 +306,22 @@ class CameraBranch(nn.Module):
         feats = feats.view(b, n, *feats.shape[1:])
         volume, logits = self.view(feats, intrinsics, post, cam_to_lidar)
         return CameraOutputs(self.volume_encoder(volume), logits, feats)
+
+    def depth_loss(self, logits: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+        """The DepthNet loss: cross-entropy of the (B, N, D, Hf, Wf) bin logits against the
+        nearest projected LiDAR depth (B, N, H, W) in each feature cell (cells without
+        LiDAR depth do not count; zero when no cell has one)."""
+        d, hf, wf = logits.shape[2:]
+        lo, _, step = self.depth_bins
+        dm = depth.flatten(0, 1)[:, None]
+        near = -F.adaptive_max_pool2d(-torch.where(dm > 0, dm, torch.full_like(dm, 1e9)), (hf, wf))
+        near = near[:, 0]
+        bins = torch.floor((near - lo) / step).long()
+        valid = (near < 1e8) & (bins >= 0) & (bins < d)
+        if not bool(valid.any()):
+            return logits.sum() * 0.0
+        flat = logits.flatten(0, 1).permute(0, 2, 3, 1)[valid]
+        return F.cross_entropy(flat, bins[valid])
 
     @property
     def feature_channels(self) -> int:

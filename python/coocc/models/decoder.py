@@ -8,7 +8,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from coocc.labels import IGNORE
+from coocc.losses import OccupancyTerms, children_ce
 from coocc.models.blocks import ResBlock3d
+from coocc.models.decoding import DecoderInputs, DecoderOutputs
 
 
 def upsample_nearest(x: torch.Tensor, ratio: int) -> torch.Tensor:
@@ -56,16 +58,12 @@ class OccupancyDecoder(nn.Module):
             nn.Linear(channels, num_classes),
         )  # fmt: skip
 
-    def forward(
-        self,
-        x: torch.Tensor,
-        target: torch.Tensor | None = None,
-        point_counts: torch.Tensor | None = None,
-    ) -> dict[str, torch.Tensor]:
+    def forward(self, x: torch.Tensor, inputs: DecoderInputs) -> DecoderOutputs:
         """(B, C, X', Y', Z') → ``coarse`` logits there and ``logits`` at the GT grid
-        (X'·r, Y'·r, Z'·r); ``target`` (B, X, Y, Z), when given, adds the coarse voxels
-        holding GT occupancy to the refined set; ``point_counts`` (B, X, Y, Z), the LiDAR
-        points per GT voxel, is required with ``point_evidence``."""
+        (X'·r, Y'·r, Z'·r); ``inputs.refine_target`` (B, X, Y, Z), when given, adds the
+        coarse voxels holding GT occupancy to the refined set; ``inputs.point_counts`` (B,
+        X, Y, Z), the LiDAR points per GT voxel, is required with ``point_evidence``."""
+        target, point_counts = inputs.refine_target, inputs.point_counts
         if self.point_evidence and point_counts is None:
             raise ValueError("argument 'point_counts': required by point_evidence=True")
         s1 = self.stage1(x)
@@ -90,7 +88,7 @@ class OccupancyDecoder(nn.Module):
         candidates = int((flat > 0.5).sum())
         n = candidates if self.max_refine is None else min(self.max_refine, candidates)
         if n == 0:
-            return {"coarse": coarse, "logits": fine.permute(0, 4, 1, 2, 3), "features": feat}
+            return DecoderOutputs(coarse, fine.permute(0, 4, 1, 2, 3))
         chosen = torch.topk(flat, n).indices
         bi = chosen // (cx * cy * cz)
         rem = chosen % (cx * cy * cz)
@@ -120,4 +118,19 @@ class OccupancyDecoder(nn.Module):
         inp = torch.cat(parts, 1)
         logits_children = self.refine(inp)  # (n·r³, K)
         fine.index_put_((bb, fx.reshape(-1), fy.reshape(-1), fz.reshape(-1)), logits_children)
-        return {"coarse": coarse, "logits": fine.permute(0, 4, 1, 2, 3), "features": feat}
+        return DecoderOutputs(coarse, fine.permute(0, 4, 1, 2, 3))
+
+    def loss(
+        self,
+        outputs: DecoderOutputs,
+        target: torch.Tensor,
+        weights: torch.Tensor | None,
+        terms: OccupancyTerms,
+    ) -> list[dict[str, torch.Tensor]]:
+        """The occupancy terms on the dense GT-grid logits and (``terms.coarse``) the
+        coarse head's CE against the class distribution of each coarse voxel's children."""
+        groups = [terms(outputs.logits, target, weights)]
+        if terms.coarse:
+            ce = children_ce(outputs.coarse, target, self.cascade_ratio, weights)
+            groups.append({"loss_coarse": ce})
+        return groups

@@ -1,5 +1,5 @@
-"""LiDAR branch: multi-sweep points → voxels (:func:`coocc.ops.voxelize`, per-voxel mean)
-→ a voxel feature encoder → pooled into the fused grid → 3D convolutions.
+"""LiDAR branch: the LiDAR voxels (:mod:`coocc.models.lidar_input`, per-voxel mean) → a
+voxel feature encoder → pooled into the fused grid → 3D convolutions.
 
 This encoder never materialises the fine LiDAR grid (800×800×64 at 0.125 m would not
 fit a CPU): each non-empty LiDAR voxel is encoded from its mean point and its offset
@@ -15,33 +15,13 @@ from torch import nn
 
 from coocc.config import CoOccConfig
 from coocc.models.blocks import conv_norm_act
-from coocc.ops import Voxels, voxelize
+from coocc.models.lidar_input import LidarInput
 from coocc.ops.voxelize import grid_shape
 
 
-def hard_voxels(
-    points: torch.Tensor,
-    points_batch: torch.Tensor,
-    voxel_size: float,
-    pc_range: tuple[float, ...],
-    max_points: int,
-    max_voxels: int,
-) -> Voxels[torch.Tensor]:
-    """The LiDAR voxels both encoders start from: hard voxelization of (P, F) points of
-    the batch ``points_batch`` (at most ``max_points`` a voxel, ``max_voxels`` in all)."""
-    return voxelize(
-        points.detach().contiguous(),
-        voxel_size,
-        pc_range,
-        batch=points_batch.contiguous(),
-        max_points=max_points,
-        max_voxels=max_voxels,
-    )
-
-
 class LidarBranch(nn.Module):
-    """Points → per-voxel encodings (``voxel_size``) max-pooled into the fused grid
-    (``fused_voxel_size``) → two 3D conv blocks; ``max_voxels`` = (train, test) cap."""
+    """LiDAR voxels (``voxel_size``) → per-voxel encodings max-pooled into the fused grid
+    (``fused_voxel_size``) → two 3D conv blocks."""
 
     def __init__(
         self,
@@ -50,14 +30,11 @@ class LidarBranch(nn.Module):
         voxel_size: float,
         fused_voxel_size: float,
         pc_range: tuple[float, ...],
-        max_points: int,
-        max_voxels: tuple[int, int],
         point_features: int = 5,
     ) -> None:
         super().__init__()
         self.voxel_size, self.fused_voxel_size = voxel_size, fused_voxel_size
         self.pc_range = pc_range
-        self.max_points, self.max_voxels = max_points, max_voxels
         self.fused_shape = grid_shape([fused_voxel_size] * 3, pc_range)
         self.vfe = nn.Sequential(
             nn.Linear(point_features + 3, channels),
@@ -77,35 +54,26 @@ class LidarBranch(nn.Module):
             voxel_size=lid.voxel_size,
             fused_voxel_size=cfg.fused_voxel_size,
             pc_range=tuple(cfg.grid.pc_range),
-            max_points=lid.max_points_per_voxel,
-            max_voxels=(lid.max_voxels_train, lid.max_voxels_test),
         )
 
-    def forward(
-        self, points: torch.Tensor, points_batch: torch.Tensor, batch_size: int
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(P, F) points, (P,) sample ids → volume (B, C, X, Y, Z) on the fused grid and the
+    def forward(self, lidar: LidarInput) -> tuple[torch.Tensor, torch.Tensor]:
+        """The batch's LiDAR voxels → volume (B, C, X, Y, Z) on the fused grid and the
         (B, X, Y, Z) mask of fused voxels that hold LiDAR points."""
-        cap = self.max_voxels[0] if self.training else self.max_voxels[1]
-        v = hard_voxels(
-            points, points_batch, self.voxel_size, self.pc_range, self.max_points, cap * batch_size
-        )
-        coords = v.coords.to(points.device).long()
-        lo = torch.tensor(self.pc_range[:3], device=points.device)
+        v, batch_size, dev = lidar.voxels, lidar.batch_size, lidar.device
+        coords = v.coords.to(dev).long()
+        lo = torch.tensor(self.pc_range[:3], device=dev)
         centre = lo + (coords.float() + 0.5) * self.voxel_size
-        mean = v.mean.to(points.device)
+        mean = v.mean.to(dev)
         fused = torch.floor((centre - lo) / self.fused_voxel_size).long()
         offset = (
             centre - (lo + (fused.float() + 0.5) * self.fused_voxel_size)
         ) / self.fused_voxel_size
         enc = self.vfe(torch.cat([mean, offset], dim=1))  # (M, C)
         x, y, z = self.fused_shape
-        b = v.batch.to(points.device).long()
+        b = v.batch.to(dev).long()
         flat = ((b * x + fused[:, 0]) * y + fused[:, 1]) * z + fused[:, 2]
         c = enc.shape[1]
-        pooled = torch.full(
-            (batch_size * x * y * z, c), -torch.inf, device=points.device, dtype=enc.dtype
-        )
+        pooled = torch.full((batch_size * x * y * z, c), -torch.inf, device=dev, dtype=enc.dtype)
         pooled = pooled.scatter_reduce(0, flat[:, None].expand(-1, c), enc, reduce="amax")
         mask = torch.isfinite(pooled[:, 0])
         pooled = torch.where(mask[:, None], pooled, torch.zeros_like(pooled))

@@ -17,7 +17,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from coocc.config import CoOccConfig
-from coocc.models.lidar import hard_voxels
+from coocc.models.lidar_input import LidarInput
 from coocc.models.openoccupancy import group_norm
 from coocc.ops.voxelize import grid_shape
 from coocc.sparse import SparseConv3d, SparseModule, SparseSequential, SparseTensor, SubMConv3d
@@ -41,8 +41,8 @@ class SparseBasicBlock(SparseModule):
 
 
 class SparseLidarBranch(nn.Module):
-    """Points → the sparse encoder → (B, C, X, Y, Z) on the fused grid and the (B, X, Y,
-    Z) mask of fused voxels the encoder's output sites cover."""
+    """LiDAR voxels → the sparse encoder → (B, C, X, Y, Z) on the fused grid and the (B, X,
+    Y, Z) mask of fused voxels the encoder's output sites cover."""
 
     def __init__(
         self,
@@ -52,8 +52,6 @@ class SparseLidarBranch(nn.Module):
         voxel_size: float,
         fused_voxel_size: float,
         pc_range: tuple[float, ...],
-        max_points: int,
-        max_voxels: tuple[int, int],
         point_features: int = 5,
     ) -> None:
         super().__init__()
@@ -65,7 +63,6 @@ class SparseLidarBranch(nn.Module):
                 f"power-of-two multiple of the LiDAR voxel {voxel_size} m"
             )
         self.voxel_size, self.pc_range = voxel_size, pc_range
-        self.max_points, self.max_voxels = max_points, max_voxels
         self.sparse_shape = grid_shape([voxel_size] * 3, pc_range)
         self.fused_shape = grid_shape([fused_voxel_size] * 3, pc_range)
         self.channels = channels
@@ -104,22 +101,14 @@ class SparseLidarBranch(nn.Module):
             voxel_size=lid.voxel_size,
             fused_voxel_size=cfg.fused_voxel_size,
             pc_range=tuple(cfg.grid.pc_range),
-            max_points=lid.max_points_per_voxel,
-            max_voxels=(lid.max_voxels_train, lid.max_voxels_test),
         )
 
-    def forward(
-        self, points: torch.Tensor, points_batch: torch.Tensor, batch_size: int
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(P, F) points, (P,) sample ids → volume (B, C, X, Y, Z), mask (B, X, Y, Z)."""
-        cap = self.max_voxels[0] if self.training else self.max_voxels[1]
-        v = hard_voxels(
-            points, points_batch, self.voxel_size, self.pc_range, self.max_points, cap * batch_size
-        )
-        dev = points.device
+    def forward(self, lidar: LidarInput) -> tuple[torch.Tensor, torch.Tensor]:
+        """The batch's LiDAR voxels → volume (B, C, X, Y, Z), mask (B, X, Y, Z)."""
+        v, batch_size, dev = lidar.voxels, lidar.batch_size, lidar.device
         x, y, z = self.fused_shape
         if v.coords.shape[0] == 0:  # no point inside the range
-            volume = points.new_zeros(batch_size, self.channels, x, y, z)
+            volume = v.mean.new_zeros(batch_size, self.channels, x, y, z, device=dev)
             return volume, torch.zeros(batch_size, x, y, z, dtype=torch.bool, device=dev)
         sites = torch.cat([v.batch[:, None], v.coords], dim=1).to(dev, torch.int32).contiguous()
         t = SparseTensor(v.mean.to(dev), sites, self.sparse_shape, batch_size)

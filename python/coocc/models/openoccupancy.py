@@ -13,13 +13,14 @@ F_IL ─3D ResNet (stem + stages)─► FPN3D (one map per stage) ─► occupan
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from coocc.losses import OccupancyTerms, block_mode_target
 from coocc.models.blocks import ResBlock3d, conv_norm_act
+from coocc.models.decoding import CameraGeometry, DecoderInputs, DecoderOutputs
 from coocc.ops import sample_volume
 
 FREE = 0
@@ -78,30 +79,6 @@ class FPN3d(nn.Module):
                 lat[i], size=lat[i - 1].shape[-3:], mode="trilinear", align_corners=False
             )
         return [conv(x) for conv, x in zip(self.output, lat, strict=True)]
-
-
-@dataclass(frozen=True)
-class CameraGeometry:
-    """What projecting a LiDAR-frame point into the B × N cameras needs: intrinsics and
-    post_transform (B, N, 3, 3) (image pixels, integer = pixel centre), cam_to_lidar
-    (B, N, 4, 4), and the network input size (H, W)."""
-
-    intrinsics: torch.Tensor
-    post_transform: torch.Tensor
-    cam_to_lidar: torch.Tensor
-    image_size: tuple[int, int]
-
-
-@dataclass(frozen=True)
-class HeadOutputs:
-    """coarse (B, K, X', Y', Z'); logits (B, K, X, Y, Z) on the GT grid; point_logits
-    (P, K) of the refined fine voxels at point_index (P, 4) = (b, x, y, z) GT-grid indices
-    (both None without refinement)."""
-
-    coarse: torch.Tensor
-    logits: torch.Tensor
-    point_logits: torch.Tensor | None
-    point_index: torch.Tensor | None
 
 
 def project_to_images(
@@ -192,8 +169,8 @@ class OccupancyHead(nn.Module):
         pc_range: Sequence[float],
         image_features: torch.Tensor | None = None,
         geometry: CameraGeometry | None = None,
-    ) -> HeadOutputs:
-        """FPN maps (B, C, X'/2ⁱ, ...) → :class:`HeadOutputs`. ``image_features``
+    ) -> DecoderOutputs:
+        """FPN maps (B, C, X'/2ⁱ, ...) → :class:`DecoderOutputs`. ``image_features``
         (B, N, C_img, Hf, Wf) and ``geometry`` are needed when the head samples images."""
         feats = [conv(x) for conv, x in zip(self.level_convs, levels, strict=True)]
         size = feats[0].shape[-3:]
@@ -212,7 +189,7 @@ class OccupancyHead(nn.Module):
             logits = coarse if r == 1 else F.interpolate(
                 coarse, size=fine_shape, mode="trilinear", align_corners=False
             )  # fmt: skip
-            return HeadOutputs(coarse, logits, None, None)
+            return DecoderOutputs(coarse, logits, None, None)
         parents = torch.nonzero(coarse.detach().argmax(dim=1) != FREE)  # (n, 4)
         if self.training and self.fine_topk and parents.shape[0] > self.fine_topk:
             keep = torch.randperm(parents.shape[0], device=parents.device)[: self.fine_topk]
@@ -228,7 +205,7 @@ class OccupancyHead(nn.Module):
                 voxel, index, fine_shape, pc_range, image_features, geometry
             )
             logits = logits.index_put(tuple(index.T), point_logits.to(logits.dtype))
-        return HeadOutputs(coarse, logits.permute(0, 4, 1, 2, 3), point_logits, index)
+        return DecoderOutputs(coarse, logits.permute(0, 4, 1, 2, 3), point_logits, index)
 
     def _classify(
         self,
@@ -332,12 +309,29 @@ class OpenOccupancyDecoder(nn.Module):
             refine=refine,
         )
 
-    def forward(
-        self,
-        x: torch.Tensor,
-        pc_range: Sequence[float],
-        image_features: torch.Tensor | None = None,
-        geometry: CameraGeometry | None = None,
-    ) -> HeadOutputs:
-        out: HeadOutputs = self.head(self.neck(self.encoder(x)), pc_range, image_features, geometry)
+    def forward(self, x: torch.Tensor, inputs: DecoderInputs) -> DecoderOutputs:
+        """Reads ``inputs.pc_range`` and, when the head samples images, the image features
+        and their geometry."""
+        out: DecoderOutputs = self.head(
+            self.neck(self.encoder(x)), inputs.pc_range, inputs.image_features, inputs.geometry
+        )
         return out
+
+    def loss(
+        self,
+        outputs: DecoderOutputs,
+        target: torch.Tensor,
+        weights: torch.Tensor | None,
+        terms: OccupancyTerms,
+    ) -> list[dict[str, torch.Tensor]]:
+        """As the authors': the occupancy terms on the coarse logits against the block-mode
+        GT (class-weighted; also when there are no refined points) and on the refined fine
+        points (unweighted)."""
+        groups = []
+        if terms.coarse or outputs.point_logits is None:
+            coarse_target = block_mode_target(target, self.head.ratio)
+            groups.append(terms(outputs.coarse, coarse_target, weights, "coarse_"))
+        if outputs.point_logits is not None and outputs.point_index is not None:
+            points = target[tuple(outputs.point_index.T)]
+            groups.append(terms(outputs.point_logits.T[None], points[None], None))
+        return groups

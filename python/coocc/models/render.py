@@ -17,24 +17,81 @@ volume and the [near, far] sample range): :func:`depth_supervision_mask`.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from coocc.ops import sample_volume
+from coocc.config import CoOccConfig
+from coocc.data.batch import Batch
+from coocc.ops import ray_samples, sample_volume
+
+
+@dataclass(frozen=True)
+class Composited:
+    """NeRF compositing of R rays of S samples (leading dims B, R): colour (..., 3),
+    depth (...) metres, opacity (...), weights (..., S)."""
+
+    colour: torch.Tensor
+    depth: torch.Tensor
+    opacity: torch.Tensor
+    weights: torch.Tensor
+
+
+@dataclass(frozen=True)
+class RenderedViews:
+    """Every camera's rays rendered through the fused volume, at the ray grid (Hd, Wd)
+    ``size``: colour (B·N, Hd·Wd, 3), depth (B·N, Hd·Wd), opacity (B, N·Hd·Wd)."""
+
+    colour: torch.Tensor
+    depth: torch.Tensor
+    opacity: torch.Tensor
+    size: tuple[int, int]
+
+
+@dataclass(frozen=True)
+class RaySettings:
+    """Where the rays sample and how the rendering losses weigh (``render.*``): every
+    ``downsample``-th pixel, ``n_samples`` from ``near`` to ``far`` metres inside
+    ``pc_range``; the L_rc / L_rd / opacity weights."""
+
+    downsample: int
+    n_samples: int
+    near: float
+    far: float
+    pc_range: tuple[float, ...]
+    lambda_colour: float = 1.0
+    lambda_depth: float = 1.0
+    lambda_opacity: float = 0.0
 
 
 class RenderHead(nn.Module):
-    """``colour=False`` (LiDAR-only models) keeps only the density head: depth rendering."""
+    """``colour=False`` (LiDAR-only models) keeps only the density head: depth rendering.
+    With ``rays`` the head also renders every camera of a batch (:meth:`views`) and owns
+    the rendering losses (:meth:`loss`)."""
 
-    def __init__(self, channels: int, hidden: int = 32, colour: bool = True) -> None:
+    def __init__(
+        self, channels: int, hidden: int = 32, colour: bool = True,
+        rays: RaySettings | None = None,
+    ) -> None:  # fmt: skip
         super().__init__()
         self.hidden = hidden if colour else 0
+        self.rays = rays
         self.density = nn.Linear(channels, 1)
         self.colour1 = nn.Linear(channels, hidden) if colour else None
         self.colour2 = nn.Linear(hidden, hidden) if colour else None
         self.colour3 = nn.Linear(hidden, 3) if colour else None
+
+    @classmethod
+    def from_config(cls, cfg: CoOccConfig, channels: int) -> RenderHead:
+        near, far = cfg.render_range
+        r = cfg.render
+        rays = RaySettings(
+            r.downsample, r.n_samples, near, far, tuple(cfg.grid.pc_range),
+            r.lambda_color, r.lambda_depth, r.lambda_opacity,
+        )  # fmt: skip
+        return cls(channels, colour=cfg.camera.enabled, rays=rays)
 
     def _first_layers(self) -> tuple[torch.Tensor, torch.Tensor]:
         if self.colour1 is None:
@@ -64,12 +121,10 @@ class RenderHead(nn.Module):
         deltas: torch.Tensor,
         depths: torch.Tensor,
         valid: torch.Tensor,
-    ) -> dict[str, torch.Tensor]:
+    ) -> Composited:
         """Rays of B samples: grid (B, R, S, 3), deltas (B, R, S) metric, depths (B, R, S)
-        camera z of the samples, valid (B, R, S) inside the volume.
-
-        Returns colour (B, R, 3), depth (B, R), opacity (B, R), weights (B, R, S).
-        """
+        camera z of the samples, valid (B, R, S) inside the volume → colour (B, R, 3),
+        depth (B, R), opacity (B, R), weights (B, R, S)."""
         pre = self.sample_heads(volume, grid)
         sigma = F.relu(pre[..., 0]) * valid.to(pre.dtype)
         if self.colour2 is None or self.colour3 is None:
@@ -79,10 +134,70 @@ class RenderHead(nn.Module):
             colour = torch.sigmoid(self.colour3(F.relu(self.colour2(h))))
         return composite(sigma, colour, deltas, depths)
 
+    def views(self, fused: torch.Tensor, batch: Batch) -> RenderedViews:
+        """Rays of every camera of the batch through the fused volume F_IL."""
+        if self.rays is None:
+            raise ValueError("this RenderHead was made without rays (RenderHead.from_config)")
+        s = self.rays
+        b, n, _, h, w = batch["images_raw"].shape
+        rays = ray_samples(
+            batch["intrinsics"].flatten(0, 1).contiguous(),
+            batch["cam_to_lidar"].flatten(0, 1).contiguous(),
+            (h, w),
+            downsample=s.downsample,
+            n_samples=s.n_samples,
+            near=s.near,
+            far=s.far,
+            post_transform=batch["post_transform"].flatten(0, 1).contiguous(),
+            pc_range=s.pc_range,
+        )
+        assert rays.grid is not None and rays.valid is not None  # pc_range was given
+        _, hd, wd, k = rays.deltas.shape
+        grid = rays.grid.reshape(b, n * hd * wd, k, 3)
+        depths = rays.depths.to(fused.device).expand(b, n * hd * wd, k)
+        rendered = self(
+            fused, grid, rays.deltas.reshape(b, -1, k), depths, rays.valid.reshape(b, -1, k)
+        )
+        return RenderedViews(
+            rendered.colour.reshape(b * n, hd * wd, 3),
+            rendered.depth.reshape(b * n, hd * wd),
+            rendered.opacity,
+            (hd, wd),
+        )
+
+    def loss(self, fused: torch.Tensor, batch: Batch) -> dict[str, torch.Tensor]:
+        """The weighted rendering terms: ``loss_render_depth`` (L_rd), with a colour head
+        ``loss_render_colour`` (L_rc), and with ``lambda_opacity`` the opacity entropy."""
+        assert self.rays is not None
+        s = self.rays
+        views = self.views(fused, batch)
+        losses = render_losses(
+            views.colour,
+            views.depth,
+            views.size,
+            batch["images_raw"].flatten(0, 1),
+            batch["depth"].flatten(0, 1),
+            intrinsics=batch["intrinsics"].flatten(0, 1),
+            post_transform=batch["post_transform"].flatten(0, 1),
+            cam_to_lidar=batch["cam_to_lidar"].flatten(0, 1),
+            pc_range=s.pc_range,
+            near=s.near,
+            far=s.far,
+        )
+        out = {"loss_render_depth": s.lambda_depth * losses["depth"]}
+        if self.colour1 is not None:
+            out["loss_render_colour"] = s.lambda_colour * losses["colour"]
+        if s.lambda_opacity:
+            op = views.opacity.clamp(1e-4, 1 - 1e-4)
+            out["loss_opacity"] = (
+                s.lambda_opacity * -(op * op.log() + (1 - op) * (1 - op).log()).mean()
+            )
+        return out
+
 
 def composite(
     sigma: torch.Tensor, colour: torch.Tensor, deltas: torch.Tensor, depths: torch.Tensor
-) -> dict[str, torch.Tensor]:
+) -> Composited:
     """NeRF compositing along the last sample axis: α = 1 − exp(−σδ), T = Π(1 − α) before
     each sample, w = Tα; colour = Σ w c, depth = Σ w z, opacity = Σ w."""
     alpha = 1.0 - torch.exp(-sigma * deltas)
@@ -90,12 +205,12 @@ def composite(
     log_t = torch.cumsum(torch.log1p(-alpha.clamp(max=1 - 1e-7)), dim=-1)
     trans = torch.exp(torch.cat([torch.zeros_like(log_t[..., :1]), log_t[..., :-1]], dim=-1))
     weights = trans * alpha
-    return {
-        "colour": (weights[..., None] * colour).sum(dim=-2),
-        "depth": (weights * depths).sum(dim=-1),
-        "opacity": weights.sum(dim=-1),
-        "weights": weights,
-    }
+    return Composited(
+        (weights[..., None] * colour).sum(dim=-2),
+        (weights * depths).sum(dim=-1),
+        weights.sum(dim=-1),
+        weights,
+    )
 
 
 def _check_matrices(name: str, x: torch.Tensor, b: int, n: int) -> None:
@@ -162,7 +277,8 @@ def depth_supervision_mask(
 
 
 def render_losses(
-    rendered: dict[str, torch.Tensor],
+    colour: torch.Tensor,
+    rendered_depth: torch.Tensor,
     rays_hw: tuple[int, int],
     image: torch.Tensor,
     depth: torch.Tensor,
@@ -183,9 +299,9 @@ def render_losses(
     """
     b = image.shape[0]
     hd, wd = rays_hw
-    colour = rendered["colour"].reshape(b, hd, wd, 3).permute(0, 3, 1, 2)
+    colour = colour.reshape(b, hd, wd, 3).permute(0, 3, 1, 2)
     colour = F.interpolate(colour, size=image.shape[-2:], mode="bilinear", align_corners=False)
-    d = rendered["depth"].reshape(b, 1, hd, wd)
+    d = rendered_depth.reshape(b, 1, hd, wd)
     d = F.interpolate(d, size=depth.shape[-2:], mode="bilinear", align_corners=False)[:, 0]
     have = depth_supervision_mask(
         depth,
