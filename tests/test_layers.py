@@ -55,15 +55,20 @@ def _imports(module: str) -> set[str]:
 GRAPH = {m: _imports(m) for m in MODULES}
 
 
-def _reachable(start: str) -> set[str]:
+def _closure(graph: dict[str, set[str]], start: str) -> set[str]:
+    """Every node ``start`` reaches in ``graph`` (not itself unless through a cycle)."""
     seen: set[str] = set()
-    todo = list(GRAPH[start])
+    todo = list(graph.get(start, ()))
     while todo:
         m = todo.pop()
         if m not in seen:
             seen.add(m)
-            todo.extend(GRAPH[m])
+            todo.extend(graph.get(m, ()))
     return seen
+
+
+def _reachable(start: str) -> set[str]:
+    return _closure(GRAPH, start)
 
 
 def test_the_graph_sees_the_known_edges():
@@ -113,17 +118,7 @@ def test_no_package_imports_one_that_imports_it_back():
             _package(t) for t in targets if _package(t) != _package(m)
         )
 
-    def reachable(start: str) -> set[str]:
-        seen: set[str] = set()
-        todo = list(packages[start])
-        while todo:
-            p = todo.pop()
-            if p not in seen:
-                seen.add(p)
-                todo.extend(packages.get(p, ()))
-        return seen
-
-    cycles = sorted(p for p in packages if p in reachable(p))
+    cycles = sorted(p for p in packages if p in _closure(packages, p))
     assert not cycles, cycles
 
 
@@ -177,15 +172,5 @@ def test_benchmarks_import_no_test_and_no_benchmark_imports_one_back():
     assert not from_tests, from_tests
     edges = {m: {t for t in ts if t in graph and t != m} for m, ts in graph.items()}
 
-    def reachable(start: str) -> set[str]:
-        seen: set[str] = set()
-        todo = list(edges[start])
-        while todo:
-            b = todo.pop()
-            if b not in seen:
-                seen.add(b)
-                todo.extend(edges[b])
-        return seen
-
-    cycles = sorted(m for m in edges if m in reachable(m))
+    cycles = sorted(m for m in edges if m in _closure(edges, m))
     assert not cycles, cycles

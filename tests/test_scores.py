@@ -19,13 +19,13 @@ from coocc.evaluation import (
     NotApplicable,
     RayScores,
     Scores,
-    ScoresFormatError,
 )
 from coocc.evaluation.scores import SCORES_VERSION, outcomes_from_json, outcomes_to_json
 from coocc.experiments.report import Report
 from coocc.experiments.results_file import load_results
 from coocc.experiments.runner import Baseline, BaselineFailure, Experiment, RunRecord
 from coocc.experiments.tables import TABLES
+from coocc.json_fields import FieldError
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -84,7 +84,7 @@ def test_the_evaluator_gives_scores_that_match_its_confusion_matrices() -> None:
 def test_a_malformed_score_names_its_field(edit, field: str) -> None:  # type: ignore[no-untyped-def]
     doc = _scores().to_json()
     edit(doc)
-    with pytest.raises(ScoresFormatError, match=field):
+    with pytest.raises(FieldError, match=field):
         Scores.from_json(doc)
 
 

@@ -22,13 +22,12 @@ from coocc.evaluation.scores import (
     Outcome,
     RayScores,
     Scores,
-    ScoresFormatError,
 )
 
 __all__ = [
     "ABLATIONS", "CLEAN", "METRICS", "Ablation", "BoxScores", "CalibrationError",
     "ColumnModeBaseline", "Condition", "Degradation", "Evaluator", "Metric", "NotApplicable",
-    "Outcome", "Perturbation", "PerturbationError", "RayScores", "Scores", "ScoresFormatError",
+    "Outcome", "Perturbation", "PerturbationError", "RayScores", "Scores",
     "ablated", "camera_derangement", "degraded", "evaluate", "miscalibrated",
     "parse_degradation", "range_masks", "score_baseline", "score_model",
 ]  # fmt: skip

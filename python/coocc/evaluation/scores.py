@@ -21,20 +21,14 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from coocc import json_fields as fields
 from coocc.data.errors import describe
+from coocc.json_fields import FieldError
 
 SCORES_VERSION = 2
 Metric = Literal["miou", "geometry_iou"]
 METRICS: tuple[Metric, ...] = ("miou", "geometry_iou")
 _RAY_PREFIX = "ray_iou@"
-
-
-class ScoresFormatError(ValueError):
-    """A stored score that is not one: names the field (``evals.clean.all.miou: ...``)."""
-
-    def __init__(self, where: str, problem: str) -> None:
-        self.where, self.problem = where, problem
-        super().__init__(f"{where}: {problem}")
 
 
 @dataclass(frozen=True)
@@ -72,25 +66,25 @@ class RayScores:
 
     @classmethod
     def from_json(cls, obj: Any, where: str = "ray_iou") -> RayScores:
-        d = _object(obj, where)
+        d = fields.obj(obj, where)
         at = {}
         for key, v in d.items():
             if key.startswith(_RAY_PREFIX):
                 try:
                     tau = float(key[len(_RAY_PREFIX) :])
                 except ValueError:
-                    raise ScoresFormatError(f"{where}.{key}", "not a distance threshold") from None
+                    raise FieldError(f"{where}.{key}", "not a distance threshold") from None
                 at[tau] = _fraction(v, f"{where}.{key}")
         per_class = {
             name: tuple(_optional_fraction(x, f"{where}.per_class.{name}[{i}]")
-                        for i, x in enumerate(_list(v, f"{where}.per_class.{name}")))
-            for name, v in _object(d.get("per_class", {}), f"{where}.per_class").items()
+                        for i, x in enumerate(fields.items(v, f"{where}.per_class.{name}")))
+            for name, v in fields.obj(d.get("per_class", {}), f"{where}.per_class").items()
         }  # fmt: skip
         return cls(
-            _fraction(_required(d, "ray_iou", where), f"{where}.ray_iou"), at, per_class,
-            _number(d.get("depth_error", math.nan), f"{where}.depth_error", low=0.0),
-            _whole(d.get("rays", 0), f"{where}.rays"),
-            _whole(d.get("pred_missed", 0), f"{where}.pred_missed"),
+            _fraction(fields.required(d, "ray_iou", where), f"{where}.ray_iou"), at, per_class,
+            fields.number(d.get("depth_error", math.nan), f"{where}.depth_error", 0.0, nan=True),
+            fields.whole(d.get("rays", 0), f"{where}.rays"),
+            fields.whole(d.get("pred_missed", 0), f"{where}.pred_missed"),
         )  # fmt: skip
 
 
@@ -137,17 +131,17 @@ class Scores:
 
     @classmethod
     def from_json(cls, obj: Any, where: str = "scores") -> Scores:
-        """Scores from their JSON (version 1 or 2); a :class:`ScoresFormatError` names the
+        """Scores from their JSON (version 1 or 2); a :class:`FieldError` names the
         first field that is not what the writer gives."""
-        d = _object(obj, where)
+        d = fields.obj(obj, where)
         version = d.get("version", 1)
         if version not in (1, SCORES_VERSION):
-            raise ScoresFormatError(f"{where}.version", f"unknown version {describe(version)}")
-        whole = _object(_required(d, "all", where), f"{where}.all")
+            raise FieldError(f"{where}.version", f"unknown version {describe(version)}")
+        whole = fields.obj(fields.required(d, "all", where), f"{where}.all")
         w = f"{where}.all"
         per_class = {
             name: _optional_fraction(v, f"{w}.per_class.{name}")
-            for name, v in _object(whole.get("per_class", {}), f"{w}.per_class").items()
+            for name, v in fields.obj(whole.get("per_class", {}), f"{w}.per_class").items()
         }
         boxes = {
             name: _box(v, f"{where}.{name}")
@@ -156,9 +150,9 @@ class Scores:
         }
         rays = d.get("ray_iou")
         return cls(
-            _fraction(_required(whole, "miou", w), f"{w}.miou"),
-            _fraction(_required(whole, "geometry_iou", w), f"{w}.geometry_iou"),
-            per_class, _whole(whole.get("voxels", 0), f"{w}.voxels"), boxes,
+            _fraction(fields.required(whole, "miou", w), f"{w}.miou"),
+            _fraction(fields.required(whole, "geometry_iou", w), f"{w}.geometry_iou"),
+            per_class, fields.whole(whole.get("voxels", 0), f"{w}.voxels"), boxes,
             None if rays is None else RayScores.from_json(rays, f"{where}.ray_iou"),
         )  # fmt: skip
 
@@ -179,11 +173,11 @@ Outcome = Scores | NotApplicable
 
 
 def outcome_from_json(obj: Any, where: str) -> Outcome:
-    d = _object(obj, where)
+    d = fields.obj(obj, where)
     if "n/a" in d:
         reason = d["n/a"]
         if not isinstance(reason, str):
-            raise ScoresFormatError(f"{where}.n/a", f"expected a string, got {describe(reason)}")
+            raise FieldError(f"{where}.n/a", f"expected a string, got {describe(reason)}")
         return NotApplicable(reason)
     return Scores.from_json(d, where)
 
@@ -192,7 +186,7 @@ def outcomes_from_json(obj: Any, where: str) -> dict[str, Outcome]:
     """Condition name → outcome, from a run's ``evals-<e>.json`` (or its copy in a
     table's ``results.json``)."""
     return {
-        name: outcome_from_json(v, f"{where}.{name}") for name, v in _object(obj, where).items()
+        name: outcome_from_json(v, f"{where}.{name}") for name, v in fields.obj(obj, where).items()
     }
 
 
@@ -200,54 +194,17 @@ def outcomes_to_json(outcomes: Mapping[str, Outcome]) -> dict[str, Any]:
     return {name: o.to_json() for name, o in outcomes.items()}
 
 
-# --- field checks ------------------------------------------------------------------------
-
-
-def _object(value: Any, where: str) -> dict[str, Any]:
-    if not isinstance(value, dict):
-        raise ScoresFormatError(where, f"expected an object, got {describe(value)}")
-    return value
-
-
-def _list(value: Any, where: str) -> list[Any]:
-    if not isinstance(value, list):
-        raise ScoresFormatError(where, f"expected a list, got {describe(value)}")
-    return value
-
-
-def _required(d: dict[str, Any], key: str, where: str) -> Any:
-    if key not in d:
-        raise ScoresFormatError(f"{where}.{key}", "missing")
-    return d[key]
-
-
-def _number(value: Any, where: str, low: float = -math.inf, high: float = math.inf) -> float:
-    """A number in [low, high], or NaN (undefined)."""
-    if not isinstance(value, (int, float)) or isinstance(value, bool):
-        raise ScoresFormatError(where, f"expected a number, got {describe(value)}")
-    x = float(value)
-    if not (math.isnan(x) or low <= x <= high):
-        raise ScoresFormatError(where, f"{x!r} is not a number in [{low:g}, {high:g}]")
-    return x
-
-
 def _fraction(value: Any, where: str) -> float:
-    return _number(value, where, 0.0, 1.0)
+    return fields.number(value, where, 0.0, 1.0, nan=True)
 
 
 def _optional_fraction(value: Any, where: str) -> float | None:
     return None if value is None else _fraction(value, where)
 
 
-def _whole(value: Any, where: str) -> int:
-    if not isinstance(value, int) or isinstance(value, bool) or value < 0:
-        raise ScoresFormatError(where, f"expected a whole number >= 0, got {describe(value)}")
-    return value
-
-
 def _box(value: Any, where: str) -> BoxScores:
-    d = _object(value, where)
+    d = fields.obj(value, where)
     return BoxScores(
-        _fraction(_required(d, "miou", where), f"{where}.miou"),
-        _fraction(_required(d, "geometry_iou", where), f"{where}.geometry_iou"),
+        _fraction(fields.required(d, "miou", where), f"{where}.miou"),
+        _fraction(fields.required(d, "geometry_iou", where), f"{where}.geometry_iou"),
     )

@@ -55,7 +55,6 @@ from coocc.evaluation import (
     Outcome,
     PerturbationError,
     Scores,
-    ScoresFormatError,
     score_baseline,
     score_model,
 )
@@ -63,6 +62,7 @@ from coocc.evaluation.scores import outcomes_from_json, outcomes_to_json
 from coocc.experiments.diagnose import model_statistics
 from coocc.experiments.results_file import load_results
 from coocc.experiments.tables import Row, Table
+from coocc.json_fields import FieldError
 from coocc.training.run_dir import RunDirLock, read_jsonl
 from coocc.training.trainer import Trainer
 
@@ -404,14 +404,14 @@ class TableRunner:
         is scratch: its conditions are scored again)."""
         try:
             return outcomes_from_json(_read_json(path) or {}, str(path))
-        except ScoresFormatError:
+        except FieldError:
             return {}
 
     def _cached_baseline(self, config: dict[str, Any]) -> Scores | None:
         try:
             stored = _read_json(self._baseline_path(config))
             return None if stored is None else Scores.from_json(stored)
-        except ScoresFormatError:
+        except FieldError:
             return None
 
     def _baseline(self, records: list[RunRecord]) -> Baseline:
@@ -462,7 +462,7 @@ def reuse_results(path: Path, x: Experiment) -> int:
         diagnosis_path = run_dir / f"diagnosis-{x.eval_key}.json"
         try:
             known = outcomes_from_json(_read_json(evals_path) or {}, str(evals_path))
-        except ScoresFormatError:
+        except FieldError:
             known = {}
         new_diagnosis = bool(run.get("diagnosis")) and not diagnosis_path.is_file()
         if held and set(evals) <= set(known) and not new_diagnosis:
