@@ -20,8 +20,8 @@ from coocc.data.datasets import NuScenesOccupancy
 from coocc.data.errors import DataFormatError
 from coocc.data.formats import occ3d
 from coocc.data.formats.nuscenes_index import load_index
-from coocc.data.labels import IGNORE, OCC3D_CLASSES, coocc_to_occ3d, occ3d_to_coocc
 from coocc.evaluation import Evaluator
+from coocc.labels import IGNORE, OCC3D_CLASSES, coocc_to_occ3d, occ3d_to_coocc
 from coocc.models.coocc import CoOcc
 from coocc.synth.presets import OCC3D_LIDAR_IN_EGO, preset
 from coocc.synth.sample import make_sample
@@ -249,7 +249,7 @@ def test_the_masked_miou_is_the_challenges(data: Path):
         preds.append(pred)
         ev.update(pred, ds.occupancy(i))
     expected = _occ3d_challenge_miou(preds, [data / s.occ_path for s in index.samples])
-    assert ev.results()["all"]["miou"] == pytest.approx(expected, rel=1e-12)
+    assert ev.results().miou == pytest.approx(expected, rel=1e-12)
 
 
 # --- the commands --------------------------------------------------------------------------

@@ -13,14 +13,15 @@ import json
 import math
 import tomllib
 from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, cast
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from coocc import grids
 from coocc.class_weights import official_table_error
-from coocc.data.formats import occ3d
-from coocc.data.labels import OCC3D_CLASSES
+from coocc.labels import KITTI_CLASSES, OCC3D_CLASSES
 from coocc.ops.voxelize import grid_shape
 
 Range6 = tuple[float, float, float, float, float, float]
@@ -65,8 +66,8 @@ class GridConfig(_Section):
     dataset: Literal["nuscenes", "occ3d", "kitti"] = "nuscenes"
     """``nuscenes``: SurroundOcc / nuScenes-Occupancy GT (LiDAR frame, 16 classes);
     ``occ3d``: Occ3D-nuScenes (ego frame, 17 classes: "others" is 17); ``kitti``."""
-    pc_range: Range6 = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)
-    occ_voxel_size: PositiveFloat = 0.5
+    pc_range: Range6 = grids.SURROUNDOCC.pc_range
+    occ_voxel_size: PositiveFloat = grids.SURROUNDOCC.voxel_size
     num_classes: Annotated[int, Field(ge=1, le=254)] = 16  # 1..N; 0 is free, 255 ignore
 
     @model_validator(mode="after")
@@ -344,6 +345,66 @@ class CoOccConfig(_Section):
         return self
 
 
+@dataclass(frozen=True)
+class ConfigKey:
+    """One key of :class:`CoOccConfig` by its dotted path (``"camera.depth_topk"``), checked
+    against the schema when it is made: a misspelt key fails where it is written, not
+    when the code that reads it first runs."""
+
+    path: str
+
+    def __post_init__(self) -> None:
+        model: type[BaseModel] = CoOccConfig
+        parts = self.path.split(".")
+        for i, part in enumerate(parts):
+            field = model.model_fields.get(part)
+            if field is None:
+                raise ConfigError(
+                    f"config key {self.path!r}: {'.'.join(parts[:i]) or 'the config'} has no "
+                    f"key {part!r}; its keys: {sorted(model.model_fields)}"
+                )
+            kind = field.annotation
+            last = i == len(parts) - 1
+            is_section = isinstance(kind, type) and issubclass(kind, BaseModel)
+            if not last and not is_section:
+                raise ConfigError(f"config key {self.path!r}: {part!r} is a value, not a section")
+            if last and is_section:
+                raise ConfigError(f"config key {self.path!r}: names a section, not a value")
+            if is_section:
+                model = cast(type[BaseModel], kind)
+
+    @property
+    def parts(self) -> tuple[str, ...]:
+        return tuple(self.path.split("."))
+
+    def of(self, cfg: CoOccConfig) -> Any:
+        """The key's value in ``cfg``."""
+        value: Any = cfg
+        for part in self.parts:
+            value = getattr(value, part)
+        return value
+
+    def of_dict(self, dumped: dict[str, Any]) -> Any:
+        """The key's value in a dumped config (:func:`dump_config`'s JSON as a dict)."""
+        value: Any = dumped
+        for part in self.parts:
+            value = value[part]
+        return value
+
+    def remove_from(self, dumped: dict[str, Any]) -> None:
+        section = dumped
+        for part in self.parts[:-1]:
+            section = section[part]
+        del section[self.parts[-1]]
+
+    def __str__(self) -> str:
+        return self.path
+
+
+def config_keys(*paths: str) -> tuple[ConfigKey, ...]:
+    return tuple(ConfigKey(p) for p in paths)
+
+
 def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
     out = dict(base)
     for key, value in extra.items():
@@ -491,14 +552,14 @@ def _preset_dicts() -> dict[str, dict[str, Any]]:
         "nusc-lidar": _paper("nusc-lidar", nusc, lidar_only),
         "openocc-r101": _paper(
             "openocc-r101", r101_full,
-            {"grid": {"dataset": "nuscenes", "pc_range": (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0),
-                      "occ_voxel_size": 0.2},
+            {"grid": {"dataset": "nuscenes", "pc_range": grids.NUSC_OCCUPANCY.pc_range,
+                      "occ_voxel_size": grids.NUSC_OCCUPANCY.voxel_size},
              "lidar": {"voxel_size": 0.1}, "decoder": {"cascade_ratio": 4}},
         ),
         "occ3d-r50-256x704": _paper(
             "occ3d-r50-256x704",
-            {"grid": {"dataset": "occ3d", "pc_range": occ3d.PC_RANGE,
-                      "occ_voxel_size": occ3d.VOXEL_SIZE, "num_classes": len(OCC3D_CLASSES)},
+            {"grid": {"dataset": "occ3d", "pc_range": grids.OCC3D.pc_range,
+                      "occ_voxel_size": grids.OCC3D.voxel_size, "num_classes": len(OCC3D_CLASSES)},
              "camera": {"backbone": "resnet50", "image_size": (256, 704)},
              # The sparse encoder's three stride-2 stages end on the 0.8 m fused grid.
              "lidar": {"voxel_size": 0.1},
@@ -507,8 +568,9 @@ def _preset_dicts() -> dict[str, dict[str, Any]]:
         ),
         "kitti-r50": _paper(
             "kitti-r50",
-            {"grid": {"dataset": "kitti", "pc_range": (0.0, -25.6, -2.0, 51.2, 25.6, 4.4),
-                      "occ_voxel_size": 0.2, "num_classes": 19},
+            {"grid": {"dataset": "kitti", "pc_range": grids.SEMANTICKITTI.pc_range,
+                      "occ_voxel_size": grids.SEMANTICKITTI.voxel_size,
+                      "num_classes": len(KITTI_CLASSES)},
              "camera": {"backbone": "resnet50", "image_size": (384, 1280)},
              "lidar": {"voxel_size": 0.1, "sweeps": 1},
              # Two images per rank: BEVDepth's DepthNet normalises over the batch of cameras.

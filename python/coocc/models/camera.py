@@ -12,7 +12,7 @@ import torchvision
 from torch import nn
 
 from coocc.config import ConfigError, CoOccConfig
-from coocc.models.blocks import conv_block
+from coocc.models.blocks import conv_norm_act
 from coocc.models.lss import LSSViewTransform
 from coocc.torch_files import UnreadableTorchFileError, load_plain
 
@@ -240,6 +240,7 @@ class CameraBranch(nn.Module):
         depth_topk: int = 0,
     ) -> None:
         super().__init__()
+        self.depth_bins = depth_bins
         self.encoder: ResNetFPN | ResNetSECONDFPN
         if neck == "fpn":
             self.encoder = ResNetFPN(
@@ -266,7 +267,7 @@ class CameraBranch(nn.Module):
         # vector split over D depth bins) to the LiDAR volume's, and spread each frustum
         # point's feature to the voxels between the sparse frustum rays.
         self.volume_encoder = nn.Sequential(
-            *(conv_block(channels, channels) for _ in range(volume_layers))
+            *(conv_norm_act(channels, channels) for _ in range(volume_layers))
         )
 
     @classmethod
@@ -305,6 +306,22 @@ class CameraBranch(nn.Module):
         feats = feats.view(b, n, *feats.shape[1:])
         volume, logits = self.view(feats, intrinsics, post, cam_to_lidar)
         return CameraOutputs(self.volume_encoder(volume), logits, feats)
+
+    def depth_loss(self, logits: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+        """The DepthNet loss: cross-entropy of the (B, N, D, Hf, Wf) bin logits against the
+        nearest projected LiDAR depth (B, N, H, W) in each feature cell (cells without
+        LiDAR depth do not count; zero when no cell has one)."""
+        d, hf, wf = logits.shape[2:]
+        lo, _, step = self.depth_bins
+        dm = depth.flatten(0, 1)[:, None]
+        near = -F.adaptive_max_pool2d(-torch.where(dm > 0, dm, torch.full_like(dm, 1e9)), (hf, wf))
+        near = near[:, 0]
+        bins = torch.floor((near - lo) / step).long()
+        valid = (near < 1e8) & (bins >= 0) & (bins < d)
+        if not bool(valid.any()):
+            return logits.sum() * 0.0
+        flat = logits.flatten(0, 1).permute(0, 2, 3, 1)[valid]
+        return F.cross_entropy(flat, bins[valid])
 
     @property
     def feature_channels(self) -> int:

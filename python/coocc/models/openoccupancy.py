@@ -13,26 +13,19 @@ F_IL ─3D ResNet (stem + stages)─► FPN3D (one map per stage) ─► occupan
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from coocc.models.blocks import ResBlock3d
+from coocc.losses import OccupancyTerms, block_mode_target
+from coocc.models.blocks import ResBlock3d, conv_norm_act
+from coocc.models.decoding import CameraGeometry, DecoderInputs, DecoderOutputs
 from coocc.ops import sample_volume
 
 FREE = 0
 # Non-free logits of fine voxels that are not refined: softmax gives free probability 1.
 _UNREFINED_LOGIT = -1e4
-
-
-def _conv_bn_relu(cin: int, cout: int, kernel: int) -> nn.Sequential:
-    return nn.Sequential(
-        nn.Conv3d(cin, cout, kernel, padding=kernel // 2, bias=False),
-        nn.BatchNorm3d(cout),
-        nn.ReLU(inplace=True),
-    )
 
 
 def group_norm(channels: int) -> nn.GroupNorm:
@@ -51,7 +44,7 @@ class ResNet3d(nn.Module):
 
     def __init__(self, in_channels: int, widths: Sequence[int], blocks: int) -> None:
         super().__init__()
-        self.stem = _conv_bn_relu(in_channels, widths[0], 1)
+        self.stem = conv_norm_act(in_channels, widths[0], 1)
         stages = []
         prev = widths[0]
         for i, w in enumerate(widths):
@@ -76,8 +69,8 @@ class FPN3d(nn.Module):
 
     def __init__(self, in_channels: Sequence[int], channels: int) -> None:
         super().__init__()
-        self.lateral = nn.ModuleList(_conv_bn_relu(c, channels, 1) for c in in_channels)
-        self.output = nn.ModuleList(_conv_bn_relu(channels, channels, 3) for _ in in_channels)
+        self.lateral = nn.ModuleList(conv_norm_act(c, channels, 1) for c in in_channels)
+        self.output = nn.ModuleList(conv_norm_act(channels, channels, 3) for _ in in_channels)
 
     def forward(self, levels: Sequence[torch.Tensor]) -> list[torch.Tensor]:
         lat = [conv(x) for conv, x in zip(self.lateral, levels, strict=True)]
@@ -86,30 +79,6 @@ class FPN3d(nn.Module):
                 lat[i], size=lat[i - 1].shape[-3:], mode="trilinear", align_corners=False
             )
         return [conv(x) for conv, x in zip(self.output, lat, strict=True)]
-
-
-@dataclass(frozen=True)
-class CameraGeometry:
-    """What projecting a LiDAR-frame point into the B × N cameras needs: intrinsics and
-    post_transform (B, N, 3, 3) (image pixels, integer = pixel centre), cam_to_lidar
-    (B, N, 4, 4), and the network input size (H, W)."""
-
-    intrinsics: torch.Tensor
-    post_transform: torch.Tensor
-    cam_to_lidar: torch.Tensor
-    image_size: tuple[int, int]
-
-
-@dataclass(frozen=True)
-class HeadOutputs:
-    """coarse (B, K, X', Y', Z'); logits (B, K, X, Y, Z) on the GT grid; point_logits
-    (P, K) of the refined fine voxels at point_index (P, 4) = (b, x, y, z) GT-grid indices
-    (both None without refinement)."""
-
-    coarse: torch.Tensor
-    logits: torch.Tensor
-    point_logits: torch.Tensor | None
-    point_index: torch.Tensor | None
 
 
 def project_to_images(
@@ -163,12 +132,12 @@ class OccupancyHead(nn.Module):
         mid = in_channels // 2
         self.ratio, self.fine_topk = cascade_ratio, fine_topk
         self.refine = refine and cascade_ratio > 1
-        self.level_convs = nn.ModuleList(_conv_bn_relu(in_channels, mid, 3) for _ in range(levels))
+        self.level_convs = nn.ModuleList(conv_norm_act(in_channels, mid, 3) for _ in range(levels))
         self.soft_weights = nn.Sequential(
-            _conv_bn_relu(mid, mid // 2, 1), nn.Conv3d(mid // 2, levels, 1)
+            conv_norm_act(mid, mid // 2, 1), nn.Conv3d(mid // 2, levels, 1)
         )
         self.predict = nn.Sequential(
-            _conv_bn_relu(mid, mid // 2, 1), nn.Conv3d(mid // 2, num_classes, 1)
+            conv_norm_act(mid, mid // 2, 1), nn.Conv3d(mid // 2, num_classes, 1)
         )
         self.image_in: nn.Module | None = None
         self.image_out: nn.Module | None = None
@@ -200,8 +169,8 @@ class OccupancyHead(nn.Module):
         pc_range: Sequence[float],
         image_features: torch.Tensor | None = None,
         geometry: CameraGeometry | None = None,
-    ) -> HeadOutputs:
-        """FPN maps (B, C, X'/2ⁱ, ...) → :class:`HeadOutputs`. ``image_features``
+    ) -> DecoderOutputs:
+        """FPN maps (B, C, X'/2ⁱ, ...) → :class:`DecoderOutputs`. ``image_features``
         (B, N, C_img, Hf, Wf) and ``geometry`` are needed when the head samples images."""
         feats = [conv(x) for conv, x in zip(self.level_convs, levels, strict=True)]
         size = feats[0].shape[-3:]
@@ -220,7 +189,7 @@ class OccupancyHead(nn.Module):
             logits = coarse if r == 1 else F.interpolate(
                 coarse, size=fine_shape, mode="trilinear", align_corners=False
             )  # fmt: skip
-            return HeadOutputs(coarse, logits, None, None)
+            return DecoderOutputs(coarse, logits, None, None)
         parents = torch.nonzero(coarse.detach().argmax(dim=1) != FREE)  # (n, 4)
         if self.training and self.fine_topk and parents.shape[0] > self.fine_topk:
             keep = torch.randperm(parents.shape[0], device=parents.device)[: self.fine_topk]
@@ -236,7 +205,7 @@ class OccupancyHead(nn.Module):
                 voxel, index, fine_shape, pc_range, image_features, geometry
             )
             logits = logits.index_put(tuple(index.T), point_logits.to(logits.dtype))
-        return HeadOutputs(coarse, logits.permute(0, 4, 1, 2, 3), point_logits, index)
+        return DecoderOutputs(coarse, logits.permute(0, 4, 1, 2, 3), point_logits, index)
 
     def _classify(
         self,
@@ -340,12 +309,29 @@ class OpenOccupancyDecoder(nn.Module):
             refine=refine,
         )
 
-    def forward(
-        self,
-        x: torch.Tensor,
-        pc_range: Sequence[float],
-        image_features: torch.Tensor | None = None,
-        geometry: CameraGeometry | None = None,
-    ) -> HeadOutputs:
-        out: HeadOutputs = self.head(self.neck(self.encoder(x)), pc_range, image_features, geometry)
+    def forward(self, x: torch.Tensor, inputs: DecoderInputs) -> DecoderOutputs:
+        """Reads ``inputs.pc_range`` and, when the head samples images, the image features
+        and their geometry."""
+        out: DecoderOutputs = self.head(
+            self.neck(self.encoder(x)), inputs.pc_range, inputs.image_features, inputs.geometry
+        )
         return out
+
+    def loss(
+        self,
+        outputs: DecoderOutputs,
+        target: torch.Tensor,
+        weights: torch.Tensor | None,
+        terms: OccupancyTerms,
+    ) -> list[dict[str, torch.Tensor]]:
+        """As the authors': the occupancy terms on the coarse logits against the block-mode
+        GT (class-weighted; also when there are no refined points) and on the refined fine
+        points (unweighted)."""
+        groups = []
+        if terms.coarse or outputs.point_logits is None:
+            coarse_target = block_mode_target(target, self.head.ratio)
+            groups.append(terms(outputs.coarse, coarse_target, weights, "coarse_"))
+        if outputs.point_logits is not None and outputs.point_index is not None:
+            points = target[tuple(outputs.point_index.T)]
+            groups.append(terms(outputs.point_logits.T[None], points[None], None))
+        return groups
