@@ -315,9 +315,9 @@ def _patch_probe(
         )
     guess = classes[logits.argmax(1).numpy()]
     acc = _balanced_accuracy(vy, guess)
-    per_class = tuple((str(int(c)), float((guess[vy == c] == c).mean())) for c in np.unique(vy))
+    by_class = tuple((str(int(c)), float((guess[vy == c] == c).mean())) for c in np.unique(vy))
     return Diagnostic("patch CNN (32 × 32 px) → class, balanced accuracy (object pixels)", acc,
-                      "≥ 0.80", acc >= 0.8, per_class)  # fmt: skip
+                      "≥ 0.80", acc >= 0.8, by_class)  # fmt: skip
 
 
 def audit(data: str | Path, split: str = "train") -> list[Diagnostic]:
