@@ -240,6 +240,15 @@ def test_the_frozen_stem_stays_as_initialised() -> None:
 # --- 7. SemanticKITTI's stereo pair -------------------------------------------------------
 
 
+def test_the_secondfpn_norm_is_mmdet3ds() -> None:
+    """SECONDFPN's default norm_cfg (BN, eps 1e-3, momentum 0.01) in the paper presets;
+    PyTorch's defaults elsewhere."""
+    paper = CameraBranch.from_config(_paper("camera.image_size=[64,176]")).encoder
+    assert [(s[1].eps, s[1].momentum) for s in paper.resample] == [(1e-3, 0.01)] * 4
+    sim = CameraBranch.from_config(load_config("nusc-sim")).encoder
+    assert {(s[1].eps, s[1].momentum) for s in sim.resample} == {(1e-5, 0.1)}
+
+
 def test_the_kitti_stereo_pair(tmp_path) -> None:
     s = make_sample(20, preset("kitti"))
     write_kitti(tmp_path, [s])

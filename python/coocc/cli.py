@@ -78,6 +78,7 @@ class _Group(click.Group):
 # imported raised none of them, so a command that needs no torch never imports it here.
 _USER_ERRORS = (
     ("coocc.audit", "AuditError"),
+    ("coocc.authors_checkpoint", "ConversionError"),
     ("coocc.config", "ConfigError"),
     ("coocc.data.errors", "DataFormatError"),
     ("coocc.distributed", "DeviceError"),
@@ -891,6 +892,32 @@ def predict(
                 write_prediction(out, sample_name(sample["meta"]), labels)
             progress.advance(task)
     console.print(f"wrote {len(ds)} predictions under {out}")
+
+
+@main.group(cls=_Group)
+def convert() -> None:
+    """Other implementations' weights as coocc checkpoints."""
+
+
+@convert.command("authors")
+@click.argument("checkpoint", type=click.Path(dir_okay=False, path_type=Path))
+@click.option(
+    "--config",
+    default="openocc-r101",
+    show_default=True,
+    help="The preset (or a config file derived from it) that mirrors the checkpoint's "
+    "config; coocc_multi_r101_openoccupancy.py is openocc-r101.",
+)
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True)
+def convert_authors(checkpoint: Path, config: str, out: Path) -> None:
+    """The Co-Occ authors' released weights (an mmcv checkpoint) → a coocc checkpoint that
+    `coocc eval` and `coocc predict` read; refused, with the first key or shape that does
+    not fit, unless every key converts."""
+    from coocc.authors_checkpoint import convert_file
+
+    check_writable(out, directory=False)
+    used = convert_file(checkpoint, config, out)
+    console.print(f"converted {used} tensors of {checkpoint} into {out}")
 
 
 @main.group(cls=_Group)

@@ -96,6 +96,10 @@ class CameraConfig(_Section):
     """``fpn``: a top-down FPN over C3–C5 at one level; ``secondfpn``: C2–C5 each resampled
     to the feature stride and concatenated (4 × fpn_channels, the authors' neck)."""
     fpn_channels: Positive = 256
+    neck_norm: Literal["torch", "second"] = "torch"
+    """The secondfpn neck's BatchNorm: ``torch`` PyTorch's defaults (eps 1e-5, momentum
+    0.1); ``second`` mmdet3d SECONDFPN's default norm_cfg (eps 1e-3, momentum 0.01), the
+    authors' (the paper presets)."""
     feature_stride: Literal[4, 8, 16] = 16  # the level the view transform lifts (4: secondfpn)
     depthnet: Literal["simple", "bevdepth"] = "simple"
     """``simple``: 3×3 conv-BN-ReLU + 1×1; ``bevdepth``: BEVDepth's DepthNet (camera-parameter
@@ -479,6 +483,7 @@ _PAPER_MODEL: dict[str, Any] = {
         "pretrained": "imagenet",
         "neck": "secondfpn",
         "fpn_channels": 128,
+        "neck_norm": "second",
         "feature_stride": 16,
         "depthnet": "bevdepth",
         "depthnet_channels": 512,
@@ -665,7 +670,8 @@ def _preset_dicts() -> dict[str, dict[str, Any]]:
         # decoder and head and their loss recipe, every width cut to what trains here.
         "nusc-sim-paper": _merge(test_bed, {
             "name": "nusc-sim-paper",
-            "camera": {"depthnet": "bevdepth", "depthnet_channels": 32},
+            "camera": {"depthnet": "bevdepth", "depthnet_channels": 32,
+                       "neck_norm": "second"},
             "lidar": {"encoder": "sparse", "base_channels": 8},
             "fusion": {"two_way": True, "shared_gate": True, "reduce": "conv",
                        "radius": 6.0},

@@ -133,7 +133,7 @@ KEYS_ADDED_WITH_NEUTRAL_DEFAULTS = config_keys(
     "render.density_hidden_layers", "render.colour_hidden_layers", "render.xavier_init",
     "optim.norm_decay", "data.kitti_cameras", "optim.schedule", "optim.min_lr_ratio",
     "optim.warmup_steps", "optim.warmup_ratio", "optim.backbone_lr_mult", "loss.depth_kind",
-    "loss.depth_sigma", "data.image_rotation_deg",
+    "loss.depth_sigma", "data.image_rotation_deg", "camera.neck_norm",
 )  # fmt: skip
 
 

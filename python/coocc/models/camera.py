@@ -170,6 +170,10 @@ class ResNetFPN(_ResNetStages):
         return out
 
 
+NECK_NORMS = {"torch": (1e-5, 0.1), "second": (1e-3, 0.01)}
+"""``camera.neck_norm`` → the secondfpn neck's BatchNorm (eps, momentum)."""
+
+
 class ResNetSECONDFPN(_ResNetStages):
     """The authors' neck (SECOND's FPN): C2–C5 each resampled to ``stride`` — a strided
     conv for the finer levels, a transposed conv for the coarser ones, a 1×1 conv for the
@@ -184,6 +188,8 @@ class ResNetSECONDFPN(_ResNetStages):
         *,
         stride: int = 16,
         in_channels: int = 3,
+        bn_eps: float = 1e-5,
+        bn_momentum: float = 0.1,
     ) -> None:
         super().__init__(name, pretrained, in_channels)
         if stride not in (4, 8, 16):
@@ -200,7 +206,11 @@ class ResNetSECONDFPN(_ResNetStages):
                 k = level_stride // stride
                 conv = nn.ConvTranspose2d(width, level_channels, k, stride=k, bias=False)
             self.resample.append(
-                nn.Sequential(conv, nn.BatchNorm2d(level_channels), nn.ReLU(inplace=True))
+                nn.Sequential(
+                    conv,
+                    nn.BatchNorm2d(level_channels, eps=bn_eps, momentum=bn_momentum),
+                    nn.ReLU(inplace=True),
+                )
             )
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
@@ -263,6 +273,7 @@ class CameraBranch(nn.Module):
         frozen_stem: bool = False,
         depth_loss_kind: str = "ce",
         depth_sigma: float = 0.5,
+        neck_bn: tuple[float, float] = (1e-5, 0.1),
     ) -> None:
         super().__init__()
         if depth_loss_kind not in ("ce", "kld"):
@@ -277,8 +288,9 @@ class CameraBranch(nn.Module):
             )
         elif neck == "secondfpn":
             self.encoder = ResNetSECONDFPN(
-                backbone, fpn_channels, pretrained, stride=feature_stride, in_channels=in_channels
-            )
+                backbone, fpn_channels, pretrained, stride=feature_stride,
+                in_channels=in_channels, bn_eps=neck_bn[0], bn_momentum=neck_bn[1],
+            )  # fmt: skip
         else:
             raise ValueError(f"argument 'neck': {neck!r}; choose 'fpn' or 'secondfpn'")
         if frozen_stem:
@@ -325,6 +337,7 @@ class CameraBranch(nn.Module):
             frozen_stem=c.frozen_stem,
             depth_loss_kind=cfg.loss.depth_kind,
             depth_sigma=cfg.loss.depth_sigma,
+            neck_bn=NECK_NORMS[c.neck_norm],
         )
 
     def forward(

@@ -71,7 +71,8 @@ class SparseLidarBranch(nn.Module):
         self.fused_shape = grid_shape([fused_voxel_size] * 3, pc_range)
         self.channels = channels
         self.input = SparseSequential(
-            SubMConv3d(point_features, base_channels, 3, indice_key="subm0"),
+            # Biased like OpenOccupancy's (spconv's default) input and output convs.
+            SubMConv3d(point_features, base_channels, 3, bias=True, indice_key="subm0"),
             group_norm(base_channels),
             nn.ReLU(),
         )
@@ -91,7 +92,7 @@ class SparseLidarBranch(nn.Module):
             width = out
         self.stages = SparseSequential(*blocks)
         self.output = SparseSequential(
-            SubMConv3d(width, channels, 3, indice_key=f"subm{stages}"),
+            SubMConv3d(width, channels, 3, bias=True, indice_key=f"subm{stages}"),
             group_norm(channels),
             nn.ReLU(),
         )

@@ -240,9 +240,10 @@ class BEVDepthNet(nn.Module):
     the context and the depth paths; context: 1×1 → C; depth: 3 residual basic blocks,
     ASPP, a 3×3 deformable conv, 1×1 → D.
 
-    The authors' vector has 27 entries for nuScenes: it adds the 5 entries of their BEV
-    augmentation (which coocc does not have) and uses camera → ego where coocc has camera
-    → LiDAR; here it has :data:`CAMERA_PARAMETERS` = 22.
+    The authors' vector has 27 entries for nuScenes: the 5 entries of their BEV
+    augmentation (which coocc does not have) sit between the image augmentation's and the
+    extrinsics, camera → LiDAR as here (their loader's ``rot, tran`` are lidar2cam⁻¹,
+    though their code names them sensor2ego); here it has :data:`CAMERA_PARAMETERS` = 22.
     """
 
     def __init__(self, in_channels: int, depth_bins: int, channels: int, mid: int) -> None:

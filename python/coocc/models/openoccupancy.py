@@ -133,18 +133,20 @@ class OccupancyHead(nn.Module):
         self.ratio, self.fine_topk = cascade_ratio, fine_topk
         self.refine = refine and cascade_ratio > 1
         self.level_convs = nn.ModuleList(conv_norm_act(in_channels, mid, 3) for _ in range(levels))
+        # The last 1³ convs without bias, the image input conv with one: OccHead's
+        # (mmcv's default conv_cfg, and img_mlp_0's plain nn.Conv2d).
         self.soft_weights = nn.Sequential(
-            conv_norm_act(mid, mid // 2, 1), nn.Conv3d(mid // 2, levels, 1)
+            conv_norm_act(mid, mid // 2, 1), nn.Conv3d(mid // 2, levels, 1, bias=False)
         )
         self.predict = nn.Sequential(
-            conv_norm_act(mid, mid // 2, 1), nn.Conv3d(mid // 2, num_classes, 1)
+            conv_norm_act(mid, mid // 2, 1), nn.Conv3d(mid // 2, num_classes, 1, bias=False)
         )
         self.image_in: nn.Module | None = None
         self.image_out: nn.Module | None = None
         point_in = mid
         if self.refine and image_channels:
             self.image_in = nn.Sequential(
-                nn.Conv2d(image_channels, mid, 1, bias=False),
+                nn.Conv2d(image_channels, mid, 1),
                 group_norm(mid),
                 nn.ReLU(inplace=True),
             )
