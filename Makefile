@@ -9,7 +9,7 @@ export PATH := $(abspath $(VENV))/bin:$(PATH)
 DEV_STAMP := $(VENV)/.dev-installed
 BENCH_STAMP := $(VENV)/.bench-installed
 
-.PHONY: all venv native test test-slow bench bench-model bench-step bench-gpu bench-rust profile lint format demo experiments kitti testbed clean
+.PHONY: all venv native test test-slow bench bench-model bench-step bench-gpu bench-rust profile lint format demo experiments kitti openocc testbed clean
 
 all: native
 
@@ -141,6 +141,23 @@ kitti: native
 	reuse=""; if [ -f $(KITTI_OUT)/results.json ]; then reuse="--reuse $(KITTI_OUT)/results.json"; fi; \
 	coocc experiment kitti --config configs/kitti-demo.toml --data $(KITTI_DATA) \
 	  --runs runs/kitti --out $(KITTI_OUT) --seeds 3 $$reuse
+
+# nuScenes-Occupancy (the appendix's table) on the synthetic nuScenes-Occupancy layout
+# (openocc-tiny: 0.2 m GT over ±51.2 m): 40 training samples, 8 held out, the demo's model
+# fused at 0.8 m (configs/openocc-demo.toml), three seeds; M-CONet against Co-Occ.
+OPENOCC_DATA ?= data/openocc
+OPENOCC_OUT ?= docs/results/experiments/openocc
+openocc: native
+	@set -e; \
+	if [ ! -f $(OPENOCC_DATA)/index_val.json ]; then \
+	  coocc synth --preset openocc-tiny --out $(OPENOCC_DATA) --samples 40 --seed 1000 \
+	    --split train --ignore-interior; \
+	  coocc synth --preset openocc-tiny --out $(OPENOCC_DATA) --samples 8 --seed 5000 \
+	    --split val --ignore-interior; \
+	fi; \
+	reuse=""; if [ -f $(OPENOCC_OUT)/results.json ]; then reuse="--reuse $(OPENOCC_OUT)/results.json"; fi; \
+	coocc experiment openocc --config configs/openocc-demo.toml --data $(OPENOCC_DATA) \
+	  --runs runs/openocc --out $(OPENOCC_OUT) --seeds 3 $$reuse
 
 # The nusc-sim test bed (docs/results/testbed.md): its set (40 train, 16 val scenes), the
 # audit of the train split, and the positive controls on it: the oracle camera against

@@ -582,3 +582,31 @@ def test_the_kitti_experiment_writes_its_table_and_submission(tmp_path) -> None:
     assert raw.size == np.prod(kitti.GRID)  # one raw id per voxel, as the benchmark reads
     r = CliRunner().invoke(main, ["synth", "--preset", "kitti", "--out", str(data), "--split", "x"])
     assert r.exit_code == 2 and "the kitti layout writes one of" in r.output
+
+
+@pytest.mark.slow
+def test_the_openocc_experiment_writes_its_table(tmp_path) -> None:
+    """`coocc experiment openocc` on the synthetic nuScenes-Occupancy layout: the table per
+    class in nuScenes' order with M-CONet against Co-Occ and their paired difference."""
+    from click.testing import CliRunner
+
+    from coocc.cli import main
+    from coocc.labels import NUSCENES_CLASSES
+
+    data, out = tmp_path / "data", tmp_path / "out"
+    for split, seed in (("train", 1), ("val", 50)):
+        r = CliRunner().invoke(main, [
+            "synth", "--preset", "openocc-tiny", "--out", str(data), "--samples", "1",
+            "--seed", str(seed), "--split", split, "--sweeps", "1", "--ignore-interior",
+        ])  # fmt: skip
+        assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(main, [
+        "experiment", "openocc", "--config", "configs/openocc-demo.toml", "--data", str(data),
+        "--out", str(out), "--seeds", "2", "--budget-steps", "1", "--row", "M-CONet",
+        "--row", "fused (GSFusion)", "--set", "lidar.sweeps=1",
+    ])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    table = (out / "table.md").read_text()
+    assert "| row | IoU | mIoU | " + " | ".join(NUSCENES_CLASSES) + " |" in table
+    assert "Improvement, fused (GSFusion) − M-CONet, paired by seed" in table
+    assert "(n=2)" in table

@@ -168,3 +168,31 @@ def test_the_writers_take_one_sample_at_a_time(tmp_path: Path) -> None:
 
     index = write_nuscenes(tmp_path, made())
     assert len(load_index(index).samples) == 3
+
+
+def test_the_nuscenes_occupancy_layout_reads_back_through_the_dataset(tmp_path):
+    """openocc-tiny writes OpenOccupancy's files ([z, y, x, label] rows on the 0.2 m grid
+    under nuScenes-Occupancy/scene_*/occupancy/): the dataset reads them back exactly."""
+    from coocc.config import load_config
+    from coocc.data.datasets import NuScenesOccupancy
+
+    result = CliRunner().invoke(
+        main, ["synth", "--preset", "openocc-tiny", "--out", str(tmp_path), "--samples", "1",
+               "--seed", "7", "--sweeps", "1", "--split", "val"],
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    index = load_index(tmp_path / "index_val.json")
+    assert index.gt_layout == "nuscenes-occupancy"
+    info = index.samples[0]
+    assert re.fullmatch(r"nuScenes-Occupancy/scene_[\w-]+/occupancy/synth00000007\.npy",
+                        info.occ_path)  # fmt: skip
+    rows = np.load(tmp_path / info.occ_path)
+    sample = make_sample(7, preset("openocc-tiny", sweeps=1))
+    assert sample.occupancy.shape == (512, 512, 40)
+    z, y, x, label = rows.T  # the file's column order is (z, y, x)
+    listed = sample.occupancy[x, y, z]
+    np.testing.assert_array_equal(np.where(listed == 255, 0, listed), label)
+    cfg = load_config("configs/openocc-demo.toml")
+    ds = NuScenesOccupancy(tmp_path / "index_val.json", sweeps=1)
+    np.testing.assert_array_equal(ds[0]["occupancy"].numpy(), sample.occupancy)
+    assert ds.layout.voxel_size == cfg.grid.occ_voxel_size == 0.2

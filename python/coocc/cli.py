@@ -127,11 +127,12 @@ def entry() -> None:
 @main.group(cls=_Group, invoke_without_command=True)
 @click.option(
     "--preset",
-    type=click.Choice(["nusc-tiny", "occ3d-tiny", "kitti", "nusc-sim"]),
+    type=click.Choice(["nusc-tiny", "occ3d-tiny", "openocc-tiny", "kitti", "nusc-sim"]),
     default="nusc-tiny",
     show_default=True,
     help="Sensor rig, grids and output layout (occ3d-tiny: Occ3D-nuScenes GT with masks; "
-    "nusc-sim: the test bed, with per-point panoptic labels, per-pixel classes and masks).",
+    "openocc-tiny: nuScenes-Occupancy's 0.2 m GT; nusc-sim: the test bed, with per-point "
+    "panoptic labels, per-pixel classes and masks).",
 )
 @click.option(
     "--out",
@@ -252,8 +253,8 @@ def _write_synth(layout: str, out: Path, made: Iterator[SynthSample], split: str
         return write_nuscenes(
             out, made, split=split, gt_layout="occ3d", lidar_in_ego=OCC3D_LIDAR_IN_EGO
         )
-    if layout == "surroundocc":
-        return write_nuscenes(out, made, split=split)
+    if layout in ("surroundocc", "nuscenes-occupancy"):
+        return write_nuscenes(out, made, split=split, gt_layout=layout)
     return write_kitti(out, made, sequence=KITTI_SPLITS[split][0])
 
 

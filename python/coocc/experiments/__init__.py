@@ -12,6 +12,7 @@ TABLE_NAMES = (
     "robustness",
     "miscalib-training",
     "kitti",
+    "openocc",
     "controls",
     "efficiency",
 )

@@ -433,6 +433,14 @@ class Report:
             v = base.get(n)
             cells.append("—" if v is None else f"{100 * v:.1f}")
         out.append(_md_row(cells))
+        if self.table.improvement is not None:
+            a, b = self.table.improvement
+            out += [
+                "",
+                f"Improvement, {a} − {b}, paired by seed (mean [95 % CI]): mIoU "
+                f"{paired_difference(self.paired(a, b, 'miou'))}, IoU "
+                f"{paired_difference(self.paired(a, b, 'geometry_iou'))}.",
+            ]
         if self.table.submission is not None:
             out += [
                 "",

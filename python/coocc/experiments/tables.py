@@ -244,6 +244,15 @@ TABLES: dict[str, Table] = {
             submission="fused (GSFusion)",
         ),
         Table(
+            "openocc",
+            "nuScenes-Occupancy (the appendix's table; OpenOccupancy's benchmark): the "
+            "synthetic 0.2 m layout's val split (`--config configs/openocc-demo.toml`), per "
+            "class in the benchmark's order, M-CONet against Co-Occ and the improvement",
+            (CAMERA_ONLY, LIDAR_ONLY, MCONET, FUSED),
+            improvement=("fused (GSFusion)", "M-CONet"),
+            layout=Layout.BENCHMARK,
+        ),
+        Table(
             "controls",
             "Positive control on the nusc-sim test bed (docs/design.md §10): a fused model "
             "whose camera sees the GT classes (one-hot, in place of RGB) against the "

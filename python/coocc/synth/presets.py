@@ -7,6 +7,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from coocc import grids
 from coocc.data.formats import occ3d
 from coocc.data.formats import semantickitti as kitti
 from coocc.synth.sample import SynthConfig, SynthSample, TargetGrid, make_sample
@@ -62,6 +63,19 @@ def kitti_like() -> SynthConfig:
     )
 
 
+def openocc_tiny() -> SynthConfig:
+    """nusc-tiny's rig on nuScenes-Occupancy's grid (OpenOccupancy): a 0.2 m scene and GT
+    over ±51.2 m × −5…3 m (512×512×40), written as its [z, y, x, label] files; 32-beam
+    LiDAR, 3 sweeps."""
+    return SynthConfig(
+        scene=SceneGrid(grids.NUSC_OCCUPANCY.pc_range, 0.2, -1.8),
+        target=TargetGrid(grids.NUSC_OCCUPANCY.pc_range, grids.NUSC_OCCUPANCY.voxel_size),
+        cameras=nuscenes_rig(0.2),
+        lidar=Lidar(),
+        sweeps=3,
+    )
+
+
 def nusc_sim() -> SimConfig:
     """The test bed (docs/design.md §10): nuScenes' layout, six cameras at 400×225 where
     nuScenes mounts them, a physical 32-beam LiDAR on the roof, 3 sweeps, a 0.25 m world,
@@ -78,10 +92,11 @@ def nusc_sim() -> SimConfig:
 
 PRESETS: dict[str, Callable[[], SynthConfig | SimConfig]] = {
     "nusc-tiny": nusc_tiny, "occ3d-tiny": occ3d_tiny, "kitti": kitti_like, "nusc-sim": nusc_sim,
+    "openocc-tiny": openocc_tiny,
 }  # fmt: skip
 LAYOUTS = {
     "nusc-tiny": "surroundocc", "occ3d-tiny": "occ3d", "kitti": "kitti",
-    "nusc-sim": "surroundocc",
+    "nusc-sim": "surroundocc", "openocc-tiny": "nuscenes-occupancy",
 }  # fmt: skip
 """The GT layout each preset writes (all but kitti in the nuScenes layout)."""
 

@@ -92,11 +92,17 @@ def write_nuscenes(
     lidar_in_ego: tuple[float, float, float] = (0.0, 0.0, 0.0),
 ) -> Path:
     """Writes the samples (each as it arrives: a generator keeps one in memory) and returns
-    the index path. ``gt_layout`` "occ3d" needs samples with visibility masks;
-    ``lidar_in_ego`` is then the LiDAR's position in the ego frame (the GT grid is the
-    same voxels in both frames)."""
-    if gt_layout not in ("surroundocc", "occ3d"):
-        raise ValueError(f"argument 'gt_layout': 'surroundocc' or 'occ3d', got {gt_layout!r}")
+    the index path. ``gt_layout``: "surroundocc" (``gts/SCENE/TOKEN.npy``, [x, y, z,
+    label]), "nuscenes-occupancy" (OpenOccupancy's ``nuScenes-Occupancy/scene_SCENE/
+    occupancy/TOKEN.npy``, [z, y, x, label] on its 0.2 m grid) or "occ3d", which needs
+    samples with visibility masks; ``lidar_in_ego`` is then the LiDAR's position in the
+    ego frame (the GT grid is the same voxels in both frames)."""
+    layouts = {"surroundocc": occ.SURROUNDOCC, "nuscenes-occupancy": occ.NUSC_OCCUPANCY}
+    if gt_layout not in (*layouts, "occ3d"):
+        raise ValueError(
+            f"argument 'gt_layout': 'surroundocc', 'nuscenes-occupancy' or 'occ3d', got "
+            f"{gt_layout!r}"
+        )
     if not is_safe_name(split):
         raise ValueError(f"argument 'split': not a plain file name ({SAFE_NAME_RULE})")
     root = Path(root)
@@ -140,9 +146,13 @@ def write_nuscenes(
             assert s.mask_lidar is not None and s.mask_camera is not None
             occ3d.write_labels(root / occ_rel, semantics, s.mask_lidar, s.mask_camera)
         else:
-            occ_rel = f"gts/{scene}/{token}.npy"
+            occ_rel = (
+                f"gts/{scene}/{token}.npy"
+                if gt_layout == "surroundocc"
+                else f"nuScenes-Occupancy/scene_{scene}/occupancy/{token}.npy"
+            )
             compact = np.int16 if key.instances is not None else np.int64
-            occ.write_sparse(root / occ_rel, s.occupancy, occ.SURROUNDOCC, compact)
+            occ.write_sparse(root / occ_rel, s.occupancy, layouts[gt_layout], compact)
             if s.mask_lidar is not None and s.mask_camera is not None:
                 occ3d.write_masks(root / masks_path(occ_rel), s.mask_lidar, s.mask_camera)
         infos.append(
