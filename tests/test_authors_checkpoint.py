@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import pickle
 
+import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
@@ -22,12 +23,23 @@ from tests.authors_schema import authors_schema
 from tests.mm_reference import authors_image_modules
 
 PRESET = "openocc-r101"
-# coocc_multi_r101_openoccupancy.py L42-L49: grid_config's x / y / z bounds (range ±51.2 m,
-# −5…3 m; step 0.4 m × lss_downsample 4 … the 0.8 m LSS grid) as gen_dx_bx writes them.
+# coocc_multi_r101_openoccupancy.py: grid_config's bounds (±51.2 m, −5…3 m, step 0.2 m ×
+# lss_downsample 4 = 0.8 m) as BEVDet's gen_dx_bx writes them (float32), and the frustum of
+# create_frustum for its 896 × 1600 input at stride 16 and dbound (2, 58, 0.5).
+_D, _FH, _FW = 112, 56, 100
+_FRUSTUM = torch.stack(
+    (
+        torch.linspace(0, 1600 - 1, _FW).view(1, 1, _FW).expand(_D, _FH, _FW),
+        torch.linspace(0, 896 - 1, _FH).view(1, _FH, 1).expand(_D, _FH, _FW),
+        torch.arange(2.0, 58.0, 0.5).view(_D, 1, 1).expand(_D, _FH, _FW),
+    ),
+    dim=-1,
+)
 THEIR_GEOMETRY = {
     "img_view_transformer.dx": torch.tensor([0.8, 0.8, 0.8]),
     "img_view_transformer.bx": torch.tensor([-50.8, -50.8, -4.6]),
-    "img_view_transformer.nx": torch.tensor([128, 128, 10]),
+    "img_view_transformer.nx": torch.tensor([128.0, 128.0, 10.0]),
+    "img_view_transformer.frustum": _FRUSTUM,
 }
 
 
@@ -129,36 +141,49 @@ def test_depthnet_camera_mlps_compute_theirs_at_identity_augmentation(theirs, co
         torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
 
 
-def test_gate_ignores_the_mask_slots(theirs, converted):
-    """Their knn_enc Linear(2·C → C) on two neighbours' features = coocc's shared gate on
-    the same features and any neighbour mask."""
+def test_the_gate_computes_their_knn_enc(theirs, converted):
+    """coocc's shared gate on a camera volume = their knn_enc (Linear(2·C → C), ReLU) on
+    each LiDAR voxel's two nearest camera voxels' features, nearest first."""
     state = theirs["state"]
-    gate = converted.fusion.lidar_gate.linear
-    c2 = state["occ_fuser.knn_enc.0.weight"].shape[1]
-    feats = torch.randn(7, c2, generator=torch.Generator().manual_seed(4))
-    with torch.no_grad():
-        want = feats @ state["occ_fuser.knn_enc.0.weight"].T + state["occ_fuser.knn_enc.0.bias"]
-        for mask in (torch.ones(7, 2), torch.tensor([[1.0, 0.0]]).expand(7, 2)):
-            torch.testing.assert_close(gate(torch.cat([feats, mask], 1)), want)
+    w, b = state["occ_fuser.knn_enc.0.weight"], state["occ_fuser.knn_enc.0.bias"]
+    gate = converted.fusion.lidar_gate
     assert converted.fusion.camera_gate is None  # one gate for both directions, as theirs
+    c = w.shape[0]
+    g = torch.Generator().manual_seed(4)
+    camera = torch.zeros(1, c, 8, 8, 4)
+    cam_idx = torch.tensor([[0, 1, 1, 1], [0, 3, 1, 1], [0, 6, 6, 2], [0, 6, 7, 2]])
+    b_, x, y, z = cam_idx.T
+    camera[b_, :, x, y, z] = torch.randn(4, c, generator=g)
+    lidar_idx = torch.tensor([[0, 1, 2, 1], [0, 6, 5, 2]])
+    with torch.no_grad():
+        omega = gate(camera, lidar_idx, cam_idx)
+        feats = camera.movedim(1, -1)[tuple(cam_idx.T)]
+        nearest = [(0, 1), (2, 3)]  # by distance from each LiDAR voxel
+        want = torch.relu(
+            torch.stack([torch.cat([feats[i], feats[j]]) for i, j in nearest]) @ w.T + b
+        )
+    torch.testing.assert_close(omega, want)
 
 
 def test_lidar_input_stage_outputs_their_constant(theirs, converted):
     """Their GroupNorm(16, 16) on (N, 16) voxel rows normalises each value alone, so the
-    stage outputs ReLU(β) whatever the conv gives; the converted stage does the same."""
+    stage outputs ReLU(β) whatever the voxels hold; so does the converted stage."""
+    from coocc.sparse import SparseTensor
+
     state = theirs["state"]
     gn = nn.GroupNorm(16, 16)
     gn.load_state_dict(
         {k: state[f"pts_middle_encoder.conv_input.1.{k}"] for k in ("weight", "bias")}
     )
-    rows = torch.randn(9, 16, generator=torch.Generator().manual_seed(5)) * 4
-    beta = state["pts_middle_encoder.conv_input.1.bias"]
+    g = torch.Generator().manual_seed(5)
+    rows = torch.randn(9, 16, generator=g) * 4
+    beta = torch.relu(state["pts_middle_encoder.conv_input.1.bias"])
+    sites = torch.tensor([[0, x, y, z] for x, y, z in [(1, 1, 1), (1, 2, 1), (5, 5, 3), (7, 0, 2)]])
+    points = SparseTensor(torch.randn(4, 4, generator=g) * 3, sites.int(), (8, 8, 4), 1)
     with torch.no_grad():
-        torch.testing.assert_close(torch.relu(gn(rows)), torch.relu(beta).expand(9, 16))
-        stage = converted.lidar.input
-        assert torch.count_nonzero(stage[0].weight) == 0
-        zeros = torch.zeros(9, 16)
-        torch.testing.assert_close(torch.relu(stage[1](zeros)), torch.relu(beta).expand(9, 16))
+        torch.testing.assert_close(torch.relu(gn(rows)), beta.expand(9, 16))
+        out = converted.lidar.input(points)
+    torch.testing.assert_close(out.features, beta.expand(4, 16))
 
 
 def _refusal(state: dict[str, torch.Tensor]) -> str:
@@ -188,15 +213,59 @@ def test_refuses_a_shape_that_does_not_fit(theirs):
 
 def test_refuses_another_camera_grid(theirs):
     state = dict(theirs["state"])
-    state["img_view_transformer.nx"] = torch.tensor([256, 256, 20])
+    state["img_view_transformer.nx"] = torch.tensor([256.0, 256.0, 20.0])
     assert "img_view_transformer.nx" in _refusal(state)
+
+
+def test_refuses_another_camera(theirs):
+    """Their frustum holds the depth bins and the input size: a 900-row input (56 rows of
+    cells as 896's) or other depths are not the preset's camera."""
+    for axis, value in ((1, 900 - 1), (2, 3.0)):
+        state = dict(theirs["state"])
+        frustum = state["img_view_transformer.frustum"].clone()
+        if axis == 1:
+            frustum[..., 1] *= value / (896 - 1)
+        else:
+            frustum[..., 2] += 0.25
+        state["img_view_transformer.frustum"] = frustum
+        assert "img_view_transformer.frustum" in _refusal(state)
+
+
+@pytest.mark.parametrize(
+    ("key", "shape"),
+    [
+        ("img_view_transformer.depth_net.bn.running_mean", (26,)),
+        ("img_view_transformer.depth_net.depth_mlp.fc1.bias", (1,)),
+        ("occ_fuser.knn_enc.0.weight", (128, 384)),
+        ("occ_fuser.knn_enc.0.weight", ()),
+        ("pts_middle_encoder.conv1.0.0.weight", (32, 16)),
+        ("img_neck.deblocks.2.0.weight", ()),
+        ("pts_middle_encoder.conv_input.0.weight", (16, 3, 3, 3, 5)),
+    ],
+)
+def test_refuses_an_odd_shape_in_one_line(theirs, key, shape):
+    state = dict(theirs["state"])
+    state[key] = torch.zeros(shape)
+    message = _refusal(state)
+    assert key in message and str(shape) in message
+
+
+def test_refuses_a_key_that_is_not_a_name(tmp_path):
+    path = tmp_path / "odd.pth"
+    torch.save({"state_dict": {0: torch.zeros(1)}}, path)
+    with pytest.raises(ConversionError, match="key 0 is not a name"):
+        read_state_dict(path)
 
 
 def test_cli_writes_a_checkpoint_coocc_loads(theirs, tmp_path):
     src, out = tmp_path / "authors.pth", tmp_path / "coocc.pt"
-    torch.save(
-        {"meta": {"epoch": 24, "CLASSES": ["empty", "car"]}, "state_dict": theirs["state"]}, src
-    )
+    # mmcv's meta as an evaluation hook leaves it: numpy scalars among plain values.
+    meta = {
+        "epoch": 24,
+        "CLASSES": ("empty", "car"),
+        "hook_msgs": {"best_score": np.round(np.float64(0.2291), 4), "best_ckpt": "x.pth"},
+    }
+    torch.save({"meta": meta, "state_dict": theirs["state"]}, src)
     result = CliRunner().invoke(main, ["convert", "authors", str(src), "--out", str(out)])
     assert result.exit_code == 0, result.output
     from coocc.predict import load_model
@@ -214,7 +283,7 @@ class _Payload:
         return (print, ("code ran from the checkpoint",))
 
 
-@pytest.mark.parametrize("kind", ["code", "no_state_dict", "not_tensor", "garbage"])
+@pytest.mark.parametrize("kind", ["code", "no_state_dict", "not_tensor", "garbage", "missing"])
 def test_cli_refuses_a_bad_file_in_one_line(kind, tmp_path):
     src, out = tmp_path / "authors.pth", tmp_path / "coocc.pt"
     if kind == "code":
@@ -223,8 +292,10 @@ def test_cli_refuses_a_bad_file_in_one_line(kind, tmp_path):
         torch.save({"meta": {"epoch": 1}}, src)
     elif kind == "not_tensor":
         torch.save({"state_dict": {"x": [1, 2]}}, src)
-    else:
+    elif kind == "garbage":
         src.write_bytes(pickle.dumps("not a torch file")[:5])
+    else:
+        torch.save({"state_dict": {"img_backbone.conv1.weight": torch.zeros(64, 3, 7, 7)}}, src)
     result = CliRunner().invoke(main, ["convert", "authors", str(src), "--out", str(out)])
     assert result.exit_code == 1
     assert result.output.count("\n") == 1 and str(src) in result.output

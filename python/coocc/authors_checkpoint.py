@@ -2,8 +2,8 @@
 coocc model's state_dict.
 
 Their checkpoint is ``{"meta": ..., "state_dict": {key: tensor}}`` for the model of
-``coocc_nusc/coocc_multi_r101_openoccupancy.py``; coocc's presets that mirror their
-configs (:data:`SUPPORTED_PRESETS`) have the same modules under other names. Each of their
+``coocc_nusc/coocc_multi_r101_openoccupancy.py``; coocc's preset ``openocc-r101`` mirrors
+that config, its modules the same under other names. Each of their
 keys is matched by exactly one :class:`Rule` (a regular expression → coocc's key and a
 tensor transform), or is one of the frozen geometry tensors, which are checked against the
 preset's grid instead of copied. A conversion uses every key of theirs exactly once and
@@ -28,19 +28,18 @@ The transforms (docs/design.md §7 has each source line):
 
 from __future__ import annotations
 
+import importlib
 import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from coocc.config import CoOccConfig
 from coocc.sparse import weight_from_spconv
 from coocc.torch_files import UnreadableTorchFileError, load_plain
-
-SUPPORTED_PRESETS = ("openocc-r101",)
-"""coocc presets whose modules mirror a released checkpoint of the authors'."""
 
 Transform = Callable[[torch.Tensor], torch.Tensor]
 
@@ -70,17 +69,31 @@ def _transpose_io(t: torch.Tensor) -> torch.Tensor:
     return t.transpose(0, 1).contiguous()
 
 
+# What mmcv writes into a checkpoint's ``meta`` besides plain values: numpy scalars (an
+# evaluation hook's ``best_score``) and their dtypes, rebuilt from bytes, never code.
+_NUMPY_SCALAR = importlib.import_module("numpy._core.multiarray").scalar
+_NUMPY_VALUES = (
+    (_NUMPY_SCALAR, "numpy.core.multiarray.scalar"),  # the name numpy 1.x files carry
+    _NUMPY_SCALAR,
+    np.dtype,
+    *{type(np.dtype(t)) for t in ("float16", "float32", "float64", "int32", "int64", "bool")},
+)
+
+
 def read_state_dict(path: Path) -> dict[str, torch.Tensor]:
     """Their ``state_dict`` from an mmcv checkpoint (or a bare state dict), read without
     running code from the file; a ``module.`` prefix on every key (a DDP wrapper's) is
     dropped."""
     try:
-        obj = load_plain(path)
+        obj = load_plain(path, allowed=_NUMPY_VALUES)
     except UnreadableTorchFileError as e:
         raise ConversionError(f"{path}: {e}") from None
     state = obj.get("state_dict", obj) if isinstance(obj, dict) else None
     if not isinstance(state, dict) or not state:
         raise ConversionError(f"{path}: no 'state_dict' of tensors; not an mmcv checkpoint")
+    bad = next((k for k in state if not isinstance(k, str)), None)
+    if bad is not None:
+        raise ConversionError(f"{path}: state_dict key {bad!r} is not a name")
     bad = next((k for k, v in state.items() if not isinstance(v, torch.Tensor)), None)
     if bad is not None:
         raise ConversionError(f"{path}: state_dict entry {bad!r} is not a tensor")
@@ -234,10 +247,14 @@ class _Conversion:
         self.expected = expected
         self.out: dict[str, torch.Tensor] = {}
 
-    def take(self, key: str) -> torch.Tensor:
+    def take(self, key: str, shape: tuple[int, ...] | None = None) -> torch.Tensor:
+        """Their tensor ``key``, checked to be ``shape`` when given."""
         if key not in self.left:
             raise ConversionError(f"the checkpoint has no {key!r}, which coocc's model needs")
-        return self.left.pop(key)
+        value = self.left.pop(key)
+        if shape is not None and tuple(value.shape) != shape:
+            raise ConversionError(f"{key} {tuple(value.shape)}: expected {shape}")
+        return value
 
     def put(self, key: str, value: torch.Tensor, source: str) -> None:
         if key not in self.expected:
@@ -254,8 +271,8 @@ class _Conversion:
 
 
 def _check_geometry(c: _Conversion, cfg: CoOccConfig) -> None:
-    """Their LSS grid (dx, bx, nx: voxel size, first centre, counts) and frustum (D, H/16,
-    W/16, 3), frozen tensors that coocc computes from the config: checked, not copied."""
+    """Their LSS grid (dx, bx, nx: voxel size, first centre, counts) and frustum, frozen
+    tensors that coocc computes from the config: checked, not copied."""
     p = "img_view_transformer."
     if p + "nx" not in c.left:
         return
@@ -269,47 +286,54 @@ def _check_geometry(c: _Conversion, cfg: CoOccConfig) -> None:
         got = c.take(p + name).double()
         if got.shape != value.shape or not torch.allclose(got, value.double(), atol=1e-4):
             raise ConversionError(
-                f"{p}{name} = {got.tolist()}: the checkpoint's camera grid is not the "
-                f"preset's ({name} {value.tolist()}; fused voxel {size} m over "
+                f"{p}{name} = {got.flatten()[:6].tolist()}: the checkpoint's camera grid is "
+                f"not the preset's ({name} {value.tolist()}; fused voxel {size} m over "
                 f"{list(cfg.grid.pc_range)})"
             )
+    # Their frustum (create_frustum): (D, H/s, W/s, 3) of (u, v, depth), the depths
+    # arange(*dbound), the pixels linspace(0, size − 1, size // s) across the input image.
     h, w = cfg.camera.image_size
-    s = cfg.camera.feature_stride
-    frustum = (cfg.camera.num_depth_bins, -(-h // s), -(-w // s), 3)
-    got_frustum = tuple(c.take(p + "frustum").shape)
-    if got_frustum != frustum:
+    stride = cfg.camera.feature_stride
+    axes = (
+        torch.arange(*cfg.camera.depth_bins, dtype=torch.float64),
+        torch.linspace(0, h - 1, h // stride, dtype=torch.float64),
+        torch.linspace(0, w - 1, w // stride, dtype=torch.float64),
+    )
+    shape = (*(len(a) for a in axes), 3)
+    frustum = c.take(p + "frustum").double()
+    fits = tuple(frustum.shape) == shape
+    if fits:
+        lines = (frustum[:, 0, 0, 2], frustum[0, :, 0, 1], frustum[0, 0, :, 0])
+        fits = all(torch.allclose(g, a, atol=1e-3) for g, a in zip(lines, axes, strict=True))
+    if not fits:
         raise ConversionError(
-            f"{p}frustum {got_frustum}: the preset's frustum is {frustum} (depth bins, image "
-            f"{h} × {w} at stride {s})"
+            f"{p}frustum {tuple(frustum.shape)}: not the preset's camera (depths "
+            f"{list(cfg.camera.depth_bins)} m, image {h} × {w} at stride {stride}: {shape})"
         )
 
 
 def _depthnet_camera_vector(c: _Conversion) -> None:
-    """Their BatchNorm1d(27) and the two MLPs' first layers (512, 27) → coocc's 22-entry
-    camera_norm and (512, 22) layers, the five BEV-augmentation columns folded into the
+    """Their BatchNorm1d(27) and the two MLPs' first layers (C, 27) → coocc's 22-entry
+    camera_norm and (C, 22) layers, the five BEV-augmentation columns folded into the
     biases at the identity augmentation."""
     src, dst = "img_view_transformer.depth_net.", "camera.view.depthnet."
     kept = list(_KEPT_CAMERA_ENTRIES)
-    bn = {n: c.take(f"{src}bn.{n}") for n in ("weight", "bias", "running_mean", "running_var")}
-    if bn["weight"].shape != (27,):
-        raise ConversionError(f"{src}bn.weight {tuple(bn['weight'].shape)}: expected (27,)")
+    names = ("weight", "bias", "running_mean", "running_var")
+    bn = {n: c.take(f"{src}bn.{n}", (27,)) for n in names}
     for name, value in bn.items():
         c.put(f"{dst}camera_norm.{name}", value[kept], f"{src}bn.{name}")
     tracked = f"{src}bn.num_batches_tracked"
-    c.put(f"{dst}camera_norm.num_batches_tracked", c.take(tracked), tracked)
+    c.put(f"{dst}camera_norm.num_batches_tracked", c.take(tracked, ()), tracked)
     eps = 1e-5  # nn.BatchNorm1d's default, theirs and coocc's
     bda = list(_BDA_ENTRIES)
     x = torch.tensor(_BDA_IDENTITY, dtype=torch.float64)
-    normed = (x - bn["running_mean"][bda].double()) / torch.sqrt(
-        bn["running_var"][bda].double() + eps
-    ) * bn["weight"][bda].double() + bn["bias"][bda].double()
+    mean, var = bn["running_mean"][bda].double(), bn["running_var"][bda].double()
+    normed = (x - mean) / torch.sqrt(var + eps) * bn["weight"][bda].double()
+    normed = normed + bn["bias"][bda].double()
     for branch in ("depth", "context"):
-        w = c.take(f"{src}{branch}_mlp.fc1.weight")
-        b = c.take(f"{src}{branch}_mlp.fc1.bias")
-        if w.ndim != 2 or w.shape[1] != 27:
-            raise ConversionError(
-                f"{src}{branch}_mlp.fc1.weight {tuple(w.shape)}: expected (C, 27)"
-            )
+        width = c.expected[f"{dst}{branch}_mlp.0.weight"].shape[0]
+        w = c.take(f"{src}{branch}_mlp.fc1.weight", (width, 27))
+        b = c.take(f"{src}{branch}_mlp.fc1.bias", (width,))
         folded = b.double() + w[:, bda].double() @ normed
         c.put(f"{dst}{branch}_mlp.0.weight", w[:, kept], f"{src}{branch}_mlp.fc1.weight")
         c.put(f"{dst}{branch}_mlp.0.bias", folded, f"{src}{branch}_mlp.fc1.bias")
@@ -321,13 +345,14 @@ def _fusion_gate(c: _Conversion) -> None:
     src, dst = "occ_fuser.knn_enc.0.", "fusion.lidar_gate.linear."
     if src + "weight" not in c.left:
         return
-    w = c.take(src + "weight")
     want = c.expected.get(dst + "weight")
     if want is None:
         raise ConversionError(f"{src}weight: coocc's model has no {dst}weight to receive it")
-    extra = want.shape[1] - w.shape[1]
-    c.put(dst + "weight", torch.cat([w, w.new_zeros(w.shape[0], max(extra, 0))], 1), src + "weight")
-    c.put(dst + "bias", c.take(src + "bias"), src + "bias")
+    channels = want.shape[0]
+    k = want.shape[1] // (channels + 1)  # coocc's (C, k·C + k)
+    w = c.take(src + "weight", (channels, k * channels))
+    c.put(dst + "weight", torch.cat([w, w.new_zeros(channels, k)], 1), src + "weight")
+    c.put(dst + "bias", c.take(src + "bias", (channels,)), src + "bias")
 
 
 def _lidar_input(c: _Conversion) -> None:
@@ -339,9 +364,12 @@ def _lidar_input(c: _Conversion) -> None:
     if src + "0.weight" not in c.left:
         return
     for name in ("weight", "bias"):
-        used = c.take(f"{src}0.{name}")  # no effect on their output: see above
-        c.put(f"{dst}0.{name}", torch.zeros_like(used) if name == "bias" else
-              weight_from_spconv(torch.zeros_like(used)), f"{src}0.{name}")  # fmt: skip
+        want = c.expected[f"{dst}0.{name}"]
+        # Their conv, (out, kz, ky, kx, in), has no effect on their output (see above).
+        shape = tuple(want.shape)
+        theirs = shape if name == "bias" else (shape[0], *shape[1:4][::-1], shape[4])
+        c.take(f"{src}0.{name}", theirs)
+        c.put(f"{dst}0.{name}", torch.zeros_like(want), f"{src}0.{name}")
         c.put(f"{dst}1.{name}", c.take(f"{src}1.{name}"), f"{src}1.{name}")
 
 
@@ -369,8 +397,13 @@ def convert(theirs: Mapping[str, torch.Tensor], cfg: CoOccConfig) -> dict[str, t
         for pattern, rule in rules:
             match = pattern.fullmatch(key)
             if match is not None:
-                value = c.take(key)
-                c.put(rule.key(match), (rule.transform or _same)(value), key)
+                target, value = rule.key(match), c.take(key)
+                want = c.expected.get(target)
+                if want is not None and value.ndim != want.ndim:  # before a transform indexes it
+                    raise ConversionError(
+                        f"{key} {tuple(value.shape)}: coocc's {target!r} is {tuple(want.shape)}"
+                    )
+                c.put(target, (rule.transform or _same)(value), key)
                 break
         else:
             raise ConversionError(f"{key}: no counterpart in coocc's {cfg.name!r} model")

@@ -8,6 +8,7 @@ its error message then suggests ``weights_only=False``, which would run the file
 from __future__ import annotations
 
 import pickle
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -18,10 +19,13 @@ class UnreadableTorchFileError(ValueError):
     """The file is not a plain ``torch.save`` archive; the message says why, in one line."""
 
 
-def load_plain(path: Path) -> Any:
-    """The object in ``path``, loaded to the CPU with ``weights_only=True``."""
+def load_plain(path: Path, *, allowed: Sequence[Any] = ()) -> Any:
+    """The object in ``path``, loaded to the CPU with ``weights_only=True``; ``allowed``
+    adds classes and functions the unpickler may use (``torch.serialization.safe_globals``:
+    each must be one that builds plain values, never one that runs code)."""
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
+        with torch.serialization.safe_globals(list(allowed)):
+            return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises several types for corrupt or unsafe files
         text = str(e)
         if isinstance(e, pickle.UnpicklingError) or "weights" in text.lower():
