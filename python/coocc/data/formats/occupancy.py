@@ -75,10 +75,13 @@ def read_sparse(path: str | Path, layout: SparseLayout) -> np.ndarray:
             f"values {sorted(set(label[bad].tolist()))[:5]} outside 0..{layout.num_classes}",
         )
     flat = np.ravel_multi_index(tuple(idx.T), layout.grid)
-    if np.unique(flat).size != flat.size:
-        raise DataFormatError(
-            p, "voxel index", f"{flat.size - np.unique(flat).size} voxels are listed twice"
-        )
+    # A voxel listed twice marks one cell twice: a bitmap over the grid counts the distinct
+    # ones in linear time (np.unique hashes or sorts; seconds on a 0.2 m grid's file).
+    seen = np.zeros(int(np.prod(layout.grid)), dtype=bool)
+    seen[flat] = True
+    distinct = int(np.count_nonzero(seen))
+    if distinct != flat.size:
+        raise DataFormatError(p, "voxel index", f"{flat.size - distinct} voxels are listed twice")
     dense = np.full(layout.grid, FREE, dtype=np.uint8)
     dense[idx[:, 0], idx[:, 1], idx[:, 2]] = np.where(label == 0, IGNORE, label).astype(np.uint8)
     return dense
