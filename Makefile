@@ -9,7 +9,7 @@ export PATH := $(abspath $(VENV))/bin:$(PATH)
 DEV_STAMP := $(VENV)/.dev-installed
 BENCH_STAMP := $(VENV)/.bench-installed
 
-.PHONY: all venv native test test-slow bench bench-model bench-step bench-gpu bench-rust profile lint format demo experiments kitti openocc testbed clean
+.PHONY: all venv native test test-slow bench bench-model bench-step bench-gpu bench-rust profile lint format demo experiments kitti openocc testbed testbed-paper clean
 
 all: native
 
@@ -167,12 +167,12 @@ openocc: native
 SIM_DATA ?= data/nusc-sim
 SIM_OUT ?= docs/results/testbed
 SIM_TABLES ?= controls modalities
-testbed: native
+$(SIM_DATA)/index_val.json: | native
+	coocc synth --preset nusc-sim --out $(SIM_DATA) --samples 40 --seed 1000 --split train
+	coocc synth --preset nusc-sim --out $(SIM_DATA) --samples 16 --seed 5000 --split val
+
+testbed: native $(SIM_DATA)/index_val.json
 	@set -e; \
-	if [ ! -f $(SIM_DATA)/index_val.json ]; then \
-	  coocc synth --preset nusc-sim --out $(SIM_DATA) --samples 40 --seed 1000 --split train; \
-	  coocc synth --preset nusc-sim --out $(SIM_DATA) --samples 16 --seed 5000 --split val; \
-	fi; \
 	coocc synth audit --data $(SIM_DATA) --json $(SIM_OUT)/audit.json; \
 	reuse=""; \
 	for f in $(SIM_OUT)/*/results.json; do if [ -f $$f ]; then reuse="$$reuse --reuse $$f"; fi; done; \
@@ -180,6 +180,16 @@ testbed: native
 	  coocc experiment $$table --config nusc-sim --data $(SIM_DATA) --runs runs/testbed \
 	    --out $(SIM_OUT)/$$table --seeds 3 $$reuse; \
 	done
+
+# The components table (Table III's ablation) on the test bed with the paper's architecture
+# at the test bed's size (preset nusc-sim-paper: BEVDepth DepthNet, sparse LiDAR encoder,
+# two-way shared-gate GSFusion, OpenOccupancy decoder and head), three seeds: whether the
+# light decoder's conclusions hold on the authors' model.
+testbed-paper: native $(SIM_DATA)/index_val.json
+	@set -e; \
+	reuse=""; f=$(SIM_OUT)/components-paper/results.json; [ -f $$f ] && reuse="--reuse $$f"; \
+	coocc experiment components --config nusc-sim-paper --data $(SIM_DATA) --runs runs/testbed \
+	  --out $(SIM_OUT)/components-paper --seeds 3 $$reuse
 
 clean:
 	rm -rf target $(VENV) bench-results runs
