@@ -1,8 +1,9 @@
 """One CPU training step, profiled: where the time and the memory go.
 
 Run: ``make profile`` (or ``python -m benchmarks.profile [--config C ...] [--md PATH]``).
-For each config a :class:`coocc.training.trainer.Trainer` is built on the demo's synthetic
-data (``data/demo``, written by ``coocc synth`` when missing), warmed up for two steps,
+For each config a :class:`coocc.training.trainer.Trainer` is built on ``--data`` (default
+the demo's synthetic data, ``data/demo``, written by ``coocc synth`` when missing; another
+config's data, e.g. ``make openocc``'s ``data/openocc``, must exist), warmed up for two steps,
 then ``--steps`` steps run under ``torch.profiler``. Reported per step: wall time by phase
 (data, forward by model part, loss, backward, optimiser), the top ops by self CPU time,
 and the minor page faults (memory the allocator hands back to the OS and touches again).
@@ -83,13 +84,13 @@ def train_step(trainer: Any, batches: Iterator[Any]) -> None:
         trainer.optimizer.zero_grad(set_to_none=True)
 
 
-def profile_config(config: str, steps: int) -> dict[str, Any]:
+def profile_config(config: str, steps: int, data: Path = DEMO_DATA) -> dict[str, Any]:
     from coocc.config import load_config
     from coocc.training.trainer import Trainer
 
     cfg = load_config(config)
     with tempfile.TemporaryDirectory() as out:
-        trainer = Trainer(cfg, DEMO_DATA, out, val_split=None, progress=False)
+        trainer = Trainer(cfg, data, out, val_split=None, progress=False)
         try:
             trainer.network.train()
             batches = iter(trainer._batches())
@@ -173,6 +174,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--config", action="append", help="config file or preset (repeatable)")
     parser.add_argument("--steps", type=int, default=2, help="profiled steps per config")
     parser.add_argument("--md", type=Path, help="also write the tables (markdown) here")
+    parser.add_argument(
+        "--data", type=Path, default=DEMO_DATA, help=f"dataset root (default {DEMO_DATA})"
+    )
     args = parser.parse_args(argv)
     # Profile the process the ``coocc`` command runs in (COOCC_MALLOC=system: glibc's).
     try:
@@ -181,8 +185,12 @@ def main(argv: list[str] | None = None) -> int:
         pass
     else:
         reexec_with_tuned_malloc()
-    ensure_demo_data(DEMO_DATA)
-    results = [profile_config(c, args.steps) for c in args.config or ["configs/demo.toml"]]
+    if args.data == DEMO_DATA:
+        ensure_demo_data(DEMO_DATA)
+    elif not (args.data / "index_train.json").exists():
+        parser.error(f"argument --data: no index_train.json in {args.data}")
+    configs = args.config or ["configs/demo.toml"]
+    results = [profile_config(c, args.steps, args.data) for c in configs]
     text = markdown(results)
     console.print(text)
     if args.md:

@@ -87,6 +87,48 @@ def test_forward_on_camera_rays_and_gradients():
     assert volume.grad.abs().sum() > 0
 
 
+def test_depth_loss_forms_equal_their_definitions():
+    """L1 in metres (the paper) and the authors' MSE in frustum bins over the bin count:
+    with D bins of Δ over [near, far], ((d − d_gt) / Δ / D)² = ((d − d_gt) / (far − near))²."""
+    torch.manual_seed(0)
+    hd, wd = 2, 3
+    rendered = torch.rand(1, hd * wd, dtype=torch.float64) * 50 + 2
+    colour = torch.full((1, hd * wd, 3), 0.5, dtype=torch.float64)
+    image = torch.full((1, 3, hd, wd), 0.5, dtype=torch.float64)
+    lidar = torch.rand(1, hd, wd, dtype=torch.float64) * 50 + 3
+    lidar[0, 0, 0] = 0.0  # no return: not scored
+    cams = {
+        "intrinsics": torch.tensor([[[10.0, 0, 1.5], [0, 10.0, 1.0], [0, 0, 1]]]),
+        "post_transform": torch.eye(3)[None],
+        "cam_to_lidar": torch.eye(4)[None],
+        "pc_range": [-100.0, -100.0, -5.0, 100.0, 100.0, 100.0],
+        "near": 2.0,
+        "far": 58.0,
+    }
+    have = lidar > 0
+    err = rendered.reshape(1, hd, wd)[have] - lidar[have]
+    l1 = render_losses(colour, rendered, (hd, wd), image, lidar, **cams)["depth"]
+    assert float(l1) == pytest.approx(float(err.abs().mean()), rel=1e-12)
+    bins, width = 112, 0.5  # the authors' nuScenes frustum: 2–58 m in 0.5 m bins
+    authors = torch.nn.functional.mse_loss(
+        (rendered.reshape(1, hd, wd)[have] / width) / bins, (lidar[have] / width) / bins
+    )
+    mse = render_losses(colour, rendered, (hd, wd), image, lidar, **cams, depth_loss="mse_bins")
+    assert float(mse["depth"]) == pytest.approx(float(authors), rel=1e-12)
+    with pytest.raises(ValueError, match="depth_loss"):
+        render_losses(colour, rendered, (hd, wd), image, lidar, **cams, depth_loss="l2")
+
+
+def test_render_depth_loss_option_reaches_the_head():
+    from coocc.config import load_config
+
+    cfg = load_config("tiny-synth", ["render.depth_loss=mse_bins"])
+    head = RenderHead.from_config(cfg, 8)
+    assert head.rays is not None and head.rays.depth_loss == "mse_bins"
+    default = RenderHead.from_config(load_config("tiny-synth"), 8)
+    assert default.rays is not None and default.rays.depth_loss == "l1"
+
+
 def test_depth_loss_uses_only_pixels_with_lidar_depth():
     rendered = {"colour": torch.full((1, 4, 3), 0.5), "depth": torch.full((1, 4), 7.0)}
     image = torch.full((1, 3, 2, 2), 0.5)

@@ -61,10 +61,6 @@ class Rule:
         return match.expand(self.target) if isinstance(self.target, str) else self.target(match)
 
 
-def _same(t: torch.Tensor) -> torch.Tensor:
-    return t
-
-
 def _transpose_io(t: torch.Tensor) -> torch.Tensor:
     return t.transpose(0, 1).contiguous()
 
@@ -97,7 +93,7 @@ def read_state_dict(path: Path) -> dict[str, torch.Tensor]:
     bad = next((k for k, v in state.items() if not isinstance(v, torch.Tensor)), None)
     if bad is not None:
         raise ConversionError(f"{path}: state_dict entry {bad!r} is not a tensor")
-    if all(isinstance(k, str) and k.startswith("module.") for k in state):
+    if all(k.startswith("module.") for k in state):
         state = {k[len("module.") :]: v for k, v in state.items()}
     return dict(state)
 
@@ -403,7 +399,7 @@ def convert(theirs: Mapping[str, torch.Tensor], cfg: CoOccConfig) -> dict[str, t
                     raise ConversionError(
                         f"{key} {tuple(value.shape)}: coocc's {target!r} is {tuple(want.shape)}"
                     )
-                c.put(target, (rule.transform or _same)(value), key)
+                c.put(target, rule.transform(value) if rule.transform else value, key)
                 break
         else:
             raise ConversionError(f"{key}: no counterpart in coocc's {cfg.name!r} model")

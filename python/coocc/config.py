@@ -206,12 +206,22 @@ class DecoderConfig(_Section):
     to the GT grid (the authors' LiDAR-only model, :data:`LIDAR_ONLY_MODEL`)."""
 
 
+DepthLossForm = Literal["l1", "mse_bins"]
+"""L_rd's forms (``render.depth_loss``)."""
+
+
 class RenderConfig(_Section):
     enabled: bool = True
     downsample: Positive = 16
     n_samples: Annotated[int, Field(ge=2)] = 112
     lambda_color: NonNegativeFloat = 1.0
     lambda_depth: NonNegativeFloat = 1.0
+    depth_loss: DepthLossForm = "l1"
+    """L_rd's form. ``l1``: the paper's (Eq. 9), the mean absolute depth error in metres.
+    ``mse_bins``: the authors' (``coocc_ray.py``, ``F.mse_loss(depth / D, depth_gt / D)``
+    with depths in frustum bins), the mean squared error of depth over the frustum's span
+    far − near (D bins): an error of e metres costs (e / span)², 1/56² per metre² on
+    nuScenes' 2–58 m, where L1 costs e."""
     lambda_opacity: NonNegativeFloat = 0.0
     head_width: Positive = 32  # the density and colour MLPs' hidden width (authors: 256)
     density_hidden_layers: NonNegative = 0  # before the σ output (authors: 1)

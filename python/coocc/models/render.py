@@ -20,14 +20,17 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import get_args
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from coocc.config import CoOccConfig
+from coocc.config import CoOccConfig, DepthLossForm
 from coocc.data.batch import Batch
 from coocc.ops import ray_samples, sample_volume
+
+DEPTH_LOSS_FORMS: tuple[DepthLossForm, ...] = get_args(DepthLossForm)
 
 
 @dataclass(frozen=True)
@@ -66,6 +69,7 @@ class RaySettings:
     lambda_colour: float = 1.0
     lambda_depth: float = 1.0
     lambda_opacity: float = 0.0
+    depth_loss: DepthLossForm = "l1"
 
 
 class RenderHead(nn.Module):
@@ -115,7 +119,7 @@ class RenderHead(nn.Module):
         r = cfg.render
         rays = RaySettings(
             r.downsample, r.n_samples, near, far, tuple(cfg.grid.pc_range),
-            r.lambda_color, r.lambda_depth, r.lambda_opacity,
+            r.lambda_color, r.lambda_depth, r.lambda_opacity, r.depth_loss,
         )  # fmt: skip
         return cls(
             channels, r.head_width, colour=cfg.camera.enabled, rays=rays,
@@ -220,6 +224,7 @@ class RenderHead(nn.Module):
             pc_range=s.pc_range,
             near=s.near,
             far=s.far,
+            depth_loss=s.depth_loss,
         )
         out = {"loss_render_depth": s.lambda_depth * losses["depth"]}
         if self.colour1 is not None:
@@ -326,14 +331,22 @@ def render_losses(
     pc_range: Sequence[float],
     near: float,
     far: float,
+    depth_loss: DepthLossForm = "l1",
 ) -> dict[str, torch.Tensor]:
     """L_rc and L_rd for B camera images.
 
     The rendered colour (B, Hd·Wd, 3) and depth (B, Hd·Wd) are upsampled (bilinear) to
-    the image size; L_rc is the MSE against the image (B, 3, H, W), L_rd the L1 against the
-    projected LiDAR depth (B, H, W) on the pixels of :func:`depth_supervision_mask` (the
-    camera arguments are its). Returns {"colour", "depth"} scalars.
+    the image size; L_rc is the MSE against the image (B, 3, H, W), L_rd compares the
+    rendered depth with the projected LiDAR depth (B, H, W) on the pixels of
+    :func:`depth_supervision_mask` (the camera arguments are its): ``depth_loss="l1"`` the
+    mean absolute error in metres, ``"mse_bins"`` the mean squared error of depth / (far −
+    near), the authors' MSE in frustum bins over the bin count. Returns {"colour",
+    "depth"} scalars.
     """
+    if depth_loss not in DEPTH_LOSS_FORMS:
+        raise ValueError(
+            f"argument 'depth_loss': choose one of {DEPTH_LOSS_FORMS}, got {depth_loss!r}"
+        )
     b = image.shape[0]
     hd, wd = rays_hw
     colour = colour.reshape(b, hd, wd, 3).permute(0, 3, 1, 2)
@@ -349,5 +362,10 @@ def render_losses(
         near=near,
         far=far,
     )
-    l_rd = (d - depth).abs()[have].mean() if bool(have.any()) else d.sum() * 0.0
+    if not bool(have.any()):
+        l_rd = d.sum() * 0.0
+    elif depth_loss == "l1":
+        l_rd = (d - depth).abs()[have].mean()
+    else:
+        l_rd = (((d - depth) / (far - near)) ** 2)[have].mean()
     return {"colour": F.mse_loss(colour, image), "depth": l_rd}
