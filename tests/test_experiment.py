@@ -25,7 +25,7 @@ from coocc.evaluation import CLEAN, Scores, ablated
 from coocc.experiments import TABLE_NAMES
 from coocc.experiments.diagnose import block_rms
 from coocc.experiments.efficiency import efficiency_markdown, run_efficiency
-from coocc.experiments.report import Report, Stat, t_975
+from coocc.experiments.report import Report, Stat
 from coocc.experiments.runner import (
     KEYS_ADDED_WITH_NEUTRAL_DEFAULTS,
     Experiment,
@@ -311,28 +311,11 @@ def test_a_halved_key_follows_the_base_config(data: Path) -> None:
     assert run_digest(halved, data) == run_digest(explicit, data)  # the demo's 16 → 8
 
 
-def test_stat_and_delta() -> None:
-    a, b = Stat((10.0, 11.0, 12.0)), Stat((10.5, 11.5, 12.5))
+def test_stat() -> None:
+    a = Stat((10.0, 11.0, 12.0))
     assert (a.mean, a.std, str(a)) == (11.0, 1.0, "11.0 ± 1.0")
-    assert b.delta(a) == "+0.5 (no measurable difference)"
-    c = Stat((20.0, 20.2, 19.8))
-    assert c.delta(a) == "+9.0 (measurable)"
-    assert a.delta(c) == "−9.0 (measurable)"
     assert str(Stat(())) == "—" and math.isnan(Stat((1.0,)).std) and str(Stat((1.0,))) == "1.0"
     assert str(Stat((1.0, 2.0), expected=3)) == "1.5 ± 0.7 (n=2)"
-    # Welch, 3 seeds each, std 1.5: SE = √1.5 = 1.22, ν = 4, t = 2.776 → threshold 3.40.
-    d = Stat((-1.0, 0.5, 2.0))
-    e = Stat(tuple(v + 3.0 for v in d.values))  # beyond 2·SE (2.45), within t·SE
-    assert e.delta(d) == "+3.0 (no measurable difference)"
-    g = Stat(tuple(v + 3.6 for v in d.values))
-    assert g.delta(d) == "+3.6 (measurable)"
-
-
-def test_the_t_quantiles_are_students() -> None:
-    scipy_stats = pytest.importorskip("scipy.stats")
-    for dof in range(1, 31):
-        assert math.isclose(t_975(dof), scipy_stats.t.ppf(0.975, dof), abs_tol=5e-4), dof
-    assert t_975(3.7) == t_975(3) and t_975(500) == 1.96
 
 
 def test_every_table_is_declared() -> None:

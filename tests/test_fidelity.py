@@ -461,17 +461,6 @@ def test_the_mconet_preset() -> None:
 # --- 11. the paper's tables ------------------------------------------------------------------
 
 
-def test_the_paired_improvement_and_its_smallest_detectable_effect() -> None:
-    from coocc.experiments.report import paired_difference
-
-    # Differences 1, 2, 3: mean 2, SE 1/√3, t(0.975, 2) = 4.303 → ±2.48.
-    assert paired_difference([(11, 10), (22, 20), (33, 30)]) == "+2.0 [−0.5, +4.5] (n=3), " + (
-        "not detected (MDE 3.1)"
-    )
-    assert paired_difference([(12, 10), (12.1, 10), (11.9, 10)]) == "+2.0 [+1.8, +2.2] (n=3)"
-    assert paired_difference([(1, 2)]) == "−1.0 (n=1)" and paired_difference([]) == "—"
-
-
 def test_the_ranges_table_is_m_conet_against_co_occ() -> None:
     from coocc.experiments.tables import MCONET, TABLES
 

@@ -2,11 +2,8 @@
 config), ``table.md`` in the paper's layout (mean ± std over seeds, then every seed's
 value) and PNG plots.
 
-Values are percentages. A Δ between two rows is called measurable only when Welch's
-t-test rejects "no difference" at the two-sided 5 % level: |Δ| > t(0.975, ν)·SE with
-SE = √(s_a²/n_a + s_b²/n_b) over the seeds and ν the Welch–Satterthwaite degrees of
-freedom (2.78·SE for two rows of three seeds with equal spread); otherwise the table says
-"no measurable difference".
+Values are percentages. Rows are compared by their paired differences over the seeds,
+with Holm's correction over a table's comparisons (:mod:`coocc.experiments.effects`).
 """
 
 from __future__ import annotations
@@ -23,56 +20,10 @@ from typing import Any
 from coocc.atomic import write_bytes_atomic, write_text_atomic
 from coocc.evaluation import Condition, Metric, NotApplicable, Scores, miscalibrated
 from coocc.experiments.diagnose import average_dicts
+from coocc.experiments.effects import PairedEffect, family_note, verdicts
 from coocc.experiments.runner import Baseline, BaselineFailure, Experiment, RunRecord
 from coocc.experiments.tables import ROT_LEVELS, TRANS_LEVELS, Layout, Plot, Table
 from coocc.labels import NUSCENES_OBJECTS
-
-T_975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228,
-         2.201, 2.179, 2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086,
-         2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042)  # fmt: skip
-"""Student's t 97.5 % quantiles for 1..30 degrees of freedom (beyond: 1.96)."""
-
-
-T_80 = (1.376, 1.061, 0.978, 0.941, 0.920, 0.906, 0.896, 0.889, 0.883, 0.879,
-        0.876, 0.873, 0.870, 0.868, 0.866, 0.865, 0.863, 0.862, 0.861, 0.860,
-        0.859, 0.858, 0.858, 0.857, 0.856, 0.856, 0.855, 0.855, 0.854, 0.854)  # fmt: skip
-"""Student's t 80 % quantiles for 1..30 degrees of freedom (beyond: 0.842)."""
-
-
-def t_975(dof: float) -> float:
-    """The two-sided 95 % critical t value; a fractional ν is rounded down (stricter)."""
-    k = max(1, math.floor(dof))
-    return T_975[k - 1] if k <= len(T_975) else 1.96
-
-
-def t_80(dof: float) -> float:
-    """The one-sided 80 % t quantile (80 % power in the smallest detectable effect)."""
-    k = max(1, math.floor(dof))
-    return T_80[k - 1] if k <= len(T_80) else 0.842
-
-
-def paired_difference(pairs: Sequence[tuple[float, float]]) -> str:
-    """A − B over (a, b) pairs (one per seed): ``+1.2 [−0.3, +2.7]``, the mean and its 95 %
-    confidence interval (t, n − 1 degrees of freedom), and when the interval holds zero
-    ``not detected (MDE x)``, x = (t₀.₉₇₅ + t₀.₈₀)·SE the smallest difference these seeds
-    would detect at 80 % power."""
-    diffs = [a - b for a, b in pairs]
-    if not diffs:
-        return "—"
-    d = statistics.fmean(diffs)
-
-    def signed(v: float) -> str:
-        return f"{'−' if v < 0 else '+'}{abs(v):.1f}"
-
-    if len(diffs) < 2:
-        return f"{signed(d)} (n=1)"
-    se = statistics.stdev(diffs) / math.sqrt(len(diffs))
-    dof = len(diffs) - 1
-    half = t_975(dof) * se
-    text = f"{signed(d)} [{signed(d - half)}, {signed(d + half)}] (n={len(diffs)})"
-    if d - half <= 0 <= d + half:
-        text += f", not detected (MDE {(t_975(dof) + t_80(dof)) * se:.1f})"
-    return text
 
 
 @dataclass(frozen=True)
@@ -107,23 +58,6 @@ class Stat:
         if self.expected is not None and self.n < self.expected:
             text += f" (n={self.n})"
         return text
-
-    def delta(self, other: Stat) -> str:
-        """``+1.2 (measurable)`` or ``+0.3 (no measurable difference)`` vs ``other``
-        (Welch's t-test at 5 %, module docstring)."""
-        if not self.values or not other.values:
-            return "—"
-        d = self.mean - other.mean
-        text = f"{'−' if d < 0 else '+'}{abs(d):.1f}"
-        if self.n < 2 or other.n < 2:
-            return text
-        va, vb = self.std**2 / self.n, other.std**2 / other.n
-        se = math.sqrt(va + vb)
-        if se == 0:
-            return text + (" (measurable)" if d else " (no measurable difference)")
-        dof = (va + vb) ** 2 / (va**2 / (self.n - 1) + vb**2 / (other.n - 1))
-        measurable = abs(d) > t_975(dof) * se
-        return text + (" (measurable)" if measurable else " (no measurable difference)")
 
 
 def _object_miou(scores: Scores | None) -> float | None:
@@ -254,8 +188,11 @@ class Report:
             f"Base config `{x.base}`{' with ' + ' '.join(x.sets) if x.sets else ''}; "
             f"trained on `{x.data}` ({x.train_split}), scored on its `{x.val_split}` split; "
             f"budget {budget}; seeds {', '.join(map(str, range(x.seeds)))}. Values in %, "
-            "mean ± std over the seeds (sample std; n shown when seeds are missing); a Δ is "
-            "measurable when Welch's t-test over the seeds rejects no difference at 5 %.",
+            "mean ± std over the seeds (sample std; n shown when seeds are missing). A Δ is "
+            "the paired mean difference over the seeds both rows have, with its 95 % t "
+            "interval; detected or not by the paired t-test at 5 % with Holm's correction "
+            "over the table's comparisons, else the smallest effect the seeds could detect "
+            "(MDE, 80 % power).",
             "",
         ]
         lines += self._layouts()[t.layout]()
@@ -307,18 +244,24 @@ class Report:
         lines = _md_row(head), _md_rule(len(head))
         out = list(lines)
         labels = [r.label for r in t.rows]
-        for i, label in enumerate(labels):
+        refs: dict[str, str] = {}
+        if t.compare:
+            for i, label in enumerate(labels):
+                ref = labels[i - 1] if t.compare == "previous" else t.compare
+                if not ((t.compare == "previous" and i == 0) or ref == label):
+                    refs[label] = ref
+        found = verdicts([self.paired(label, ref) for label, ref in refs.items()])
+        verdict = dict(zip(refs, found, strict=True))
+        for label in labels:
             cells = [label, str(self.stat(label)), str(self.stat(label, key="geometry_iou"))]
             if t.compare:
-                ref = labels[i - 1] if t.compare == "previous" else t.compare
-                cells.append(
-                    "—" if (t.compare == "previous" and i == 0) or ref == label
-                    else self.stat(label).delta(self.stat(ref))
-                )  # fmt: skip
+                cells.append(str(verdict[label]) if label in verdict else "—")
             if t.paper:
                 cells.append(t.paper.get(label, "—"))
             out.append(_md_row(cells))
         out.append(self._baseline_row(len(head)))
+        if refs:
+            out += ["", family_note(found)]
         return out
 
     def _md_modalities(self) -> list[str]:
@@ -410,10 +353,17 @@ class Report:
         objects = "—" if base is None else f"{base:.1f}"
         out.append(_md_row(["trivial baseline", self.baseline_value(), objects]
                            + [""] * (len(head) - 3)))  # fmt: skip
-        for row in self.table.rows[1:]:
-            out += ["", f"{row.label} vs {first} (clean): mIoU "
-                    f"{self.stat(row.label).delta(self.stat(first))}, object mIoU "
-                    f"{self.object_stat(row.label).delta(self.object_stat(first))}."]  # fmt: skip
+        others = [row.label for row in self.table.rows[1:]]
+        effects = [e for label in others for e in (
+            self.paired(label, first),
+            self._paired(label, first, lambda r: _object_miou(r.scores("clean"))),
+        )]  # fmt: skip
+        found = verdicts(effects)
+        for i, label in enumerate(others):
+            out += ["", f"{label} vs {first} (clean): mIoU {found[2 * i]}, object mIoU "
+                    f"{found[2 * i + 1]}."]  # fmt: skip
+        if others:
+            out += ["", family_note(found)]
         out += ["", "Per-class IoU (clean input, mean over seeds):", "", *self._md_per_class()]
         return out
 
@@ -435,11 +385,12 @@ class Report:
         out.append(_md_row(cells))
         if self.table.improvement is not None:
             a, b = self.table.improvement
+            miou, iou = verdicts([self.paired(a, b, "miou"), self.paired(a, b, "geometry_iou")])
             out += [
                 "",
-                f"Improvement, {a} − {b}, paired by seed (mean [95 % CI]): mIoU "
-                f"{paired_difference(self.paired(a, b, 'miou'))}, IoU "
-                f"{paired_difference(self.paired(a, b, 'geometry_iou'))}.",
+                f"Improvement, {a} − {b}: mIoU {miou}, IoU {iou}.",
+                "",
+                family_note([miou, iou]),
             ]
         if self.table.submission is not None:
             out += [
@@ -461,25 +412,30 @@ class Report:
         out.append(_md_row(["trivial baseline", *base]))
         if self.table.improvement is not None:
             a, b = self.table.improvement
-            out += ["", f"Improvement, {a} − {b}, paired by seed (mean [95 % CI]):", ""]
+            out += ["", f"Improvement, {a} − {b}:", ""]
             out += [_md_row(["metric", *boxes]), _md_rule(len(boxes) + 1)]
             keys: tuple[tuple[Metric, str], ...] = (("miou", "mIoU"), ("geometry_iou", "IoU"))
-            for key, name in keys:
-                cells = [paired_difference(self.paired(a, b, key, box)) for box in boxes]
-                out.append(_md_row([name, *cells]))
+            found = verdicts([self.paired(a, b, key, box) for key, _ in keys for box in boxes])
+            for k, (_, name) in enumerate(keys):
+                cells = found[k * len(boxes) : (k + 1) * len(boxes)]
+                out.append(_md_row([name, *map(str, cells)]))
+            out += ["", family_note(found)]
         return out
 
     def paired(
         self, a: str, b: str, key: Metric = "miou", box: str = "all", condition: str = "clean"
-    ) -> list[tuple[float, float]]:
-        """(row a, row b) metric pairs of the seeds both rows have."""
-        by_seed = {r.seed: metric(r, condition, key, box) for r in self.by_row[b]}
-        out = []
+    ) -> PairedEffect:
+        """Row a − row b in a metric, over the seeds both rows have."""
+        return self._paired(a, b, lambda r: metric(r, condition, key, box))
+
+    def _paired(self, a: str, b: str, value: Callable[[RunRecord], float | None]) -> PairedEffect:
+        by_seed = {r.seed: value(r) for r in self.by_row[b]}
+        pairs = []
         for r in self.by_row[a]:
-            va, vb = metric(r, condition, key, box), by_seed.get(r.seed)
+            va, vb = value(r), by_seed.get(r.seed)
             if va is not None and vb is not None:
-                out.append((va, vb))
-        return out
+                pairs.append((va, vb))
+        return PairedEffect.of(pairs)
 
     def _boxes(self) -> list[str]:
         for r in self.records:
