@@ -83,7 +83,9 @@ def test_a_family_is_corrected_together() -> None:
     # Two such: the smaller is tested at 0.05 / 2 = 0.025 and fails, so neither is detected.
     pair = verdicts([middling, PairedEffect((1.3, 2.0, 2.7))])
     assert [v.detected for v in pair] == [False, False]
-    assert str(pair[0]) == f"+2.0 [+0.3, +3.7] (n=3), not detected (MDE {middling.mde():.1f})"
+    assert str(pair[0]) == (
+        f"+2.0 [+0.3, +3.7] (n=3), not detected after Holm's correction (MDE {middling.mde():.1f})"
+    )
     # Beside a certain effect it is the second step, tested at 0.05 again: detected.
     certain = PairedEffect((2.0, 2.0, 2.0))
     assert [v.detected for v in verdicts([certain, middling])] == [True, True]

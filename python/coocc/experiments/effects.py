@@ -9,7 +9,8 @@ difference is read per seed: d_s = A_s − B_s over the seeds both rows have (n 
   (t(0.975, n − 1) + t(0.80, n − 1))·SE.
 - Verdict: Holm's step-down correction over the m comparisons a table makes (the family):
   the i-th smallest p (i = 1..m) is tested at 5 % / (m − i + 1), in order, until one
-  fails. A comparison is "detected" when its test rejects, else "not detected (MDE x)".
+  fails. A comparison is "detected" when its test rejects, else "not detected (MDE x)"
+  ("not detected after Holm's correction" when its own interval excludes zero).
   The interval is the uncorrected 95 % one; a comparison with fewer than two paired seeds
   has no test and is left out of the family.
 """
@@ -119,7 +120,11 @@ class Verdict:
             return f"{signed(e.mean)} (n={e.n})"
         lo, hi = e.interval()
         text = f"{signed(e.mean)} [{signed(lo)}, {signed(hi)}] (n={e.n})"
-        return text + (", detected" if self.detected else f", not detected (MDE {e.mde():.1f})")
+        if self.detected:
+            return text + ", detected"
+        # An interval clear of zero that the family's correction does not confirm.
+        why = " after Holm's correction" if lo > 0 or hi < 0 else ""
+        return text + f", not detected{why} (MDE {e.mde():.1f})"
 
 
 def verdicts(effects: Sequence[PairedEffect], alpha: float = ALPHA) -> list[Verdict]:
