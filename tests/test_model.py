@@ -52,3 +52,36 @@ def test_tiny_model_trains_every_parameter(batch, overrides):
     with torch.no_grad():
         inference = model(batch)
         assert inference.render_colour is None and inference.render_depth is None
+
+
+def _state(module: torch.nn.Module | None) -> dict[str, torch.Tensor]:
+    assert module is not None
+    return module.state_dict()
+
+
+def _equal(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_rows_sharing_a_part_start_it_from_the_same_weights() -> None:
+    """The paired design: after the same seed, a part two models share starts from the
+    same weights whatever else each builds, and building leaves the global stream alone."""
+
+    def built(seed: int, *overrides: str) -> CoOcc:
+        torch.manual_seed(seed)
+        before = torch.get_rng_state()
+        model = CoOcc(load_config("tiny-synth", list(overrides)))
+        assert torch.equal(torch.get_rng_state(), before)
+        return model
+
+    fused = built(3)
+    lidar_only = built(3, "camera.enabled=false")
+    camera_only = built(3, "lidar.enabled=false")
+    concat = built(3, "fusion.kind=concat")
+    assert _equal(_state(fused.lidar), _state(lidar_only.lidar))
+    assert _equal(_state(fused.camera), _state(camera_only.camera))
+    assert _equal(_state(fused.decoder), _state(concat.decoder))
+    assert _equal(_state(fused.render), _state(concat.render))
+    other = built(4)
+    assert not _equal(_state(fused.lidar), _state(other.lidar))
+    assert not _equal(_state(fused.decoder), _state(other.decoder))

@@ -9,6 +9,9 @@ Camera-only and LiDAR-only models skip the fusion and use their one volume.
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import torch
@@ -60,6 +63,20 @@ class Outputs:
         return self.decoded.coarse
 
 
+@contextlib.contextmanager
+def part_stream(name: str) -> Iterator[None]:
+    """Builds one part of the model from its own random stream, derived from the seed of
+    the global generator (``torch.manual_seed``) and the part's name, and leaves the global
+    generator as it was. Two models built after the same seed therefore start every part
+    they share from the same weights whatever else each builds (a camera-only and a fused
+    row share the camera branch), and begin training from the same random state: the
+    paired design of a table (docs/design.md §8, "Statistics")."""
+    digest = hashlib.sha256(f"{torch.initial_seed()}:{name}".encode()).digest()
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int.from_bytes(digest[:8], "little") >> 1)
+        yield
+
+
 class CoOcc(nn.Module):
     def __init__(
         self,
@@ -73,65 +90,67 @@ class CoOcc(nn.Module):
         super().__init__()
         self.cfg = cfg
         ch = cfg.camera.channels if cfg.camera.enabled else cfg.lidar.channels
-        self.camera = (
-            CameraBranch.from_config(cfg, load_pretrained=load_pretrained)
-            if cfg.camera.enabled
-            else None
-        )
+        self.camera: CameraBranch | None = None
+        if cfg.camera.enabled:
+            with part_stream("camera"):
+                self.camera = CameraBranch.from_config(cfg, load_pretrained=load_pretrained)
         self.lidar: LidarBranch | SparseLidarBranch | SecondLidarBranch | None = None
         self.lidar_input: LidarPreprocessor | None = None
         if cfg.lidar.enabled:
             self.lidar_input = LidarPreprocessor.from_config(cfg)
             encoder = cfg.lidar.encoder
-            self.lidar = (
-                SecondLidarBranch.from_config(cfg) if encoder == "second"
-                else SparseLidarBranch.from_config(cfg) if encoder == "sparse"
-                else LidarBranch.from_config(cfg)
-            )  # fmt: skip
+            with part_stream("lidar"):
+                self.lidar = (
+                    SecondLidarBranch.from_config(cfg) if encoder == "second"
+                    else SparseLidarBranch.from_config(cfg) if encoder == "sparse"
+                    else LidarBranch.from_config(cfg)
+                )  # fmt: skip
         f = cfg.fusion
-        self.fusion = (
-            make_fusion(
-                f.kind,
-                ch,
-                k=f.k,
-                radius=f.radius,
-                activation=f.activation,
-                two_way=f.two_way,
-                reduce=f.reduce,
-                shared_gate=f.shared_gate,
-            )
-            if cfg.branch == "fused"
-            else None
-        )
-        d = cfg.decoder
-        self.decoder: OccupancyDecoder | OpenOccupancyDecoder
-        if d.kind == "light":
-            self.adapt: nn.Module = nn.Conv3d(ch, d.channels, 1)
-            self.decoder = OccupancyDecoder(
-                d.channels, cfg.grid.num_classes + 1, cascade_ratio=d.cascade_ratio,
-                max_refine=d.max_refine, point_evidence=d.point_evidence, refine=d.refine,
-            )  # fmt: skip
-        else:
-            self.adapt = nn.Identity()  # the 3D ResNet's stem sets the width
-            samples_images = d.sample_from_image and self.camera is not None
-            self.decoder = OpenOccupancyDecoder(
-                ch,
-                cfg.grid.num_classes + 1,
-                stage_channels=d.stage_channels,
-                blocks_per_stage=d.blocks_per_stage,
-                fpn_channels=d.fpn_channels,
-                cascade_ratio=d.cascade_ratio,
-                image_channels=self.camera.feature_channels
-                if samples_images and self.camera is not None
-                else 0,
-                fine_topk=d.fine_topk,
-                refine=d.refine,
-            )
-        self.render = RenderHead.from_config(cfg, ch) if cfg.render.enabled else None
+        self.fusion = None
+        if cfg.branch == "fused":
+            with part_stream("fusion"):
+                self.fusion = make_fusion(
+                    f.kind, ch, k=f.k, radius=f.radius, activation=f.activation,
+                    two_way=f.two_way, reduce=f.reduce, shared_gate=f.shared_gate,
+                )  # fmt: skip
+        with part_stream("decoder"):
+            self.adapt, self.decoder = self._decoder(cfg, ch)
+        self.render = None
+        if cfg.render.enabled:
+            with part_stream("render"):
+                self.render = RenderHead.from_config(cfg, ch)
         lc = cfg.loss
         self.terms = OccupancyTerms(lc.ce, lc.lovasz, lc.sem_scal, lc.geo_scal, lc.coarse)
         self.class_weights: torch.Tensor | None
         self.register_buffer("class_weights", class_weights, persistent=False)
+
+    def _decoder(
+        self, cfg: CoOccConfig, ch: int
+    ) -> tuple[nn.Module, OccupancyDecoder | OpenOccupancyDecoder]:
+        """The width adapter and the decoder of ``decoder.kind`` on a ``ch``-wide volume."""
+        d = cfg.decoder
+        if d.kind == "light":
+            decoder = OccupancyDecoder(
+                d.channels, cfg.grid.num_classes + 1, cascade_ratio=d.cascade_ratio,
+                max_refine=d.max_refine, point_evidence=d.point_evidence, refine=d.refine,
+            )  # fmt: skip
+            return nn.Conv3d(ch, d.channels, 1), decoder
+        samples_images = d.sample_from_image and self.camera is not None
+        image_channels = (
+            self.camera.feature_channels if samples_images and self.camera is not None else 0
+        )
+        decoder_oo = OpenOccupancyDecoder(
+            ch,
+            cfg.grid.num_classes + 1,
+            stage_channels=d.stage_channels,
+            blocks_per_stage=d.blocks_per_stage,
+            fpn_channels=d.fpn_channels,
+            cascade_ratio=d.cascade_ratio,
+            image_channels=image_channels,
+            fine_topk=d.fine_topk,
+            refine=d.refine,
+        )
+        return nn.Identity(), decoder_oo  # the 3D ResNet's stem sets the width
 
     def forward(self, batch: Batch, *, with_render: bool = False) -> Outputs:
         """A collated batch → :class:`Outputs`. In training mode the decoder is given the
