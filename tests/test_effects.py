@@ -5,12 +5,13 @@ import math
 from pathlib import Path
 
 import pytest
+from rich.console import Console
 from scipy import stats
 
 from coocc.evaluation import CLEAN, Scores
-from coocc.experiments.effects import PairedEffect, Verdict, holm, verdicts
+from coocc.experiments.effects import PairedEffect, Verdict, holm, seeds_for_mde, verdicts
 from coocc.experiments.report import Report
-from coocc.experiments.runner import Experiment, RunRecord
+from coocc.experiments.runner import Experiment, RunRecord, TableRunner
 from coocc.experiments.tables import Row, Table
 
 
@@ -89,3 +90,39 @@ def test_a_family_is_corrected_together() -> None:
     # Beside a certain effect it is the second step, tested at 0.05 again: detected.
     certain = PairedEffect((2.0, 2.0, 2.0))
     assert [v.detected for v in verdicts([certain, middling])] == [True, True]
+
+
+def test_the_seeds_an_mde_needs_by_hand() -> None:
+    # s = 1: MDE(n) = (t(0.975, n−1) + t(0.80, n−1)) / √n; n = 9: (2.306 + 0.889) / 3 =
+    # 1.065; n = 10: (2.262 + 0.883) / 3.162 = 0.995 — ten seeds for an MDE of 1.0.
+    spread_one = PairedEffect((1.0, 2.0, 3.0))
+    assert seeds_for_mde(spread_one, 1.0) == 10
+    assert seeds_for_mde(spread_one, 1.0, limit=9) is None
+    assert seeds_for_mde(spread_one, 3.1) == 3  # its own MDE is 3.0966
+    assert seeds_for_mde(PairedEffect((1.0,)), 1.0) is None
+
+
+def _records(values: dict[tuple[str, int], float]) -> list[RunRecord]:
+    return [
+        RunRecord(row, seed, evals={"clean": Scores(v / 100, 0.5, {}, 1)})
+        for (row, seed), v in values.items()
+    ]
+
+
+def test_a_target_mde_adds_seeds_to_the_headline_rows_only(tmp_path: Path) -> None:
+    rows = (Row("a"), Row("b", ("fusion.k=1",)), Row("c", ("fusion.k=3",)))
+    table = Table("three", "Three rows", rows, (CLEAN,), headline=(("b", "a"),))
+    # b − a = 1, 2, 3 (spread 1): ten seeds for an MDE of 1.0.
+    spread = {(r, s): v for s in range(3) for r, v in (("a", 10.0), ("b", 11.0 + s), ("c", 9.0))}
+
+    def more(target: float | None, max_seeds: int = 20) -> list[tuple[str, int]]:
+        x = Experiment(base="tiny-synth", data=tmp_path, out=tmp_path, runs=tmp_path, seeds=3,
+                       target_mde=target, max_seeds=max_seeds)  # fmt: skip
+        runner = TableRunner(x, table, Console(quiet=True))
+        return [(row.label, seed) for row, seed in runner.more_seeds(_records(spread))]
+
+    assert more(1.0) == [(label, s) for s in range(3, 10) for label in ("a", "b")]
+    assert more(1.0, max_seeds=5) == [("a", 3), ("b", 3), ("a", 4), ("b", 4)]
+    assert more(3.1) == [] and more(None) == []  # reached; no target
+    with pytest.raises(ValueError, match="headline"):
+        Table("bad", "Bad", rows, headline=(("a", "z"),))

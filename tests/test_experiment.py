@@ -352,3 +352,20 @@ def test_a_subset_of_rows_keeps_their_order_and_refuses_unknown_labels() -> None
         main, ["experiment", "fusion", "--data", ".", "--out", "unused", "--row", "k=9"]
     )
     assert result.exit_code == 2 and "--row: no row 'k=9' in fusion" in result.output
+
+
+def test_a_target_mde_trains_more_seeds_of_the_headline_rows(data: Path, tmp_path: Path) -> None:
+    table = dataclasses.replace(TINY, headline=(("fused", "camera-only"),))
+    x = dataclasses.replace(
+        _experiment(data, tmp_path / "out"), target_mde=1e-6, max_seeds=3
+    )  # no spread of two seeds meets it: a third seed, then the cap
+    records, log, _ = _run(x, table)
+    assert sorted((r.row, r.seed) for r in records) == [
+        (row, s) for row in ("camera-only", "fused") for s in range(3)
+    ]
+    assert "headline comparisons above MDE 1e-06: seeds 2–2 of 2 row(s)" in log
+    text = (x.out / "table.md").read_text()
+    assert "seeds 2–2 added to their rows" in text and "| seed 2: mIoU / IoU |" in text
+    collected, _ = TableRunner(x, table, Console(quiet=True)).collect()
+    assert [r.as_json() for r in collected] == [r.as_json() for r in records]
+    assert json.loads((x.out / "results.json").read_text())["seeds"] == [0, 1, 2]

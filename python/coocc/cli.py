@@ -704,6 +704,21 @@ def eval_cmd(
     help="A committed results.json (repeat): its finished runs with this table's key and "
     "evaluation set fill the store's absent folders instead of being trained again.",
 )  # fmt: skip
+@click.option(
+    "--target-mde",
+    type=click.FloatRange(0, min_open=True),
+    default=None,
+    metavar="MIOU",
+    help="Add seeds to the rows of the table's headline comparisons until the smallest "
+    "paired mIoU difference each could detect (80 % power, 5 %) is at most MIOU points.",
+)
+@click.option(
+    "--max-seeds",
+    type=click.IntRange(2),
+    default=20,
+    show_default=True,
+    help="With --target-mde: the most seeds a headline row gets.",
+)
 @click.option("--train-split", default="train", show_default=True)
 @click.option("--val-split", default="val", show_default=True)
 @_device
@@ -721,6 +736,8 @@ def experiment(
     rows: tuple[str, ...],
     report_only: bool,
     reuse: tuple[Path, ...],
+    target_mde: float | None,
+    max_seeds: int,
     train_split: str,
     val_split: str,
     device: str,
@@ -755,6 +772,8 @@ def experiment(
         argv += ["--row", label]
     for path in reuse:
         argv += ["--reuse", str(path)]
+    if target_mde is not None:
+        argv += ["--target-mde", repr(target_mde), "--max-seeds", str(max_seeds)]
     for flag, value, default in (
         ("--train-split", train_split, "train"), ("--val-split", val_split, "val"),
         ("--device", device, "auto"),
@@ -797,7 +816,7 @@ def experiment(
         base=config, data=data, out=out, runs=runs or out / "runs", seeds=seeds,
         budget_steps=budget_steps, budget_minutes=budget_minutes, sets=overrides,
         data_miscalib=data_miscalib, train_split=train_split, val_split=val_split,
-        device=device,
+        device=device, target_mde=target_mde, max_seeds=max(max_seeds, seeds),
     )  # fmt: skip
     try:
         chosen = TABLES[table].only(rows) if rows else TABLES[table]

@@ -85,6 +85,23 @@ class PairedEffect:
         return (t_alpha + float(stats.t.ppf(power, self.dof))) * self.se
 
 
+def seeds_for_mde(
+    effect: PairedEffect, target: float, *, alpha: float = ALPHA, power: float = POWER,
+    limit: int = 1000,
+) -> int | None:  # fmt: skip
+    """The fewest paired seeds n ≥ 2 whose MDE, (t(1 − α/2, n − 1) + t(power, n − 1))·s/√n
+    with s the observed spread of the differences, is at most ``target``; None with fewer
+    than two differences or when ``limit`` seeds would not reach it."""
+    if not effect.testable:
+        return None
+    spread = statistics.stdev(effect.diffs)
+    for n in range(2, limit + 1):
+        t_sum = float(stats.t.ppf(1 - alpha / 2, n - 1)) + float(stats.t.ppf(power, n - 1))
+        if t_sum * spread / math.sqrt(n) <= target:
+            return n
+    return None
+
+
 def holm(p_values: Sequence[float], alpha: float = ALPHA) -> list[bool]:
     """Holm's step-down rejections, in the order given: the i-th smallest of the m p
     values (i = 1..m) is rejected when it and every smaller one are below alpha / (m − i

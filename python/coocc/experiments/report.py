@@ -165,7 +165,8 @@ class Report:
             "table": self.table.name, "title": self.table.title, "command": self.command,
             "base": x.base, "sets": list(x.sets), "data": str(x.data),
             "data_miscalib": None if x.data_miscalib is None else str(x.data_miscalib),
-            "seeds": list(range(x.seeds)), "budget_steps": x.budget_steps,
+            "seeds": self.seeds(), "target_mde": x.target_mde, "max_seeds": x.max_seeds,
+            "budget_steps": x.budget_steps,
             "budget_minutes": x.budget_minutes, "val_split": x.val_split,
             "conditions": [c.name for c in self.table.conditions],
             "baseline": self.baseline.to_json() if self.baseline is not None
@@ -187,7 +188,8 @@ class Report:
             "",
             f"Base config `{x.base}`{' with ' + ' '.join(x.sets) if x.sets else ''}; "
             f"trained on `{x.data}` ({x.train_split}), scored on its `{x.val_split}` split; "
-            f"budget {budget}; seeds {', '.join(map(str, range(x.seeds)))}. Values in %, "
+            f"budget {budget}; seeds {', '.join(map(str, range(x.seeds)))}{self._added()}. "
+            "Values in %, "
             "mean ± std over the seeds (sample std; n shown when seeds are missing). A Δ is "
             "the paired mean difference over the seeds both rows have, with its 95 % t "
             "interval; detected or not by the paired t-test at 5 % with Holm's correction "
@@ -215,6 +217,19 @@ class Report:
         if errors:
             lines += ["", "## Errors", "", *errors]
         return "\n".join(lines) + "\n"
+
+    def _added(self) -> str:
+        """What a target MDE added to the planned seeds, for the header."""
+        x = self.experiment
+        if x.target_mde is None or not self.table.headline:
+            return ""
+        pairs = "; ".join(f"{a} − {b}" for a, b in self.table.headline)
+        extra = [s for s in self.seeds() if s >= x.seeds]
+        added = f"seeds {extra[0]}–{extra[-1]} added" if extra else "no seed added"
+        return (
+            f" (target MDE {x.target_mde:g} mIoU for {pairs}, at most {x.max_seeds} seeds: "
+            f"{added} to their rows)"
+        )
 
     def _layouts(self) -> dict[Layout, Callable[[], list[str]]]:
         return {
@@ -532,8 +547,12 @@ class Report:
             out.append(_md_row(cells))
         return out
 
+    def seeds(self) -> list[int]:
+        """The planned seeds and those a target MDE added."""
+        return sorted({*range(self.experiment.seeds), *(r.seed for r in self.records)})
+
     def _md_seeds(self) -> list[str]:
-        seeds = list(range(self.experiment.seeds))
+        seeds = self.seeds()
         head = ["row"] + [f"seed {s}: mIoU / IoU" for s in seeds]
         out = [_md_row(head), _md_rule(len(head))]
         for label, runs in self.by_row.items():

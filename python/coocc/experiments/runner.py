@@ -60,6 +60,7 @@ from coocc.evaluation import (
 )
 from coocc.evaluation.scores import outcomes_from_json, outcomes_to_json
 from coocc.experiments.diagnose import model_statistics
+from coocc.experiments.effects import PairedEffect, seeds_for_mde
 from coocc.experiments.results_file import load_results
 from coocc.experiments.tables import Row, Table
 from coocc.json_fields import FieldError
@@ -87,6 +88,10 @@ class Experiment:
     train_split: str = "train"
     val_split: str = "val"
     device: str = "auto"
+    target_mde: float | None = None
+    """mIoU points: the rows of a table's headline comparisons get seeds beyond ``seeds``
+    until each comparison's MDE is at most this (None: ``seeds`` for every row)."""
+    max_seeds: int = 20  # the most seeds a headline row gets
 
     def budget_overrides(self) -> list[str]:
         out = []
@@ -136,6 +141,24 @@ KEYS_ADDED_WITH_NEUTRAL_DEFAULTS = config_keys(
     "loss.depth_sigma", "data.image_rotation_deg", "camera.neck_norm",
     "render.depth_loss",
 )  # fmt: skip
+
+
+def _paired_clean_miou(records: list[RunRecord], a: str, b: str) -> PairedEffect:
+    """Row a − row b in clean mIoU (percent) over the seeds both have scores for."""
+
+    def miou(r: RunRecord) -> float | None:
+        scores = r.scores("clean")
+        region = None if scores is None else scores.box("all")
+        value = math.nan if region is None else region.metric("miou")
+        return None if math.isnan(value) else 100 * value
+
+    of_b = {r.seed: miou(r) for r in records if r.row == b}
+    pairs = []
+    for r in records:
+        va, vb = (miou(r), of_b.get(r.seed)) if r.row == a else (None, None)
+        if va is not None and vb is not None:
+            pairs.append((va, vb))
+    return PairedEffect.of(pairs)
 
 
 def run_digest(cfg: CoOccConfig, data: Path) -> str:
@@ -228,18 +251,27 @@ class TableRunner:
             ]
             records, durations = [], []
             started = time.perf_counter()
-            for i, (row, seed) in enumerate(tasks, 1):
-                t0 = time.perf_counter()
-                record, worked = self._run_one(row, seed, f"[{i}/{len(tasks)}]")
-                records.append(record)
-                if worked:
-                    durations.append(time.perf_counter() - t0)
-                    left = sum(1 for r, s in tasks[i:] if not self._finished(r, s))
-                    eta = statistics.fmean(durations) * left
+            while tasks:
+                for i, (row, seed) in enumerate(tasks, 1):
+                    t0 = time.perf_counter()
+                    record, worked = self._run_one(row, seed, f"[{i}/{len(tasks)}]")
+                    records.append(record)
+                    if worked:
+                        durations.append(time.perf_counter() - t0)
+                        left = sum(1 for r, s in tasks[i:] if not self._finished(r, s))
+                        eta = statistics.fmean(durations) * left
+                        self.console.print(
+                            f"  done in {_clock(durations[-1])}; elapsed "
+                            f"{_clock(time.perf_counter() - started)}, ETA {_clock(eta)} "
+                            f"({left} run(s) to go)"
+                        )
+                tasks = self.more_seeds(records)
+                if tasks:
+                    seeds = sorted({s for _, s in tasks})
                     self.console.print(
-                        f"  done in {_clock(durations[-1])}; elapsed "
-                        f"{_clock(time.perf_counter() - started)}, ETA {_clock(eta)} "
-                        f"({left} run(s) to go)"
+                        f"headline comparisons above MDE {self.experiment.target_mde}: seeds "
+                        f"{seeds[0]}–{seeds[-1]} of {len({r.label for r, _ in tasks})} row(s)",
+                        soft_wrap=True,
                     )
             baseline = self._baseline(records)
         finally:
@@ -250,9 +282,10 @@ class TableRunner:
         """What the store already holds for every row × seed, training and scoring
         nothing and taking no lock (a report while another table runs); the baseline
         only if it was computed."""
-        records = []
-        for seed in range(self.experiment.seeds):
-            for row in self.table.rows:
+        records: list[RunRecord] = []
+        tasks = [(row, seed) for seed in range(self.experiment.seeds) for row in self.table.rows]
+        while tasks:
+            for row, seed in tasks:
                 record = RunRecord(row.label, seed)
                 try:
                     cfg = self.experiment.config(row, seed)
@@ -263,8 +296,39 @@ class TableRunner:
                     record.run, record.config = digest, json.loads(dump_config(cfg))
                     self._load(record, self.experiment.runs / digest)
                 records.append(record)
+            # The seeds a run added, as far as the store holds them.
+            tasks = [
+                (row, seed) for row, seed in self.more_seeds(records) if self._finished(row, seed)
+            ]
         configs = [r.config for r in records if r.config is not None]
         return records, self._cached_baseline(configs[0]) if configs else None
+
+    def more_seeds(self, records: list[RunRecord]) -> list[tuple[Row, int]]:
+        """With a target MDE: the (row, seed) runs to add so that every headline
+        comparison reaches it, as :func:`~coocc.experiments.effects.seeds_for_mde`
+        estimates from the seeds so far (at most ``max_seeds``); none when each has."""
+        x = self.experiment
+        if x.target_mde is None or not self.table.headline:
+            return []
+        have = {(r.row, r.seed) for r in records}
+        wanted: dict[str, int] = {}
+        for a, b in self.table.headline:
+            effect = _paired_clean_miou(records, a, b)
+            seeds = max((s for label, s in have if label in (a, b)), default=-1) + 1
+            if effect.testable and effect.mde() <= x.target_mde:
+                continue
+            needed = seeds_for_mde(effect, x.target_mde, limit=x.max_seeds)
+            n = min(x.max_seeds, needed if needed is not None else x.max_seeds)
+            if n > seeds:
+                for label in (a, b):
+                    wanted[label] = max(wanted.get(label, 0), n)
+        rows = {row.label: row for row in self.table.rows}
+        return [
+            (rows[label], seed)
+            for seed in range(x.max_seeds)
+            for label in rows
+            if seed < wanted.get(label, 0) and (label, seed) not in have
+        ]
 
     # --- one row × seed ----------------------------------------------------------------
 

@@ -80,6 +80,10 @@ class Table:
     submission: str | None = None
     """The row whose first seed writes the benchmark submission of the evaluation split
     (SemanticKITTI: ``submission.zip``, :mod:`coocc.experiments.submission`)."""
+    headline: tuple[tuple[str, str], ...] = ()
+    """(A, B) pairs whose paired mIoU difference the table exists to measure: with a
+    target MDE (``coocc experiment --target-mde``) their rows get seeds until each
+    comparison's MDE reaches it."""
     diagnose: bool = False  # also measure what each model does with its inputs (diagnose.py)
     layout: Layout = Layout.GENERIC
     plots: tuple[Plot, ...] = (Plot.BARS,)
@@ -94,6 +98,9 @@ class Table:
             raise ValueError(f"table {self.name!r}: submission {self.submission!r} is not a row")
         if self.improvement is not None and not set(self.improvement) <= set(labels):
             raise ValueError(f"table {self.name!r}: improvement {self.improvement} is not two rows")
+        for pair in self.headline:
+            if len(pair) != 2 or not set(pair) <= set(labels):
+                raise ValueError(f"table {self.name!r}: headline {pair} is not two rows")
         unknown = sorted(set(self.paper) - set(labels))
         if unknown:
             raise ValueError(f"table {self.name!r}: paper values for no row: {unknown}")
@@ -111,9 +118,10 @@ class Table:
         if improvement is not None and not set(improvement) <= set(labels):
             improvement = None
         submission = self.submission if self.submission in labels else None
+        headline = tuple(p for p in self.headline if set(p) <= set(labels))
         return dataclasses.replace(
             self, rows=rows, compare=compare, paper=paper, improvement=improvement,
-            submission=submission,
+            submission=submission, headline=headline,
         )  # fmt: skip
 
 
@@ -175,6 +183,7 @@ TABLES: dict[str, Table] = {
                 "+ L_rd": "27.1",
             },
             compare="previous",
+            headline=(("+ GSFusion", "base (concat)"), ("+ L_rd", "+ GSFusion")),
         ),
         Table(
             "fusion",
@@ -197,6 +206,7 @@ TABLES: dict[str, Table] = {
                 "weighted": "25.6",
             },
             compare="k=2, n_s",
+            headline=(("k=2, n_s", "concatenated"),),
             diagnose=True,
         ),
         Table(
