@@ -9,7 +9,7 @@ export PATH := $(abspath $(VENV))/bin:$(PATH)
 DEV_STAMP := $(VENV)/.dev-installed
 BENCH_STAMP := $(VENV)/.bench-installed
 
-.PHONY: all venv native test test-slow bench bench-model bench-step bench-gpu bench-rust profile lint format demo experiments kitti openocc testbed testbed-paper clean
+.PHONY: all venv native test test-slow bench bench-model bench-step bench-gpu bench-rust profile lint format demo experiments kitti openocc testbed testbed-paper testbed-curves clean
 
 all: native
 
@@ -190,6 +190,12 @@ testbed-paper: native $(SIM_DATA)/index_val.json
 	reuse=""; f=$(SIM_OUT)/components-paper/results.json; [ -f $$f ] && reuse="--reuse $$f"; \
 	coocc experiment components --config nusc-sim-paper --data $(SIM_DATA) --runs runs/testbed \
 	  --out $(SIM_OUT)/components-paper --seeds 3 $$reuse
+
+# Learning curves on the test bed: the modalities rows scored on the val split after every
+# epoch of a run four times the tables' budget (24 epochs, the learning-rate step at 20).
+testbed-curves: native $(SIM_DATA)/index_val.json
+	coocc experiment curves --config nusc-sim --data $(SIM_DATA) --runs runs/testbed \
+	  --out $(SIM_OUT)/curves --seeds 3 --set optim.epochs=24 --set 'optim.milestones=[20]'
 
 clean:
 	rm -rf target $(VENV) bench-results runs

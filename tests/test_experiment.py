@@ -369,3 +369,16 @@ def test_a_target_mde_trains_more_seeds_of_the_headline_rows(data: Path, tmp_pat
     collected, _ = TableRunner(x, table, Console(quiet=True)).collect()
     assert [r.as_json() for r in collected] == [r.as_json() for r in records]
     assert json.loads((x.out / "results.json").read_text())["seeds"] == [0, 1, 2]
+
+
+def test_a_row_with_a_learning_curve_keeps_its_validation_scores(
+    data: Path, tmp_path: Path
+) -> None:
+    table = Table("curve", "A curve", (Row("fused", ("train.eval_every=1",)),))
+    x = _experiment(data, tmp_path / "out", seeds=1)
+    (record,), _, _ = _run(x, table)
+    assert record.error is None and record.train is not None
+    curve = record.train["curve"]
+    assert curve[-1]["step"] == 2  # the trainer's final evaluation, on the val split
+    clean = record.scores("clean")
+    assert clean is not None and curve[-1]["miou"] == pytest.approx(clean.miou)

@@ -13,6 +13,7 @@ TABLE_NAMES = (
     "miscalib-training",
     "kitti",
     "openocc",
+    "curves",
     "controls",
     "efficiency",
 )

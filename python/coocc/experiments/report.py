@@ -22,7 +22,14 @@ from coocc.evaluation import Condition, Metric, NotApplicable, Scores, miscalibr
 from coocc.experiments.diagnose import average_dicts
 from coocc.experiments.effects import PairedEffect, family_note, verdicts
 from coocc.experiments.runner import Baseline, BaselineFailure, Experiment, RunRecord
-from coocc.experiments.tables import ROT_LEVELS, TRANS_LEVELS, Layout, Plot, Table
+from coocc.experiments.tables import (
+    PLATEAU_TOLERANCE,
+    ROT_LEVELS,
+    TRANS_LEVELS,
+    Layout,
+    Plot,
+    Table,
+)
 from coocc.labels import NUSCENES_OBJECTS
 
 
@@ -239,6 +246,7 @@ class Report:
             Layout.RANGES: self._md_ranges,
             Layout.ROBUSTNESS: self._md_robustness,
             Layout.BENCHMARK: self._md_benchmark,
+            Layout.CURVES: self._md_curves,
         }
 
     def _plotters(self) -> dict[Plot, tuple[str, Callable[[], bytes]]]:
@@ -247,6 +255,7 @@ class Report:
             Plot.PER_CLASS: ("per_class.png", self._plot_per_class),
             Plot.CALIBRATION: ("calibration.png", self._plot_calibration),
             Plot.SENSORS: ("sensors.png", self._plot_sensors),
+            Plot.CURVES: ("curves.png", self._plot_curves),
         }
 
     def _md_generic(self) -> list[str]:
@@ -415,6 +424,54 @@ class Report:
                 "(`sequences/NN/predictions/*.label`); `submission.json` lists them.",
             ]
         return out
+
+    def curve(self, row: str) -> dict[int, list[float]]:
+        """Step → the row's validation mIoU (percent) of each seed scored at that step."""
+        out: dict[int, list[float]] = {}
+        for r in self.by_row[row]:
+            for point in (r.train or {}).get("curve", []):
+                if not math.isnan(point["miou"]):
+                    out.setdefault(int(point["step"]), []).append(100 * point["miou"])
+        return dict(sorted(out.items()))
+
+    def _md_curves(self) -> list[str]:
+        steps = sorted({s for row in self.by_row for s in self.curve(row)})
+        head = ["row", "plateau mIoU", f"steps to within {PLATEAU_TOLERANCE}",
+                *(f"step {s}" for s in steps)]  # fmt: skip
+        out = [_md_row(head), _md_rule(len(head))]
+        for row in self.by_row:
+            means = {s: statistics.fmean(v) for s, v in self.curve(row).items()}
+            plateau, reached = curve_plateau(means)
+            cells = [row, "—" if plateau is None else f"{plateau:.1f}",
+                     "not reached" if reached is None else str(reached)]  # fmt: skip
+            cells += [f"{means[s]:.1f}" if s in means else "—" for s in steps]
+            out.append(_md_row(cells))
+        out += [
+            "",
+            "mIoU (%) on the validation split, mean over the seeds scored at each step; the "
+            "plateau is the mean of the last three evaluations (a curve still rising puts it "
+            "below the true one), and a row reaches it at the first step from which its mean "
+            f"curve stays within {PLATEAU_TOLERANCE} mIoU of it.",
+        ]
+        return out
+
+    def _plot_curves(self) -> bytes:
+        fig, axes = _figure(1, 1, (8, 4))
+        ax = axes[0]
+        for row in self.by_row:
+            curve = self.curve(row)
+            if not curve:
+                continue
+            steps = list(curve)
+            ax.plot(steps, [statistics.fmean(v) for v in curve.values()], marker="o", ms=3,
+                    label=row)  # fmt: skip
+            ax.fill_between(steps, [min(v) for v in curve.values()],
+                            [max(v) for v in curve.values()], alpha=0.2)  # fmt: skip
+        ax.set_xlabel("training step")
+        ax.set_ylabel("validation mIoU (%)")
+        ax.legend(fontsize=8)
+        fig.suptitle(f"{self.table.name}: mean and range over the seeds", fontsize=10)
+        return _png(fig)
 
     def _md_ranges(self) -> list[str]:
         boxes = [k for k in self._boxes()]
@@ -666,6 +723,23 @@ _ABLATION_NAMES = {
     "cameras": "cameras permuted",
     "lidar": "LiDAR removed",
 }
+
+
+def curve_plateau(means: dict[int, float]) -> tuple[float | None, int | None]:
+    """(plateau, step reaching it) of a mean learning curve (step → mIoU, in step order):
+    the plateau is the mean of the last three points; the step is the first from which
+    every later point is within :data:`PLATEAU_TOLERANCE` of it (None, None: fewer than
+    three points)."""
+    if len(means) < 3:
+        return None, None
+    steps = list(means)
+    plateau = statistics.fmean(means[s] for s in steps[-3:])
+    reached = None
+    for s in reversed(steps):
+        if abs(means[s] - plateau) > PLATEAU_TOLERANCE:
+            break
+        reached = s
+    return plateau, reached
 
 
 def _md_row(cells: Sequence[str]) -> str:

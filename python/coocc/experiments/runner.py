@@ -108,8 +108,9 @@ class Experiment:
             base = json.loads(dump_config(load_config(self.base, self.sets)))
             for key in row.halved_keys:
                 halved.append(f"{key}={int(key.of_dict(base)) // 2}")
-        overrides = [*self.sets, *halved, *row.overrides, *self.budget_overrides()]
-        overrides += [f"train.seed={seed}", "train.eval_every=0"]
+        # Scored once, after training, unless the row asks for a learning curve.
+        overrides = ["train.eval_every=0", *self.sets, *halved, *row.overrides]
+        overrides += [*self.budget_overrides(), f"train.seed={seed}"]
         return load_config(self.base, overrides)
 
     @property
@@ -141,6 +142,23 @@ KEYS_ADDED_WITH_NEUTRAL_DEFAULTS = config_keys(
     "loss.depth_sigma", "data.image_rotation_deg", "camera.neck_norm",
     "render.depth_loss",
 )  # fmt: skip
+
+
+def learning_curve(run_dir: Path) -> list[dict[str, float]]:
+    """The validation scores the trainer logged (``metrics.jsonl``): one {"step", "miou",
+    "geometry_iou"} per evaluation (fractions), in step order, the last one kept where a
+    resumed run scored a step twice."""
+    points: dict[int, dict[str, float]] = {}
+    for entry in read_jsonl(run_dir / "metrics.jsonl"):
+        scores = entry.get("eval")
+        if not isinstance(scores, dict) or not isinstance(entry.get("step"), int):
+            continue
+        whole = Scores.from_json(scores).whole
+        points[entry["step"]] = {
+            "step": entry["step"], "miou": whole.metric("miou"),
+            "geometry_iou": whole.metric("geometry_iou"),
+        }  # fmt: skip
+    return [points[s] for s in sorted(points)]
 
 
 def _paired_clean_miou(records: list[RunRecord], a: str, b: str) -> PairedEffect:
@@ -412,19 +430,23 @@ class TableRunner:
         resume = (run_dir / "last.pt").is_file()
         if run_dir.exists() and not resume:
             shutil.rmtree(run_dir)  # killed before its first checkpoint: start again
+        curve = bool(cfg.train.eval_every)
         trainer = Trainer(
             cfg, data, run_dir, resume=resume, device=self.experiment.device,
-            train_split=self.experiment.train_split, val_split=None, console=self.console,
+            train_split=self.experiment.train_split,
+            val_split=self.experiment.val_split if curve else None, console=self.console,
             progress=False,
         )  # fmt: skip
         trainer.fit()
-        summary = {
+        summary: dict[str, Any] = {
             "steps": trainer.step,
             "seconds": trainer.train_seconds,  # over every resume, not the last part only
             "resumed": resume,
             "loss_terms": loss_summary(run_dir),
             "data": str(data),
         }
+        if curve:
+            summary["curve"] = learning_curve(run_dir)
         write_text_atomic(run_dir / "train.json", json.dumps(summary, indent=2))
 
     def _evaluate(self, cfg: CoOccConfig, run_dir: Path, todo: list[Condition]) -> None:

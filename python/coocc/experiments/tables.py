@@ -54,6 +54,7 @@ class Layout(Enum):
     RANGES = "mIoU / geometry IoU inside each range box"
     ROBUSTNESS = "one column per test-time condition, grouped by kind"
     BENCHMARK = "one row per model: IoU, mIoU and every class's IoU in the benchmark's order"
+    CURVES = "each model's validation mIoU at every evaluation, its plateau and when it nears it"
 
 
 class Plot(Enum):
@@ -63,6 +64,7 @@ class Plot(Enum):
     PER_CLASS = "per_class.png: per-class IoU of every row and the trivial baseline"
     CALIBRATION = "calibration.png: each metric against each calibration error"
     SENSORS = "sensors.png: each metric under each sensor degradation"
+    CURVES = "curves.png: validation mIoU against the training step, mean and range over seeds"
 
 
 @dataclass(frozen=True)
@@ -138,6 +140,9 @@ ORACLE_FUSED = Row("fused, oracle camera", ("camera.input=oracle",))
 # Co-Occ's model, its fusion (VisFuser), its KL depth loss and no rendering (its depth
 # weight × 3 is moot under its loss normalisation and is not carried over).
 MCONET = Row("M-CONet", ("fusion.kind=weighted", "loss.depth_kind=kld", "render.enabled=false"))
+
+PLATEAU_TOLERANCE = 0.3
+"""mIoU points: a learning curve has reached its plateau once it stays this close."""
 
 ROT_LEVELS = (0.25, 0.5, 1.0, 2.0)
 TRANS_LEVELS = (2.0, 5.0, 10.0, 20.0)
@@ -261,6 +266,19 @@ TABLES: dict[str, Table] = {
             (CAMERA_ONLY, LIDAR_ONLY, MCONET, FUSED),
             improvement=("fused (GSFusion)", "M-CONet"),
             layout=Layout.BENCHMARK,
+        ),
+        Table(
+            "curves",
+            "Learning curves (beyond the paper): the modalities table's models scored on the "
+            "validation split after every epoch; the plateau is the mean of the last three "
+            "evaluations, and a budget is reached when the mean curve stays within "
+            f"{PLATEAU_TOLERANCE} mIoU of it",
+            tuple(
+                dataclasses.replace(r, overrides=(*r.overrides, "train.eval_every=1"))
+                for r in (CAMERA_ONLY, LIDAR_ONLY, LIDAR_ONLY_REFINED, FUSED)
+            ),
+            layout=Layout.CURVES,
+            plots=(Plot.CURVES,),
         ),
         Table(
             "controls",
