@@ -8,7 +8,12 @@ import pytest
 
 from coocc.evaluation import Scores
 from coocc.experiments.report import Report, curve_plateau
-from coocc.experiments.runner import Experiment, RunRecord, learning_curve
+from coocc.experiments.runner import (
+    Experiment,
+    RunRecord,
+    learning_curve,
+    learning_curve_points,
+)
 from coocc.experiments.tables import TABLES
 
 
@@ -31,10 +36,9 @@ def test_the_trainers_validation_scores_become_the_curve(tmp_path: Path) -> None
         {"step": 10, "epoch": 1, "eval": Scores(0.06, 0.5, {}, 8).to_json()},  # a resume
     ]
     (tmp_path / "metrics.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
-    curve = learning_curve(tmp_path)
-    assert [(p["step"], p["miou"], p["geometry_iou"]) for p in curve] == [
-        (10, 0.06, 0.5), (20, 0.07, 0.6),
-    ]  # fmt: skip
+    record = RunRecord("fused", 0, train={"curve": learning_curve(tmp_path)})
+    points = [(s, x.miou, x.geometry_iou) for s, x in learning_curve_points(record)]
+    assert points == [(10, 0.06, 0.5), (20, 0.07, 0.6)]
 
 
 def test_the_curves_table_scores_during_training_and_the_others_do_not(tmp_path: Path) -> None:
@@ -46,7 +50,7 @@ def test_the_curves_table_scores_during_training_and_the_others_do_not(tmp_path:
         assert x.config(plain, 0).train.eval_every == 0
 
     def record(row: str, seed: int, values: list[float]) -> RunRecord:
-        curve = [{"step": 10 * (i + 1), "miou": v / 100, "geometry_iou": 0.5}
+        curve = [{"step": 10 * (i + 1), "eval": Scores(v / 100, 0.5, {}, 1).to_json()}
                  for i, v in enumerate(values)]  # fmt: skip
         final = Scores(values[-1] / 100, 0.5, {}, 1)
         return RunRecord(row, seed, train={"steps": 10 * len(values), "curve": curve},

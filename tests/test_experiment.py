@@ -31,6 +31,7 @@ from coocc.experiments.runner import (
     Experiment,
     RunRecord,
     TableRunner,
+    learning_curve_points,
     reuse_results,
     run_digest,
 )
@@ -368,7 +369,8 @@ def test_a_target_mde_trains_more_seeds_of_the_headline_rows(data: Path, tmp_pat
     assert "seeds 2–2 added to their rows" in text and "| seed 2: mIoU / IoU |" in text
     collected, _ = TableRunner(x, table, Console(quiet=True)).collect()
     assert [r.as_json() for r in collected] == [r.as_json() for r in records]
-    assert json.loads((x.out / "results.json").read_text())["seeds"] == [0, 1, 2]
+    saved = json.loads((x.out / "results.json").read_text())
+    assert (saved["seeds"], saved["added_seeds"], saved["target_mde"]) == ([0, 1], [2], 1e-6)
 
 
 def test_a_row_with_a_learning_curve_keeps_its_validation_scores(
@@ -378,7 +380,7 @@ def test_a_row_with_a_learning_curve_keeps_its_validation_scores(
     x = _experiment(data, tmp_path / "out", seeds=1)
     (record,), _, _ = _run(x, table)
     assert record.error is None and record.train is not None
-    curve = record.train["curve"]
-    assert curve[-1]["step"] == 2  # the trainer's final evaluation, on the val split
+    step, last = learning_curve_points(record)[-1]
+    assert step == 2  # the trainer's final evaluation, on the val split
     clean = record.scores("clean")
-    assert clean is not None and curve[-1]["miou"] == pytest.approx(clean.miou)
+    assert clean is not None and last.miou == pytest.approx(clean.miou)

@@ -153,7 +153,8 @@ def test_a_committed_table_renders_again_from_its_scores(path: Path) -> None:
         seeds=len(d["seeds"]), budget_steps=d["budget_steps"],
         budget_minutes=d["budget_minutes"], sets=tuple(d["sets"]),
         data_miscalib=None if d["data_miscalib"] is None else Path(d["data_miscalib"]),
-        val_split=d["val_split"],
+        val_split=d["val_split"], target_mde=d.get("target_mde"),
+        max_seeds=d.get("max_seeds", 20),
     )  # fmt: skip
     records = [
         RunRecord(r["row"], r["seed"], r["run"], r["config"], r["train"],

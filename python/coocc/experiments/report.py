@@ -21,7 +21,13 @@ from coocc.atomic import write_bytes_atomic, write_text_atomic
 from coocc.evaluation import Condition, Metric, NotApplicable, Scores, miscalibrated
 from coocc.experiments.diagnose import average_dicts
 from coocc.experiments.effects import PairedEffect, family_note, verdicts
-from coocc.experiments.runner import Baseline, BaselineFailure, Experiment, RunRecord
+from coocc.experiments.runner import (
+    Baseline,
+    BaselineFailure,
+    Experiment,
+    RunRecord,
+    learning_curve_points,
+)
 from coocc.experiments.tables import (
     PLATEAU_TOLERANCE,
     ROT_LEVELS,
@@ -172,8 +178,9 @@ class Report:
             "table": self.table.name, "title": self.table.title, "command": self.command,
             "base": x.base, "sets": list(x.sets), "data": str(x.data),
             "data_miscalib": None if x.data_miscalib is None else str(x.data_miscalib),
-            "seeds": self.seeds(), "target_mde": x.target_mde, "max_seeds": x.max_seeds,
-            "budget_steps": x.budget_steps,
+            "seeds": list(range(x.seeds)),
+            "added_seeds": [s for s in self.seeds() if s >= x.seeds],
+            "target_mde": x.target_mde, "max_seeds": x.max_seeds, "budget_steps": x.budget_steps,
             "budget_minutes": x.budget_minutes, "val_split": x.val_split,
             "conditions": [c.name for c in self.table.conditions],
             "baseline": self.baseline.to_json() if self.baseline is not None
@@ -429,9 +436,10 @@ class Report:
         """Step → the row's validation mIoU (percent) of each seed scored at that step."""
         out: dict[int, list[float]] = {}
         for r in self.by_row[row]:
-            for point in (r.train or {}).get("curve", []):
-                if not math.isnan(point["miou"]):
-                    out.setdefault(int(point["step"]), []).append(100 * point["miou"])
+            for step, scores in learning_curve_points(r):
+                miou = scores.whole.metric("miou")
+                if not math.isnan(miou):
+                    out.setdefault(step, []).append(100 * miou)
         return dict(sorted(out.items()))
 
     def _md_curves(self) -> list[str]:

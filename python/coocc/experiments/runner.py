@@ -144,21 +144,22 @@ KEYS_ADDED_WITH_NEUTRAL_DEFAULTS = config_keys(
 )  # fmt: skip
 
 
-def learning_curve(run_dir: Path) -> list[dict[str, float]]:
-    """The validation scores the trainer logged (``metrics.jsonl``): one {"step", "miou",
-    "geometry_iou"} per evaluation (fractions), in step order, the last one kept where a
-    resumed run scored a step twice."""
-    points: dict[int, dict[str, float]] = {}
+def learning_curve(run_dir: Path) -> list[dict[str, Any]]:
+    """The validation scores the trainer logged (``metrics.jsonl``): one {"step", "eval"}
+    per evaluation (``eval`` a :class:`~coocc.evaluation.Scores` JSON), in step order,
+    the last one kept where a resumed run scored a step twice."""
+    points: dict[int, dict[str, Any]] = {}
     for entry in read_jsonl(run_dir / "metrics.jsonl"):
-        scores = entry.get("eval")
-        if not isinstance(scores, dict) or not isinstance(entry.get("step"), int):
-            continue
-        whole = Scores.from_json(scores).whole
-        points[entry["step"]] = {
-            "step": entry["step"], "miou": whole.metric("miou"),
-            "geometry_iou": whole.metric("geometry_iou"),
-        }  # fmt: skip
+        scores, step = entry.get("eval"), entry.get("step")
+        if isinstance(scores, dict) and isinstance(step, int):
+            points[step] = {"step": step, "eval": Scores.from_json(scores).to_json()}
     return [points[s] for s in sorted(points)]
+
+
+def learning_curve_points(record: RunRecord) -> list[tuple[int, Scores]]:
+    """A run's learning curve (its ``train.json``'s ``curve``) as (step, scores)."""
+    curve = (record.train or {}).get("curve") or []
+    return [(int(p["step"]), Scores.from_json(p["eval"])) for p in curve]
 
 
 def _paired_clean_miou(records: list[RunRecord], a: str, b: str) -> PairedEffect:
