@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 import statistics
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 from scipy import stats
@@ -38,6 +38,15 @@ class PairedEffect:
     def of(cls, pairs: Sequence[tuple[float, float]]) -> PairedEffect:
         """From (a, b) values, one pair per seed."""
         return cls(tuple(a - b for a, b in pairs))
+
+    @classmethod
+    def by_seed(cls, a: Mapping[int, float | None], b: Mapping[int, float | None]) -> PairedEffect:
+        """From seed → value of each row (None: no score), over the seeds both have, in
+        a's order."""
+        return cls.of([
+            (va, vb) for seed, va in a.items()
+            if va is not None and (vb := b.get(seed)) is not None
+        ])  # fmt: skip
 
     @property
     def n(self) -> int:

@@ -27,6 +27,8 @@ from coocc.experiments.runner import (
     Experiment,
     RunRecord,
     learning_curve_points,
+    metric,
+    percent,
 )
 from coocc.experiments.tables import (
     PLATEAU_TOLERANCE,
@@ -79,20 +81,6 @@ def _object_miou(scores: Scores | None) -> float | None:
     return None if value is None else 100 * value
 
 
-def _percent(scores: Scores | None, key: Metric = "miou", box: str = "all") -> float | None:
-    region = None if scores is None else scores.box(box)
-    if region is None or math.isnan(region.metric(key)):
-        return None
-    return 100 * region.metric(key)
-
-
-def metric(
-    record: RunRecord, condition: str, key: Metric = "miou", box: str = "all"
-) -> float | None:
-    """A run's metric in percent under ``condition``, or None (not run, failed, n/a)."""
-    return _percent(record.scores(condition), key, box)
-
-
 class Report:
     """The table's records grouped by row, in the table's row order."""
 
@@ -134,7 +122,7 @@ class Report:
         return True
 
     def baseline_value(self, key: Metric = "miou", box: str = "all") -> str:
-        value = _percent(self.baseline, key, box)
+        value = percent(self.baseline, key, box)
         return "—" if value is None else f"{value:.1f}"
 
     def _baseline_row(self, columns: int) -> str:
@@ -179,7 +167,7 @@ class Report:
             "base": x.base, "sets": list(x.sets), "data": str(x.data),
             "data_miscalib": None if x.data_miscalib is None else str(x.data_miscalib),
             "seeds": list(range(x.seeds)),
-            "added_seeds": [s for s in self.seeds() if s >= x.seeds],
+            "added_seeds": self.added_seeds(),
             "target_mde": x.target_mde, "max_seeds": x.max_seeds, "budget_steps": x.budget_steps,
             "budget_minutes": x.budget_minutes, "val_split": x.val_split,
             "conditions": [c.name for c in self.table.conditions],
@@ -238,7 +226,7 @@ class Report:
         if x.target_mde is None or not self.table.headline:
             return ""
         pairs = "; ".join(f"{a} − {b}" for a, b in self.table.headline)
-        extra = [s for s in self.seeds() if s >= x.seeds]
+        extra = self.added_seeds()
         added = f"seeds {extra[0]}–{extra[-1]} added" if extra else "no seed added"
         return (
             f" (target MDE {x.target_mde:g} mIoU for {pairs}, at most {x.max_seeds} seeds: "
@@ -509,13 +497,9 @@ class Report:
         return self._paired(a, b, lambda r: metric(r, condition, key, box))
 
     def _paired(self, a: str, b: str, value: Callable[[RunRecord], float | None]) -> PairedEffect:
-        by_seed = {r.seed: value(r) for r in self.by_row[b]}
-        pairs = []
-        for r in self.by_row[a]:
-            va, vb = value(r), by_seed.get(r.seed)
-            if va is not None and vb is not None:
-                pairs.append((va, vb))
-        return PairedEffect.of(pairs)
+        return PairedEffect.by_seed(
+            {r.seed: value(r) for r in self.by_row[a]}, {r.seed: value(r) for r in self.by_row[b]}
+        )
 
     def _boxes(self) -> list[str]:
         for r in self.records:
@@ -615,6 +599,10 @@ class Report:
     def seeds(self) -> list[int]:
         """The planned seeds and those a target MDE added."""
         return sorted({*range(self.experiment.seeds), *(r.seed for r in self.records)})
+
+    def added_seeds(self) -> list[int]:
+        """The seeds beyond the planned ones (a target MDE's)."""
+        return [s for s in self.seeds() if s >= self.experiment.seeds]
 
     def _md_seeds(self) -> list[str]:
         seeds = self.seeds()

@@ -51,6 +51,7 @@ from coocc.data.errors import error_line
 from coocc.distributed import resolve_device
 from coocc.evaluation import (
     Condition,
+    Metric,
     NotApplicable,
     Outcome,
     PerturbationError,
@@ -162,22 +163,19 @@ def learning_curve_points(record: RunRecord) -> list[tuple[int, Scores]]:
     return [(int(p["step"]), Scores.from_json(p["eval"])) for p in curve]
 
 
-def _paired_clean_miou(records: list[RunRecord], a: str, b: str) -> PairedEffect:
-    """Row a − row b in clean mIoU (percent) over the seeds both have scores for."""
+def percent(scores: Scores | None, key: Metric = "miou", box: str = "all") -> float | None:
+    """A metric of ``scores`` in percent, or None (no scores, no such box, NaN)."""
+    region = None if scores is None else scores.box(box)
+    if region is None or math.isnan(region.metric(key)):
+        return None
+    return 100 * region.metric(key)
 
-    def miou(r: RunRecord) -> float | None:
-        scores = r.scores("clean")
-        region = None if scores is None else scores.box("all")
-        value = math.nan if region is None else region.metric("miou")
-        return None if math.isnan(value) else 100 * value
 
-    of_b = {r.seed: miou(r) for r in records if r.row == b}
-    pairs = []
-    for r in records:
-        va, vb = (miou(r), of_b.get(r.seed)) if r.row == a else (None, None)
-        if va is not None and vb is not None:
-            pairs.append((va, vb))
-    return PairedEffect.of(pairs)
+def metric(
+    record: RunRecord, condition: str, key: Metric = "miou", box: str = "all"
+) -> float | None:
+    """A run's metric in percent under ``condition``, or None (not run, failed, n/a)."""
+    return percent(record.scores(condition), key, box)
 
 
 def run_digest(cfg: CoOccConfig, data: Path) -> str:
@@ -331,13 +329,15 @@ class TableRunner:
             return []
         have = {(r.row, r.seed) for r in records}
         wanted: dict[str, int] = {}
+        clean: dict[str, dict[int, float | None]] = {}
+        for r in records:
+            clean.setdefault(r.row, {})[r.seed] = metric(r, "clean")
         for a, b in self.table.headline:
-            effect = _paired_clean_miou(records, a, b)
+            effect = PairedEffect.by_seed(clean.get(a, {}), clean.get(b, {}))
             seeds = max((s for label, s in have if label in (a, b)), default=-1) + 1
             if effect.testable and effect.mde() <= x.target_mde:
                 continue
-            needed = seeds_for_mde(effect, x.target_mde, limit=x.max_seeds)
-            n = min(x.max_seeds, needed if needed is not None else x.max_seeds)
+            n = seeds_for_mde(effect, x.target_mde, limit=x.max_seeds) or x.max_seeds
             if n > seeds:
                 for label in (a, b):
                     wanted[label] = max(wanted.get(label, 0), n)

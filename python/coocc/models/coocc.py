@@ -135,11 +135,10 @@ class CoOcc(nn.Module):
                 max_refine=d.max_refine, point_evidence=d.point_evidence, refine=d.refine,
             )  # fmt: skip
             return nn.Conv3d(ch, d.channels, 1), decoder
-        samples_images = d.sample_from_image and self.camera is not None
         image_channels = (
-            self.camera.feature_channels if samples_images and self.camera is not None else 0
+            self.camera.feature_channels if d.sample_from_image and self.camera is not None else 0
         )
-        decoder_oo = OpenOccupancyDecoder(
+        openoccupancy = OpenOccupancyDecoder(
             ch,
             cfg.grid.num_classes + 1,
             stage_channels=d.stage_channels,
@@ -150,7 +149,7 @@ class CoOcc(nn.Module):
             fine_topk=d.fine_topk,
             refine=d.refine,
         )
-        return nn.Identity(), decoder_oo  # the 3D ResNet's stem sets the width
+        return nn.Identity(), openoccupancy  # the 3D ResNet's stem sets the width
 
     def forward(self, batch: Batch, *, with_render: bool = False) -> Outputs:
         """A collated batch → :class:`Outputs`. In training mode the decoder is given the
