@@ -92,38 +92,44 @@ demo: native
 	  --out $(DEMO_RUN)/viz --count 3; \
 	echo "demo finished in $$(( $$(date +%s) - start )) s; results in $(DEMO_RUN)/eval.json"
 
-# The experiment suite (README "Experiments"): the demo's scenes with surface-only GT
-# (--ignore-interior), the demo's model and recipe (240 steps), three seeds, every table into
-# docs/results/experiments/ (runs kept in runs/experiments, so an interrupted suite resumes
-# where it stopped). The tables run in the order their new models matter: modalities,
-# components and robustness (fusion kinds) first, then k / n_s and training on
-# miscalibrated data. The committed tables' runs are reused (--reuse) where the store lacks
-# them, so a fresh clone extends them instead of training them again. TABLES=... runs a
-# subset; EXP_SETS adds overrides.
-EXP_DATA ?= data/experiments
+# The experiment suite (README "Experiments", docs/results/experiments.md): the paper's tables
+# on the nusc-sim test bed with separate splits — 80 training scenes, 16 val scenes (every
+# recipe choice: the nusc-sim preset and its budget were tuned there) and 100 test scenes,
+# the only ones the tables report — the test bed's model (--config nusc-sim), three seeds
+# per row and, for each table's headline comparisons, seeds until their paired MDE is at
+# most EXP_MDE mIoU (at most EXP_MAX_SEEDS). Runs are kept in runs/experiments, so an
+# interrupted suite resumes; the committed tables' runs are reused (--reuse) where the
+# store lacks them, so a fresh clone extends them instead of training them again.
+# TABLES=... runs a subset; EXP_SETS adds overrides. The tables of the first suite (the
+# demo's scenes, tuned on their val split) are in docs/results/experiments-v1/.
+EXP_DATA ?= data/nusc-sim-tables
 EXP_SETS ?=
 EXP_OUT ?= docs/results/experiments
 EXP_RUNS ?= runs/experiments
 EXP_SEEDS ?= 3
-TABLES ?= modalities components robustness fusion miscalib-training ranges efficiency
-experiments: native
+EXP_MDE ?= 1.0
+EXP_MAX_SEEDS ?= 12
+TABLES ?= modalities components fusion robustness ranges miscalib-training efficiency
+$(EXP_DATA)/index_test.json: | native
+	coocc synth --preset nusc-sim --out $(EXP_DATA) --samples 80 --seed 1000 --split train
+	coocc synth --preset nusc-sim --out $(EXP_DATA) --samples 16 --seed 5000 --split val
+	coocc synth --preset nusc-sim --out $(EXP_DATA) --samples 100 --seed 9000 --split test
+
+$(EXP_DATA)-miscalib/index_train.json: | native
+	coocc synth --preset nusc-sim --out $(EXP_DATA)-miscalib --samples 80 --seed 1000 \
+	  --split train --miscalib-rot 1 --miscalib-trans 5
+
+experiments: native $(EXP_DATA)/index_test.json $(EXP_DATA)-miscalib/index_train.json
 	@set -e; \
-	if [ ! -f $(EXP_DATA)/index_val.json ]; then \
-	  coocc synth --out $(EXP_DATA) --samples 40 --seed 1000 --split train --ignore-interior; \
-	  coocc synth --out $(EXP_DATA) --samples 8 --seed 5000 --split val --ignore-interior; \
-	fi; \
-	if [ ! -f $(EXP_DATA)-miscalib/index_train.json ]; then \
-	  coocc synth --out $(EXP_DATA)-miscalib --samples 40 --seed 1000 --split train \
-	    --ignore-interior --miscalib-rot 1 --miscalib-trans 5; \
-	fi; \
 	reuse=""; \
 	for f in $(EXP_OUT)/*/results.json; do \
 	  case $$f in */efficiency/*) ;; *) if [ -f $$f ]; then reuse="$$reuse --reuse $$f"; fi;; esac; \
 	done; \
 	for table in $(TABLES); do \
-	  coocc experiment $$table --config configs/demo.toml --data $(EXP_DATA) \
+	  coocc experiment $$table --config nusc-sim --data $(EXP_DATA) --val-split test \
 	    --data-miscalib $(EXP_DATA)-miscalib --runs $(EXP_RUNS) --out $(EXP_OUT)/$$table \
-	    --seeds $(EXP_SEEDS) $(EXP_SETS) $$([ $$table = efficiency ] || echo $$reuse); \
+	    --seeds $(EXP_SEEDS) $(EXP_SETS) \
+	    $$([ $$table = efficiency ] || echo --target-mde $(EXP_MDE) --max-seeds $(EXP_MAX_SEEDS) $$reuse); \
 	done
 
 # SemanticKITTI (Table III) on the synthetic KITTI layout: 40 training frames (sequence 00),
@@ -191,11 +197,12 @@ testbed-paper: native $(SIM_DATA)/index_val.json
 	coocc experiment components --config nusc-sim-paper --data $(SIM_DATA) --runs runs/testbed \
 	  --out $(SIM_OUT)/components-paper --seeds 3 $$reuse
 
-# Learning curves on the test bed: the modalities rows scored on the val split after every
-# epoch of a run four times the tables' budget (24 epochs, the learning-rate step at 20).
-testbed-curves: native $(SIM_DATA)/index_val.json
-	coocc experiment curves --config nusc-sim --data $(SIM_DATA) --runs runs/testbed \
-	  --out $(SIM_OUT)/curves --seeds 3 --set optim.epochs=24 --set 'optim.milestones=[20]'
+# Learning curves on the tables' training set (the suite's 80 scenes), scored on its val
+# split after every epoch: the modalities rows, two seeds, twice the tables' budget (12
+# epochs, the learning-rate step at 10), from which the tables' budget is chosen.
+testbed-curves: native $(EXP_DATA)/index_test.json
+	coocc experiment curves --config nusc-sim --data $(EXP_DATA) --runs $(EXP_RUNS) \
+	  --out $(EXP_OUT)/curves --seeds 2 --set optim.epochs=12 --set 'optim.milestones=[10]'
 
 clean:
 	rm -rf target $(VENV) bench-results runs

@@ -126,3 +126,24 @@ def test_a_target_mde_adds_seeds_to_the_headline_rows_only(tmp_path: Path) -> No
     assert more(3.1) == [] and more(None) == []  # reached; no target
     with pytest.raises(ValueError, match="headline"):
         Table("bad", "Bad", rows, headline=(("a", "z"),))
+
+
+def test_a_row_versus_another_is_compared_with_it_not_the_row_above(tmp_path: Path) -> None:
+    """c replaces b rather than adding to it: its Δ is c − a (+1.0 on both seeds, an
+    interval of zero width), not c − b (−1.0)."""
+    rows = (Row("a"), Row("b", ("fusion.k=1",)), Row("c", ("fusion.k=3",), versus="a"))
+    table = Table("three", "Three rows", rows, (CLEAN,), compare="previous")
+    miou = {("a", 0): 0.10, ("b", 0): 0.12, ("c", 0): 0.11,
+            ("a", 1): 0.20, ("b", 1): 0.22, ("c", 1): 0.21}  # fmt: skip
+    records = [
+        RunRecord(row, seed, evals={"clean": Scores(v, 0.5, {}, 1)})
+        for (row, seed), v in miou.items()
+    ]
+    x = Experiment(base="tiny-synth", data=tmp_path, out=tmp_path, runs=tmp_path, seeds=2)
+    text = Report(x, table, records, None, "coocc experiment three").markdown()
+    assert "| c | 16.0 ± 7.1 | 50.0 ± 0.0 | +1.0 [+1.0, +1.0] (n=2), detected (vs a) |" in text
+    assert "| b | 17.0 ± 7.1 | 50.0 ± 0.0 | +2.0 [+2.0, +2.0] (n=2), detected |" in text
+    with pytest.raises(ValueError, match="versus 'd'"):
+        Table("bad", "Bad", (Row("a"), Row("c", versus="d")), (CLEAN,), compare="previous")
+    # Without its reference, the row falls back to the table's rule.
+    assert table.only(("b", "c")).rows[1].versus is None

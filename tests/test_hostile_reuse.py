@@ -16,8 +16,8 @@ import pytest
 from coocc.experiments.results_file import load_results
 from tests import hostile as h
 
-COMMITTED = Path(__file__).parent.parent / "docs/results/experiments"
-BASE = COMMITTED / "modalities" / "results.json"
+COMMITTED = Path(__file__).parent.parent / "docs/results"
+BASE = COMMITTED / "experiments-v1" / "modalities" / "results.json"
 BOUND_MB = 100
 
 
@@ -105,7 +105,7 @@ def test_a_hostile_results_file_is_refused_before_the_store_is_touched(outcomes,
 
 
 def test_the_committed_tables_pass_the_check():
-    tables = sorted(COMMITTED.glob("*/results.json"))
+    tables = sorted(COMMITTED.glob("*/*/results.json"))
     assert len(tables) >= 6
     for path in tables:
         if path.parent.name != "efficiency":  # efficiency keeps no runs to reuse

@@ -136,7 +136,7 @@ def test_no_module_outside_evaluation_indexes_a_score_dict() -> None:
 
 def _current_tables() -> list[Path]:
     """The committed tables the report writes now (docs/results/{experiments,testbed}/TABLE/;
-    the probes below them are records of earlier report layouts)."""
+    experiments-v1/ and the probes are records of earlier tables and report layouts)."""
     return [
         p for p in COMMITTED
         if p.parent.name in TABLES and p.parent.parent.name in ("experiments", "testbed")
@@ -167,7 +167,12 @@ def test_a_committed_table_renders_again_from_its_scores(path: Path) -> None:
         else BaselineFailure(stored["error"]) if "error" in stored
         else Scores.from_json(stored)
     )  # fmt: skip
-    report = Report(x, TABLES[d["table"]], records, baseline, d["command"])
+    # A table re-renders on the rows it ran (a row declared since is not in its file).
+    table = TABLES[d["table"]]
+    ran = {r.row for r in records}
+    if ran != {row.label for row in table.rows}:
+        table = table.only(tuple(ran))
+    report = Report(x, table, records, baseline, d["command"])
     assert report.markdown() == (path.parent / "table.md").read_text()
 
 

@@ -61,6 +61,11 @@ class Stat:
     def std(self) -> float:
         return statistics.stdev(self.values) if self.n >= 2 else math.nan
 
+    def interval(self) -> tuple[float, float]:
+        """The 95 % t interval of the mean over seeds (the paired interval against zero;
+        NaN below 2 seeds)."""
+        return PairedEffect(self.values).interval()
+
     @property
     def err(self) -> float:
         """The std for an error bar (0 without one)."""
@@ -265,16 +270,22 @@ class Report:
         labels = [r.label for r in t.rows]
         refs: dict[str, str] = {}
         if t.compare:
-            for i, label in enumerate(labels):
-                ref = labels[i - 1] if t.compare == "previous" else t.compare
-                if not ((t.compare == "previous" and i == 0) or ref == label):
-                    refs[label] = ref
+            for i, row in enumerate(t.rows):
+                ref = (
+                    row.versus if row.versus is not None
+                    else t.compare if t.compare != "previous"
+                    else labels[i - 1] if i else None
+                )  # fmt: skip
+                if ref is not None and ref != row.label:
+                    refs[row.label] = ref
         found = verdicts([self.paired(label, ref) for label, ref in refs.items()])
         verdict = dict(zip(refs, found, strict=True))
-        for label in labels:
+        for row in t.rows:
+            label = row.label
             cells = [label, str(self.stat(label)), str(self.stat(label, key="geometry_iou"))]
             if t.compare:
-                cells.append(str(verdict[label]) if label in verdict else "—")
+                cell = str(verdict[label]) if label in verdict else "—"
+                cells.append(cell if row.versus is None else f"{cell} (vs {row.versus})")
             if t.paper:
                 cells.append(t.paper.get(label, "—"))
             out.append(_md_row(cells))
@@ -679,9 +690,11 @@ class Report:
                     if not all(self.applies(row.label, c) for c in conditions[1:]):
                         continue
                     stats = [self.stat(row.label, c.name, key) for c in conditions]
-                    ax.errorbar(levels, [s.mean for s in stats],
-                                yerr=[s.err for s in stats],
-                                marker="o", capsize=3, label=row.label)  # fmt: skip
+                    line = ax.plot(levels, [s.mean for s in stats], marker="o",
+                                   label=row.label)[0]  # fmt: skip
+                    band = [s.interval() for s in stats]
+                    ax.fill_between(levels, [lo for lo, _ in band], [hi for _, hi in band],
+                                    color=line.get_color(), alpha=0.15, linewidth=0)  # fmt: skip
                 ax.set_xticks(levels, [c.name for c in conditions], rotation=20, fontsize=7)
                 ax.set_ylabel(name)
                 if r == 0:

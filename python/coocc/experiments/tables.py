@@ -39,6 +39,9 @@ class Row:
     halved_keys: tuple[ConfigKey, ...] = ()
     """Integer keys set to half their value in the base config (after ``--set``), before
     ``overrides``: the paper's n_s = 56 beside its 112 whatever the base's n_s."""
+    versus: str | None = None
+    """The row this row's Δ is against, in place of the table's ``compare`` (a variant
+    that replaces the row above rather than adding to it)."""
 
     def __post_init__(self) -> None:
         for item in self.overrides:  # a misspelt key fails where the row is declared
@@ -62,7 +65,10 @@ class Plot(Enum):
 
     BARS = "miou.png: mIoU and geometry IoU per row, mean ± std"
     PER_CLASS = "per_class.png: per-class IoU of every row and the trivial baseline"
-    CALIBRATION = "calibration.png: each metric against each calibration error"
+    CALIBRATION = (
+        "calibration.png: each metric against each calibration error, mean over seeds and "
+        "its 95 % t band"
+    )
     SENSORS = "sensors.png: each metric under each sensor degradation"
     CURVES = "curves.png: validation mIoU against the training step, mean and range over seeds"
 
@@ -100,6 +106,9 @@ class Table:
             raise ValueError(f"table {self.name!r}: submission {self.submission!r} is not a row")
         if self.improvement is not None and not set(self.improvement) <= set(labels):
             raise ValueError(f"table {self.name!r}: improvement {self.improvement} is not two rows")
+        for row in self.rows:
+            if row.versus is not None and row.versus not in labels:
+                raise ValueError(f"table {self.name!r}: row {row.label!r} versus {row.versus!r}")
         for pair in self.headline:
             if len(pair) != 2 or not set(pair) <= set(labels):
                 raise ValueError(f"table {self.name!r}: headline {pair} is not two rows")
@@ -113,7 +122,11 @@ class Table:
         unknown = [label for label in labels if label not in known]
         if unknown:
             raise ValueError(f"no row {unknown[0]!r} in {self.name}; its rows: {known}")
-        rows = tuple(r for r in self.rows if r.label in labels)
+        rows = tuple(
+            r if r.versus in (None, *labels) else dataclasses.replace(r, versus=None)
+            for r in self.rows
+            if r.label in labels
+        )
         compare = self.compare if self.compare in (None, "previous", *labels) else None
         paper = {k: v for k, v in self.paper.items() if k in labels}
         improvement = self.improvement
@@ -144,8 +157,8 @@ MCONET = Row("M-CONet", ("fusion.kind=weighted", "loss.depth_kind=kld", "render.
 PLATEAU_TOLERANCE = 0.3
 """mIoU points: a learning curve has reached its plateau once it stays this close."""
 
-ROT_LEVELS = (0.25, 0.5, 1.0, 2.0)
-TRANS_LEVELS = (2.0, 5.0, 10.0, 20.0)
+ROT_LEVELS = (0.5, 1.0, 2.0, 3.0)
+TRANS_LEVELS = (5.0, 10.0, 20.0, 30.0)
 ROBUSTNESS_CONDITIONS = (
     CLEAN,
     *(miscalibrated(r, 0.0) for r in ROT_LEVELS),
@@ -165,7 +178,7 @@ TABLES: dict[str, Table] = {
             "modalities",
             "Modalities (the main table's camera-only / LiDAR-only / fused rows), each "
             "also scored with an input taken away at test time",
-            (CAMERA_ONLY, LIDAR_ONLY, LIDAR_ONLY_REFINED, FUSED),
+            (CAMERA_ONLY, LIDAR_ONLY, LIDAR_ONLY_REFINED, FUSED, ORACLE_FUSED),
             (CLEAN, *(ablated(a) for a in ABLATIONS)),
             {"fused (GSFusion)": "27.1"},  # nuScenes val, SurroundOcc GT, R101 896×1600
             diagnose=True,
@@ -174,12 +187,15 @@ TABLES: dict[str, Table] = {
         ),
         Table(
             "components",
-            "Components (Table III): base concatenation → + GSFusion → + L_rc → + L_rd",
+            "Components (Table III): base concatenation → + GSFusion → + L_rc → + L_rd, "
+            "L_rd as the paper writes it (L1 in metres) and as the authors' code has it "
+            "(MSE of depth in units of the ray's length)",
             (
                 Row("base (concat)", ("fusion.kind=concat", "render.enabled=false")),
                 Row("+ GSFusion", ("render.enabled=false",)),
                 Row("+ L_rc", ("render.lambda_depth=0",)),
                 Row("+ L_rd", ()),
+                Row("+ L_rd, authors' form", ("render.depth_loss=mse_bins",), versus="+ L_rc"),
             ),
             paper={
                 "base (concat)": "24.2",
@@ -193,12 +209,16 @@ TABLES: dict[str, Table] = {
         Table(
             "fusion",
             "Fusion strategy and parameters (Table IV): k neighbours, n_s rendering samples "
-            "(the paper's 56 / 112 are the base config's n_s / 2 and n_s)",
+            "(the paper's 56 / 112 are the base config's n_s / 2 and n_s), the search "
+            "radius r (fused-grid voxels), and OpenOccupancy's fusions at the same width "
+            "(concatenated: ConvFuser; weighted: VisFuser)",
             (
                 Row("k=1, n_s/2", ("fusion.k=1",), halved_keys=config_keys("render.n_samples")),
                 Row("k=1, n_s", ("fusion.k=1",)),
                 Row("k=2, n_s", ()),
                 Row("k=3, n_s", ("fusion.k=3",)),
+                Row("k=2, r=1", ("fusion.radius=1.0",)),
+                Row("k=2, r=4", ("fusion.radius=4.0",)),
                 CONCAT,
                 WEIGHTED,
             ),
