@@ -13,7 +13,7 @@ BENCH_STAMP := $(VENV)/.bench-installed
 
 all: native
 
-$(DEV_STAMP): requirements/base.txt requirements/dev.txt requirements/reference.txt
+$(DEV_STAMP): requirements/base.txt requirements/viz.txt requirements/dev.txt requirements/reference.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements/dev.txt
 	$(PY) -m pip install --quiet --disable-pip-version-check --no-deps -r requirements/reference.txt

@@ -36,6 +36,25 @@ def replace_atomic(path: Path, write: Callable[[IO[bytes]], object]) -> None:
     _fsync_dir(path.parent)
 
 
+def replace_atomic_by_path(path: Path, write: Callable[[Path], object]) -> None:
+    """As :func:`replace_atomic`, for a writer that opens the file itself (a library that
+    takes a path, not a file object): ``write`` is given the temporary path."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    tmp = Path(name)
+    try:
+        write(tmp)
+        os.chmod(tmp, 0o666 & ~_umask())
+        with tmp.open("rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    _fsync_dir(path.parent)
+
+
 def _umask() -> int:
     """The process's umask, read without changing it where Linux reports it."""
     try:

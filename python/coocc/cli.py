@@ -24,6 +24,7 @@ console = Console()
 
 if TYPE_CHECKING:
     from coocc.evaluation import Scores
+    from coocc.scene_frames import SceneFrame
     from coocc.synth.sample import SynthSample
 
 
@@ -1019,6 +1020,195 @@ def viz_prediction(
         path = output_path(out, sample_name(sample["meta"]), ".png")
         fig.save(path)
         console.print(f"wrote {path}")
+
+
+def _advancing(items: Iterator[SceneFrame], bar: Progress, task: Any) -> Iterator[SceneFrame]:
+    for item in items:
+        yield item
+        bar.advance(task)
+
+
+def _viewer_frames(
+    data: Path, split: str, ckpt: Path | None, config: str | None, pred: Path | None,
+    samples: int, scene: str | None, device: str,
+) -> tuple[Iterator[SceneFrame], int]:  # fmt: skip
+    """The frames ``viz rerun`` / ``viz export`` show and how many there are: the split's
+    samples with the predictions of ``ckpt`` or those ``coocc predict`` wrote under
+    ``pred``, or the GT alone."""
+    from coocc.config import load_config
+    from coocc.data.build import open_dataset
+    from coocc.distributed import resolve_device
+    from coocc.labels import class_names
+    from coocc.labels import palette as palette_of
+    from coocc.predict import load_model
+    from coocc.scene_frames import VoxelGrid, dataset_frames, scene_indices
+
+    if ckpt is not None and pred is not None:
+        raise click.UsageError("--ckpt / --pred: give one source of predictions, not both")
+    dev = resolve_device(device)
+    model = None
+    if ckpt is not None:
+        cfg, model = load_model(ckpt, config=config, device=dev)
+    else:
+        cfg = load_config(config or "tiny-synth")
+    ds = open_dataset(data, split, cfg, train=False, require_gt=False)
+    try:
+        chosen = scene_indices(ds, scene, samples)
+    except ValueError as e:
+        raise click.UsageError(f"--scene: {str(e).split(': ', 1)[1]}") from None
+    grid = VoxelGrid(cfg.grid.occ_voxel_size, tuple(cfg.grid.pc_range))  # type: ignore[arg-type]
+    names, colours = class_names(cfg.grid.dataset), palette_of(cfg.grid.dataset)
+    frames = dataset_frames(ds, grid, names, colours, model=model, device=dev,
+                            predictions_dir=pred, indices=chosen)  # fmt: skip
+    return frames, len(chosen)
+
+
+_viewer_source = [
+    click.option("--ckpt", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+                 default=None, help="Predict with this checkpoint (its rendered depth too)."),
+    click.option("--pred", type=click.Path(exists=True, file_okay=False, path_type=Path),
+                 default=None, help="Show the predictions `coocc predict` wrote in this folder "
+                 "(any of its --format layouts) instead of running a model."),
+    click.option("--config", "config", default=None, help="Config that reads the data "
+                 "(image size, grid): default the checkpoint's, else tiny-synth."),
+    _data,
+    click.option("--split", default="val", show_default=True, help="Split to show."),
+    click.option("--samples", type=click.IntRange(1), default=40, show_default=True,
+                 help="How many frames (the first of the split or of --scene)."),
+    click.option("--scene", default=None, help="Only this scene's frames (a nuScenes scene "
+                 "name, a SemanticKITTI sequence)."),
+]  # fmt: skip
+
+
+def _with_viewer_source(f: Callable[..., None]) -> Callable[..., None]:
+    for option in reversed(_viewer_source):
+        f = option(f)
+    return f
+
+
+@viz.command("rerun")
+@_with_viewer_source
+@click.option(
+    "--out",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="The recording to write (FILE.rrd; open it with `rerun FILE.rrd`).",
+)
+@click.option(
+    "--serve",
+    is_flag=True,
+    help="Show the recording in the web viewer "
+    "(http://localhost:9090) until Ctrl-C, instead of writing --out.",
+)
+@click.option(
+    "--layers",
+    default="",
+    metavar="LIST",
+    help="Optional layers, comma-separated: depth (the rendering head's depth per camera).",
+)
+@_device
+def viz_rerun(
+    ckpt: Path | None, pred: Path | None, config: str | None, data: Path, split: str,
+    samples: int, scene: str | None, out: Path | None, serve: bool, layers: str, device: str,
+) -> None:  # fmt: skip
+    """A Rerun recording of a scene: LiDAR, cameras (pose, pinhole, image, the predicted
+    occupancy as the camera sees it), GT and predicted voxels, their errors, per-frame
+    IoU / mIoU, on the timeline `frame`."""
+    try:
+        from coocc.scene_recording import LAYERS, serve_recording, write_recording
+    except ImportError as e:
+        raise click.ClickException(
+            f"viz rerun needs rerun-sdk ({e.name} is missing): pip install 'coocc[viz]'"
+        ) from None
+    chosen = tuple(x for x in layers.split(",") if x)
+    unknown = [x for x in chosen if x not in LAYERS]
+    if unknown:
+        raise click.UsageError(
+            f"--layers: unknown layer {unknown[0]!r}; choose {', '.join(LAYERS)}"
+        )
+    if (out is not None) == serve:
+        raise click.UsageError("--out / --serve: give one, a file to write or the web viewer")
+    if out is not None:
+        check_writable(out, directory=False)
+    frames, count = _viewer_frames(data, split, ckpt, config, pred, samples, scene, device)
+    with Progress(console=console, transient=True) as bar:
+        task = bar.add_task("frames", total=count)
+        shown = _advancing(frames, bar, task)
+        if serve:
+            console.print("serving the web viewer at http://localhost:9090 (Ctrl-C stops it)")
+            serve_recording(shown, layers=chosen)
+            return
+        assert out is not None
+        summary = write_recording(shown, out, layers=chosen)
+    console.print(
+        f"wrote {out}: {summary.frames} frame(s), {summary.bytes / 1e6:.1f} MB "
+        f"({summary.bytes / max(summary.frames, 1) / 1e6:.2f} MB per frame)",
+        soft_wrap=True,
+    )
+
+
+@viz.command("export")
+@_with_viewer_source
+@click.option(
+    "--format",
+    "out_format",
+    type=click.Choice(["ply"]),
+    default="ply",
+    show_default=True,
+    help="ply: binary PLY (MeshLab, CloudCompare, Blender).",
+)
+@click.option(
+    "--mode",
+    type=click.Choice(["cubes", "points"]),
+    default="cubes",
+    show_default=True,
+    help="One cube per voxel, or one point at its centre.",
+)
+@click.option(
+    "--out",
+    type=click.Path(file_okay=False, path_type=Path),
+    required=True,
+    help="Folder for NAME_gt.ply, NAME_prediction.ply and NAME_errors.ply.",
+)
+@_device
+def viz_export(
+    ckpt: Path | None, pred: Path | None, config: str | None, data: Path, split: str,
+    samples: int, scene: str | None, out_format: str, mode: str, out: Path, device: str,
+) -> None:  # fmt: skip
+    """Class-coloured voxels per frame, in the paper's palette: the GT, the prediction and
+    its errors (false positives red, false negatives blue, wrong class orange)."""
+    import numpy as np
+
+    from coocc.ply_export import write_voxels_ply
+    from coocc.predict import output_path
+    from coocc.scene_frames import ERROR_COLOURS
+
+    check_writable(out, directory=True)
+    frames, count = _viewer_frames(data, split, ckpt, config, pred, samples, scene, device)
+    written = 0
+    with Progress(console=console, transient=True) as bar:
+        task = bar.add_task("frames", total=count)
+        for frame in _advancing(frames, bar, task):
+            parts: list[tuple[str, np.ndarray, np.ndarray]] = []
+            for what, labels in (("gt", frame.gt), ("prediction", frame.prediction)):
+                if labels is not None:
+                    occupied = (labels != 0) & (labels != 255)
+                    parts.append(
+                        (what, frame.grid.centres(occupied), frame.palette[labels[occupied]])
+                    )
+            errors = frame.errors
+            if errors is not None:
+                masks = [(getattr(errors, kind), colour) for kind, colour in ERROR_COLOURS.items()]
+                centres = np.concatenate([frame.grid.centres(m) for m, _ in masks])
+                colours = np.concatenate(
+                    [np.tile(np.array(c, np.uint8), (int(m.sum()), 1)) for m, c in masks]
+                )
+                parts.append(("errors", centres, colours))
+            for what, centres, colours in parts:
+                path = output_path(out, f"{frame.name}_{what}", ".ply")
+                write_voxels_ply(path, centres, colours, frame.grid.voxel_size, mode)  # type: ignore[arg-type]
+                written += 1
+    console.print(f"wrote {written} PLY file(s) of {count} frame(s) to {out}", soft_wrap=True)
 
 
 def _signed(points: float) -> str:

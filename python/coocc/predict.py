@@ -9,7 +9,7 @@ folder (:func:`output_path`), whatever the dataset's files say."""
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +23,7 @@ from coocc.data.errors import DataFormatError
 from coocc.data.formats import occ3d
 from coocc.data.formats import occupancy as occ
 from coocc.data.formats import semantickitti as kitti
-from coocc.data.formats.files import save_npy_atomic
+from coocc.data.formats.files import read_npy, save_npy_atomic
 from coocc.data.formats.nuscenes_index import SAFE_NAME_RULE, is_safe_name
 from coocc.models.coocc import CoOcc, Outputs
 from coocc.training import checkpoint as ckpt
@@ -74,11 +74,13 @@ def output_path(out: str | Path, name: str, suffix: str, folder: str = "") -> Pa
 
 @torch.no_grad()
 def predictions(
-    model: CoOcc, ds: Dataset, device: torch.device, *, with_render: bool = False
-) -> Iterator[tuple[Sample, Batch, dict[str, torch.Tensor]]]:
-    """(sample, batch, outputs) per sample; ``outputs["labels"]`` (X, Y, Z) uint8."""
+    model: CoOcc, ds: Dataset, device: torch.device, *, with_render: bool = False,
+    indices: Sequence[int] | None = None,
+) -> Iterator[tuple[Sample, Batch, dict[str, torch.Tensor]]]:  # fmt: skip
+    """(sample, batch, outputs) per sample (``indices``, default all);
+    ``outputs["labels"]`` (X, Y, Z) uint8."""
     model.eval()
-    for i in range(len(ds)):
+    for i in range(len(ds)) if indices is None else indices:
         sample = ds[i]
         batch = collate([sample])
         out: Outputs = model(to_device(batch, device), with_render=with_render)  # GT unused
@@ -124,3 +126,32 @@ def write_semantickitti_prediction(out: Path, meta: dict[str, Any], labels: np.n
     path = output_path(out, str(meta["frame"]), ".label", f"sequences/{sequence}/predictions")
     kitti.write_prediction(path, labels)
     return path
+
+
+def read_written_prediction(out: Path, meta: dict[str, Any], shape: tuple[int, ...]) -> np.ndarray:
+    """The labels ``coocc predict`` wrote under ``out`` for the sample of ``meta``, in
+    whichever of its formats is there: ``dense/NAME.npy``, the Occ3D ``NAME.npz`` or the
+    SemanticKITTI ``sequences/SS/predictions/FFFFFF.label``; (X, Y, Z) uint8 coocc
+    labels, checked to be ``shape``. A missing or malformed file is a DataFormatError
+    naming it."""
+    name = sample_name(meta)
+    candidates = [output_path(out, name, ".npy", "dense"), output_path(out, name, ".npz")]
+    if "sequence" in meta and is_safe_name(str(meta["sequence"])):
+        folder = f"sequences/{meta['sequence']}/predictions"
+        candidates.append(output_path(out, str(meta["frame"]), ".label", folder))
+    path = next((p for p in candidates if p.is_file()), None)
+    if path is None:
+        raise DataFormatError(out, f"prediction of {name}", "none of " + ", ".join(
+            str(p.relative_to(out)) for p in candidates
+        ))  # fmt: skip
+    if path.suffix == ".npy":
+        labels = read_npy(path, "prediction", "u", int(np.prod(shape)))
+    elif path.suffix == ".npz":
+        labels = occ3d.read_prediction(path)
+    else:
+        labels = kitti.read_label(path)
+    if labels.shape != tuple(shape) or labels.dtype != np.uint8:
+        raise DataFormatError(
+            path, "prediction", f"{labels.shape} {labels.dtype}, expected {tuple(shape)} uint8"
+        )
+    return labels

@@ -1,0 +1,239 @@
+"""One frame of a scene as the viewers show it (the Rerun recording, the PLY export, the
+error pictures): its GT and predicted labels on their grid, the voxels where the
+prediction is wrong, the LiDAR sweep and the cameras, all in the LiDAR / ego frame the
+GT uses (x forward, y left, z up; metres)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from coocc.data.batch import Sample
+from coocc.data.build import Dataset
+from coocc.data.datasets import NuScenesOccupancy
+from coocc.labels import FREE, IGNORE
+from coocc.metrics.confusion import ConfusionMatrix
+from coocc.models.coocc import CoOcc
+from coocc.ops import raycast
+
+
+@dataclass(frozen=True)
+class VoxelGrid:
+    """A label volume's grid: cubic voxels of ``voxel_size`` metres over ``pc_range``
+    (x0, y0, z0, x1, y1, z1)."""
+
+    voxel_size: float
+    pc_range: tuple[float, float, float, float, float, float]
+
+    def centres(self, mask: np.ndarray) -> np.ndarray:
+        """(X, Y, Z) bool → (M, 3) float32 centres of its true voxels, in C order."""
+        index = np.argwhere(mask)
+        origin = np.asarray(self.pc_range[:3], np.float64)
+        return (origin + (index + 0.5) * self.voxel_size).astype(np.float32)
+
+    def voxel_of(self, xyz: np.ndarray, shape: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+        """(P, 3) metres → ((P, 3) int64 voxel index, (P,) bool inside the grid)."""
+        index = np.floor((xyz - np.asarray(self.pc_range[:3])) / self.voxel_size).astype(np.int64)
+        inside = np.all((index >= 0) & (index < np.asarray(shape)), axis=1)
+        return index, inside
+
+
+ERROR_COLOURS = {
+    "false_positive": (230, 40, 40),
+    "false_negative": (40, 90, 230),
+    "wrong_class": (250, 160, 0),
+}
+"""RGB of each field of :class:`VoxelErrors` wherever errors are drawn."""
+
+
+@dataclass(frozen=True)
+class VoxelErrors:
+    """Where a prediction disagrees with its GT, as (X, Y, Z) bool volumes; voxels the GT
+    ignores (255: unobserved, outside Occ3D's camera mask) are in none of them."""
+
+    false_positive: np.ndarray  # predicted occupied, GT free
+    false_negative: np.ndarray  # GT occupied, predicted free
+    wrong_class: np.ndarray  # both occupied, different classes
+
+    @classmethod
+    def of(cls, gt: np.ndarray, prediction: np.ndarray) -> VoxelErrors:
+        if gt.shape != prediction.shape:
+            raise ValueError(f"argument 'prediction': shape {prediction.shape} != GT {gt.shape}")
+        known = gt != IGNORE
+        gt_occupied, pred_occupied = known & (gt != FREE), known & (prediction != FREE)
+        return cls(
+            false_positive=pred_occupied & ~gt_occupied,
+            false_negative=gt_occupied & ~pred_occupied,
+            wrong_class=gt_occupied & pred_occupied & (gt != prediction),
+        )
+
+
+@dataclass(frozen=True)
+class CameraView:
+    """One camera of a frame: its image and where it sits."""
+
+    name: str
+    image: np.ndarray  # (H, W, 3) uint8 RGB, as the model saw it
+    projection: np.ndarray  # (3, 3) camera matrix of this image (augmentation · K), pixels
+    cam_to_lidar: np.ndarray  # (4, 4) camera → LiDAR frame (x right, y down, z forward)
+
+    @property
+    def resolution(self) -> tuple[int, int]:
+        """(width, height) in pixels."""
+        return self.image.shape[1], self.image.shape[0]
+
+    def rays(self) -> tuple[np.ndarray, np.ndarray]:
+        """(H·W, 3) float32 origins and directions (LiDAR frame) through every pixel
+        centre, row by row (OpenCV pixels: integer = centre)."""
+        w, h = self.resolution
+        v, u = np.mgrid[0:h, 0:w]
+        pixels = np.stack([u.ravel(), v.ravel(), np.ones(h * w)], axis=1)
+        in_camera = pixels @ np.linalg.inv(self.projection.astype(np.float64)).T
+        rotation, centre = self.cam_to_lidar[:3, :3], self.cam_to_lidar[:3, 3]
+        directions = (in_camera @ rotation.astype(np.float64).T).astype(np.float32)
+        origins = np.broadcast_to(centre.astype(np.float32), directions.shape).copy()
+        return origins, directions
+
+    def first_labels(self, labels: np.ndarray, grid: VoxelGrid) -> np.ndarray:
+        """(H, W) uint8: the label of the first occupied voxel each pixel's ray meets in
+        ``labels`` (0: none), i.e. the volume as this camera would see it."""
+        volume = np.where(labels == IGNORE, FREE, labels).astype(np.uint8)
+        origins, directions = self.rays()
+        hits = raycast(volume, origins, directions, voxel_size=grid.voxel_size,
+                       pc_range=grid.pc_range)  # fmt: skip
+        seen = np.where(hits.hit, hits.label, 0).astype(np.uint8)
+        w, h = self.resolution
+        return seen.reshape(h, w)
+
+
+@dataclass(frozen=True)
+class SceneFrame:
+    """A frame to show: ``gt`` and ``prediction`` are (X, Y, Z) uint8 labels on ``grid``
+    (0 free, 1..N the classes, 255 ignored), either may be absent."""
+
+    name: str
+    grid: VoxelGrid
+    classes: tuple[str, ...]  # names of labels 1..N
+    palette: np.ndarray  # (N + 1, 3) uint8 RGB per label
+    points: np.ndarray  # (P, 5) float32 x, y, z, intensity, time (s, <= 0)
+    cameras: tuple[CameraView, ...]
+    gt: np.ndarray | None = None
+    prediction: np.ndarray | None = None
+    rendered_depth: np.ndarray | None = None  # (N, h, w) metres, the rendering head's
+
+    def __post_init__(self) -> None:
+        gt, pred = self.gt, self.prediction
+        if gt is not None and pred is not None and gt.shape != pred.shape:
+            raise ValueError(f"frame {self.name}: prediction shape {pred.shape} != GT {gt.shape}")
+
+    @property
+    def errors(self) -> VoxelErrors | None:
+        if self.gt is None or self.prediction is None:
+            return None
+        return VoxelErrors.of(self.gt, self.prediction)
+
+    def scores(self) -> tuple[float, float] | None:
+        """(geometry IoU, mIoU) of this frame alone, as fractions (None without both
+        volumes; mIoU over the classes this frame's GT or prediction holds)."""
+        if self.gt is None or self.prediction is None:
+            return None
+        confusion = ConfusionMatrix(len(self.classes))
+        confusion.update(self.prediction, self.gt)
+        return confusion.geometry_iou(), confusion.miou()
+
+    def point_labels(self, labels: np.ndarray) -> np.ndarray:
+        """(P,) uint8: the label of the voxel each point falls in (0 outside the grid)."""
+        index, inside = self.grid.voxel_of(self.points[:, :3], labels.shape)
+        out = np.zeros(len(self.points), np.uint8)
+        i = index[inside]
+        out[inside] = labels[i[:, 0], i[:, 1], i[:, 2]]
+        return np.where(out == IGNORE, 0, out).astype(np.uint8)
+
+
+def frame_of(
+    sample: Sample,
+    grid: VoxelGrid,
+    classes: tuple[str, ...],
+    palette: np.ndarray,
+    prediction: np.ndarray | None = None,
+    rendered_depth: np.ndarray | None = None,
+    *,
+    with_gt: bool = True,
+) -> SceneFrame:
+    """The frame of a dataset sample (:class:`coocc.data.batch.Sample`); its GT unless
+    ``with_gt`` is false or the sample has none (a volume of 255 only)."""
+    images = (sample["images"].numpy().transpose(0, 2, 3, 1) * 255).round().astype(np.uint8)
+    meta = sample["meta"]
+    names = list(meta.get("cameras") or [f"camera_{i}" for i in range(len(images))])
+    cameras = tuple(
+        CameraView(
+            str(names[c]),
+            images[c],
+            sample["projection"][c].numpy().astype(np.float64),
+            sample["cam_to_lidar"][c].numpy().astype(np.float64),
+        )
+        for c in range(len(images))
+    )
+    gt = sample["occupancy"].numpy().astype(np.uint8)
+    has_gt = with_gt and bool((gt != IGNORE).any())
+    name = meta.get("token") or f"{meta.get('sequence', '')}_{meta.get('frame', '')}"
+    return SceneFrame(
+        str(name), grid, classes, palette, sample["points"].numpy().astype(np.float32),
+        cameras, gt if has_gt else None, prediction, rendered_depth,
+    )  # fmt: skip
+
+
+def dataset_frames(
+    ds: Dataset,
+    grid: VoxelGrid,
+    classes: tuple[str, ...],
+    palette: np.ndarray,
+    *,
+    model: CoOcc | None = None,
+    device: torch.device | None = None,
+    predictions_dir: Path | None = None,
+    indices: Sequence[int] | None = None,
+) -> Iterator[SceneFrame]:
+    """The frames of ``ds`` (``indices``, default all) with the predictions of ``model``
+    (with its rendered depth) or those ``coocc predict`` wrote under ``predictions_dir``,
+    or none."""
+    from coocc.predict import predictions, read_written_prediction
+
+    chosen = list(range(len(ds))) if indices is None else list(indices)
+    if model is not None:
+        run = predictions(model, ds, device or torch.device("cpu"), with_render=True,
+                          indices=chosen)  # fmt: skip
+        for sample, _, result in run:
+            depth = result.get("render_depth")
+            yield frame_of(sample, grid, classes, palette, result["labels"].numpy(),
+                           None if depth is None else depth.numpy())  # fmt: skip
+        return
+    for i in chosen:
+        sample = ds[i]
+        labels = None
+        if predictions_dir is not None:
+            shape = tuple(sample["occupancy"].shape)
+            labels = read_written_prediction(predictions_dir, sample["meta"], shape)
+        yield frame_of(sample, grid, classes, palette, labels)
+
+
+def scene_indices(ds: Dataset, scene: str | None, count: int) -> list[int]:
+    """The first ``count`` samples of ``ds`` in order, or of its scene ``scene`` (a
+    nuScenes scene name, a SemanticKITTI sequence); a ValueError lists the scenes when
+    there is no such scene."""
+    if scene is None:
+        return list(range(min(count, len(ds))))
+    if isinstance(ds, NuScenesOccupancy):
+        names = [info.scene for info in ds.index.samples]
+    else:
+        names = [seq.name for seq, _ in ds.frames]
+    chosen = [i for i, name in enumerate(names) if name == scene][:count]
+    if not chosen:
+        known = sorted(set(names))
+        shown = ", ".join(known[:8]) + (", …" if len(known) > 8 else "")
+        raise ValueError(f"argument 'scene': no scene {scene!r} in the split; its scenes: {shown}")
+    return chosen
