@@ -230,3 +230,62 @@ def test_a_checkpoint_s_recording_holds_what_predict_writes(scene, tmp_path: Pat
             seen = set(np.unique(np.asarray(table.column(name)[0].as_py()[0])).tolist())
             assert seen <= ids | {0}, name
     assert any(c.endswith("/rendered_depth:DepthImage:buffer") for c in table.column_names)
+
+
+def test_the_video_has_a_picture_per_frame(scene, tmp_path: Path) -> None:
+    import imageio_ffmpeg
+    from PIL import Image
+
+    data, pred_dir, _ = scene
+    for suffix in (".mp4", ".gif"):
+        out = tmp_path / f"scene{suffix}"
+        result = CliRunner().invoke(main, ["viz", "video", "--data", str(data), "--pred",
+                                           str(pred_dir), "--out", str(out)])  # fmt: skip
+        assert result.exit_code == 0, result.output
+        if suffix == ".mp4":
+            reader = imageio_ffmpeg.read_frames(str(out))
+            meta = next(reader)
+            frames = [np.frombuffer(f, np.uint8) for f in reader]
+            width, height = meta["size"]
+            assert width % 16 == 0 and height % 16 == 0
+            assert all(f.size == width * height * 3 for f in frames)
+        else:
+            with Image.open(out) as gif:
+                width, height = gif.size
+                frames = list(range(gif.n_frames))
+        assert len(frames) == FRAMES
+        assert f"{FRAMES} frame(s) of {width}×{height}" in result.output
+    bad = CliRunner().invoke(main, ["viz", "video", "--data", str(data), "--out",
+                                    str(tmp_path / "scene.avi")])  # fmt: skip
+    assert bad.exit_code == 2 and "choose a .mp4 or .gif file" in bad.output
+
+
+def test_the_picture_marks_each_error_and_names_each_class() -> None:
+    """One column per error kind, seen from above: each BEV error pixel has its kind's
+    colour; the legend shows every class's swatch in the palette's colour."""
+    from coocc.frame_pictures import PANEL, error_bev, frame_picture, masked_prediction
+    from coocc.labels import NUSCENES_CLASSES
+    from coocc.scene_frames import ERROR_COLOURS, SceneFrame
+
+    gt = np.zeros((4, 4, 2), np.uint8)
+    pred = np.zeros_like(gt)
+    pred[0, 0, 0] = 3  # false positive
+    gt[1, 1, 0] = 4  # false negative
+    gt[2, 2, 0], pred[2, 2, 0] = 4, 5  # wrong class
+    gt[3, 3, :] = 255
+    pred[3, 3, 0] = 6  # unobserved: not an error, and masked out of the picture
+    grid = VoxelGrid(1.0, (0.0, 0.0, 0.0, 4.0, 4.0, 2.0))
+    frame = SceneFrame("f", grid, NUSCENES_CLASSES, NUSCENES_PALETTE, np.zeros((0, 5), np.float32),
+                       (), gt, pred)  # fmt: skip
+    errors = error_bev(frame)
+    assert errors is not None
+    # bev() flips both axes: voxel (x, y) is pixel (3 − x, 3 − y).
+    for (x, y), kind in zip([(0, 0), (1, 1), (2, 2)], ERROR_COLOURS, strict=True):
+        assert tuple(errors[3 - x, 3 - y]) == ERROR_COLOURS[kind]
+    assert tuple(errors[0, 0]) == (30, 30, 30)  # voxel (3, 3): ignored, no error
+    shown = masked_prediction(frame)
+    assert shown is not None and shown[3, 3, 0] == 255 and shown[0, 0, 0] == 3
+    picture = np.asarray(frame_picture(frame))
+    assert picture.shape[0] == PANEL and picture.shape[1] == 3 * PANEL + 170
+    swatch = picture[4 + 2, 3 * PANEL + 4 + 2]  # the first legend entry: barrier
+    assert tuple(swatch) == tuple(NUSCENES_PALETTE[1])

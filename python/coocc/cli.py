@@ -995,27 +995,33 @@ def viz_sample(data: Path, sequence: str, out: Path, count: int) -> None:
 def viz_prediction(
     ckpt: Path, config: str | None, data: Path, split: str, out: Path, count: int, device: str
 ) -> None:
-    """One PNG per sample: GT and prediction (BEV, 3D), inputs and rendered colour/depth."""
+    """One PNG per sample that shows where the prediction is wrong: GT, prediction (masked
+    as the metric masks it) and errors from above with a class legend, every camera with
+    the prediction as it sees it, GT and prediction in 3D, and per camera the input, the
+    LiDAR depth and the rendering head's colour and depth with a depth colour bar."""
     from coocc.data.build import open_dataset
     from coocc.distributed import resolve_device
+    from coocc.frame_pictures import prediction_picture
+    from coocc.labels import class_names
     from coocc.labels import palette as palette_of
     from coocc.predict import load_model, output_path, predictions, sample_name
-    from coocc.viz import prediction_figure
+    from coocc.scene_frames import VoxelGrid, frame_of
 
     dev = resolve_device(device)
     check_writable(out, directory=True)
     cfg, model = load_model(ckpt, config=config, device=dev)
     ds = open_dataset(data, split, cfg, train=False, require_gt=False)  # no GT: "no GT" panels
-    palette = palette_of(cfg.grid.dataset)
+    grid = VoxelGrid(cfg.grid.occ_voxel_size, tuple(cfg.grid.pc_range))  # type: ignore[arg-type]
+    names, palette = class_names(cfg.grid.dataset), palette_of(cfg.grid.dataset)
     out.mkdir(parents=True, exist_ok=True)
-    for k, (sample, _, result) in enumerate(predictions(model, ds, dev, with_render=True)):
-        if k >= count:
-            break
+    chosen = list(range(min(count, len(ds))))
+    for sample, _, result in predictions(model, ds, dev, with_render=True, indices=chosen):
         colour = result.get("render_colour")
         depth = result.get("render_depth")
-        fig = prediction_figure(
-            sample, result["labels"].numpy(), cfg.grid.occ_voxel_size, cfg.grid.pc_range, palette,
-            None if colour is None else colour.numpy(), None if depth is None else depth.numpy(),
+        frame = frame_of(sample, grid, names, palette, result["labels"].numpy())
+        fig = prediction_picture(
+            frame, sample["depth"].numpy(), None if colour is None else colour.numpy(),
+            None if depth is None else depth.numpy(),
         )  # fmt: skip
         path = output_path(out, sample_name(sample["meta"]), ".png")
         fig.save(path)
@@ -1143,6 +1149,44 @@ def viz_rerun(
     console.print(
         f"wrote {out}: {summary.frames} frame(s), {summary.bytes / 1e6:.1f} MB "
         f"({summary.bytes / max(summary.frames, 1) / 1e6:.2f} MB per frame)",
+        soft_wrap=True,
+    )
+
+
+@viz.command("video")
+@_with_viewer_source
+@click.option(
+    "--out",
+    type=click.Path(dir_okay=False, path_type=Path),
+    required=True,
+    help="The video: FILE.mp4 (H.264) or FILE.gif.",
+)
+@click.option(
+    "--fps",
+    type=click.FloatRange(0, 60, min_open=True),
+    default=2.0,
+    show_default=True,
+    help="Frames per second.",
+)
+@_device
+def viz_video(
+    ckpt: Path | None, pred: Path | None, config: str | None, data: Path, split: str,
+    samples: int, scene: str | None, out: Path, fps: float, device: str,
+) -> None:  # fmt: skip
+    """A video of a scene: per frame the GT, the prediction and its errors from above with
+    the class legend, and the cameras with the prediction as each sees it."""
+    from coocc.scene_video import FORMATS, write_video
+
+    if out.suffix.lower() not in FORMATS:
+        raise click.UsageError(f"--out: {out.name}: choose a {' or '.join(FORMATS)} file")
+    check_writable(out, directory=False)
+    frames, count = _viewer_frames(data, split, ckpt, config, pred, samples, scene, device)
+    with Progress(console=console, transient=True) as bar:
+        task = bar.add_task("frames", total=count)
+        summary = write_video(_advancing(frames, bar, task), out, fps)
+    console.print(
+        f"wrote {out}: {summary.frames} frame(s) of {summary.width}×{summary.height}, "
+        f"{summary.bytes / 1e6:.1f} MB",
         soft_wrap=True,
     )
 
