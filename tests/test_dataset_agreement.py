@@ -25,7 +25,7 @@ from coocc.data.errors import DataFormatError
 from coocc.synth.presets import preset
 from coocc.synth.sample import make_sample
 from coocc.synth.writers import write_kitti, write_nuscenes
-from tests.test_output_paths import one_line_error, write_checkpoint
+from tests.test_output_paths import one_line_error, root_and_split, write_checkpoint
 from tests.test_training import FAST
 
 TOKEN = "synth00000042"
@@ -96,7 +96,7 @@ def test_an_image_of_another_size_is_refused(nusc: Path, resized: Path) -> None:
 
 def test_an_image_of_another_size_is_one_cli_line(resized: Path, tmp_path: Path) -> None:
     res = CliRunner().invoke(
-        main, ["viz", "sample", "--data", str(resized), "--out", str(tmp_path / "out")]
+        main, ["viz", "sample", *root_and_split(resized), "--out", str(tmp_path / "out")]
     )
     line = one_line_error(res)
     assert re.search(r"small_160x90_.*\.png: image: size \(H, W\) = \(90, 160\)", line), line

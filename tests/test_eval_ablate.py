@@ -270,3 +270,14 @@ def test_ablating_a_missing_branch_is_a_one_line_error(
     )  # fmt: skip
     assert one_line_error(res).startswith(message)
     assert not out.exists()  # refused before any scoring
+
+
+def test_score_model_reports_each_sample_after_the_model_has_seen_it(nusc: Path) -> None:
+    cfg = _cfg()
+    ds = open_dataset(nusc, "train", cfg, train=False)
+    model = _Recorder(cfg)
+    ticks: list[int] = []
+    score_model(
+        model, ds, cfg, torch.device("cpu"), on_sample=lambda: ticks.append(len(model.seen))
+    )
+    assert ticks == list(range(1, len(ds) + 1))

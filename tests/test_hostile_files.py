@@ -21,6 +21,7 @@ from coocc.synth.presets import OCC3D_LIDAR_IN_EGO, preset
 from coocc.synth.sample import make_sample
 from coocc.synth.writers import write_kitti, write_nuscenes
 from tests import hostile as h
+from tests.test_output_paths import root_and_split
 
 BOUND_MB = 200  # one sample's arrays and a figure; the blow-ups were gigabytes
 GB = 1 << 30
@@ -128,7 +129,7 @@ def outcomes(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[h.Outc
     write_kitti(kitti, [make_sample(42, preset("kitti", sweeps=1))])
     # The first command reads a good sample: torch's and the figure's first allocations are
     # not charged to a case.
-    batch = [["viz", "sample", "--data", str(roots["nusc"] / "index_train.json"),
+    batch = [["viz", "sample", "--data", str(roots["nusc"]), "--split", "train",
               "--count", "1", "--out", str(base / "warm-up")]]  # fmt: skip
     outs = {}
     for i, (case, (dataset, field, suffix, write, _)) in enumerate(sorted(NUSC_CASES.items())):
@@ -137,7 +138,7 @@ def outcomes(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[h.Outc
         write(roots[dataset] / rel)
         index = _point_index(roots[dataset], i, field, rel)
         outs[case] = base / f"out{i}"
-        batch.append(["viz", "sample", "--data", str(index), "--count", "1",
+        batch.append(["viz", "sample", *root_and_split(index), "--count", "1",
                       "--out", str(outs[case])])  # fmt: skip
     for i, (case, (rel, write, _)) in enumerate(sorted(KITTI_CASES.items())):
         root = base / f"kitti{i}"

@@ -20,7 +20,7 @@ from coocc.data.errors import DataFormatError
 from coocc.data.paths import leads_out
 from tests.test_infos import _old_infos
 from tests.test_infos import root as root
-from tests.test_output_paths import one_line_error, write_dataset
+from tests.test_output_paths import one_line_error, root_and_split, write_dataset
 
 LIDAR = "./data/nuscenes/samples/LIDAR_TOP/key.pcd.bin"
 CAM = "./data/nuscenes/samples/CAM_FRONT/img.jpg"
@@ -110,7 +110,7 @@ def test_an_index_path_out_of_its_folder_is_refused_on_load(tmp_path: Path, fiel
             s[field] = value
 
     index = _edit_index(root, edit)
-    res = CliRunner().invoke(main, ["viz", "sample", "--data", str(index), "--out",
+    res = CliRunner().invoke(main, ["viz", "sample", *root_and_split(index), "--out",
                                     str(tmp_path / "viz")])  # fmt: skip
     line = one_line_error(res)
     assert re.search(r"index_bad\.json: samples\[0\]\..*leads outside the index's folder", line)
@@ -126,7 +126,7 @@ def test_a_symlink_out_of_the_index_folder_is_refused_before_it_is_read(tmp_path
     cam = next(iter(doc["samples"][0]["cameras"].values()))
     (root / cam["path"]).replace(outside)  # the real image, now outside
     os.symlink(outside, root / cam["path"])
-    res = CliRunner().invoke(main, ["viz", "sample", "--data", str(root / "index_train.json"),
+    res = CliRunner().invoke(main, ["viz", "sample", "--data", str(root), "--split", "train",
                                     "--out", str(tmp_path / "viz")])  # fmt: skip
     line = one_line_error(res)
     assert "cameras." in line and "leads outside" in line and "symlinks followed" in line

@@ -62,6 +62,11 @@ def write_variant(root: Path, split: str, edit: Callable[[dict[str, Any]], None]
     return path
 
 
+def root_and_split(index: Path) -> list[str]:
+    """The ``--data ROOT --split SPLIT`` arguments that name ``ROOT/index_SPLIT.json``."""
+    return ["--data", str(index.parent), "--split", index.stem.removeprefix("index_")]
+
+
 def one_line_error(res: Result) -> str:
     """The message of a command that failed the way coocc's errors should: exit 1, one
     ``Error:`` line, no traceback."""

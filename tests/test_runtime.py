@@ -42,3 +42,21 @@ def test_the_process_reexecutes_itself_with_the_tunables_and_its_arguments():
 def test_workers_leave_the_step_the_remaining_cores(monkeypatch):
     monkeypatch.setattr("coocc.runtime.available_cores", lambda: 2)
     assert [intra_op_threads(w) for w in (0, 1, 2, 5)] == [2, 1, 1, 1]
+
+
+def test_auto_workers_feed_a_gpu_and_leave_a_cpu_step_its_cores(monkeypatch) -> None:
+    from coocc import runtime
+    from coocc.config import load_config
+
+    monkeypatch.setattr(runtime, "available_cores", lambda: 16)
+    monkeypatch.delenv("LOCAL_WORLD_SIZE", raising=False)
+    assert runtime.loader_workers("auto", "cpu") == 0
+    assert runtime.loader_workers("auto", "cuda") == 8  # 15 cores beside it, at most 8
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "4")
+    assert runtime.loader_workers("auto", "cuda") == 3  # a quarter of the node, one kept
+    assert runtime.loader_workers(2, "cuda") == 2 and runtime.loader_workers(0, "cpu") == 0
+    assert load_config("nusc-r101-896x1600").data.workers == "auto"
+    assert load_config("openocc-mconet").data.workers == "auto"
+    assert load_config("tiny-synth").data.workers == 0  # the CPU models keep none
+    with pytest.raises(Exception, match=r"data\.workers"):
+        load_config("tiny-synth", ["data.workers=many"])

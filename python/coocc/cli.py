@@ -432,7 +432,11 @@ def train(
     device: str,
     no_progress: bool,
 ) -> None:
-    """Train a model (alone, or under torchrun --nproc_per_node=N for DDP)."""
+    """Train a model (alone, or under torchrun --nproc_per_node=N for DDP).
+
+    Data loading: data.workers DataLoader processes; the paper presets' "auto" gives each
+    GPU process the cores its share of the machine leaves beside it (at most 8) and a CPU
+    run none (--set data.workers=N to choose)."""
     from coocc.config import load_config
     from coocc.distributed import resolve_device, teardown
     from coocc.labels import class_names
@@ -622,7 +626,24 @@ def eval_cmd(
     if ray_iou and cfg.grid.dataset == "kitti":
         raise click.UsageError("--ray-iou: needs nuScenes-layout data (the scenes' poses)")
     names = class_names(cfg.grid.dataset)
-    scores = score_model(model, ds, cfg, dev, base, seed=seed, ray_iou=ray_iou)
+    scorings = 1 + len(conditions)
+    bar = Progress(*Progress.get_default_columns(), console=console, transient=True)
+    task = bar.add_task("scoring", total=scorings * len(ds))
+
+    def advance() -> None:
+        bar.advance(task)
+
+    with bar:
+        scores = score_model(model, ds, cfg, dev, base, seed=seed, ray_iou=ray_iou,
+                             on_sample=advance)  # fmt: skip
+        ablated_scores = {}
+        for name, condition in conditions.items():
+            bar.update(task, description=f"scoring, {name} ablated")
+            try:
+                ablated_scores[name] = score_model(model, ds, cfg, dev, condition, seed=seed,
+                                                   on_sample=advance)  # fmt: skip
+            except PerturbationError as e:  # e.g. a one-camera index under 'cameras'
+                raise click.ClickException(f"--ablate {name}: {e.reason}") from None
     results: dict[str, object] = {"model": scores.to_json()}
     console.print(_scores_table(scores, names, f"{ckpt} on {split} ({len(ds)} samples)"))
     if scores.rays is not None:
@@ -633,12 +654,7 @@ def eval_cmd(
             + f"; depth error {r.depth_error:.2f} m over {r.rays} rays)"
         )
     if conditions:
-        ablated_scores = {}
-        for name, condition in conditions.items():
-            try:
-                ablated_scores[name] = score_model(model, ds, cfg, dev, condition, seed=seed)
-            except PerturbationError as e:  # e.g. a one-camera index under 'cameras'
-                raise click.ClickException(f"--ablate {name}: {e.reason}") from None
+        for name in conditions:
             console.print(_ablation_line(name, ablated_scores[name], scores))
         results["ablate"] = {name: s.to_json() for name, s in ablated_scores.items()}
     if baseline_split:
@@ -947,16 +963,28 @@ def viz() -> None:
 
 
 @viz.command("sample")
+@_data
 @click.option(
-    "--data",
-    type=click.Path(exists=True, path_type=Path),
-    required=True,
-    help="A nuScenes-layout index (index_*.json) or a SemanticKITTI root.",
+    "--split",
+    default="train",
+    show_default=True,
+    help="nuScenes layout: the split whose index_SPLIT.json is drawn.",
 )
 @click.option("--sequence", default="00", show_default=True, help="SemanticKITTI sequence.")
-@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
-@click.option("--count", type=click.IntRange(1), default=4, show_default=True)
-def viz_sample(data: Path, sequence: str, out: Path, count: int) -> None:
+@click.option(
+    "--out",
+    type=click.Path(file_okay=False, path_type=Path),
+    required=True,
+    help="Folder for one NAME.png per sample.",
+)
+@click.option(
+    "--count",
+    type=click.IntRange(1),
+    default=4,
+    show_default=True,
+    help="How many samples, from the first.",
+)
+def viz_sample(data: Path, split: str, sequence: str, out: Path, count: int) -> None:
     """One PNG per sample: cameras with projected LiDAR depth, BEV and 3D view of the GT."""
     from coocc.data.datasets import NuScenesOccupancy, SemanticKittiSSC
     from coocc.data.formats import semantickitti as kitti
@@ -965,16 +993,28 @@ def viz_sample(data: Path, sequence: str, out: Path, count: int) -> None:
     from coocc.predict import output_path
     from coocc.viz import sample_figure
 
-    ds: NuScenesOccupancy | SemanticKittiSSC
     if data.is_file():
-        nusc = NuScenesOccupancy(data, sweeps=1, require_gt=False)  # no GT: drawn as "no GT"
+        raise click.UsageError(
+            f"--data: {data} is a file; give the dataset root (the folder of "
+            "index_SPLIT.json, or a SemanticKITTI root) and the split with --split"
+        )
+    ds: NuScenesOccupancy | SemanticKittiSSC
+    if (data / "sequences").is_dir():
+        ds = SemanticKittiSSC(data, [sequence], require_gt=False)  # test sequences: "no GT"
+        vs, rng, palette = kitti.VOXEL_SIZE, kitti.PC_RANGE, KITTI_PALETTE
+    else:
+        index = data / f"index_{split}.json"
+        if not index.is_file():
+            found = sorted(p.name for p in data.glob("index_*.json")) if data.is_dir() else []
+            raise click.UsageError(
+                f"--data / --split: no {index}"
+                + (f"; the splits there: {', '.join(found)}" if found else "")
+            )
+        nusc = NuScenesOccupancy(index, sweeps=1, require_gt=False)  # no GT: drawn as "no GT"
         ds = nusc
         layout = nusc.layout
         dataset = "occ3d" if nusc.ego_frame else "nuscenes"
         vs, rng, palette = layout.voxel_size, layout.pc_range, palette_of(dataset)
-    else:
-        ds = SemanticKittiSSC(data, [sequence], require_gt=False)  # test sequences: "no GT"
-        vs, rng, palette = kitti.VOXEL_SIZE, kitti.PC_RANGE, KITTI_PALETTE
     for i in range(min(count, len(ds))):
         sample = ds[i]  # read before anything is written: a bad file leaves no folder
         name = sample["meta"].get("token") or sample["meta"].get("frame")

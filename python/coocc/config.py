@@ -287,7 +287,9 @@ class DataConfig(_Section):
     image_rotation_deg: Annotated[float, Field(ge=0, le=45)] = 0.0
     """± this many degrees of image rotation about the image centre (BEVDet's ``rot``)."""
     bev_flip: bool = False
-    workers: NonNegative = 0  # DataLoader worker processes
+    workers: NonNegative | Literal["auto"] = 0
+    """DataLoader worker processes; ``"auto"`` (the paper presets'): on CUDA the cores each
+    process's share leaves beside it, at most 8, on CPU none."""
     train_mask: Literal["camera", "lidar", "none"] = "camera"
     """Occ3D GT: voxels outside this visibility mask are ignored in training (evaluation
     always scores inside ``mask_camera``, the challenge's metric)."""
@@ -489,6 +491,7 @@ def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
 # The paper's model and recipe (docs/design.md §7 cites each value's source): the authors'
 # configs under Rorisis/Co-Occ projects/configs/coocc_nusc/.
 _PAPER_MODEL: dict[str, Any] = {
+    "data": {"workers": "auto"},  # these presets train on a GPU: feed it
     "camera": {
         "pretrained": "imagenet",
         "neck": "secondfpn",
@@ -734,7 +737,7 @@ def _preset_dicts() -> dict[str, dict[str, Any]]:
                       "warmup_ratio": 1.0 / 3.0, "min_lr_ratio": 1e-3, "epochs": 15,
                       "milestones": (), "batch_size": 1, "global_batch": 8},
             "data": {"scale_jitter": 0.11, "image_flip": True, "image_rotation_deg": 5.4,
-                     "bev_flip": True},
+                     "bev_flip": True, "workers": "auto"},
         },
         "occ3d-r50-256x704": _paper(
             "occ3d-r50-256x704",

@@ -64,3 +64,23 @@ def intra_op_threads(workers: int) -> int:
     """Torch threads for a process with ``workers`` DataLoader workers (one thread
     each) beside it: the remaining cores, at least one."""
     return max(1, available_cores() - workers)
+
+
+MAX_AUTO_WORKERS = 8  # BEVDet-style pipelines feed a GPU with 4–8 workers
+
+
+def loader_workers(setting: int | str, device_type: str) -> int:
+    """DataLoader workers for ``data.workers``: a number as given; ``"auto"``: on CUDA the
+    cores this process's share of the node (torchrun's ``LOCAL_WORLD_SIZE`` processes)
+    leaves beside its own, at most 8; on CPU none (a worker would take a core the step
+    needs)."""
+    if setting != "auto":
+        return int(setting)
+    if device_type != "cuda":
+        return 0
+    try:
+        processes = max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
+    except ValueError:
+        processes = 1
+    share = available_cores() // processes
+    return max(0, min(MAX_AUTO_WORKERS, share - 1))

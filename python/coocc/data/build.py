@@ -32,7 +32,7 @@ Dataset = NuScenesOccupancy | SemanticKittiSSC
 
 
 def open_dataset(
-    data: str | Path, split: str, cfg: CoOccConfig, *, train: bool, require_gt: bool = True
+    data: str | Path, split: str, cfg: CoOccConfig, *, train: bool = False, require_gt: bool = True
 ) -> Dataset:
     """The split's dataset; training applies the config's augmentation, evaluation none.
     ``require_gt=False`` (prediction, pictures) accepts nuScenes-layout samples and

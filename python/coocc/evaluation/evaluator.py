@@ -8,7 +8,7 @@ range, shrunk towards the ego at the origin, over the full height.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -185,6 +185,7 @@ def score_model(
     seed: int = 0,
     info: DistInfo | None = None,
     ray_iou: bool = False,
+    on_sample: Callable[[], None] | None = None,
 ) -> Scores:
     """The :class:`Scores` of ``model`` over ``ds`` under ``condition``, one sample a
     batch. The condition is checked against the model first (a PerturbationError names
@@ -192,7 +193,8 @@ def score_model(
     ``world_size``-th sample and the counts are summed. ``ds`` must require GT
     (:func:`coocc.data.build.open_dataset`'s default): a sample without it would be
     skipped, not scored. ``ray_iou``: also RayIoU (nuScenes-layout data), cast from the
-    LiDAR positions of each sample's scene frames through its unmasked GT."""
+    LiDAR positions of each sample's scene frames through its unmasked GT. ``on_sample``
+    is called after each sample is scored (a progress bar)."""
     if not ds.require_gt:
         raise ValueError("argument 'ds': opened with require_gt=False; evaluation needs GT")
     condition.check(cfg)
@@ -200,10 +202,14 @@ def score_model(
         raise ValueError("argument 'ray_iou': RayIoU needs a nuScenes-layout dataset (poses)")
     evaluator = Evaluator.for_grid(cfg.grid, ray_iou=ray_iou)
     rank, world = (info.rank, info.world_size) if info is not None else (0, 1)
-    batches = (
-        collate([_with_rays(ds, i, cfg) if ray_iou else ds[i]]) for i in range(rank, len(ds), world)
-    )
-    evaluate(model, batches, evaluator, device, condition=condition, seed=seed, amp=cfg.optim.amp)
+
+    def batches() -> Iterator[Batch]:
+        for i in range(rank, len(ds), world):
+            yield collate([_with_rays(ds, i, cfg) if ray_iou else ds[i]])
+            if on_sample is not None:  # the sample above has been scored by now
+                on_sample()
+
+    evaluate(model, batches(), evaluator, device, condition=condition, seed=seed, amp=cfg.optim.amp)
     return evaluator.results(info, class_names(cfg.grid.dataset))
 
 

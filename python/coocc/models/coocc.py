@@ -78,6 +78,20 @@ def part_stream(name: str) -> Iterator[None]:
 
 
 class CoOcc(nn.Module):
+    """The Co-Occ model of a :class:`~coocc.config.CoOccConfig`: a camera branch (image
+    backbone and neck, DepthNet, LSS lift to the fused grid), a LiDAR branch (voxelized
+    points, a dense or sparse 3D encoder), their fusion (GSFusion, or OpenOccupancy's
+    ConvFuser / VisFuser), an occupancy decoder and head (coarse prediction refined to
+    the GT grid), and the volume rendering head whose colour and depth losses supervise
+    the fused volume in training. Either branch can be off (``camera.enabled``,
+    ``lidar.enabled``).
+
+    ``model(batch)`` takes a collated :class:`~coocc.data.batch.Batch` (its fields,
+    shapes and frames are documented there) and returns :class:`Outputs`; ``logits`` is
+    (B, K + 1, X, Y, Z) over the GT grid. ``coocc.load_model(ckpt)`` restores a trained
+    one; ``coocc.open_dataset(root, split, cfg)`` reads data shaped as ``cfg`` expects.
+    """
+
     def __init__(
         self,
         cfg: CoOccConfig,

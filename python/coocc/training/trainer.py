@@ -50,7 +50,7 @@ from coocc.distributed import DistInfo, all_sum, any_rank, setup
 from coocc.evaluation import Scores, score_model
 from coocc.labels import IGNORE
 from coocc.models.coocc import CoOcc
-from coocc.runtime import intra_op_threads
+from coocc.runtime import intra_op_threads, loader_workers
 from coocc.training import checkpoint as ckpt
 from coocc.training.param_groups import parameter_groups
 from coocc.training.run_dir import JsonlLog, RunDirInUseError, RunDirLock
@@ -336,7 +336,7 @@ class Trainer:
             rank=self.info.rank,
             seed=self.cfg.train.seed,
         )
-        workers = self.cfg.data.workers
+        workers = loader_workers(self.cfg.data.workers, self.info.device.type)
         if workers and self.info.device.type == "cpu":
             # Each worker runs one torch thread; the step gets the cores that are left.
             torch.set_num_threads(intra_op_threads(workers))
