@@ -19,6 +19,7 @@ from rich.table import Table
 from coocc.atomic import check_writable, write_text_atomic
 from coocc.data.errors import error_line
 from coocc.experiments import TABLE_NAMES
+from coocc.preset_names import PRESET_NAMES
 
 console = Console()
 
@@ -140,7 +141,13 @@ def entry() -> None:
     type=click.Path(file_okay=False, path_type=Path),
     help="Dataset root to write (required unless a subcommand is given).",
 )
-@click.option("--samples", type=click.IntRange(1), default=8, show_default=True)
+@click.option(
+    "--samples",
+    type=click.IntRange(1),
+    default=8,
+    show_default=True,
+    help="How many samples to write (scenes, each its own).",
+)
 @click.option(
     "--seed", type=click.IntRange(0, 2**31), default=0, show_default=True,
     help="Seed of the first sample.",
@@ -219,7 +226,11 @@ def synth(
     help="A set written by coocc synth --preset nusc-sim.",
 )
 @click.option(
-    "--split", default="train", show_default=True, callback=lambda c, p, v: _file_token(p, v)
+    "--split",
+    default="train",
+    show_default=True,
+    callback=lambda c, p, v: _file_token(p, v),
+    help="Split to audit (index_SPLIT.json).",
 )
 @click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path),
               help="Also write the diagnostics here.")  # fmt: skip
@@ -285,6 +296,7 @@ def data() -> None:
     default="v1.0-trainval",
     show_default=True,
     type=click.Choice(["v1.0-trainval", "v1.0-mini", "v1.0-test"]),
+    help="nuScenes release: the tables folder under --dataroot.",
 )
 @click.option(
     "--gt-layout",
@@ -302,7 +314,13 @@ def data() -> None:
     help="Scene names of the split, one per line (default: every scene).",
 )
 @click.option("--split", default="all", show_default=True, help="Split name to record.")
-@click.option("--sweeps", type=click.IntRange(1), default=10, show_default=True)
+@click.option(
+    "--sweeps",
+    type=click.IntRange(1),
+    default=10,
+    show_default=True,
+    help="LiDAR sweeps per sample the index records (the key frame and the ones before it).",
+)
 @click.option(
     "--from-infos-pickle",
     type=click.Path(exists=True, dir_okay=False, path_type=Path),
@@ -321,7 +339,12 @@ def data() -> None:
     help="A split without GT (nuScenes' test split): a sample whose GT file is missing "
     "gets none (predict and viz read it; train and eval name it).",
 )
-@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True)
+@click.option(
+    "--out",
+    type=click.Path(dir_okay=False, path_type=Path),
+    required=True,
+    help="The index file to write (index_SPLIT.json beside the data).",
+)
 def nuscenes_index(
     dataroot: Path | None,
     version: str,
@@ -387,13 +410,18 @@ _config = click.option(
     "config",
     default="tiny-synth",
     show_default=True,
-    help="A preset name or a .toml/.json config file.",
+    help=f"A preset ({', '.join(PRESET_NAMES)}) or a .toml/.json config file; `coocc config "
+    "show NAME` prints it resolved.",
 )
 _overrides = click.option(
     "--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Config override (repeat)."
 )
 _device = click.option(
-    "--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True
+    "--device",
+    type=click.Choice(["auto", "cpu", "cuda"]),
+    default="auto",
+    show_default=True,
+    help="Where the model runs: auto is CUDA when there is a GPU, else the CPU.",
 )
 _data = click.option(
     "--data",
@@ -415,9 +443,19 @@ _ckpt_config = click.option(
 @_config
 @_overrides
 @_data
-@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
+@click.option(
+    "--out",
+    type=click.Path(file_okay=False, path_type=Path),
+    required=True,
+    help="Run folder: checkpoints, metrics.jsonl, TensorBoard events, config.json.",
+)
 @click.option("--resume", is_flag=True, help="Continue the run in --out from last.pt.")
-@click.option("--train-split", default="train", show_default=True)
+@click.option(
+    "--train-split",
+    default="train",
+    show_default=True,
+    help="Split the model trains on (index_SPLIT.json).",
+)
 @click.option("--val-split", default="val", show_default=True, help="'' for none.")
 @_device
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
@@ -473,17 +511,33 @@ def _terminated(signum: int, frame: object) -> None:
 
 
 @main.command()
-@click.option("--ckpt", type=click.Path(path_type=Path), required=True)
+@click.option(
+    "--ckpt",
+    type=click.Path(path_type=Path),
+    required=True,
+    help="Checkpoint to diagnose (last.pt or best.pt of a run).",
+)
 @_ckpt_config
 @_data
-@click.option("--split", default="val", show_default=True)
-@click.option("--samples", type=click.IntRange(1), default=4, show_default=True)
+@click.option("--split", default="val", show_default=True, help="Split to diagnose.")
+@click.option(
+    "--samples",
+    type=click.IntRange(1),
+    default=4,
+    show_default=True,
+    help="How many samples, from the first.",
+)
 @click.option(
     "--depth-topk", "topks", multiple=True, type=click.IntRange(0),
     help="Measure with the camera splatting each ray's k likeliest depth bins (repeat; 0: "
     "the whole distribution; default: the model's own setting).",
 )  # fmt: skip
-@click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path))
+@click.option(
+    "--json",
+    "json_out",
+    type=click.Path(dir_okay=False, path_type=Path),
+    help="Also write the statistics here as JSON.",
+)
 @_device
 def diagnose(
     ckpt: Path,
@@ -540,11 +594,21 @@ def diagnose(
 
 
 @main.command("eval")
-@click.option("--ckpt", type=click.Path(path_type=Path), required=True)
+@click.option(
+    "--ckpt",
+    type=click.Path(path_type=Path),
+    required=True,
+    help="Checkpoint to score (last.pt or best.pt of a run).",
+)
 @_ckpt_config
 @_data
-@click.option("--split", default="val", show_default=True)
-@click.option("--json", "json_out", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--split", default="val", show_default=True, help="Split to score.")
+@click.option(
+    "--json",
+    "json_out",
+    type=click.Path(dir_okay=False, path_type=Path),
+    help="Also write every score here as JSON (the typed Scores).",
+)
 @miscalib_options("the calibration the model is given")
 @click.option(
     "--seed", type=click.IntRange(0, 2**31), default=0, show_default=True,
@@ -694,7 +758,13 @@ def eval_cmd(
     default=None,
     help="The run store (default: OUT/runs); tables sharing one share their models.",
 )
-@click.option("--seeds", type=click.IntRange(1), default=3, show_default=True)
+@click.option(
+    "--seeds",
+    type=click.IntRange(1),
+    default=3,
+    show_default=True,
+    help="Seeds per row (0..N-1): each seed sets the initialisation and the sample order.",
+)
 @click.option("--budget-steps", type=click.IntRange(1), default=None, help="Steps per run.")
 @click.option(
     "--budget-minutes", type=click.FloatRange(0, min_open=True), default=None,
@@ -736,8 +806,13 @@ def eval_cmd(
     show_default=True,
     help="With --target-mde: the most seeds a headline row gets.",
 )
-@click.option("--train-split", default="train", show_default=True)
-@click.option("--val-split", default="val", show_default=True)
+@click.option("--train-split", default="train", show_default=True, help="Split the rows train on.")
+@click.option(
+    "--val-split",
+    default="val",
+    show_default=True,
+    help="Split the rows are scored on (the tables report it; tune on another).",
+)
 @_device
 def experiment(
     table: str,
@@ -862,11 +937,18 @@ def experiment(
 
 
 @main.command()
-@click.option("--ckpt", type=click.Path(path_type=Path), required=True)
+@click.option(
+    "--ckpt", type=click.Path(path_type=Path), required=True, help="Checkpoint to predict with."
+)
 @_ckpt_config
 @_data
-@click.option("--split", default="val", show_default=True)
-@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
+@click.option("--split", default="val", show_default=True, help="Split to predict.")
+@click.option(
+    "--out",
+    type=click.Path(file_okay=False, path_type=Path),
+    required=True,
+    help="Folder for the prediction files.",
+)
 @click.option(
     "--format",
     "out_format",
@@ -945,7 +1027,12 @@ def convert() -> None:
     help="The preset (or a config file derived from it) that mirrors the checkpoint's "
     "config; coocc_multi_r101_openoccupancy.py is openocc-r101.",
 )
-@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), required=True)
+@click.option(
+    "--out",
+    type=click.Path(dir_okay=False, path_type=Path),
+    required=True,
+    help="The coocc checkpoint to write.",
+)
 def convert_authors(checkpoint: Path, config: str, out: Path) -> None:
     """The Co-Occ authors' released weights (an mmcv checkpoint) → a coocc checkpoint that
     `coocc eval` and `coocc predict` read; refused, with the first key or shape that does
@@ -955,6 +1042,34 @@ def convert_authors(checkpoint: Path, config: str, out: Path) -> None:
     check_writable(out, directory=False)
     used = convert_file(checkpoint, config, out)
     console.print(f"converted {used} tensors of {checkpoint} into {out}")
+
+
+@main.group(cls=_Group)
+def config() -> None:
+    """The configuration: presets and what they resolve to."""
+
+
+@config.command("show")
+@click.argument("source", metavar="PRESET_OR_FILE")
+@_overrides
+def config_show(source: str, overrides: tuple[str, ...]) -> None:
+    """Print the configuration a preset or file resolves to, with --set overrides applied
+    and every derived value filled in, as JSON (what a run saves as config.json)."""
+    from coocc.config import dump_config, load_config
+
+    click.echo(dump_config(load_config(source, overrides)))
+
+
+@config.command("list")
+def config_list() -> None:
+    """The presets, one per line, with what each is for."""
+    from coocc.config import OWN_PRESETS, PRESET_SOURCES, load_config
+
+    for name in PRESET_NAMES:
+        cfg = load_config(name)
+        grid = f"{cfg.grid.dataset} {cfg.grid.occ_voxel_size:g} m"
+        source = OWN_PRESETS.get(name) or f"after {PRESET_SOURCES[name]}"
+        click.echo(f"{name:24} {cfg.branch:6} {grid:16} {source}")
 
 
 @main.group(cls=_Group)
@@ -1025,12 +1140,28 @@ def viz_sample(data: Path, split: str, sequence: str, out: Path, count: int) -> 
 
 
 @viz.command("prediction")
-@click.option("--ckpt", type=click.Path(path_type=Path), required=True)
+@click.option(
+    "--ckpt",
+    type=click.Path(path_type=Path),
+    required=True,
+    help="Checkpoint to draw the predictions of.",
+)
 @_ckpt_config
 @_data
-@click.option("--split", default="val", show_default=True)
-@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
-@click.option("--count", type=click.IntRange(1), default=4, show_default=True)
+@click.option("--split", default="val", show_default=True, help="Split to draw.")
+@click.option(
+    "--out",
+    type=click.Path(file_okay=False, path_type=Path),
+    required=True,
+    help="Folder for one NAME.png per sample.",
+)
+@click.option(
+    "--count",
+    type=click.IntRange(1),
+    default=4,
+    show_default=True,
+    help="How many samples, from the first.",
+)
 @_device
 def viz_prediction(
     ckpt: Path, config: str | None, data: Path, split: str, out: Path, count: int, device: str

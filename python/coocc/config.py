@@ -23,6 +23,7 @@ from coocc import grids
 from coocc.class_weights import official_table_error
 from coocc.labels import KITTI_CLASSES, OCC3D_CLASSES
 from coocc.ops.voxelize import grid_shape
+from coocc.preset_names import PRESET_NAMES
 
 Range6 = tuple[float, float, float, float, float, float]
 
@@ -594,6 +595,13 @@ def _paper(name: str, *patches: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+# What coocc's own presets are for (the others follow a config of the authors').
+OWN_PRESETS: dict[str, str] = {
+    "tiny-synth": "coocc's CPU model for the synthetic data (the demo's base)",
+    "nusc-sim": "coocc's test-bed model (docs/design.md §10)",
+    "nusc-sim-paper": "the paper's architecture at the test bed's size",
+}
+
 # The authors' config each paper preset follows (under Rorisis/Co-Occ projects/configs/).
 PRESET_SOURCES: dict[str, str] = {
     "nusc-r50-256x704": "coocc_nusc/coocc_multi_r50_256x704.py",
@@ -768,6 +776,8 @@ def _preset_dicts() -> dict[str, dict[str, Any]]:
 
 
 PRESETS = tuple(_preset_dicts())
+assert PRESETS == PRESET_NAMES, "coocc/preset_names.py must list the presets in order"
+assert set(PRESETS) == set(OWN_PRESETS) | set(PRESET_SOURCES), "every preset says what it is"
 
 
 def _build(data: dict[str, Any], source: str) -> CoOccConfig:
