@@ -313,3 +313,37 @@ def test_eval_prints_ray_iou_on_the_surroundocc_grid_too(tmp_path: Path):
     assert res.exit_code == 0, res.output
     assert "RayIoU" in res.output
     assert json.loads((tmp_path / "e.json").read_text())["model"]["ray_iou"]["rays"] > 1000
+
+
+def test_a_preset_trains_on_the_grid_of_its_data_and_resumes_there(data: Path, tmp_path: Path):
+    """tiny-synth on Occ3D data: train takes the grid from the data, says so in one line,
+    and --resume derives the same (no key to repeat); a --set grid key is the user's."""
+    from coocc.data.build import data_grid_overrides
+
+    derived = data_grid_overrides(load_config("tiny-synth"), data, "train")
+    assert derived[:3] == ["grid.dataset=occ3d", "grid.num_classes=17", "grid.occ_voxel_size=0.4"]
+    assert derived[3:] == ["grid.pc_range=[-40,-40,-1,40,40,5.4]", "lidar.voxel_size=0.2"]
+    assert data_grid_overrides(load_config("tiny-synth", OCC3D_GRID), data, "train") == []
+    out = tmp_path / "run"
+    base = ["train", "--config", "tiny-synth", "--data", str(data), "--out", str(out),
+            "--val-split", "", "--no-progress", *(f"--set={s}" for s in FAST)]  # fmt: skip
+    first = CliRunner().invoke(main, [*base, "--set", "train.max_steps=1"])
+    assert first.exit_code == 0, first.output
+    assert f"grid from {data}: --set grid.dataset=occ3d" in first.output
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["grid"]["num_classes"] == 17 and saved["lidar"]["voxel_size"] == 0.2
+    again = CliRunner().invoke(main, [*base, "--set", "train.max_steps=2", "--resume"])
+    assert again.exit_code == 0, again.output
+    chosen = CliRunner().invoke(main, [*base, "--set", "grid.num_classes=16", "--out",
+                                       str(tmp_path / "other")])  # fmt: skip
+    assert chosen.exit_code == 1 and "grid.num_classes: 16" in chosen.output
+
+
+def test_the_tiny_presets_read_their_synthetic_layouts(data: Path, tmp_path: Path):
+    from coocc.synth.writers import write_kitti
+
+    assert open_dataset(data, "train", load_config("occ3d-tiny")).layout.grid == GRID
+    kitti = tmp_path / "kitti"
+    write_kitti(kitti, [make_sample(63, preset("kitti", sweeps=1))])
+    ds = open_dataset(kitti, "seq:00", load_config("kitti-tiny"))
+    assert tuple(ds[0]["occupancy"].shape) == load_config("kitti-tiny").grid.occ_shape

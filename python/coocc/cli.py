@@ -476,6 +476,7 @@ def train(
     GPU process the cores its share of the machine leaves beside it (at most 8) and a CPU
     run none (--set data.workers=N to choose)."""
     from coocc.config import load_config
+    from coocc.data.build import data_grid_overrides
     from coocc.distributed import resolve_device, teardown
     from coocc.labels import class_names
     from coocc.training.trainer import Trainer
@@ -483,6 +484,11 @@ def train(
     resolve_device(device)  # a device error before anything is read (each rank sets its own)
     check_writable(out, directory=True)
     cfg = load_config(config, overrides)
+    if config in PRESET_NAMES and not any(_sets_grid(item) for item in overrides):
+        derived = data_grid_overrides(cfg, data, train_split)
+        if derived:  # a preset on another layout's data: the data's grid, said in one line
+            cfg = load_config(config, [*overrides, *derived])
+            console.print(f"grid from {data}: --set {' --set '.join(derived)}", soft_wrap=True)
     alone = int(os.environ.get("WORLD_SIZE", "1")) == 1  # torchrun's ranks stop together
     previous = signal.signal(signal.SIGTERM, _terminated) if alone else None
     try:
@@ -499,6 +505,12 @@ def train(
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
         teardown()
+
+
+def _sets_grid(item: str) -> bool:
+    """Whether a ``--set key=value`` chooses the grid (then it is not taken from the data)."""
+    key = item.split("=", 1)[0].strip()
+    return key.startswith("grid.") or key == "lidar.voxel_size"
 
 
 class TerminatedError(KeyboardInterrupt):

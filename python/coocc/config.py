@@ -598,6 +598,8 @@ def _paper(name: str, *patches: dict[str, Any]) -> dict[str, Any]:
 # What coocc's own presets are for (the others follow a config of the authors').
 OWN_PRESETS: dict[str, str] = {
     "tiny-synth": "coocc's CPU model for the synthetic data (the demo's base)",
+    "occ3d-tiny": "tiny-synth on Occ3D-nuScenes' grid (coocc synth --preset occ3d-tiny)",
+    "kitti-tiny": "tiny-synth on SemanticKITTI's grid (coocc synth --preset kitti)",
     "nusc-sim": "coocc's test-bed model (docs/design.md §10)",
     "nusc-sim-paper": "the paper's architecture at the test bed's size",
 }
@@ -667,19 +669,46 @@ def _preset_dicts() -> dict[str, dict[str, Any]]:
         "optim": {"lr": 3e-3, "epochs": 6, "milestones": (5,), "batch_size": 1, "amp": False},
         "train": {"eval_every": 0},
     }
-    return {
-        "tiny-synth": {
-            "name": "tiny-synth",
-            "grid": {"dataset": "nuscenes", "occ_voxel_size": 0.5},
-            "camera": {"backbone": "resnet18", "image_size": (128, 224), "fpn_channels": 64,
-                       "depth_bins": (2.0, 58.0, 1.0), "channels": 32},
-            "lidar": {"voxel_size": 0.25, "max_voxels_train": 40_000, "max_voxels_test": 40_000,
-                      "sweeps": 3, "channels": 32},
-            "decoder": {"channels": 32, "cascade_ratio": 2},
-            "render": {"n_samples": 32},
-            "optim": {"lr": 1e-3, "epochs": 40, "milestones": (30, 36), "batch_size": 2,
-                      "amp": False},
+    tiny: dict[str, Any] = {
+        "name": "tiny-synth",
+        "grid": {"dataset": "nuscenes", "occ_voxel_size": 0.5},
+        "camera": {
+            "backbone": "resnet18",
+            "image_size": (128, 224),
+            "fpn_channels": 64,
+            "depth_bins": (2.0, 58.0, 1.0),
+            "channels": 32,
         },
+        "lidar": {
+            "voxel_size": 0.25,
+            "max_voxels_train": 40_000,
+            "max_voxels_test": 40_000,
+            "sweeps": 3,
+            "channels": 32,
+        },
+        "decoder": {"channels": 32, "cascade_ratio": 2},
+        "render": {"n_samples": 32},
+        "optim": {"lr": 1e-3, "epochs": 40, "milestones": (30, 36), "batch_size": 2, "amp": False},
+    }
+    return {
+        "tiny-synth": tiny,
+        # The CPU model on the other synthetic layouts' grids (coocc synth --preset
+        # occ3d-tiny / kitti): the LiDAR voxel keeps tiny-synth's half a GT voxel on Occ3D;
+        # on SemanticKITTI's finer grid it is the GT voxel (half would be 16.7 M voxels).
+        "occ3d-tiny": _merge(tiny, {
+            "name": "occ3d-tiny",
+            "grid": {"dataset": "occ3d", "num_classes": len(OCC3D_CLASSES),
+                     "occ_voxel_size": grids.OCC3D.voxel_size, "pc_range": grids.OCC3D.pc_range},
+            "lidar": {"voxel_size": grids.OCC3D.voxel_size / 2},
+        }),
+        "kitti-tiny": _merge(tiny, {
+            "name": "kitti-tiny",
+            "grid": {"dataset": "kitti", "num_classes": len(KITTI_CLASSES),
+                     "occ_voxel_size": grids.SEMANTICKITTI.voxel_size,
+                     "pc_range": grids.SEMANTICKITTI.pc_range},
+            "camera": {"image_size": (96, 320)},
+            "lidar": {"voxel_size": grids.SEMANTICKITTI.voxel_size},
+        }),
         # The test bed's experiment model (docs/design.md §10): the demo's recipe at the
         # written image size, lifted at stride 4 so a pedestrian 0.6 m wide at 20 m spans
         # 2.4 × 6 feature cells in the front cameras; each ray splats its 4 likeliest bins,

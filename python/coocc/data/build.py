@@ -14,9 +14,10 @@ import math
 from pathlib import Path
 
 from coocc.config import ConfigError, CoOccConfig
-from coocc.data.datasets import AugConfig, NuScenesOccupancy, SemanticKittiSSC
+from coocc.data.datasets import GT_LAYOUTS, AugConfig, NuScenesOccupancy, SemanticKittiSSC
 from coocc.data.errors import DataFormatError
 from coocc.data.formats import semantickitti as kitti
+from coocc.data.formats.nuscenes_index import load_index
 from coocc.data.formats.occupancy import SparseLayout
 from coocc.labels import KITTI_CLASSES
 
@@ -151,3 +152,45 @@ def check_layout(cfg: CoOccConfig, layout: SparseLayout, source: Path) -> None:
             f"grid: the config's GT grid {g.occ_shape} (grid.pc_range / grid.occ_voxel_size) "
             f"but {held} on a {layout.grid} grid"
         )
+
+
+def data_grid(data: str | Path, split: str) -> tuple[str, SparseLayout] | None:
+    """(``grid.dataset``, GT grid) of the split's data: its index's ``gt_layout``, or
+    SemanticKITTI's grid for a sequences/ root; None when the split is not there (the
+    dataset's own error names it when it is opened)."""
+    root = Path(data)
+    index = root / f"index_{split}.json"
+    if index.is_file():
+        layout = load_index(index).gt_layout
+        if layout not in GT_LAYOUTS:
+            return None  # the dataset names the unknown layout
+        return ("occ3d" if layout == "occ3d" else "nuscenes"), GT_LAYOUTS[layout]
+    if (root / "sequences").is_dir():
+        return "kitti", KITTI_LAYOUT
+    return None
+
+
+def data_grid_overrides(cfg: CoOccConfig, data: str | Path, split: str) -> list[str]:
+    """The ``key=value`` overrides that put ``cfg`` on the grid of the split's GT
+    (dataset, classes, voxel size, range), the LiDAR voxel scaled with the GT voxel so the
+    model keeps its proportions; none when it already fits or the data is not found."""
+    found = data_grid(data, split)
+    if found is None:
+        return []
+    dataset, layout = found
+    g = cfg.grid
+    fits = (
+        g.dataset == dataset and g.num_classes == layout.num_classes
+        and math.isclose(g.occ_voxel_size, layout.voxel_size, rel_tol=1e-6)
+        and all(math.isclose(a, b, abs_tol=1e-6) for a, b in zip(g.pc_range, layout.pc_range,
+                                                                   strict=True))
+    )  # fmt: skip
+    if fits:
+        return []
+    lidar_voxel = round(cfg.lidar.voxel_size * layout.voxel_size / g.occ_voxel_size, 6)
+    return [
+        f"grid.dataset={dataset}", f"grid.num_classes={layout.num_classes}",
+        f"grid.occ_voxel_size={layout.voxel_size:g}",
+        f"grid.pc_range=[{','.join(f'{v:g}' for v in layout.pc_range)}]",
+        f"lidar.voxel_size={lidar_voxel:g}",
+    ]  # fmt: skip

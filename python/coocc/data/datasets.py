@@ -26,6 +26,13 @@ from coocc.data.paths import contained
 from coocc.labels import IGNORE
 
 
+GT_LAYOUTS: dict[str, occ.SparseLayout] = {
+    "surroundocc": occ.SURROUNDOCC,
+    "nuscenes-occupancy": occ.NUSC_OCCUPANCY,
+    "occ3d": occ3d.LAYOUT,
+}
+"""An index's ``gt_layout`` → the grid of its GT."""
+
 @dataclass(frozen=True)
 class AugConfig:
     """Augmentation of one dataset; all off by default (evaluation)."""
@@ -133,14 +140,9 @@ class NuScenesOccupancy(Dataset[Sample]):
         self.index_path = Path(index_path)
         self.root = self.index_path.parent
         self.index = load_index(self.index_path)
-        layouts = {
-            "surroundocc": occ.SURROUNDOCC,
-            "nuscenes-occupancy": occ.NUSC_OCCUPANCY,
-            "occ3d": occ3d.LAYOUT,
-        }
-        if self.index.gt_layout not in layouts:
+        if self.index.gt_layout not in GT_LAYOUTS:
             raise DataFormatError(self.index_path, "gt_layout", f"unknown {self.index.gt_layout!r}")
-        self.layout = layouts[self.index.gt_layout]
+        self.layout = GT_LAYOUTS[self.index.gt_layout]
         if gt_mask not in occ3d.MASKS:
             raise ValueError(f"argument 'gt_mask': choose one of {list(occ3d.MASKS)}")
         self.gt_mask = gt_mask
