@@ -51,3 +51,20 @@ def test_config_list_names_every_preset_and_its_source() -> None:
     lines = res.output.splitlines()
     assert [line.split()[0] for line in lines] == list(PRESETS)
     assert all(len(line.split()) > 4 for line in lines)
+
+
+def test_a_split_written_without_a_seed_never_repeats_another_split_s_scenes(tmp_path) -> None:
+    from coocc.cli import SEEDS_PER_SPLIT, default_synth_seed
+
+    starts = [default_synth_seed(s) for s in ("train", "val", "test", "calib", "night")]
+    assert starts[:3] == [0, 1_000_000, 2_000_000]
+    assert len({s // SEEDS_PER_SPLIT for s in starts}) == len(starts)  # disjoint ranges
+    for split in ("train", "val"):
+        res = CliRunner().invoke(main, ["synth", "--out", str(tmp_path), "--samples", "1",
+                                        "--split", split])  # fmt: skip
+        assert res.exit_code == 0, res.output
+    tokens = [
+        json.loads((tmp_path / f"index_{s}.json").read_text())["samples"][0]["token"]
+        for s in ("train", "val")
+    ]
+    assert tokens[0] != tokens[1]

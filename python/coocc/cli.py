@@ -149,8 +149,10 @@ def entry() -> None:
     help="How many samples to write (scenes, each its own).",
 )
 @click.option(
-    "--seed", type=click.IntRange(0, 2**31), default=0, show_default=True,
-    help="Seed of the first sample.",
+    "--seed", type=click.IntRange(0, 2**31), default=None,
+    help="Seed of the first sample (sample i: seed + i). Default: each split its own range, "
+    "so a val split never repeats the training scenes (train 0, val 1000000, test "
+    "2000000, any other split from its name).",
 )  # fmt: skip
 @click.option(
     "--split", default="train", show_default=True, callback=lambda c, p, v: _file_token(p, v),
@@ -171,7 +173,7 @@ def synth(
     preset: str,
     out: Path | None,
     samples: int,
-    seed: int,
+    seed: int | None,
     split: str,
     sweeps: int | None,
     miscalib_rot: float,
@@ -184,6 +186,8 @@ def synth(
         return
     if out is None:
         raise click.UsageError("Missing option '--out'.")
+    if seed is None:
+        seed = default_synth_seed(split)
     from coocc.data.formats.semantickitti import SPLITS as KITTI_SPLITS
     from coocc.synth.presets import LAYOUTS, generate
     from coocc.synth.presets import preset as make_preset
@@ -216,6 +220,20 @@ def synth(
         f"wrote {samples} samples to {where} in {elapsed:.1f} s "
         f"({elapsed / samples:.2f} s per sample)"
     )
+
+
+SPLIT_SEEDS = {"train": 0, "val": 1_000_000, "test": 2_000_000}
+SEEDS_PER_SPLIT = 1_000_000
+
+
+def default_synth_seed(split: str) -> int:
+    """The first seed ``coocc synth`` draws for ``split`` when none is given: a range of
+    a million seeds per split, the named ones fixed and any other placed by its name."""
+    if split in SPLIT_SEEDS:
+        return SPLIT_SEEDS[split]
+    import zlib
+
+    return SEEDS_PER_SPLIT * (3 + zlib.crc32(split.encode()) % 2000)
 
 
 @synth.command("audit")
