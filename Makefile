@@ -137,7 +137,7 @@ experiments: native $(EXP_DATA)/index_test.json $(EXP_DATA)-miscalib/index_train
 # (configs/kitti-demo.toml), three seeds; the table per class in the benchmark's order and
 # the fused model's submission.zip.
 KITTI_DATA ?= data/kitti
-KITTI_OUT ?= docs/results/experiments/kitti
+KITTI_OUT ?= docs/results/benchmarks/kitti
 kitti: native
 	@set -e; \
 	if [ ! -d $(KITTI_DATA)/sequences/08 ]; then \
@@ -152,7 +152,7 @@ kitti: native
 # (openocc-tiny: 0.2 m GT over ±51.2 m): 40 training samples, 8 held out, the demo's model
 # fused at 0.8 m (configs/openocc-demo.toml), three seeds; M-CONet against Co-Occ.
 OPENOCC_DATA ?= data/openocc
-OPENOCC_OUT ?= docs/results/experiments/openocc
+OPENOCC_OUT ?= docs/results/benchmarks/openocc
 openocc: native
 	@set -e; \
 	if [ ! -f $(OPENOCC_DATA)/index_val.json ]; then \

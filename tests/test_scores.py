@@ -139,7 +139,8 @@ def _current_tables() -> list[Path]:
     experiments-v1/ and the probes are records of earlier tables and report layouts)."""
     return [
         p for p in COMMITTED
-        if p.parent.name in TABLES and p.parent.parent.name in ("experiments", "testbed")
+        if p.parent.name in TABLES
+        and p.parent.parent.name in ("experiments", "benchmarks", "testbed")
     ]  # fmt: skip
 
 

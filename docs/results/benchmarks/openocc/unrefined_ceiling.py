@@ -3,7 +3,7 @@ the coarse GT it is trained on (OpenOccupancy's block mode at cascade ratio 4, 0
 predicted exactly and copied into its 4³ children, scored against the 0.2 m GT of the
 synthetic layout's val split (`make openocc`'s data/openocc).
 
-    .venv/bin/python docs/results/experiments/openocc/unrefined_ceiling.py [DATA]
+    .venv/bin/python docs/results/benchmarks/openocc/unrefined_ceiling.py [DATA]
 """
 
 import sys
