@@ -242,3 +242,31 @@ def test_semantickitti_format_of_a_nuscenes_dataset_is_a_one_line_error(
     line = one_line_error(res)
     assert line.startswith("Error: --format semantickitti: ") and "nuScenes-layout" in line
     assert not out.exists() or list(out.rglob("*")) == []
+
+
+def test_the_viewers_read_a_submission_back_as_the_predictions(
+    kitti_root: Path, kitti_checkpoint: Path, tmp_path: Path
+) -> None:
+    """viz export --pred on the semantickitti layout: the predicted voxels it draws are
+    the model's argmax, read back from the .label files, in the KITTI palette."""
+    plyfile = pytest.importorskip("plyfile")
+    from coocc.labels import KITTI_PALETTE
+
+    out = tmp_path / "submission"
+    res = CliRunner().invoke(main, ["predict", "--ckpt", str(kitti_checkpoint), "--data",
+                                    str(kitti_root), "--split", "seq:00", "--format",
+                                    "semantickitti", "--out", str(out)])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    expected = _argmax_predictions(kitti_checkpoint, kitti_root, "seq:00")
+    classes = expected[Path("sequences/00/predictions/000000.label")]
+    ply = tmp_path / "ply"
+    res = CliRunner().invoke(main, ["viz", "export", "--mode", "points", "--pred", str(out),
+                                    "--data", str(kitti_root), "--split", "seq:00", "--config",
+                                    "kitti-tiny", "--samples", "1", "--out", str(ply)])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    (path,) = ply.glob("*_prediction.ply")
+    vertex = plyfile.PlyData.read(str(path))["vertex"]
+    occupied = classes != 0
+    assert vertex.count == int(occupied.sum())
+    colours = np.stack([vertex["red"], vertex["green"], vertex["blue"]], axis=1)
+    assert np.array_equal(colours, KITTI_PALETTE[classes[occupied]])

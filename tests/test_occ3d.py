@@ -347,3 +347,29 @@ def test_the_tiny_presets_read_their_synthetic_layouts(data: Path, tmp_path: Pat
     write_kitti(kitti, [make_sample(63, preset("kitti", sweeps=1))])
     ds = open_dataset(kitti, "seq:00", load_config("kitti-tiny"))
     assert tuple(ds[0]["occupancy"].shape) == load_config("kitti-tiny").grid.occ_shape
+
+
+def test_the_viewers_read_occ3d_prediction_files(data: Path, checkpoint: Path, tmp_path: Path):
+    """viz export --pred on --format occ3d files: the drawn prediction is the file's,
+    in coocc's labels (Occ3D's free and others swapped back)."""
+    plyfile = pytest.importorskip("plyfile")
+    from coocc.labels import OCC3D_PALETTE
+
+    out = tmp_path / "pred"
+    source = ["--data", str(data), "--split", "val"]
+    res = CliRunner().invoke(main, ["predict", "--ckpt", str(checkpoint), *source, "--format",
+                                    "occ3d", "--out", str(out)])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    (npz,) = out.glob("*.npz")
+    labels = occ3d.read_prediction(npz)
+    ply = tmp_path / "ply"
+    res = CliRunner().invoke(main, ["viz", "export", "--mode", "points", "--pred", str(out),
+                                    "--data", str(data), "--split", "val", "--config",
+                                    "occ3d-tiny", "--out", str(ply)])  # fmt: skip
+    assert res.exit_code == 0, res.output
+    (path,) = ply.glob("*_prediction.ply")
+    vertex = plyfile.PlyData.read(str(path))["vertex"]
+    occupied = labels != 0
+    assert vertex.count == int(occupied.sum())
+    colours = np.stack([vertex["red"], vertex["green"], vertex["blue"]], axis=1)
+    assert np.array_equal(colours, OCC3D_PALETTE[labels[occupied]])
