@@ -188,7 +188,7 @@ def test_bad_viewer_arguments_are_one_line(scene, tmp_path: Path) -> None:
     result = CliRunner().invoke(main, [*base, "--scene", "no-such-scene"])
     assert result.exit_code == 2 and "--scene: no scene 'no-such-scene'" in result.output
     result = CliRunner().invoke(main, [*base, "--layers", "gate,colour"])
-    assert result.exit_code == 2 and "unknown layer 'gate'" in result.output
+    assert result.exit_code == 2 and "unknown layer 'colour'" in result.output
     result = CliRunner().invoke(main, ["viz", "rerun", "--data", str(data)])
     assert result.exit_code == 2 and "--out / --serve" in result.output
     assert not (tmp_path / "x.rrd").exists()
@@ -199,11 +199,12 @@ def test_a_checkpoint_s_recording_holds_what_predict_writes(scene, tmp_path: Pat
     with the same checkpoint, each camera's prediction layer holds only predicted classes,
     and the depth layer is the rendering head's."""
     from tests.test_output_paths import write_checkpoint
+    from tests.test_training import FAST
 
     data = scene[0]
     ckpt = write_checkpoint(tmp_path / "last.pt")
     out = tmp_path / "model.rrd"
-    args = ["--samples", "1", "--layers", "depth", "--out", str(out)]
+    args = ["--samples", "1", "--layers", "gate,depth", "--out", str(out)]
     run = CliRunner().invoke(
         main, ["viz", "rerun", "--data", str(data), "--ckpt", str(ckpt), *args]
     )
@@ -230,6 +231,16 @@ def test_a_checkpoint_s_recording_holds_what_predict_writes(scene, tmp_path: Pat
             seen = set(np.unique(np.asarray(table.column(name)[0].as_py()[0])).tolist())
             assert seen <= ids | {0}, name
     assert any(c.endswith("/rendered_depth:DepthImage:buffer") for c in table.column_names)
+    # The gate: one point per gated LiDAR voxel, at a fused-grid voxel centre.
+    from coocc.config import load_config as config_of
+
+    cfg = config_of("tiny-synth", FAST)
+    gate = np.asarray(table.column("/world/gate:Points3D:positions")[0].as_py())
+    assert len(gate) > 0
+    cells = (gate - np.asarray(cfg.grid.pc_range[:3])) / cfg.fused_voxel_size - 0.5
+    np.testing.assert_allclose(cells, np.round(cells), atol=1e-3)
+    zero = table.column("/metrics/gate_zero:Scalars:scalars")[0].as_py()[0]
+    assert 0.0 <= zero <= 1.0
 
 
 def test_the_video_has_a_picture_per_frame(scene, tmp_path: Path) -> None:

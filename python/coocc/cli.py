@@ -1311,7 +1311,8 @@ def _with_viewer_source(f: Callable[..., None]) -> Callable[..., None]:
     "--layers",
     default="",
     metavar="LIST",
-    help="Optional layers, comma-separated: depth (the rendering head's depth per camera).",
+    help="Optional layers, comma-separated: gate (GSFusion's ω at the LiDAR voxels), depth "
+    "(the rendering head's depth per camera); both need --ckpt.",
 )
 @_device
 def viz_rerun(

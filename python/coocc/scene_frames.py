@@ -111,6 +111,53 @@ class CameraView:
 
 
 @dataclass(frozen=True)
+class GateValues:
+    """GSFusion's gate ω at the LiDAR voxels it gates: their centres (Q, 3) metres on the
+    fused grid and ω's mean over channels (Q,), 0 where a voxel found no camera
+    neighbour (docs/design.md §6, GSFusion)."""
+
+    centres: np.ndarray
+    omega: np.ndarray
+    voxel_size: float
+
+
+class GateRecorder:
+    """Records the LiDAR-voxel gate of ``model``'s GSFusion at each forward (a hook on its
+    ``lidar_gate``); :meth:`take` returns the last one. A model without GSFusion records
+    nothing."""
+
+    def __init__(self, model: CoOcc) -> None:
+        from coocc.models.fusion import GSFusion
+
+        self._last: tuple[torch.Tensor, torch.Tensor] | None = None
+        self._cfg = model.cfg
+        fusion = model.fusion
+        self._handle = (
+            fusion.lidar_gate.register_forward_hook(self._hook)
+            if isinstance(fusion, GSFusion) else None
+        )  # fmt: skip
+
+    def _hook(
+        self, gate: torch.nn.Module, args: tuple[torch.Tensor, ...], omega: torch.Tensor
+    ) -> None:
+        self._last = (omega.detach().float().mean(dim=1).cpu(), args[1].detach().cpu())
+
+    def take(self) -> GateValues | None:
+        if self._last is None:
+            return None
+        omega, index = self._last
+        self._last = None
+        size = self._cfg.fused_voxel_size
+        origin = np.asarray(self._cfg.grid.pc_range[:3], np.float64)
+        centres = (origin + (index[:, 1:].numpy() + 0.5) * size).astype(np.float32)
+        return GateValues(centres, omega.numpy(), size)
+
+    def close(self) -> None:
+        if self._handle is not None:
+            self._handle.remove()
+
+
+@dataclass(frozen=True)
 class SceneFrame:
     """A frame to show: ``gt`` and ``prediction`` are (X, Y, Z) uint8 labels on ``grid``
     (0 free, 1..N the classes, 255 ignored), either may be absent."""
@@ -124,6 +171,7 @@ class SceneFrame:
     gt: np.ndarray | None = None
     prediction: np.ndarray | None = None
     rendered_depth: np.ndarray | None = None  # (N, h, w) metres, the rendering head's
+    gate: GateValues | None = None  # GSFusion's ω at the LiDAR voxels of the fused grid
 
     def __post_init__(self) -> None:
         gt, pred = self.gt, self.prediction
@@ -163,6 +211,7 @@ def frame_of(
     rendered_depth: np.ndarray | None = None,
     *,
     with_gt: bool = True,
+    gate: GateValues | None = None,
 ) -> SceneFrame:
     """The frame of a dataset sample (:class:`coocc.data.batch.Sample`); its GT unless
     ``with_gt`` is false or the sample has none (a volume of 255 only)."""
@@ -183,7 +232,7 @@ def frame_of(
     name = meta.get("token") or f"{meta.get('sequence', '')}_{meta.get('frame', '')}"
     return SceneFrame(
         str(name), grid, classes, palette, sample["points"].numpy().astype(np.float32),
-        cameras, gt if has_gt else None, prediction, rendered_depth,
+        cameras, gt if has_gt else None, prediction, rendered_depth, gate,
     )  # fmt: skip
 
 
@@ -199,18 +248,23 @@ def dataset_frames(
     indices: Sequence[int] | None = None,
 ) -> Iterator[SceneFrame]:
     """The frames of ``ds`` (``indices``, default all) with the predictions of ``model``
-    (with its rendered depth) or those ``coocc predict`` wrote under ``predictions_dir``,
-    or none."""
+    (with its rendered depth and GSFusion's gate) or those ``coocc predict`` wrote under
+    ``predictions_dir``, or none."""
     from coocc.predict import predictions, read_written_prediction
 
     chosen = list(range(len(ds))) if indices is None else list(indices)
     if model is not None:
         run = predictions(model, ds, device or torch.device("cpu"), with_render=True,
                           indices=chosen)  # fmt: skip
-        for sample, _, result in run:
-            depth = result.get("render_depth")
-            yield frame_of(sample, grid, classes, palette, result["labels"].numpy(),
-                           None if depth is None else depth.numpy())  # fmt: skip
+        gates = GateRecorder(model)
+        try:
+            for sample, _, result in run:
+                depth = result.get("render_depth")
+                yield frame_of(sample, grid, classes, palette, result["labels"].numpy(),
+                               None if depth is None else depth.numpy(),
+                               gate=gates.take())  # fmt: skip
+        finally:
+            gates.close()
         return
     for i in chosen:
         sample = ds[i]

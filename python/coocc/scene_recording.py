@@ -16,6 +16,9 @@ Entities (docs/design.md §11):
   (the image's camera matrix and size), under it ``image`` (RGB), ``prediction`` (the
   predicted volume as the camera sees it, a ``SegmentationImage``) and, as the optional
   layer ``depth``, ``rendered_depth`` (the rendering head's depth, a ``DepthImage``).
+- ``world/gate`` (the optional layer ``gate``, a model with GSFusion): one point per
+  gated LiDAR voxel of the fused grid, coloured by ω's channel mean (red low, blue
+  high, scaled to the frame's largest), and ``metrics/gate_zero`` the share at ω = 0.
 - ``metrics/iou``, ``metrics/miou``: the frame's own scores (``Scalars``).
 """
 
@@ -33,7 +36,7 @@ from coocc.atomic import replace_atomic_by_path
 from coocc.scene_frames import ERROR_COLOURS, SceneFrame
 from coocc.viz import depth_colours
 
-LAYERS = ("depth",)
+LAYERS = ("gate", "depth")
 """Optional layers (``coocc viz rerun --layers``)."""
 
 TIMELINE = "frame"
@@ -106,6 +109,12 @@ def log_frame(
             log(f"{path}/rendered_depth", rr.DepthImage(
                 frame.rendered_depth[c].astype(np.float32), meter=1.0
             ))  # fmt: skip
+    if "gate" in layers and frame.gate is not None:
+        g = frame.gate
+        top = float(g.omega.max()) if len(g.omega) else 1.0
+        colours = depth_colours(np.clip(g.omega / max(top, 1e-6), 0, 1) * 60.0)
+        log("world/gate", rr.Points3D(g.centres, colors=colours, radii=g.voxel_size / 3))
+        log("metrics/gate_zero", rr.Scalars(float((g.omega == 0).mean()) if len(g.omega) else 0.0))
     scores = frame.scores()
     if scores is not None:
         log("metrics/iou", rr.Scalars(scores[0]))
