@@ -363,9 +363,9 @@ def test_the_viewers_read_occ3d_prediction_files(data: Path, checkpoint: Path, t
     (npz,) = out.glob("*.npz")
     labels = occ3d.read_prediction(npz)
     ply = tmp_path / "ply"
+    # No --config: the default preset reads the files on the data's own grid.
     res = CliRunner().invoke(main, ["viz", "export", "--mode", "points", "--pred", str(out),
-                                    "--data", str(data), "--split", "val", "--config",
-                                    "occ3d-tiny", "--out", str(ply)])  # fmt: skip
+                                    *source, "--out", str(ply)])  # fmt: skip
     assert res.exit_code == 0, res.output
     (path,) = ply.glob("*_prediction.ply")
     vertex = plyfile.PlyData.read(str(path))["vertex"]

@@ -1243,7 +1243,7 @@ def _viewer_frames(
     samples with the predictions of ``ckpt`` or those ``coocc predict`` wrote under
     ``pred``, or the GT alone."""
     from coocc.config import load_config
-    from coocc.data.build import open_dataset
+    from coocc.data.build import data_grid_overrides, open_dataset
     from coocc.distributed import resolve_device
     from coocc.labels import class_names
     from coocc.labels import palette as palette_of
@@ -1256,8 +1256,11 @@ def _viewer_frames(
     model = None
     if ckpt is not None:
         cfg, model = load_model(ckpt, config=config, device=dev)
-    else:
-        cfg = load_config(config or "tiny-synth")
+    else:  # a preset reads the data on the data's own grid
+        base = config or "tiny-synth"
+        cfg = load_config(base)
+        if base in PRESET_NAMES:
+            cfg = load_config(base, data_grid_overrides(cfg, data, split))
     ds = open_dataset(data, split, cfg, train=False, require_gt=False)
     try:
         chosen = scene_indices(ds, scene, samples)
@@ -1277,7 +1280,8 @@ _viewer_source = [
                  default=None, help="Show the predictions `coocc predict` wrote in this folder "
                  "(any of its --format layouts) instead of running a model."),
     click.option("--config", "config", default=None, help="Config that reads the data "
-                 "(image size, grid): default the checkpoint's, else tiny-synth."),
+                 "(image size, grid): default the checkpoint's, else tiny-synth on the "
+                 "data's grid."),
     _data,
     click.option("--split", default="val", show_default=True, help="Split to show."),
     click.option("--samples", type=click.IntRange(1), default=40, show_default=True,
