@@ -39,6 +39,11 @@ def _run(*args: str) -> None:
         raise SystemExit(f"coocc {' '.join(args)}: {result.output}")
 
 
+def _save(image: Image.Image, path: Path) -> None:
+    """256 adaptive colours: a tenth of the bytes, no visible change for these pictures."""
+    image.convert("RGB").quantize(256).save(path, optimize=True)
+
+
 def main_(ckpt: Path, data: Path, split: str) -> None:
     import plyfile
     import rerun as rr
@@ -49,13 +54,13 @@ def main_(ckpt: Path, data: Path, split: str) -> None:
         _run("viz", "prediction", "--ckpt", str(ckpt), *source, "--count", "1",
              "--out", str(work / "png"))  # fmt: skip
         (png,) = sorted((work / "png").glob("*.png"))[:1]
-        Image.open(png).save(HERE / "prediction.png", optimize=True)
+        _save(Image.open(png), HERE / "prediction.png")
         _run("predict", "--ckpt", str(ckpt), *source, "--out", str(work / "pred"))
         from_files = ["--pred", str(work / "pred"), *source, "--samples", "3"]
         _run("viz", "video", *from_files, "--out", str(work / "scene.gif"))
         with Image.open(work / "scene.gif") as gif:
             gif.seek(0)
-            gif.convert("RGB").save(HERE / "video_frame.png", optimize=True)
+            _save(gif.convert("RGB"), HERE / "video_frame.png")
         _run("viz", "export", "--format", "ply", "--mode", "points", *from_files,
              "--out", str(work / "ply"))  # fmt: skip
         (ply_path,) = sorted((work / "ply").glob("*_prediction.ply"))[:1]
