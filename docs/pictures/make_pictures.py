@@ -10,8 +10,8 @@ writes, beside this script:
   back with plyfile and drawn from above and from the side;
 - ``recording.png``: ``coocc viz rerun``'s recording, read back with Rerun's dataframe API:
   the predicted boxes and the error boxes from above, the cameras at their logged poses.
-  (Rerun's own viewer needs a GPU or a browser with WebGPU, which the machine that made
-  these pictures lacks.)
+  (Rerun's own viewer, in headless Chromium with software rendering, did not finish
+  loading such a 0.2 m frame in 150 s here: docs/results/viewer.md.)
 """
 
 from __future__ import annotations

@@ -1239,38 +1239,18 @@ def _viewer_frames(
     data: Path, split: str, ckpt: Path | None, config: str | None, pred: Path | None,
     samples: int, scene: str | None, device: str,
 ) -> tuple[Iterator[SceneFrame], int]:  # fmt: skip
-    """The frames ``viz rerun`` / ``viz export`` show and how many there are: the split's
-    samples with the predictions of ``ckpt`` or those ``coocc predict`` wrote under
-    ``pred``, or the GT alone."""
-    from coocc.config import load_config
-    from coocc.data.build import data_grid_overrides, open_dataset
+    """The frames ``viz rerun`` / ``video`` / ``export`` show and how many there are
+    (:func:`coocc.scene_frames.open_frames`), their mistakes as usage errors."""
     from coocc.distributed import resolve_device
-    from coocc.labels import class_names
-    from coocc.labels import palette as palette_of
-    from coocc.predict import load_model
-    from coocc.scene_frames import VoxelGrid, dataset_frames, scene_indices
+    from coocc.scene_frames import SceneError, open_frames
 
     if ckpt is not None and pred is not None:
         raise click.UsageError("--ckpt / --pred: give one source of predictions, not both")
-    dev = resolve_device(device)
-    model = None
-    if ckpt is not None:
-        cfg, model = load_model(ckpt, config=config, device=dev)
-    else:  # a preset reads the data on the data's own grid
-        base = config or "tiny-synth"
-        cfg = load_config(base)
-        if base in PRESET_NAMES:
-            cfg = load_config(base, data_grid_overrides(cfg, data, split))
-    ds = open_dataset(data, split, cfg, train=False, require_gt=False)
     try:
-        chosen = scene_indices(ds, scene, samples)
-    except ValueError as e:
-        raise click.UsageError(f"--scene: {str(e).split(': ', 1)[1]}") from None
-    grid = VoxelGrid(cfg.grid.occ_voxel_size, tuple(cfg.grid.pc_range))  # type: ignore[arg-type]
-    names, colours = class_names(cfg.grid.dataset), palette_of(cfg.grid.dataset)
-    frames = dataset_frames(ds, grid, names, colours, model=model, device=dev,
-                            predictions_dir=pred, indices=chosen)  # fmt: skip
-    return frames, len(chosen)
+        return open_frames(data, split, ckpt=ckpt, config=config, predictions_dir=pred,
+                           count=samples, scene=scene, device=resolve_device(device))  # fmt: skip
+    except SceneError as e:
+        raise click.UsageError(f"--scene: {e}") from None
 
 
 _viewer_source = [
@@ -1347,8 +1327,13 @@ def viz_rerun(
         task = bar.add_task("frames", total=count)
         shown = _advancing(frames, bar, task)
         if serve:
-            console.print("serving the web viewer at http://localhost:9090 (Ctrl-C stops it)")
-            serve_recording(shown, layers=chosen)
+
+            def wait(address: str) -> None:
+                console.print(f"the web viewer: {address} (Ctrl-C stops it)", soft_wrap=True)
+                while True:
+                    time.sleep(3600)
+
+            serve_recording(shown, layers=chosen, ready=wait)
             return
         assert out is not None
         summary = write_recording(shown, out, layers=chosen)

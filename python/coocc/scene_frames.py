@@ -275,10 +275,14 @@ def dataset_frames(
         yield frame_of(sample, grid, classes, palette, labels)
 
 
+class SceneError(ValueError):
+    """No such scene in the split (the message lists its scenes)."""
+
+
 def scene_indices(ds: Dataset, scene: str | None, count: int) -> list[int]:
     """The first ``count`` samples of ``ds`` in order, or of its scene ``scene`` (a
-    nuScenes scene name, a SemanticKITTI sequence); a ValueError lists the scenes when
-    there is no such scene."""
+    nuScenes scene name, a SemanticKITTI sequence); a :class:`SceneError` lists the scenes
+    when there is no such scene."""
     if scene is None:
         return list(range(min(count, len(ds))))
     if isinstance(ds, NuScenesOccupancy):
@@ -289,5 +293,40 @@ def scene_indices(ds: Dataset, scene: str | None, count: int) -> list[int]:
     if not chosen:
         known = sorted(set(names))
         shown = ", ".join(known[:8]) + (", …" if len(known) > 8 else "")
-        raise ValueError(f"argument 'scene': no scene {scene!r} in the split; its scenes: {shown}")
+        raise SceneError(f"no scene {scene!r} in the split; its scenes: {shown}")
     return chosen
+
+
+def open_frames(
+    data: str | Path, split: str, *, ckpt: Path | None = None, config: str | None = None,
+    predictions_dir: Path | None = None, count: int = 40, scene: str | None = None,
+    device: torch.device | None = None,
+) -> tuple[Iterator[SceneFrame], int]:  # fmt: skip
+    """The frames of a split the viewers show, and how many: its first ``count`` samples
+    (of ``scene``, if given) with the predictions of the checkpoint ``ckpt`` or those
+    ``coocc predict`` wrote under ``predictions_dir``, or the GT alone. Without a
+    checkpoint the data is read by ``config`` (default tiny-synth), a preset on the
+    data's own grid."""
+    from coocc.config import load_config
+    from coocc.data.build import data_grid_overrides, open_dataset
+    from coocc.labels import class_names
+    from coocc.labels import palette as palette_of
+    from coocc.predict import load_model
+    from coocc.preset_names import PRESET_NAMES
+
+    model = None
+    if ckpt is not None:
+        cfg, model = load_model(ckpt, config=config, device=device or "cpu")
+    else:
+        base = config or "tiny-synth"
+        cfg = load_config(base)
+        if base in PRESET_NAMES:
+            cfg = load_config(base, data_grid_overrides(cfg, data, split))
+    ds = open_dataset(data, split, cfg, require_gt=False)
+    chosen = scene_indices(ds, scene, count)
+    r = cfg.grid.pc_range
+    grid = VoxelGrid(cfg.grid.occ_voxel_size, (r[0], r[1], r[2], r[3], r[4], r[5]))
+    names, colours = class_names(cfg.grid.dataset), palette_of(cfg.grid.dataset)
+    frames = dataset_frames(ds, grid, names, colours, model=model, device=device,
+                            predictions_dir=predictions_dir, indices=chosen)  # fmt: skip
+    return frames, len(chosen)

@@ -25,6 +25,7 @@ Entities (docs/design.md §11):
 from __future__ import annotations
 
 import time
+import urllib.parse
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -161,23 +162,25 @@ def write_recording(
 
 def serve_recording(
     frames: Iterable[SceneFrame], *, layers: tuple[str, ...] = (), web_port: int = 9090,
-    wait: Callable[[], None] | None = None, application: str = "coocc",
-) -> str:  # fmt: skip
-    """Streams ``frames`` to a relay in this process and hosts the web viewer connected to
-    it on ``web_port``; returns the viewer's address after ``wait`` (default: until
-    Ctrl-C) returns."""
+    ready: Callable[[str], None] | None = None, application: str = "coocc",
+) -> None:  # fmt: skip
+    """Streams ``frames`` to a relay in this process and hosts the web viewer on
+    ``web_port``; once every frame is logged, calls ``ready`` with the viewer's address
+    (connected to the relay) and returns when it does (default: prints nothing and
+    serves until Ctrl-C)."""
     rec = rr.RecordingStream(application)
     relay = rec.serve_relay()
     rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=relay)
-    address = f"http://localhost:{web_port}"
     _log_all(rec, frames, layers)
     rec.flush()
-    if wait is None:
-        try:
+    address = f"http://localhost:{web_port}/?url={urllib.parse.quote(relay, safe='')}"
+    try:
+        if ready is not None:
+            ready(address)
+        else:
             while True:
                 time.sleep(3600)
-        except KeyboardInterrupt:
-            pass
-    else:
-        wait()
-    return address
+    except KeyboardInterrupt:
+        pass
+    finally:
+        rec.disconnect()
