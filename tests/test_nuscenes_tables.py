@@ -202,7 +202,16 @@ def test_cli_and_errors(tmp_path):
         build_index(root, "v1.0-mini")
 
 
-def test_official_split_without_the_devkit_says_how_to_get_it(tmp_path):
+def test_the_official_splits_are_built_in(tmp_path):
+    from coocc.data.nuscenes_tables import official_split
+
+    train, val, test = (official_split(s) for s in ("train", "val", "test"))
+    assert (len(train), len(val), len(test)) == (700, 150, 150)
+    assert len(set(train) | set(val) | set(test)) == 1000  # disjoint, every scene once
+    assert set(official_split("mini_val")) <= set(val)
+    assert set(official_split("train_detect")) | set(official_split("train_track")) == set(train)
+    with pytest.raises(ValueError, match="unknown split 'trainval'"):
+        official_split("trainval")
     root = write_tables(tmp_path / "data")
     res = CliRunner().invoke(
         main,
@@ -219,12 +228,8 @@ def test_official_split_without_the_devkit_says_how_to_get_it(tmp_path):
             str(tmp_path / "i.json"),
         ],
     )
-    try:
-        import nuscenes  # noqa: F401
-    except ImportError:
-        assert res.exit_code != 0 and "nuscenes-devkit" in res.output
-    else:  # with the devkit the official list is used: scene-0001 is not in mini_val
-        assert res.exit_code != 0 and "scene" in str(res.exception)
+    # No devkit needed: the official list is used, and these tables hold none of its scenes.
+    assert res.exit_code != 0 and "scene" in (res.output + str(res.exception))
     names = tmp_path / "scenes.txt"
     names.write_text("scene-0001\n")
     res = CliRunner().invoke(

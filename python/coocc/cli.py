@@ -405,8 +405,6 @@ def nuscenes_index(
         elif split != "all":
             try:
                 scenes = official_split(split)
-            except ImportError as e:
-                raise click.UsageError(f"--split: {e}, or pass --scenes-file") from None
             except ValueError as e:
                 raise click.UsageError(f"--split: {e}") from None
         index = build_index(

@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from collections.abc import Iterable
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -150,22 +151,13 @@ class Tables:
 
 
 def official_split(name: str) -> list[str]:
-    """Scene names of an official nuScenes split (``train``, ``val``, ``mini_val``, ...),
-    from nuscenes-devkit's lists.
-
-    The devkit pins numpy < 2, so it is not a dependency: install it beside coocc with
-    ``pip install --no-deps nuscenes-devkit`` (only its split lists are used), or pass the
-    scene names to :func:`build_index` yourself. Raises ImportError without the devkit and
-    ValueError for a name that is not a split.
-    """
-    try:
-        from nuscenes.utils.splits import create_splits_scenes
-    except ImportError:
-        raise ImportError(
-            f"split {name!r} needs nuscenes-devkit's split lists "
-            "(pip install --no-deps nuscenes-devkit)"
-        ) from None
-    splits = create_splits_scenes()
+    """Scene names of an official nuScenes split (``train``, ``val``, ``test``,
+    ``mini_train``, ``mini_val``, ``train_detect``, ``train_track``): nuscenes-devkit's
+    lists, shipped with coocc (``nuscenes_splits.json``, from devkit 1.2.0's
+    ``utils/splits.py``, Apache-2.0), so no devkit is needed. ValueError for a name that
+    is not a split."""
+    doc = json.loads(resources.files("coocc.data").joinpath("nuscenes_splits.json").read_text())
+    splits: dict[str, list[str]] = doc["splits"]
     if name not in splits:
         raise ValueError(f"unknown split {name!r}; choose from {sorted(splits)}")
     return list(splits[name])
