@@ -3,6 +3,7 @@ PLY export parsed back with plyfile, and the frame values they share (coocc.scen
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -74,6 +75,7 @@ def test_the_recording_reads_back_as_the_scene(scene, tmp_path: Path) -> None:
         client = server.client()  # the reader's context lives as long as its client
         table = client.get_dataset("scene").reader(index="frame").to_arrow_table()
     assert table.column("frame").to_pylist() == list(range(FRAMES))
+    index = json.loads((data / "index_val.json").read_text())
     names = set(table.column_names)
     for entity in ("/world/gt:Boxes3D:centers", "/world/prediction:Boxes3D:centers",
                    "/world/lidar:Points3D:positions", "/metrics/miou:Scalars:scalars",
@@ -100,8 +102,20 @@ def test_the_recording_reads_back_as_the_scene(scene, tmp_path: Path) -> None:
             assert mask.any(), kind
             got = column(f"/world/errors/{kind}:Boxes3D:centers", f)
             np.testing.assert_allclose(_sorted(got), _sorted(_centres(mask, vs, rng)), atol=1e-4)
+        info = index["samples"][f]
         for c, name in enumerate(t["cameras"]):
             path = f"/world/cameras/{name}"
+            # Against the index file itself: the pose as written, and the camera matrix
+            # as written times an axis-aligned image resize (the model's input size).
+            written = info["cameras"][name]
+            logged_pose = np.eye(4)
+            logged_pose[:3, :3] = column(f"{path}:Transform3D:mat3x3", f).reshape(3, 3).T
+            logged_pose[:3, 3] = column(f"{path}:Transform3D:translation", f).reshape(3)
+            np.testing.assert_allclose(logged_pose, np.asarray(written["cam_to_lidar"]), atol=1e-5)
+            logged_k = column(f"{path}:Pinhole:image_from_camera", f).reshape(3, 3).T
+            resize = logged_k @ np.linalg.inv(np.asarray(written["intrinsics"]))
+            np.testing.assert_allclose(resize[[0, 1, 2, 2], [1, 0, 0, 1]], 0, atol=1e-6)
+            assert resize[0, 0] > 0 and resize[1, 1] > 0 and abs(resize[2, 2] - 1) < 1e-6
             k = column(f"{path}:Pinhole:image_from_camera", f).reshape(3, 3).T  # column-major
             np.testing.assert_allclose(k, t["projection"][c], rtol=1e-5)
             rotation = column(f"{path}:Transform3D:mat3x3", f).reshape(3, 3).T
