@@ -115,6 +115,10 @@ class NuScenesOccupancy(Dataset[Sample]):
     """Samples of a nuScenes-layout index (``index_*.json``) with SurroundOcc,
     nuScenes-Occupancy or Occ3D GT.
 
+    Built directly, it reads what its arguments say (10 sweeps, the images at the files'
+    size, no augmentation), not what a model expects: for a model's inputs use
+    ``coocc.open_dataset(root, split, cfg)``, which sets them from the config.
+
     The sample's frame is its GT's: the key frame's LiDAR for SurroundOcc and
     nuScenes-Occupancy, the ego frame for Occ3D (points, sweeps and cameras are moved there
     with the index's ``lidar_to_ego``; the Sample's ``cam_to_lidar`` is then camera → ego).
