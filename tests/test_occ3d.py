@@ -345,6 +345,12 @@ def test_the_tiny_presets_read_their_synthetic_layouts(data: Path, tmp_path: Pat
     assert open_dataset(data, "train", load_config("occ3d-tiny")).layout.grid == GRID
     kitti = tmp_path / "kitti"
     write_kitti(kitti, [make_sample(63, preset("kitti", sweeps=1))])
+    from coocc.data.build import data_grid_overrides
+
+    # tiny-synth on KITTI's 0.2 m grid: half a GT voxel would be a 16.7 M-voxel LiDAR grid,
+    # larger than tiny-synth's own; the LiDAR voxel is then the GT's.
+    derived = data_grid_overrides(load_config("tiny-synth"), kitti, "seq:00")
+    assert derived[0] == "grid.dataset=kitti" and derived[-1] == "lidar.voxel_size=0.2"
     ds = open_dataset(kitti, "seq:00", load_config("kitti-tiny"))
     assert tuple(ds[0]["occupancy"].shape) == load_config("kitti-tiny").grid.occ_shape
 

@@ -330,3 +330,21 @@ def test_every_viewer_reads_a_dataset_root_and_a_split(scene, tmp_path: Path) ->
     missing = CliRunner().invoke(main, ["viz", "sample", "--data", str(data), "--split", "test",
                                         "--out", out])  # fmt: skip
     assert missing.exit_code == 2 and "the splits there: index_val.json" in missing.output
+
+
+def test_a_prediction_file_with_a_label_beyond_the_classes_is_one_line(scene, tmp_path) -> None:
+    data, pred_dir, _ = scene
+    bad = tmp_path / "bad"
+    (bad / "dense").mkdir(parents=True)
+    for f in (pred_dir / "dense").glob("*.npy"):
+        labels = np.load(f)
+        labels[0, 0, 0] = 99
+        np.save(bad / "dense" / f.name, labels)
+    res = CliRunner().invoke(main, ["viz", "rerun", "--data", str(data), "--pred", str(bad),
+                                    "--out", str(tmp_path / "x.rrd")])  # fmt: skip
+    assert res.exit_code == 1 and "label 99 outside 0..16" in res.output
+    assert "Traceback" not in res.output and not (tmp_path / "x.rrd").exists()
+    layers = CliRunner().invoke(main, ["viz", "rerun", "--data", str(data), "--pred",
+                                       str(pred_dir), "--layers", "gate", "--out",
+                                       str(tmp_path / "x.rrd")])  # fmt: skip
+    assert layers.exit_code == 2 and "give --ckpt" in layers.output

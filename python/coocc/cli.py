@@ -1286,8 +1286,15 @@ def _with_viewer_source(f: Callable[..., None]) -> Callable[..., None]:
 @click.option(
     "--serve",
     is_flag=True,
-    help="Show the recording in the web viewer "
-    "(http://localhost:9090) until Ctrl-C, instead of writing --out.",
+    help="Show the recording in the web viewer (http://localhost:PORT) until Ctrl-C, "
+    "instead of writing --out.",
+)
+@click.option(
+    "--port",
+    type=click.IntRange(1, 65535),
+    default=9090,
+    show_default=True,
+    help="With --serve: the web viewer's port.",
 )
 @click.option(
     "--layers",
@@ -1299,13 +1306,14 @@ def _with_viewer_source(f: Callable[..., None]) -> Callable[..., None]:
 @_device
 def viz_rerun(
     ckpt: Path | None, pred: Path | None, config: str | None, data: Path, split: str,
-    samples: int, scene: str | None, out: Path | None, serve: bool, layers: str, device: str,
+    samples: int, scene: str | None, out: Path | None, serve: bool, port: int, layers: str,
+    device: str,
 ) -> None:  # fmt: skip
     """A Rerun recording of a scene: LiDAR, cameras (pose, pinhole, image, the predicted
     occupancy as the camera sees it), GT and predicted voxels, their errors, per-frame
     IoU / mIoU, on the timeline `frame`."""
     try:
-        from coocc.scene_recording import LAYERS, serve_recording, write_recording
+        from coocc.scene_recording import LAYERS, ViewerPortError, serve_recording, write_recording
     except ImportError as e:
         raise click.ClickException(
             f"viz rerun needs rerun-sdk ({e.name} is missing): pip install 'coocc[viz]'"
@@ -1318,6 +1326,10 @@ def viz_rerun(
         )
     if (out is not None) == serve:
         raise click.UsageError("--out / --serve: give one, a file to write or the web viewer")
+    if chosen and ckpt is None:
+        raise click.UsageError(
+            f"--layers {','.join(chosen)}: the layers come from a model; give --ckpt"
+        )
     if out is not None:
         check_writable(out, directory=False)
     frames, count = _viewer_frames(data, split, ckpt, config, pred, samples, scene, device)
@@ -1331,7 +1343,10 @@ def viz_rerun(
                 while True:
                     time.sleep(3600)
 
-            serve_recording(shown, layers=chosen, ready=wait)
+            try:
+                serve_recording(shown, layers=chosen, web_port=port, ready=wait)
+            except ViewerPortError as e:
+                raise click.ClickException(f"--port: {e}") from None
             return
         assert out is not None
         summary = write_recording(shown, out, layers=chosen)

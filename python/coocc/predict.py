@@ -128,12 +128,14 @@ def write_semantickitti_prediction(out: Path, meta: dict[str, Any], labels: np.n
     return path
 
 
-def read_written_prediction(out: Path, meta: dict[str, Any], shape: tuple[int, ...]) -> np.ndarray:
+def read_written_prediction(
+    out: Path, meta: dict[str, Any], shape: tuple[int, ...], num_classes: int
+) -> np.ndarray:
     """The labels ``coocc predict`` wrote under ``out`` for the sample of ``meta``, in
     whichever of its formats is there: ``dense/NAME.npy``, the Occ3D ``NAME.npz`` or the
     SemanticKITTI ``sequences/SS/predictions/FFFFFF.label``; (X, Y, Z) uint8 coocc
-    labels, checked to be ``shape``. A missing or malformed file is a DataFormatError
-    naming it."""
+    labels 0..``num_classes``, checked to be ``shape``. A missing or malformed file is a
+    DataFormatError naming it."""
     name = sample_name(meta)
     candidates = [output_path(out, name, ".npy", "dense"), output_path(out, name, ".npz")]
     if "sequence" in meta and is_safe_name(str(meta["sequence"])):
@@ -153,5 +155,9 @@ def read_written_prediction(out: Path, meta: dict[str, Any], shape: tuple[int, .
     if labels.shape != tuple(shape) or labels.dtype != np.uint8:
         raise DataFormatError(
             path, "prediction", f"{labels.shape} {labels.dtype}, expected {tuple(shape)} uint8"
+        )
+    if labels.size and int(labels.max()) > num_classes:
+        raise DataFormatError(
+            path, "prediction", f"label {int(labels.max())} outside 0..{num_classes}"
         )
     return labels

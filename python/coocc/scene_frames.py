@@ -123,8 +123,8 @@ class GateValues:
 
 class GateRecorder:
     """Records the LiDAR-voxel gate of ``model``'s GSFusion at each forward (a hook on its
-    ``lidar_gate``); :meth:`take` returns the last one. A model without GSFusion records
-    nothing."""
+    ``lidar_gate``, its first call); :meth:`take` returns it and makes room for the next.
+    A model without GSFusion records nothing."""
 
     def __init__(self, model: CoOcc) -> None:
         from coocc.models.fusion import GSFusion
@@ -140,7 +140,10 @@ class GateRecorder:
     def _hook(
         self, gate: torch.nn.Module, args: tuple[torch.Tensor, ...], omega: torch.Tensor
     ) -> None:
-        self._last = (omega.detach().float().mean(dim=1).cpu(), args[1].detach().cpu())
+        # The first call of a forward is the LiDAR voxels'; a shared two-way gate is called
+        # again for the camera voxels, which this layer does not show.
+        if self._last is None:
+            self._last = (omega.detach().float().mean(dim=1).cpu(), args[1].detach().cpu())
 
     def take(self) -> GateValues | None:
         if self._last is None:
@@ -271,7 +274,7 @@ def dataset_frames(
         labels = None
         if predictions_dir is not None:
             shape = tuple(sample["occupancy"].shape)
-            labels = read_written_prediction(predictions_dir, sample["meta"], shape)
+            labels = read_written_prediction(predictions_dir, sample["meta"], shape, len(classes))
         yield frame_of(sample, grid, classes, palette, labels)
 
 

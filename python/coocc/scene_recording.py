@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 import rerun as rr
+from PIL import Image
 
 from coocc.atomic import replace_atomic_by_path
 from coocc.scene_frames import ERROR_COLOURS, SceneFrame
@@ -73,12 +74,15 @@ def log_frame(
     log = rec.log
     rec.set_time(TIMELINE, sequence=index)
     log("world/frame_name", rr.TextDocument(frame.name))
-    if frame.gt is not None:
-        log("world/gt", _boxes(frame, frame.gt))
-    if frame.prediction is not None:
-        log("world/prediction", _boxes(frame, frame.prediction))
+    # An entity this frame lacks is cleared, or the viewer would keep the previous one.
+    clear = rr.Clear(recursive=False)
+    log("world/gt", clear if frame.gt is None else _boxes(frame, frame.gt))
+    log("world/prediction", clear if frame.prediction is None else _boxes(frame, frame.prediction))
     errors = frame.errors
-    if errors is not None:
+    if errors is None:
+        for kind in ERROR_COLOURS:
+            log(f"world/errors/{kind}", clear)
+    else:
         half = frame.grid.voxel_size / 2
         for kind, colour in ERROR_COLOURS.items():
             log(f"world/errors/{kind}", rr.Boxes3D(
@@ -89,7 +93,9 @@ def log_frame(
     top = float(np.percentile(intensity, 99)) if len(intensity) else 1.0
     colours = depth_colours(np.clip(intensity / max(top, 1e-6), 0, 1) * 60.0)
     log("world/lidar", rr.Points3D(frame.points[:, :3], colors=colours, radii=0.05))
-    if frame.prediction is not None:
+    if frame.prediction is None:
+        log("world/lidar_predicted", clear)
+    else:
         log("world/lidar_predicted", rr.Points3D(
             frame.points[:, :3], class_ids=frame.point_labels(frame.prediction), radii=0.05
         ))  # fmt: skip
@@ -103,13 +109,17 @@ def log_frame(
             camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=1.0,
         ))  # fmt: skip
         log(f"{path}/image", rr.Image(cam.image))
-        if frame.prediction is not None:
+        if frame.prediction is None:
+            log(f"{path}/prediction", clear)
+        else:
             seen = cam.first_labels(frame.prediction, frame.grid)
             log(f"{path}/prediction", rr.SegmentationImage(seen, opacity=0.5))
         if "depth" in layers and frame.rendered_depth is not None:
-            log(f"{path}/rendered_depth", rr.DepthImage(
-                frame.rendered_depth[c].astype(np.float32), meter=1.0
-            ))  # fmt: skip
+            # The head renders at a stride of the image: nearest-resized to the pinhole's
+            # size, so the viewer places and back-projects it like the image.
+            depth = Image.fromarray(frame.rendered_depth[c].astype(np.float32))
+            full = np.asarray(depth.resize(cam.resolution, Image.Resampling.NEAREST))
+            log(f"{path}/rendered_depth", rr.DepthImage(full, meter=1.0))
     if "gate" in layers and frame.gate is not None:
         g = frame.gate
         top = float(g.omega.max()) if len(g.omega) else 1.0
@@ -166,15 +176,18 @@ def serve_recording(
 ) -> None:  # fmt: skip
     """Streams ``frames`` to a relay in this process and hosts the web viewer on
     ``web_port``; once every frame is logged, calls ``ready`` with the viewer's address
-    (connected to the relay) and returns when it does (default: prints nothing and
-    serves until Ctrl-C)."""
+    (connected to the relay) and returns when it does (default: serves until Ctrl-C).
+    A port already in use is a :class:`ViewerPortError`."""
     rec = rr.RecordingStream(application)
-    relay = rec.serve_relay()
-    rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=relay)
-    _log_all(rec, frames, layers)
-    rec.flush()
-    address = f"http://localhost:{web_port}/?url={urllib.parse.quote(relay, safe='')}"
     try:
+        relay = rec.serve_relay()
+        try:
+            rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=relay)
+        except RuntimeError as e:
+            raise ViewerPortError(f"the web viewer's port {web_port}: {e}") from None
+        _log_all(rec, frames, layers)
+        rec.flush()
+        address = f"http://localhost:{web_port}/?url={urllib.parse.quote(relay, safe='')}"
         if ready is not None:
             ready(address)
         else:
@@ -184,3 +197,7 @@ def serve_recording(
         pass
     finally:
         rec.disconnect()
+
+
+class ViewerPortError(RuntimeError):
+    """The web viewer could not listen on its port."""

@@ -173,7 +173,9 @@ def data_grid(data: str | Path, split: str) -> tuple[str, SparseLayout] | None:
 def data_grid_overrides(cfg: CoOccConfig, data: str | Path, split: str) -> list[str]:
     """The ``key=value`` overrides that put ``cfg`` on the grid of the split's GT
     (dataset, classes, voxel size, range), the LiDAR voxel scaled with the GT voxel so the
-    model keeps its proportions; none when it already fits or the data is not found."""
+    model keeps its proportions — or the GT voxel itself where that would make a LiDAR
+    grid larger than the config's (SemanticKITTI's 0.2 m from tiny-synth's 0.5 m: 0.1 m
+    would be 16.7 M voxels); none when it already fits or the data is not found."""
     found = data_grid(data, split)
     if found is None:
         return []
@@ -188,9 +190,16 @@ def data_grid_overrides(cfg: CoOccConfig, data: str | Path, split: str) -> list[
     if fits:
         return []
     lidar_voxel = round(cfg.lidar.voxel_size * layout.voxel_size / g.occ_voxel_size, 6)
+    if _cells(layout.pc_range, lidar_voxel) > _cells(g.pc_range, cfg.lidar.voxel_size):
+        lidar_voxel = layout.voxel_size  # a finer grid than the preset's: the GT voxel
     return [
         f"grid.dataset={dataset}", f"grid.num_classes={layout.num_classes}",
         f"grid.occ_voxel_size={layout.voxel_size:g}",
         f"grid.pc_range=[{','.join(f'{v:g}' for v in layout.pc_range)}]",
         f"lidar.voxel_size={lidar_voxel:g}",
     ]  # fmt: skip
+
+
+def _cells(pc_range: tuple[float, ...], voxel: float) -> int:
+    """Voxels of a grid of ``voxel`` metres over ``pc_range``."""
+    return math.prod(round((pc_range[a + 3] - pc_range[a]) / voxel) for a in range(3))

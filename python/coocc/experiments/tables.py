@@ -40,8 +40,8 @@ class Row:
     """Integer keys set to half their value in the base config (after ``--set``), before
     ``overrides``: the paper's n_s = 56 beside its 112 whatever the base's n_s."""
     versus: str | None = None
-    """The row this row's Δ is against, in place of the table's ``compare`` (a variant
-    that replaces the row above rather than adding to it)."""
+    """In a table with a ``compare`` column: the row this row's Δ is against instead (a
+    variant that replaces the row above rather than adding to it)."""
 
     def __post_init__(self) -> None:
         for item in self.overrides:  # a misspelt key fails where the row is declared
