@@ -6,6 +6,7 @@ from pathlib import Path
 import pytest
 
 from coocc.config import (
+    OWN_PRESETS,
     PRESET_SOURCES,
     PRESETS,
     ConfigError,
@@ -18,6 +19,8 @@ from coocc.config import (
 def test_presets_validate_and_derive_the_papers_grids():
     assert set(PRESETS) == {
         "tiny-synth",
+        "occ3d-tiny",
+        "kitti-tiny",
         "nusc-sim",
         "nusc-r50-256x704",
         "nusc-r50-896x1600",
@@ -50,7 +53,7 @@ def test_presets_validate_and_derive_the_papers_grids():
 
 
 def test_paper_presets_carry_the_authors_recipe_and_cite_it():
-    for name in set(PRESETS) - {"tiny-synth", "nusc-sim", "nusc-sim-paper", "openocc-mconet"}:
+    for name in set(PRESETS) - set(OWN_PRESETS) - {"openocc-mconet"}:
         c = load_config(name)
         assert name in PRESET_SOURCES
         assert c.decoder.kind == "openoccupancy" and c.decoder.fine_topk == 15_000

@@ -238,11 +238,14 @@ def test_the_command_runs_a_table_and_refuses_two_budgets(data: Path, tmp_path: 
     assert both.exit_code == 2 and "give one budget, not both" in both.output
     bad = CliRunner().invoke(main, [*base, "--set", "fusion.k=0"])
     assert bad.exit_code == 1 and "fusion.k" in bad.output and "Traceback" not in bad.output
-    result = CliRunner().invoke(main, [*base, "--seeds", "1", "--budget-steps", "1"])
+    # The oracle camera reads per-pixel classes, which only nusc-sim data has: every other row.
+    rgb = [r.label for r in TABLES["modalities"].rows if "camera.input=oracle" not in r.overrides]
+    rows = [a for label in rgb for a in ("--row", label)]
+    result = CliRunner().invoke(main, [*base, "--seeds", "1", "--budget-steps", "1", *rows])
     assert result.exit_code == 0, result.output
     saved = json.loads((out / "results.json").read_text())
     assert saved["command"].startswith("coocc experiment modalities --config tiny-synth")
-    assert {r["row"] for r in saved["runs"]} == {r.label for r in TABLES["modalities"].rows}
+    assert {r["row"] for r in saved["runs"]} == set(rgb) and len(rgb) == 4
     fused = next(r for r in saved["runs"] if r["row"] == "fused (GSFusion)")
     assert set(fused["evals"]) == {"clean", "ablate:images", "ablate:cameras", "ablate:lidar"}
     for run in saved["runs"]:

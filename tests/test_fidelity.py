@@ -462,10 +462,10 @@ def test_the_mconet_preset() -> None:
 
 
 def test_the_ranges_table_is_m_conet_against_co_occ() -> None:
-    from coocc.experiments.tables import MCONET, TABLES
+    from coocc.experiments.tables import FUSED, MCONET, TABLES
 
     t = TABLES["ranges"]
-    assert t.rows[:2] == (MCONET, TABLES["modalities"].rows[-1])
+    assert t.rows[:2] == (MCONET, FUSED) and FUSED in TABLES["modalities"].rows
     assert t.improvement == ("fused (GSFusion)", "M-CONet")
     cfg = load_config("tiny-synth", list(MCONET.overrides))
     assert (cfg.fusion.kind, cfg.loss.depth_kind, cfg.render.enabled) == ("weighted", "kld", False)

@@ -22,7 +22,7 @@ from coocc.data.formats.nuscenes_index import load_index
 from coocc.synth.presets import preset
 from coocc.synth.sample import make_sample
 from coocc.synth.writers import write_nuscenes
-from tests.test_output_paths import one_line_error, write_checkpoint
+from tests.test_output_paths import one_line_error, root_and_split, write_checkpoint
 
 Doc = dict[str, Any]
 Edit = Callable[[Doc], None]
@@ -370,7 +370,7 @@ def test_cli_shows_one_line(
         path = nusc / f"index_{case}.json"
         path.write_bytes(dict((c[0], c[1]) for c in RAW_CASES)[case])
     if command == "viz-sample":
-        args = ["viz", "sample", "--data", str(path), "--out", str(tmp_path / "out")]
+        args = ["viz", "sample", *root_and_split(path), "--out", str(tmp_path / "out")]
     else:
         args = ["eval", "--ckpt", str(checkpoint), "--data", str(nusc), "--split", case]
         args += ["--device", "cpu"]

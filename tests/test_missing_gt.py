@@ -123,7 +123,7 @@ def test_predict_and_viz_work_without_gt(nogt: Path, checkpoint: Path, tmp_path:
 
     pics = tmp_path / "pics"
     res = runner.invoke(
-        main, ["viz", "sample", "--data", str(nogt / "index_nogt.json"), "--out", str(pics)]
+        main, ["viz", "sample", "--data", str(nogt), "--split", "nogt", "--out", str(pics)]
     )
     assert res.exit_code == 0, res.output
     assert (pics / f"{TOKEN}.png").stat().st_size > 1000

@@ -125,7 +125,7 @@ def test_bad_tokens_are_one_line_errors_and_write_nothing(
     ]
     args = {
         "predict": ["predict", *model_args],
-        "viz-sample": ["viz", "sample", "--data", str(index), "--count", "2"],
+        "viz-sample": ["viz", "sample", *root_and_split(index), "--count", "2"],
         "viz-prediction": ["viz", "prediction", *model_args],
     }[command]
     around = tmp_path.parent  # this test's folder and its neighbours

@@ -719,7 +719,12 @@ def eval_cmd(
         raise click.UsageError("--ray-iou: needs nuScenes-layout data (the scenes' poses)")
     names = class_names(cfg.grid.dataset)
     scorings = 1 + len(conditions)
-    bar = Progress(*Progress.get_default_columns(), console=console, transient=True)
+    bar = Progress(
+        *Progress.get_default_columns(),
+        console=console,
+        transient=True,
+        disable=not console.is_terminal,  # an error then stays the one line it is
+    )
     task = bar.add_task("scoring", total=scorings * len(ds))
 
     def advance() -> None:

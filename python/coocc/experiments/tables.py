@@ -295,7 +295,7 @@ TABLES: dict[str, Table] = {
             f"{PLATEAU_TOLERANCE} mIoU of it",
             tuple(
                 dataclasses.replace(r, overrides=(*r.overrides, "train.eval_every=1"))
-                for r in (CAMERA_ONLY, LIDAR_ONLY, LIDAR_ONLY_REFINED, FUSED)
+                for r in (CAMERA_ONLY, LIDAR_ONLY, LIDAR_ONLY_REFINED, FUSED, ORACLE_FUSED)
             ),
             layout=Layout.CURVES,
             plots=(Plot.CURVES,),
