@@ -198,7 +198,7 @@ testbed-paper: native $(SIM_DATA)/index_val.json
 	  --out $(SIM_OUT)/components-paper --seeds 3 $$reuse
 
 # Learning curves on the tables' training set (the suite's 80 scenes), scored on its val
-# split after every epoch: the modalities rows, two seeds, twice the tables' budget (12
+# split after every epoch: every modalities row, two seeds, twice the tables' budget (12
 # epochs, the learning-rate step at 10), from which the tables' budget is chosen.
 testbed-curves: native $(EXP_DATA)/index_test.json
 	coocc experiment curves --config nusc-sim --data $(EXP_DATA) --runs $(EXP_RUNS) \
