@@ -1215,7 +1215,7 @@ def viz_prediction(
     check_writable(out, directory=True)
     cfg, model = load_model(ckpt, config=config, device=dev)
     ds = open_dataset(data, split, cfg, train=False, require_gt=False)  # no GT: "no GT" panels
-    grid = VoxelGrid(cfg.grid.occ_voxel_size, tuple(cfg.grid.pc_range))  # type: ignore[arg-type]
+    grid = VoxelGrid.of(cfg.grid)
     names, palette = class_names(cfg.grid.dataset), palette_of(cfg.grid.dataset)
     out.mkdir(parents=True, exist_ok=True)
     chosen = list(range(min(count, len(ds))))

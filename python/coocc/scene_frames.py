@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from coocc.config import GridConfig
 from coocc.data.batch import Sample
 from coocc.data.build import Dataset
 from coocc.data.datasets import NuScenesOccupancy
@@ -28,6 +29,12 @@ class VoxelGrid:
 
     voxel_size: float
     pc_range: tuple[float, float, float, float, float, float]
+
+    @classmethod
+    def of(cls, grid: GridConfig) -> VoxelGrid:
+        """The GT grid of a config's ``grid`` section."""
+        r = grid.pc_range
+        return cls(grid.occ_voxel_size, (r[0], r[1], r[2], r[3], r[4], r[5]))
 
     def centres(self, mask: np.ndarray) -> np.ndarray:
         """(X, Y, Z) bool → (M, 3) float32 centres of its true voxels, in C order."""
@@ -327,8 +334,7 @@ def open_frames(
             cfg = load_config(base, data_grid_overrides(cfg, data, split))
     ds = open_dataset(data, split, cfg, require_gt=False)
     chosen = scene_indices(ds, scene, count)
-    r = cfg.grid.pc_range
-    grid = VoxelGrid(cfg.grid.occ_voxel_size, (r[0], r[1], r[2], r[3], r[4], r[5]))
+    grid = VoxelGrid.of(cfg.grid)
     names, colours = class_names(cfg.grid.dataset), palette_of(cfg.grid.dataset)
     frames = dataset_frames(ds, grid, names, colours, model=model, device=device,
                             predictions_dir=predictions_dir, indices=chosen)  # fmt: skip

@@ -67,6 +67,11 @@ def _boxes(frame: SceneFrame, labels: np.ndarray) -> rr.Boxes3D:
     )
 
 
+def _ramp(values: np.ndarray, top: float) -> np.ndarray:
+    """(N,) values → (N, 3) uint8 on the depth ramp, 0 → red, ``top`` and above → blue."""
+    return depth_colours(np.clip(values / max(top, 1e-6), 0, 1), max_depth=1.0)
+
+
 def log_frame(
     rec: rr.RecordingStream, index: int, frame: SceneFrame, layers: tuple[str, ...]
 ) -> None:
@@ -91,7 +96,7 @@ def log_frame(
             ))  # fmt: skip
     intensity = frame.points[:, 3]
     top = float(np.percentile(intensity, 99)) if len(intensity) else 1.0
-    colours = depth_colours(np.clip(intensity / max(top, 1e-6), 0, 1) * 60.0)
+    colours = _ramp(intensity, top)
     log("world/lidar", rr.Points3D(frame.points[:, :3], colors=colours, radii=0.05))
     if frame.prediction is None:
         log("world/lidar_predicted", clear)
@@ -122,8 +127,7 @@ def log_frame(
             log(f"{path}/rendered_depth", rr.DepthImage(full, meter=1.0))
     if "gate" in layers and frame.gate is not None:
         g = frame.gate
-        top = float(g.omega.max()) if len(g.omega) else 1.0
-        colours = depth_colours(np.clip(g.omega / max(top, 1e-6), 0, 1) * 60.0)
+        colours = _ramp(g.omega, float(g.omega.max()) if len(g.omega) else 1.0)
         log("world/gate", rr.Points3D(g.centres, colors=colours, radii=g.voxel_size / 3))
         log("metrics/gate_zero", rr.Scalars(float((g.omega == 0).mean()) if len(g.omega) else 0.0))
     scores = frame.scores()
