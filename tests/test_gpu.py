@@ -59,3 +59,55 @@ def test_ray_samples_on_cuda_equal_rust():
             getattr(dev, field).cpu().numpy(), getattr(ours, field), rtol=1e-5, atol=1e-5
         )
     assert (dev.valid.cpu().numpy() == ours.valid).mean() > 0.9999
+
+
+@pytest.mark.parametrize("encoder", ["sparse", "second"])
+def test_spconv_backend_trains_on_cuda_like_coocc(encoder):
+    """lidar.encoder_backend = "spconv" with spconv's CUDA build: the same volume and the
+    same parameter gradients as coocc's own sparse convolution on CUDA."""
+    from coocc.sparse.spconv_backend import cuda_build_available
+
+    if not cuda_build_available():
+        pytest.skip("spconv's CUDA build is not installed")
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_sparse_spconv import _encoder_pair
+
+    ours, theirs, lidar = _encoder_pair(encoder, CUDA)
+    ours.train(), theirs.train()
+    outs = []
+    for model in (ours, theirs):
+        volume, mask = model(lidar)
+        volume.square().mean().backward()
+        outs.append((volume.detach(), mask))
+    assert torch.equal(outs[0][1], outs[1][1])
+    scale = float(outs[0][0].abs().max())
+    torch.testing.assert_close(outs[1][0], outs[0][0], atol=1e-4 * scale, rtol=1e-3)
+    for (name, a), b in zip(ours.named_parameters(), theirs.parameters(), strict=True):
+        g = float(a.grad.abs().max()) + 1e-12
+        torch.testing.assert_close(b.grad, a.grad, atol=1e-3 * g, rtol=1e-2, msg=name)
+
+
+def test_sparse_conv_bucketed_on_cuda_equals_cpu():
+    from coocc.ops import kernel_map
+    from coocc.sparse import sparse_conv
+
+    rng = np.random.default_rng(0)
+    sites = np.unique(rng.integers(0, 40, (20_000, 4)), axis=0).astype(np.int32)
+    sites[:, 0] = 0
+    sites = np.unique(sites, axis=0)
+    m_cpu = kernel_map(torch.from_numpy(sites), 1, (40, 40, 40), kernel_size=3, subm=True)
+    m_gpu = kernel_map(torch.from_numpy(sites).to(CUDA), 1, (40, 40, 40), kernel_size=3, subm=True)
+    assert torch.equal(m_gpu.in_rows.cpu(), m_cpu.in_rows)
+    x = torch.randn(len(sites), 16, dtype=torch.float64, requires_grad=True)
+    w = torch.randn(8, 3, 3, 3, 16, dtype=torch.float64, requires_grad=True)
+    y = sparse_conv(x, w, m_cpu, len(sites))
+    y.square().sum().backward()
+    xg, wg = x.detach().to(CUDA).requires_grad_(), w.detach().to(CUDA).requires_grad_()
+    yg = sparse_conv(xg, wg, m_gpu, len(sites))
+    yg.square().sum().backward()
+    torch.testing.assert_close(yg.cpu(), y)
+    torch.testing.assert_close(xg.grad.cpu(), x.grad)
+    torch.testing.assert_close(wg.grad.cpu(), w.grad)

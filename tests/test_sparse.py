@@ -207,3 +207,48 @@ def test_spconv_weight_layout_reverses_the_kernel_axes():
     ours = weight_from_spconv(w)
     assert ours.shape == (2, 5, 4, 3, 6)
     assert ours[1, 4, 2, 0, 3] == w[1, 0, 2, 4, 3]
+
+
+@pytest.mark.parametrize("kind", ["subm", "strided", "inverse"])
+def test_bucketed_offsets_match_the_per_offset_loop_forward_and_backward(kind):
+    """The grouped path (offsets of similar pair count in one bmm, padded) against the
+    per-offset loop, and its own gradcheck."""
+    sites = torch.from_numpy(random_sites(60, seed=5))
+    transposed = kind == "inverse"
+    if kind == "subm":
+        kernel, m = 3, kernel_map(sites, 2, SHAPE, kernel_size=3, subm=True)
+    elif kind == "strided":
+        kernel, m = 3, kernel_map(sites, 2, SHAPE, kernel_size=3, stride=2, padding=1)
+    else:
+        kernel, m = 2, kernel_map(sites, 2, SHAPE, kernel_size=2, stride=2)
+    counts = (m.starts[1:] - m.starts[:-1]).tolist()
+    assert len(set(c for c in counts if c)) > 2  # several groups, padding exercised
+    n_in, n_out = len(sites), len(m.out_coords)
+    if transposed:
+        n_in, n_out = n_out, n_in
+    g = torch.Generator().manual_seed(1)
+    feats = torch.randn(n_in, 3, dtype=torch.float64, generator=g, requires_grad=True)
+    w = torch.randn(4, kernel, kernel, kernel, 3, dtype=torch.float64, generator=g)
+    w.requires_grad_(True)
+    grads = {}
+    for grouping in ("offset", "bucket"):
+        y = sparse_conv(feats, w, m, n_out, transposed=transposed, grouping=grouping)
+        (y * torch.arange(y.numel(), dtype=y.dtype).view_as(y)).sum().backward()
+        grads[grouping] = (y.detach(), feats.grad.clone(), w.grad.clone())
+        feats.grad, w.grad = None, None
+    for a, b in zip(grads["offset"], grads["bucket"], strict=True):
+        torch.testing.assert_close(a, b)
+    small = torch.from_numpy(random_sites(20, seed=3))
+    ms = kernel_map(small, 2, SHAPE, kernel_size=3, subm=True)
+    f2 = torch.randn(len(small), 2, dtype=torch.float64, generator=g, requires_grad=True)
+    w2 = torch.randn(3, 3, 3, 3, 2, dtype=torch.float64, generator=g, requires_grad=True)
+    assert torch.autograd.gradcheck(
+        lambda a, b: sparse_conv(a, b, ms, len(small), grouping="bucket"), (f2, w2)
+    )
+
+
+def test_sparse_conv_names_a_bad_grouping():
+    sites = torch.from_numpy(random_sites(5))
+    m = kernel_map(sites, 2, SHAPE, kernel_size=3, subm=True)
+    with pytest.raises(ValueError, match="grouping"):
+        sparse_conv(torch.zeros(5, 1), torch.zeros(1, 3, 3, 3, 1), m, 5, grouping="fast")

@@ -107,3 +107,65 @@ def test_same_sites_and_features_as_spconv(shape, density, kind, kernel, stride,
     o_idx, o_feat = by_site(o_out.indices.numpy(), o_out.features.detach().numpy())
     np.testing.assert_array_equal(o_idx, t_idx)
     np.testing.assert_allclose(o_feat, t_feat, atol=1e-5, rtol=1e-5)
+
+
+def _encoder_pair(encoder, device="cpu"):
+    """One sparse LiDAR encoder built twice (backend coocc and spconv) with the same
+    parameters, and a two-sample batch of its LiDAR input."""
+    from coocc.config import load_config
+    from coocc.models.lidar_input import LidarPreprocessor
+    from coocc.models.lidar_second import SecondLidarBranch
+    from coocc.models.lidar_sparse import SparseLidarBranch
+
+    branch = SecondLidarBranch if encoder == "second" else SparseLidarBranch
+
+    sets = [f"lidar.encoder={encoder}", "lidar.base_channels=4"]
+    if encoder == "second":  # three halvings from the LiDAR voxel to the fused voxel
+        sets.append("lidar.voxel_size=0.125")
+    cfg = load_config("tiny-synth", sets)
+    cfg_sp = load_config("tiny-synth", [*sets, "lidar.encoder_backend=spconv"])
+    torch.manual_seed(0)
+    ours = branch.from_config(cfg)
+    theirs = branch.from_config(cfg_sp)
+    theirs.load_state_dict(ours.state_dict(), strict=True)
+    g = torch.Generator().manual_seed(3)
+    lo, hi = torch.tensor(cfg.grid.pc_range[:3]), torch.tensor(cfg.grid.pc_range[3:])
+    pts = torch.cat([lo + torch.rand(3000, 3, generator=g) * (hi - lo), torch.rand(3000, 2)], 1)
+    batch = torch.arange(2).repeat_interleave(1500)
+    lidar = LidarPreprocessor.from_config(cfg).eval()(pts.to(device), batch.to(device), 2)
+    return ours.to(device), theirs.to(device), lidar
+
+
+@pytest.mark.parametrize("encoder", ["sparse", "second"])
+@pytest.mark.parametrize("training", [False, True])
+def test_encoder_backend_spconv_gives_coocc_volume_and_mask(encoder, training):
+    """lidar.encoder_backend = "spconv": the same parameters through spconv's kernels give
+    the same fused-grid volume and mask (forward: spconv's CPU build has no backward)."""
+    ours, theirs, lidar = _encoder_pair(encoder)
+    ours.train(training), theirs.train(training)
+    with torch.no_grad():
+        v_ours, m_ours = ours(lidar)
+        v_theirs, m_theirs = theirs(lidar)
+    assert torch.equal(m_ours, m_theirs) and bool(m_ours.any())
+    # Training normalises by batch statistics summed over the sites in each backend's
+    # own row order: float32 rounding, amplified by the norms, reaches ~1e-4 of the scale.
+    tol = (1e-4 if training else 1e-5) * float(v_ours.abs().max())
+    torch.testing.assert_close(v_theirs, v_ours, atol=tol, rtol=1e-4)
+
+
+def test_encoder_backend_names_a_bad_value():
+    from coocc.models.lidar_sparse import SparseLidarBranch
+
+    with pytest.raises(ValueError, match="encoder_backend"):
+        SparseLidarBranch(
+            channels=8, base_channels=4, voxel_size=0.5, fused_voxel_size=1.0,
+            pc_range=(0, 0, 0, 8, 8, 8), backend="minkowski",
+        )  # fmt: skip
+
+
+def test_encoder_backend_spconv_refuses_to_train_on_cpu():
+    from coocc.sparse.spconv_backend import SpconvUnavailableError
+
+    _, theirs, lidar = _encoder_pair("sparse")
+    with pytest.raises(SpconvUnavailableError, match="encoder_backend: 'spconv' trains only"):
+        theirs.train()(lidar)

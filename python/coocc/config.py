@@ -146,6 +146,10 @@ class LidarConfig(_Section):
     encoder on the LiDAR voxel grid (coocc.sparse), one stride-2 stage per halving;
     ``second``: their LiDAR-only model's SparseEncoderHD + SECOND3D + SECOND3DFPN (three
     halvings: the LiDAR voxel is 1/8 of the fused voxel)."""
+    encoder_backend: Literal["coocc", "spconv"] = "coocc"
+    """Who runs the sparse encoders' convolutions: ``coocc`` (coocc.sparse, trains on CPU
+    and CUDA) or ``spconv`` (spconv 2.x's kernels, the same parameters; training needs its
+    CUDA build, its CPU build runs inference only)."""
     base_channels: Positive = 16  # sparse: the input conv's width, doubled each stage
     voxel_size: PositiveFloat = 0.125
     max_points_per_voxel: Positive = 10

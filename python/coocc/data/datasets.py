@@ -25,13 +25,13 @@ from coocc.data.images import load_image
 from coocc.data.paths import contained
 from coocc.labels import IGNORE
 
-
 GT_LAYOUTS: dict[str, occ.SparseLayout] = {
     "surroundocc": occ.SURROUNDOCC,
     "nuscenes-occupancy": occ.NUSC_OCCUPANCY,
     "occ3d": occ3d.LAYOUT,
 }
 """An index's ``gt_layout`` → the grid of its GT."""
+
 
 @dataclass(frozen=True)
 class AugConfig:

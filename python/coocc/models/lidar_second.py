@@ -26,7 +26,7 @@ from coocc.config import CoOccConfig
 from coocc.models.lidar_input import LidarInput
 from coocc.models.lidar_sparse import SparseBasicBlock
 from coocc.ops.voxelize import grid_shape
-from coocc.sparse import SparseConv3d, SparseSequential, SparseTensor, SubMConv3d
+from coocc.sparse import SparseConv3d, SparseSequential, SparseTensor, SubMConv3d, spconv_backend
 
 # mmdetection3d's (and the authors') norm settings for these modules.
 BatchNorm1d = partial(nn.BatchNorm1d, eps=1e-3, momentum=0.01)
@@ -156,8 +156,11 @@ class SecondLidarBranch(nn.Module):
         fused_voxel_size: float,
         pc_range: tuple[float, ...],
         point_features: int = 5,
+        backend: str = "coocc",
     ) -> None:
         super().__init__()
+        spconv_backend.state_for(backend)  # an unknown backend or a missing spconv fails here
+        self.backend = backend
         if abs(fused_voxel_size / voxel_size - 8) > 1e-6:
             raise ValueError(
                 f"argument 'voxel_size': SparseEncoderHD halves three times, so the fused voxel "
@@ -178,6 +181,7 @@ class SecondLidarBranch(nn.Module):
             channels=lid.channels, base_channels=lid.base_channels, voxel_size=lid.voxel_size,
             fused_voxel_size=cfg.fused_voxel_size, pc_range=tuple(cfg.grid.pc_range),
             point_features=lid.point_feature_count,
+            backend=lid.encoder_backend,
         )  # fmt: skip
 
     def forward(self, lidar: LidarInput) -> tuple[torch.Tensor, torch.Tensor]:
@@ -189,7 +193,10 @@ class SecondLidarBranch(nn.Module):
             dense = v.mean.new_zeros(batch_size, self.channels, x, y, z, device=dev)
         else:
             sites = torch.cat([v.batch[:, None], v.coords], dim=1).to(dev, torch.int32)
-            t = SparseTensor(v.mean.to(dev), sites.contiguous(), self.sparse_shape, batch_size)
+            t = SparseTensor(
+                v.mean.to(dev), sites.contiguous(), self.sparse_shape, batch_size,
+                spconv=spconv_backend.state_for(self.backend),
+            )  # fmt: skip
             t = self.encoder(t)
             if t.spatial_shape != self.fused_shape:
                 raise ValueError(

@@ -21,7 +21,14 @@ from coocc.config import CoOccConfig
 from coocc.models.lidar_input import LidarInput
 from coocc.models.openoccupancy import group_norm
 from coocc.ops.voxelize import grid_shape
-from coocc.sparse import SparseConv3d, SparseModule, SparseSequential, SparseTensor, SubMConv3d
+from coocc.sparse import (
+    SparseConv3d,
+    SparseModule,
+    SparseSequential,
+    SparseTensor,
+    SubMConv3d,
+    spconv_backend,
+)
 
 
 class SparseBasicBlock(SparseModule):
@@ -57,8 +64,11 @@ class SparseLidarBranch(nn.Module):
         fused_voxel_size: float,
         pc_range: tuple[float, ...],
         point_features: int = 5,
+        backend: str = "coocc",
     ) -> None:
         super().__init__()
+        spconv_backend.state_for(backend)  # an unknown backend or a missing spconv fails here
+        self.backend = backend
         ratio = fused_voxel_size / voxel_size
         stages = round(math.log2(ratio))
         if abs(2**stages - ratio) > 1e-6:
@@ -107,6 +117,7 @@ class SparseLidarBranch(nn.Module):
             fused_voxel_size=cfg.fused_voxel_size,
             pc_range=tuple(cfg.grid.pc_range),
             point_features=lid.point_feature_count,
+            backend=lid.encoder_backend,
         )
 
     def forward(self, lidar: LidarInput) -> tuple[torch.Tensor, torch.Tensor]:
@@ -117,7 +128,10 @@ class SparseLidarBranch(nn.Module):
             volume = v.mean.new_zeros(batch_size, self.channels, x, y, z, device=dev)
             return volume, torch.zeros(batch_size, x, y, z, dtype=torch.bool, device=dev)
         sites = torch.cat([v.batch[:, None], v.coords], dim=1).to(dev, torch.int32).contiguous()
-        t = SparseTensor(v.mean.to(dev), sites, self.sparse_shape, batch_size)
+        t = SparseTensor(
+            v.mean.to(dev), sites, self.sparse_shape, batch_size,
+            spconv=spconv_backend.state_for(self.backend),
+        )  # fmt: skip
         t = self.output(self.stages(self.input(t)))
         if t.spatial_shape != self.fused_shape:
             raise ValueError(

@@ -200,45 +200,43 @@ def _kernel_map_torch(
             f"argument 'coords': rows {int(order[same[first]])} and {int(later[first])} are "
             "the same site"
         )
-    shape_t = torch.tensor(spatial_shape, device=dev)
-    dil = torch.tensor(dilation, device=dev)
     offs = _offsets(kernel_size, dev)
-    ins: list[torch.Tensor] = []
-    outs: list[torch.Tensor] = []
+    n_off = offs.shape[0]
+    dil = torch.tensor(dilation, device=dev)
     rows = torch.arange(n, device=dev)
+    # Every offset at once, (K, N, 3): one sort, one searchsorted and one compaction
+    # for the whole map instead of a Python loop of small launches per offset. Pairs
+    # come out offset-major and row-ascending within an offset, the Rust order.
+    batch = c[:, :1].expand(n_off, n, 1)
     if subm:
         half = torch.tensor([k // 2 for k in kernel_size], device=dev)
-        for off in offs:
-            q = c[:, 1:] + (off - half) * dil
-            inside = ((q >= 0) & (q < shape_t)).all(dim=1)
-            key = _pack(torch.cat([c[:, :1], q], dim=1)[inside], spatial_shape)
-            pos = torch.searchsorted(sorted_keys, key).clamp(max=max(n - 1, 0))
-            found = sorted_keys[pos] == key if n else torch.zeros_like(key, dtype=torch.bool)
-            ins.append(order[pos[found]])
-            outs.append(rows[inside][found])
+        q = c[None, :, 1:] + ((offs - half) * dil)[:, None, :]
+        inside = ((q >= 0) & (q < torch.tensor(spatial_shape, device=dev))).all(dim=2)
+        key = _pack(torch.cat([batch, q], dim=2)[inside], spatial_shape)
+        pos = torch.searchsorted(sorted_keys, key).clamp(max=max(n - 1, 0))
+        found = sorted_keys[pos] == key if n else torch.zeros_like(key, dtype=torch.bool)
+        in_rows = order[pos[found]]
+        out_rows = rows.expand(n_off, n)[inside][found]
+        offset_of_pair = torch.nonzero(inside)[:, 0][found]
         out_coords = coords.clone()
         out_shape = spatial_shape
     else:
         out_shape = output_shape(spatial_shape, kernel_size, stride, padding, dilation)
-        out_t = torch.tensor(out_shape, device=dev)
         st = torch.tensor(stride, device=dev)
-        pad = torch.tensor(padding, device=dev)
-        targets = []
-        for off in offs:
-            num = c[:, 1:] + pad - off * dil
-            ok = ((num >= 0) & (num % st == 0) & (num // st < out_t)).all(dim=1)
-            o = torch.cat([c[:, :1], num // st], dim=1)[ok]
-            targets.append((ok, _pack(o, out_shape)))
-        out_keys = torch.unique(torch.cat([t for _, t in targets]), sorted=True)
-        for ok, key in targets:
-            ins.append(rows[ok])
-            outs.append(torch.searchsorted(out_keys, key))
+        num = c[None, :, 1:] + torch.tensor(padding, device=dev) - (offs * dil)[:, None, :]
+        ok = (num >= 0) & (num % st == 0) & (num // st < torch.tensor(out_shape, device=dev))
+        ok = ok.all(dim=2)
+        key = _pack(torch.cat([batch, num // st], dim=2)[ok], out_shape)
+        out_keys = torch.unique(key, sorted=True)
+        in_rows = rows.expand(n_off, n)[ok]
+        out_rows = torch.searchsorted(out_keys, key)
+        offset_of_pair = torch.nonzero(ok)[:, 0]
         out_coords = _unpack(out_keys, out_shape)
-    counts = torch.tensor([0] + [len(x) for x in ins], device=dev, dtype=torch.int64)
+    counts = torch.bincount(offset_of_pair, minlength=n_off)
     return KernelMap(
         out_coords=out_coords,
         out_shape=out_shape,
-        in_rows=torch.cat(ins).long() if ins else rows[:0],
-        out_rows=torch.cat(outs).long() if outs else rows[:0],
-        starts=torch.cumsum(counts, 0),
+        in_rows=in_rows.long(),
+        out_rows=out_rows.long(),
+        starts=torch.cat([counts.new_zeros(1), torch.cumsum(counts, 0)]),
     )

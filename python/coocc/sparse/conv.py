@@ -1,27 +1,35 @@
 """Sparse 3D convolutions: submanifold, regular (strided) and inverse.
 
-``out[o] = Σ_k Σ_{(i, o) ∈ map_k} x[i] · W_k`` (+ bias): per kernel offset k one
-``index_select`` of the input rows, one ``mm`` with W_k (C_in × C_out) and one
-``index_add_`` into the output rows. The backward reuses the map: grad_x gathers grad_out
-by the output rows, multiplies by W_kᵀ and scatters into the input rows; grad_W_k is
-x[in_k]ᵀ · grad_out[out_k]. The inverse convolution runs a strided convolution's map
-backwards (outputs = that convolution's input sites), as a transposed convolution does.
+``out[o] = Σ_k Σ_{(i, o) ∈ map_k} x[i] · W_k`` (+ bias). The offsets are cut into groups
+of similar pair count; per group one gather of the input rows (padded to the group's
+largest count), one ``bmm`` with the group's W_k (C_in × C_out) and one ``index_add_``
+into the output rows (``grouping="offset"``: the same per offset, in a loop). The backward
+reuses the map: grad_x gathers grad_out by the output rows, multiplies by W_kᵀ and
+scatters into the input rows; grad_W_k is x[in_k]ᵀ · grad_out[out_k]. The inverse
+convolution runs a strided convolution's map backwards (outputs = that convolution's input
+sites), as a transposed convolution does.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import torch
 from torch import nn
 
 from coocc.ops import KernelMap, kernel_map
+from coocc.sparse import spconv_backend
 from coocc.sparse.tensor import CachedMap, SparseTensor
 
 
 class _SparseConvFunction(torch.autograd.Function):
+    """One gather–mm–scatter per kernel offset: the least memory (one offset's pairs at a
+    time), one small launch triple per offset."""
+
     @staticmethod
     def forward(
         ctx: Any,
@@ -70,6 +78,121 @@ class _SparseConvFunction(torch.autograd.Function):
         )
 
 
+@dataclass(frozen=True)
+class _OffsetGroup:
+    """Kernel offsets with similar pair counts, their pairs padded to the largest count.
+
+    Attributes:
+        offsets: (G,) int64 kernel offset indices.
+        in_rows: (G, P) int64 input rows; padding points at the zero row ``n_in``.
+        out_rows: (G, P) int64 output rows; padding points at the spill row ``n_out``.
+    """
+
+    offsets: torch.Tensor
+    in_rows: torch.Tensor
+    out_rows: torch.Tensor
+
+
+def _offset_groups(
+    in_rows: torch.Tensor,
+    out_rows: torch.Tensor,
+    starts: list[int],
+    n_in: int,
+    n_out: int,
+    fill: float = 0.5,
+) -> list[_OffsetGroup]:
+    """Offsets sorted by pair count and cut into groups whose smallest count is at least
+    ``fill`` × their largest, so padding at most doubles a group's work."""
+    counts = [b - a for a, b in itertools.pairwise(starts)]
+    by_count = sorted((k for k, c in enumerate(counts) if c), key=lambda k: -counts[k])
+    groups: list[list[int]] = []
+    for k in by_count:
+        if groups and counts[k] >= fill * counts[groups[-1][0]]:
+            groups[-1].append(k)
+        else:
+            groups.append([k])
+    dev = in_rows.device
+    n_off = len(counts)
+    count_t = torch.tensor(counts, dtype=torch.int64, device=dev)
+    offset_of_pair = torch.repeat_interleave(torch.arange(n_off, device=dev), count_t)
+    rank = (
+        torch.arange(len(in_rows), device=dev)
+        - torch.tensor(starts[:-1], device=dev)[offset_of_pair]
+    )
+    group_of = [0] * n_off
+    slot_of = [0] * n_off
+    for g, ks in enumerate(groups):
+        for slot, k in enumerate(ks):
+            group_of[k], slot_of[k] = g, slot
+    pair_group = torch.tensor(group_of, device=dev)[offset_of_pair]
+    pair_slot = torch.tensor(slot_of, device=dev)[offset_of_pair]
+    out: list[_OffsetGroup] = []
+    for g, ks in enumerate(groups):
+        width = counts[ks[0]]
+        mine = pair_group == g
+        flat = pair_slot[mine] * width + rank[mine]
+        pad_in = torch.full((len(ks) * width,), n_in, dtype=torch.int64, device=dev)
+        pad_out = torch.full((len(ks) * width,), n_out, dtype=torch.int64, device=dev)
+        pad_in[flat] = in_rows[mine]
+        pad_out[flat] = out_rows[mine]
+        out.append(
+            _OffsetGroup(
+                torch.tensor(ks, device=dev),
+                pad_in.view(len(ks), width),
+                pad_out.view(len(ks), width),
+            )
+        )
+    return out
+
+
+class _GroupedSparseConvFunction(torch.autograd.Function):
+    """Offsets in groups of similar pair count: per group one gather of (G, P, C_in), one
+    ``bmm`` with the group's (G, C_in, C_out) weights and one scatter: a 3³ map is a
+    handful of large operations instead of 27 small triples, at up to twice the gathered
+    rows."""
+
+    @staticmethod
+    def forward(
+        ctx: Any,
+        features: torch.Tensor,
+        weight: torch.Tensor,
+        groups: list[_OffsetGroup],
+        n_out: int,
+    ) -> torch.Tensor:
+        w = weight.to(features.dtype)
+        padded = torch.cat([features, features.new_zeros(1, features.shape[1])])
+        out = features.new_zeros(n_out + 1, w.shape[2])
+        for grp in groups:
+            prod = torch.bmm(padded[grp.in_rows], w[grp.offsets])
+            out.index_add_(0, grp.out_rows.flatten(), prod.flatten(0, 1))
+        ctx.save_for_backward(features, weight)
+        ctx.groups = groups
+        return out[:n_out]
+
+    @staticmethod
+    def backward(ctx: Any, grad_out: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        features, weight = ctx.saved_tensors
+        groups: list[_OffsetGroup] = ctx.groups
+        w = weight.to(grad_out.dtype)
+        g_pad = torch.cat([grad_out, grad_out.new_zeros(1, grad_out.shape[1])])
+        x_pad = torch.cat([features.to(grad_out.dtype), grad_out.new_zeros(1, features.shape[1])])
+        grad_x = x_pad.new_zeros(x_pad.shape) if ctx.needs_input_grad[0] else None
+        grad_w = torch.zeros_like(w) if ctx.needs_input_grad[1] else None
+        for grp in groups:
+            g = g_pad[grp.out_rows]  # (G, P, C_out)
+            if grad_x is not None:
+                back = torch.bmm(g, w[grp.offsets].transpose(1, 2))
+                grad_x.index_add_(0, grp.in_rows.flatten(), back.flatten(0, 1))
+            if grad_w is not None:
+                grad_w[grp.offsets] = torch.bmm(x_pad[grp.in_rows].transpose(1, 2), g)
+        return (
+            None if grad_x is None else grad_x[:-1].to(features.dtype),
+            None if grad_w is None else grad_w.to(weight.dtype),
+            None,
+            None,
+        )
+
+
 def sparse_conv(
     features: torch.Tensor,
     weight: torch.Tensor,
@@ -77,29 +200,41 @@ def sparse_conv(
     n_out: int,
     *,
     transposed: bool = False,
+    grouping: str = "bucket",
 ) -> torch.Tensor:
     """(N, C_in) features through a map with weight (C_out, kx, ky, kz, C_in) → (n_out,
-    C_out); ``transposed`` runs the map from its outputs back to its inputs."""
+    C_out); ``transposed`` runs the map from its outputs back to its inputs.
+
+    ``grouping``: "bucket" (offsets of similar pair count batched into one ``bmm``; faster
+    on CPU too, see docs/results/sparse-twin.md) or "offset" (one gather–mm–scatter per
+    kernel offset: at most half the gathered rows, for maps that fill memory).
+    """
+    if grouping not in ("offset", "bucket"):
+        raise ValueError(f"grouping: expected 'bucket' or 'offset', got {grouping!r}")
     c_out, c_in = weight.shape[0], weight.shape[-1]
     per_offset = weight.reshape(c_out, -1, c_in).permute(1, 2, 0)  # (K, C_in, C_out)
     in_rows, out_rows = (
         (kmap.out_rows, kmap.in_rows) if transposed else (kmap.in_rows, kmap.out_rows)
     )
     dev = features.device
+    starts = [int(s) for s in kmap.starts.tolist()]
+    if grouping == "bucket":
+        groups = _offset_groups(in_rows.to(dev), out_rows.to(dev), starts, len(features), n_out)
+        grouped: torch.Tensor = _GroupedSparseConvFunction.apply(  # type: ignore[no-untyped-call]
+            features, per_offset, groups, n_out
+        )
+        return grouped
     out: torch.Tensor = _SparseConvFunction.apply(  # type: ignore[no-untyped-call]
-        features,
-        per_offset,
-        in_rows.to(dev),
-        out_rows.to(dev),
-        [int(s) for s in kmap.starts.tolist()],
-        n_out,
+        features, per_offset, in_rows.to(dev), out_rows.to(dev), starts, n_out
     )
     return out
 
 
 def weight_from_spconv(weight: torch.Tensor) -> torch.Tensor:
     """A spconv 2.x weight (out, kz, ky, kx, in) of a model indexed (b, z, y, x) → coocc's
-    (out, kx, ky, kz, in) for (b, x, y, z) sites: the kernel axes reversed."""
+    (out, kx, ky, kz, in) for (b, x, y, z) sites: the kernel axes reversed. (spconv's own
+    1×1×1 layers read their weight's memory as (in, out); a checkpoint of one needs
+    ``w.reshape(in, out).t()`` instead.)"""
     return weight.permute(0, 3, 2, 1, 4).contiguous()
 
 
@@ -186,6 +321,8 @@ class SubMConv3d(_SparseConvBase):
     """Submanifold convolution: outputs at exactly the input sites (odd kernel)."""
 
     def forward(self, x: SparseTensor) -> SparseTensor:
+        if x.spconv is not None:
+            return spconv_backend.run(self, x, "subm")
         kmap = self._map(x, subm=True)
         out = sparse_conv(x.features, self.weight, kmap, x.indices.shape[0])
         return x.replace_features(self._finish(out))
@@ -196,6 +333,8 @@ class SparseConv3d(_SparseConvBase):
     padding, dilation as nn.Conv3d)."""
 
     def forward(self, x: SparseTensor) -> SparseTensor:
+        if x.spconv is not None:
+            return spconv_backend.run(self, x, "strided")
         kmap = self._map(x, subm=False)
         sites = kmap.out_coords.to(x.indices.device)
         out = sparse_conv(x.features, self.weight, kmap, sites.shape[0])
@@ -217,6 +356,8 @@ class SparseInverseConv3d(_SparseConvBase):
         super().__init__(in_channels, out_channels, kernel_size, bias=bias, indice_key=indice_key)
 
     def forward(self, x: SparseTensor) -> SparseTensor:
+        if x.spconv is not None:
+            return spconv_backend.run(self, x, "inverse")
         key = self.indice_key
         assert key is not None
         cached = x.maps.get(key)

@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import torch
 
 from coocc.ops import KernelMap
+
+if TYPE_CHECKING:
+    from coocc.sparse.spconv_backend import SpconvState
 
 
 @dataclass(frozen=True)
@@ -32,6 +36,8 @@ class SparseTensor:
         batch_size: B.
         maps: kernel maps by ``indice_key``, shared by every tensor derived from this one,
             so layers that name the same key build one map.
+        spconv: where set, the convolutions run through spconv 2.x with this state (its
+            rulebooks) instead of coocc's kernel maps (:mod:`coocc.sparse.spconv_backend`).
     """
 
     features: torch.Tensor
@@ -39,6 +45,7 @@ class SparseTensor:
     spatial_shape: tuple[int, int, int]
     batch_size: int
     maps: dict[str, CachedMap] = field(default_factory=dict, compare=False, repr=False)
+    spconv: SpconvState | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         n = self.indices.shape[0]
@@ -53,7 +60,9 @@ class SparseTensor:
 
     def replace_features(self, features: torch.Tensor) -> SparseTensor:
         """The same sites (and map cache) with other (N, C') features."""
-        return SparseTensor(features, self.indices, self.spatial_shape, self.batch_size, self.maps)
+        return SparseTensor(
+            features, self.indices, self.spatial_shape, self.batch_size, self.maps, self.spconv
+        )
 
     def dense(self) -> torch.Tensor:
         """(B, C, X, Y, Z), zeros at inactive sites."""
