@@ -36,8 +36,14 @@ test: native
 test-slow: native
 	$(PY) -m pytest -q -m slow
 
+# Every kernel against its peers: the one-process table (agreement checks, every row), then
+# the protocol that decides the targets (each side in fresh processes, alternating, the
+# lower quartile of the per-pair ratios against the target; PAIRS rounds per case).
+PAIRS ?= 7
 bench: native $(BENCH_STAMP)
 	$(PY) -m benchmarks.kernels --json bench-results/kernels.json
+	$(PY) -m benchmarks.protocol --pairs $(PAIRS) --json bench-results/protocol.json \
+	  --md bench-results/protocol.md
 	$(PY) -m benchmarks.step --json bench-results/step.json $(if $(BASELINE),--baseline $(BASELINE))
 
 bench-model: native
