@@ -9,7 +9,7 @@ export PATH := $(abspath $(VENV))/bin:$(PATH)
 DEV_STAMP := $(VENV)/.dev-installed
 BENCH_STAMP := $(VENV)/.bench-installed
 
-.PHONY: all venv native test test-slow bench bench-model bench-step bench-gpu bench-rust profile lint format demo experiments kitti openocc testbed testbed-paper testbed-curves clean
+.PHONY: all venv native test test-slow bench bench-loader bench-model bench-step bench-gpu bench-rust profile lint format demo experiments kitti openocc testbed testbed-paper testbed-curves clean
 
 all: native
 
@@ -45,6 +45,12 @@ bench: native $(BENCH_STAMP)
 	$(PY) -m benchmarks.protocol --pairs $(PAIRS) --json bench-results/protocol.json \
 	  --md bench-results/protocol.md
 	$(PY) -m benchmarks.step --json bench-results/step.json $(if $(BASELINE),--baseline $(BASELINE))
+
+# The training input pipeline at the paper's two resolutions (a nuScenes-sized JPEG set,
+# written once to bench-results/loader-data), per stage and with 0/1/2 workers, against
+# the authors' mmdet3d steps (docs/results/loader.md).
+bench-loader: native
+	$(PY) -m benchmarks.loader --json bench-results/loader.json
 
 bench-model: native
 	$(PY) -m benchmarks.model --json bench-results/model.json

@@ -129,10 +129,13 @@ def entry() -> None:
 @main.group(cls=_Group, invoke_without_command=True)
 @click.option(
     "--preset",
-    type=click.Choice(["nusc-tiny", "occ3d-tiny", "openocc-tiny", "kitti", "nusc-sim"]),
+    type=click.Choice(
+        ["nusc-tiny", "nusc-full", "occ3d-tiny", "openocc-tiny", "kitti", "nusc-sim"]
+    ),
     default="nusc-tiny",
     show_default=True,
-    help="Sensor rig, grids and output layout (occ3d-tiny: Occ3D-nuScenes GT with masks; "
+    help="Sensor rig, grids and output layout (nusc-full: nusc-tiny at nuScenes' real "
+    "sizes, six 1600×900 cameras and 10 sweeps; occ3d-tiny: Occ3D-nuScenes GT with masks; "
     "openocc-tiny: nuScenes-Occupancy's 0.2 m GT; nusc-sim: the test bed, with per-point "
     "panoptic labels, per-pixel classes and masks).",
 )
@@ -160,6 +163,14 @@ def entry() -> None:
     "as that split's first sequence, 00, 08 or 11).",
 )  # fmt: skip
 @click.option("--sweeps", type=click.IntRange(1), default=None, help="LiDAR sweeps per sample.")
+@click.option(
+    "--image-format",
+    type=click.Choice(["png", "jpg"]),
+    default="png",
+    show_default=True,
+    help="Camera files of the nuScenes layout: lossless PNG, or JPEG at quality 90 like "
+    "nuScenes' own (what a loader decodes there).",
+)
 @miscalib_options("the written camera calibration")
 @click.option(
     "--ignore-interior",
@@ -176,6 +187,7 @@ def synth(
     seed: int | None,
     split: str,
     sweeps: int | None,
+    image_format: str,
     miscalib_rot: float,
     miscalib_trans: float,
     ignore_interior: bool,
@@ -200,6 +212,11 @@ def synth(
         overrides["ignore_interior"] = True
     if sweeps is not None:
         overrides["sweeps"] = sweeps
+    if image_format != "png" and (LAYOUTS[preset] == "kitti" or preset == "nusc-sim"):
+        raise click.UsageError(
+            f"--image-format: {image_format} is for the nuScenes layout without per-pixel "
+            "class images (their files are PNG beside the camera's)"
+        )
     if LAYOUTS[preset] == "kitti" and split not in KITTI_SPLITS:
         raise click.UsageError(
             f"--split: {split!r}; the kitti layout writes one of {sorted(KITTI_SPLITS)}"
@@ -214,7 +231,7 @@ def synth(
                 yield generate(seed + i, cfg)
                 progress.advance(task)
 
-        where = _write_synth(LAYOUTS[preset], out, made(), split)
+        where = _write_synth(LAYOUTS[preset], out, made(), split, image_format)
     elapsed = time.perf_counter() - start
     console.print(
         f"wrote {samples} samples to {where} in {elapsed:.1f} s "
@@ -274,17 +291,20 @@ def synth_audit(data: Path, split: str, json_path: Path | None) -> None:
         replace_atomic(json_path, lambda f: f.write(text.encode()))
 
 
-def _write_synth(layout: str, out: Path, made: Iterator[SynthSample], split: str) -> Path:
+def _write_synth(
+    layout: str, out: Path, made: Iterator[SynthSample], split: str, image_format: str
+) -> Path:
     from coocc.data.formats.semantickitti import SPLITS as KITTI_SPLITS
     from coocc.synth.presets import OCC3D_LIDAR_IN_EGO
     from coocc.synth.writers import write_kitti, write_nuscenes
 
     if layout == "occ3d":
         return write_nuscenes(
-            out, made, split=split, gt_layout="occ3d", lidar_in_ego=OCC3D_LIDAR_IN_EGO
-        )
+            out, made, split=split, gt_layout="occ3d", lidar_in_ego=OCC3D_LIDAR_IN_EGO,
+            image_format=image_format,
+        )  # fmt: skip
     if layout in ("surroundocc", "nuscenes-occupancy"):
-        return write_nuscenes(out, made, split=split, gt_layout=layout)
+        return write_nuscenes(out, made, split=split, gt_layout=layout, image_format=image_format)
     return write_kitti(out, made, sequence=KITTI_SPLITS[split][0])
 
 

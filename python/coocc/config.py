@@ -292,6 +292,12 @@ class DataConfig(_Section):
     image_rotation_deg: Annotated[float, Field(ge=0, le=45)] = 0.0
     """± this many degrees of image rotation about the image centre (BEVDet's ``rot``)."""
     bev_flip: bool = False
+    image_decode: Literal["exact", "fast"] = "exact"
+    """``fast``: a JPEG camera decoded at 1/2, 1/4 or 1/8 size by libjpeg's DCT scaling
+    where the network input is no larger (nuScenes 1600×900 at 256×704: 800×450), and
+    resized by torch's antialiased uint8 bilinear (within one grey level of Pillow's);
+    ``exact``: every pixel decoded and resized by Pillow (the pipeline the stored results
+    were trained with, bit for bit). The paper presets, which read nuScenes' JPEGs: fast."""
     workers: NonNegative | Literal["auto"] = 0
     """DataLoader worker processes; ``"auto"`` (the paper presets'): on CUDA the cores each
     process's share leaves beside it, at most 8, on CPU none."""
@@ -496,7 +502,7 @@ def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
 # The paper's model and recipe (docs/design.md §7 cites each value's source): the authors'
 # configs under Rorisis/Co-Occ projects/configs/coocc_nusc/.
 _PAPER_MODEL: dict[str, Any] = {
-    "data": {"workers": "auto"},  # these presets train on a GPU: feed it
+    "data": {"workers": "auto", "image_decode": "fast"},  # they train on a GPU: feed it
     "camera": {
         "pretrained": "imagenet",
         "neck": "secondfpn",

@@ -8,9 +8,12 @@ occupancy grid and every cam_to_lidar are flipped by the same matrix.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
+import torch
+import torch.nn.functional as F
 from PIL import Image
 
 
@@ -25,6 +28,20 @@ class ImageAug:
     out_size: tuple[int, int]  # (H, W)
     flip: bool = False
     rotate_deg: float = 0.0
+    in_size: tuple[int, int] | None = None
+    """(H0, W0) the original image's size; set, :meth:`apply` also takes that image
+    decoded at 1/k of it (:meth:`decode_reduction`) and gives the same geometry."""
+
+    def decode_reduction(self, in_size: tuple[int, int]) -> int:
+        """The largest k in 8, 4, 2, 1 by which an (H0, W0) = ``in_size`` image can be
+        decoded (JPEG's DCT scaling) before :meth:`apply`: both sides divisible by k, and
+        the reduced image no smaller than the resize target, so it is only shrunk."""
+        h0, w0 = in_size
+        rh, rw = round(h0 * self.scale), round(w0 * self.scale)
+        for k in (8, 4, 2):
+            if h0 % k == 0 and w0 % k == 0 and h0 // k >= rh and w0 // k >= rw:
+                return k
+        return 1
 
     def matrix(self) -> np.ndarray:
         """(3, 3) pixel transform: resized-and-cropped (and flipped) ← original."""
@@ -50,21 +67,42 @@ class ImageAug:
             m = shift @ rot @ np.linalg.inv(shift) @ m
         return m
 
-    def apply(self, image: np.ndarray, nearest: bool = False) -> np.ndarray:
+    def apply(self, image: np.ndarray, nearest: bool = False, fast: bool = False) -> np.ndarray:
         """(H0, W0, 3) or (H0, W0) uint8 → (H, W, 3) or (H, W) uint8; ``nearest`` resamples
-        without blending (class images)."""
-        h0, w0 = image.shape[:2]
+        without blending (class images); ``fast`` resizes an RGB image with torch's
+        antialiased uint8 bilinear (vectorised; within one grey level of Pillow's). With
+        ``in_size`` the image may be that size / k for a whole k (decoded reduced): pixel
+        centres map as (c + 0.5) · k − 0.5, so the resize to the same target keeps
+        :meth:`matrix` exact."""
+        h0, w0 = self.in_size or image.shape[:2]
         size = (round(w0 * self.scale), round(h0 * self.scale))
         mode = Image.Resampling.NEAREST if nearest else Image.Resampling.BILINEAR
-        img = Image.fromarray(image).resize(size, mode)
         left, top = self.offset
         h, w = self.out_size
-        img = img.crop((left, top, left + w, top + h))
-        out = np.asarray(img)
+        inside = left >= 0 and top >= 0 and left + w <= size[0] and top + h <= size[1]
+        if (image.shape[1], image.shape[0]) == size and inside:
+            out = image[top : top + h, left : left + w]  # no resize: the crop is a view
+        elif fast and not nearest and image.ndim == 3 and inside:
+            out = _resize_bilinear(image, (size[1], size[0]))[top : top + h, left : left + w]
+        else:
+            img = Image.fromarray(image)
+            if img.size != size:
+                img = img.resize(size, mode)
+            out = np.asarray(img.crop((left, top, left + w, top + h)))
         out = out[:, ::-1].copy() if self.flip else out
         if self.rotate_deg:
             out = np.asarray(Image.fromarray(out).rotate(self.rotate_deg, resample=mode))
         return out
+
+
+def _resize_bilinear(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """(H0, W0, C) uint8 → (H, W, C) uint8 = ``size``, antialiased bilinear with pixel
+    centres mapped as Pillow maps them ((c + 0.5) · scale − 0.5)."""
+    with warnings.catch_warnings():  # Pillow's arrays are read-only; this only reads
+        warnings.filterwarnings("ignore", "The given NumPy array is not writable")
+        x = torch.from_numpy(image).permute(2, 0, 1)[None]  # channels-last: the uint8 kernel
+    y = F.interpolate(x, size=size, mode="bilinear", antialias=True, align_corners=False)
+    return y[0].permute(1, 2, 0).numpy()
 
 
 def sample_image_aug(
@@ -89,7 +127,7 @@ def sample_image_aug(
     angle = (
         float(rng.uniform(-rotation_deg, rotation_deg)) if rng is not None and rotation_deg else 0.0
     )
-    return ImageAug(s, (left, top), out_size, do_flip, angle)
+    return ImageAug(s, (left, top), out_size, do_flip, angle, (h0, w0))
 
 
 def bev_flip_matrix(flip_x: bool, flip_y: bool) -> np.ndarray:

@@ -8,9 +8,11 @@ cameras are OpenCV (x right, y down, z forward). ``N`` cameras per sample, image
 
 from __future__ import annotations
 
+import math
 from typing import Any, NotRequired, TypedDict, cast
 
 import torch
+from torch.utils.data import get_worker_info
 
 from coocc.data.errors import DataFormatError
 
@@ -38,7 +40,8 @@ class Batch(TypedDict):
     images: torch.Tensor
     """(B, N, 3, H, W) float32 RGB in [0, 1], as the cameras measured them: the colour
     loss's target and, encoded by the camera branch (``camera.image_scale``,
-    ``channel_order``), its input."""
+    ``channel_order``), its input. From a dataset opened with ``compact`` they are uint8
+    0..255 until :func:`to_device`."""
     image_classes: NotRequired[torch.Tensor]
     """(B, N, K + 1, H, W) float32 one-hot GT classes 0..K of every pixel: the oracle
     camera's input (``camera.input = "oracle"``, the nusc-sim test bed) in place of RGB.
@@ -61,7 +64,8 @@ class Batch(TypedDict):
     """(ΣP,) int64 the beam (ring) of the LiDAR that measured each point, as its scan
     file gives it (coocc synth: 0 the top beam); −1 where the format has none (KITTI)."""
     depth: torch.Tensor
-    """(B, N, H, W) float32 projected key-frame LiDAR depth (camera z, m); 0 where none."""
+    """(B, N, H, W) float32 projected key-frame LiDAR depth (camera z, m); 0 where none.
+    From a ``compact`` dataset a sparse COO tensor until :func:`to_device`."""
     occupancy: torch.Tensor
     """(B, X, Y, Z) uint8 ground truth: 0 free, 1..K classes, 255 ignore."""
     meta: list[dict[str, Any]]
@@ -136,14 +140,47 @@ def _check_shapes(samples: list[Sample]) -> None:
         )
 
 
+def new_tensor(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
+    """An uninitialised tensor; inside a ``DataLoader`` worker it lives in shared memory,
+    so handing it (or a batch that views it) to the main process copies nothing."""
+    if get_worker_info() is None:
+        return torch.empty(shape, dtype=dtype)
+    nbytes = math.prod(shape) * dtype.itemsize
+    storage: torch.UntypedStorage = torch.UntypedStorage._new_shared(nbytes)  # type: ignore[no-untyped-call]
+    return torch.empty(0, dtype=dtype).set_(storage, 0, shape, _contiguous_strides(shape))
+
+
+def _contiguous_strides(shape: tuple[int, ...]) -> tuple[int, ...]:
+    strides, step = [], 1
+    for n in reversed(shape):
+        strides.append(step)
+        step *= n
+    return tuple(reversed(strides))
+
+
+def _stack(tensors: list[torch.Tensor]) -> torch.Tensor:
+    """``torch.stack`` along a new batch axis, without copies where none are needed: one
+    tensor is viewed (unless a worker would then copy it into shared memory), and a
+    worker stacks straight into shared memory (as ``default_collate`` does)."""
+    first = tensors[0]
+    if first.is_sparse:  # a compact sample's depth: its indices and values, no storage
+        return torch.stack(tensors)
+    in_worker = get_worker_info() is not None
+    if len(tensors) == 1 and (not in_worker or first.is_shared()):  # type: ignore[no-untyped-call]
+        return first.unsqueeze(0)
+    if not in_worker:
+        return torch.stack(tensors)
+    out = new_tensor((len(tensors), *first.shape), first.dtype)
+    return torch.stack(tensors, out=out)
+
+
 def collate(samples: list[Sample]) -> Batch:
     """Stacks the fixed-size fields; concatenates points with a ``points_batch`` index.
     Samples whose fields differ in shape (another number of cameras, images of another
     size) are a :class:`DataFormatError` naming them."""
     _check_shapes(samples)
     stacked = {
-        key: torch.stack([cast(dict[str, torch.Tensor], s)[key] for s in samples])
-        for key in _STACKED
+        key: _stack([cast(dict[str, torch.Tensor], s)[key] for s in samples]) for key in _STACKED
     }
     batch = Batch(
         images=stacked["images"],
@@ -161,14 +198,23 @@ def collate(samples: list[Sample]) -> Batch:
         meta=[s["meta"] for s in samples],
     )
     if "image_classes" in samples[0]:
-        batch["image_classes"] = torch.stack([s["image_classes"] for s in samples])
+        batch["image_classes"] = _stack([s["image_classes"] for s in samples])
     return batch
 
 
 def to_device(batch: Batch, device: torch.device) -> Batch:
-    """The batch with every tensor on ``device`` (``meta`` as it is)."""
-    moved = {
-        k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v)
-        for k, v in batch.items()
-    }
-    return cast(Batch, moved)
+    """The batch with every tensor on ``device`` (``meta`` as it is). A ``compact``
+    loader's batch is restored there: uint8 images become float32 [0, 1] (the values
+    ``astype(float32) / 255`` gives), the sparse depth dense."""
+    moved = cast(
+        Batch,
+        {
+            k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v)
+            for k, v in batch.items()
+        },
+    )
+    if moved["images"].dtype == torch.uint8:
+        moved["images"] = moved["images"].float().div_(255.0)
+    if moved["depth"].is_sparse:
+        moved["depth"] = moved["depth"].to_dense()
+    return moved

@@ -33,12 +33,20 @@ Dataset = NuScenesOccupancy | SemanticKittiSSC
 
 
 def open_dataset(
-    data: str | Path, split: str, cfg: CoOccConfig, *, train: bool = False, require_gt: bool = True
+    data: str | Path,
+    split: str,
+    cfg: CoOccConfig,
+    *,
+    train: bool = False,
+    require_gt: bool = True,
+    compact: bool = False,
 ) -> Dataset:
     """The split's dataset; training applies the config's augmentation, evaluation none.
     ``require_gt=False`` (prediction, pictures) accepts nuScenes-layout samples and
     SemanticKITTI sequences without GT (:class:`NuScenesOccupancy`,
     :class:`SemanticKittiSSC`); with the default, data without GT is an error naming it.
+    ``compact``: samples in a training loader's transport form (uint8 images, sparse
+    depth; :func:`coocc.data.batch.to_device` restores them).
 
     The config must describe the data: ``grid.dataset`` its kind, ``grid.num_classes``,
     ``grid.occ_voxel_size`` and ``grid.pc_range`` its GT layout; a mismatch is a
@@ -54,6 +62,8 @@ def open_dataset(
         image_flip=d.image_flip and train,
         bev_flip=d.bev_flip and train,
         image_rotation_deg=d.image_rotation_deg if train else 0.0,
+        fast_images=d.image_decode == "fast",
+        compact=compact,
     )
     ds: Dataset
     if cfg.grid.dataset == "kitti":

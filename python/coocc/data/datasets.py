@@ -4,6 +4,7 @@ them."""
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NoReturn
@@ -12,15 +13,15 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from coocc.data.augment import bev_flip_matrix, flip_bev, sample_image_aug
-from coocc.data.batch import Sample
+from coocc.data.augment import ImageAug, bev_flip_matrix, flip_bev, sample_image_aug
+from coocc.data.batch import Sample, new_tensor
 from coocc.data.errors import DataFormatError
 from coocc.data.formats import occ3d
 from coocc.data.formats import occupancy as occ
 from coocc.data.formats import semantickitti as kitti
 from coocc.data.formats.nuscenes_index import load_index
 from coocc.data.formats.testbed import semantic_path
-from coocc.data.geometry import depth_map
+from coocc.data.geometry import depth_map, depth_pixels
 from coocc.data.images import load_image
 from coocc.data.paths import contained
 from coocc.labels import IGNORE
@@ -42,14 +43,41 @@ class AugConfig:
     image_flip: bool = False
     bev_flip: bool = False
     image_rotation_deg: float = 0.0
+    fast_images: bool = False
+    """JPEG cameras decoded at 1/2, 1/4 or 1/8 of their size where the network input
+    allows it (:meth:`ImageAug.decode_reduction`) and resized by torch (``data.image_decode
+    = "fast"``); False: every pixel decoded, resized by Pillow."""
+    compact: bool = False
+    """Samples in a loader's transport form: ``images`` uint8 0..255 and ``depth`` a
+    sparse COO tensor (a fraction of the bytes a worker hands over);
+    :func:`coocc.data.batch.to_device` restores float32 images and the dense depth."""
 
     @property
     def augments_images(self) -> bool:
         return self.scale_jitter > 0 or self.image_flip or self.image_rotation_deg > 0
 
 
+def draw_image_augs(
+    rng: np.random.Generator | None, sizes: list[tuple[int, int]], aug: AugConfig
+) -> list[ImageAug]:
+    """One :class:`ImageAug` per camera of (H0, W0) ``sizes``, drawn in camera order (the
+    draws need only the sizes, so they come before any pixel is decoded)."""
+    return [
+        sample_image_aug(
+            rng,
+            size,
+            aug.image_size or size,
+            aug.scale_jitter,
+            aug.image_flip,
+            aug.image_rotation_deg,
+        )
+        for size in sizes
+    ]
+
+
 def _finish(
     images: list[np.ndarray],
+    augs: list[ImageAug] | None,
     intrinsics: np.ndarray,
     cam_to_lidar: np.ndarray,
     points: np.ndarray,
@@ -63,16 +91,16 @@ def _finish(
     num_classes: int = 0,
 ) -> Sample:
     """The sample's tensors; ``beams`` (P,) the ring of each point (None: unknown, −1).
-    With ``classes`` (one (H, W) class image per camera: the oracle camera) the sample's
-    ``image_classes`` is their one-hot encoding over 0..``num_classes`` (resampled like
-    the images, nearest); the RGB images stay the rendering target."""
+    ``augs``: each image's, from :func:`draw_image_augs` (the images may then be decoded
+    reduced); None draws them here from the images' shapes. With ``classes`` (one (H, W)
+    class image per camera: the oracle camera) the sample's ``image_classes`` is their
+    one-hot encoding over 0..``num_classes`` (resampled like the images, nearest); the
+    RGB images stay the rendering target."""
+    if augs is None:
+        augs = draw_image_augs(rng, [img.shape[:2] for img in images], aug)
     outs, posts, hots = [], [], []
-    for c, img in enumerate(images):
-        size = aug.image_size or img.shape[:2]
-        a = sample_image_aug(
-            rng, img.shape[:2], size, aug.scale_jitter, aug.image_flip, aug.image_rotation_deg
-        )
-        outs.append(a.apply(img))
+    for c, (img, a) in enumerate(zip(images, augs, strict=True)):
+        outs.append(a.apply(img, fast=aug.fast_images))
         posts.append(a.matrix())
         if classes is not None:
             seen = a.apply(classes[c], nearest=True).astype(np.int64)
@@ -83,16 +111,17 @@ def _finish(
         points, occupancy, cam_to_lidar = flip_bev(points, occupancy, cam_to_lidar, fx, fy)
         key_points = key_points.copy()
         key_points[:, :3] = key_points[:, :3] @ bev_flip_matrix(fx, fy)[:3, :3].T
-    raw = np.stack(outs).astype(np.float32) / 255.0  # (N, H, W, 3)
-    h, w = raw.shape[1:3]
-    depth = np.stack(
-        [
-            depth_map(key_points, intrinsics[c], cam_to_lidar[c], (h, w), post[c])
-            for c in range(len(images))
-        ]
-    )
+    rgb = images_to_tensor(outs, torch.uint8 if aug.compact else torch.float32)
+    h, w = rgb.shape[2:]
+    depth: torch.Tensor
+    if aug.compact:
+        depth = sparse_depth(key_points, intrinsics, cam_to_lidar, post, (h, w))
+    else:
+        depth = new_tensor((len(images), h, w), torch.float32)
+        for c, out in enumerate(depth.numpy()):
+            depth_map(key_points, intrinsics[c], cam_to_lidar[c], (h, w), post[c], out=out)
     sample = Sample(
-        images=torch.from_numpy(np.ascontiguousarray(raw.transpose(0, 3, 1, 2))),
+        images=rgb,
         intrinsics=torch.from_numpy(intrinsics.astype(np.float32)),
         post_transform=torch.from_numpy(post),
         projection=torch.from_numpy((post.astype(np.float64) @ intrinsics).astype(np.float32)),
@@ -101,7 +130,7 @@ def _finish(
         points_beam=torch.from_numpy(
             np.full(len(points), -1, np.int64) if beams is None else beams.astype(np.int64)
         ),
-        depth=torch.from_numpy(depth),
+        depth=depth,
         occupancy=torch.from_numpy(np.ascontiguousarray(occupancy)),
         meta=meta,
     )
@@ -109,6 +138,49 @@ def _finish(
         one_hot = np.stack(hots).transpose(0, 3, 1, 2)
         sample["image_classes"] = torch.from_numpy(np.ascontiguousarray(one_hot))
     return sample
+
+
+def sparse_depth(
+    points: np.ndarray,
+    intrinsics: np.ndarray,
+    cam_to_lidar: np.ndarray,
+    post: np.ndarray,
+    size: tuple[int, int],
+) -> torch.Tensor:
+    """The (N, H, W) depth maps as one coalesced sparse COO float32 tensor (indices
+    camera, v, u): the values :func:`depth_map` writes, without the zeros."""
+    h, w = size
+    cams, flats, values = [], [], []
+    for c in range(len(intrinsics)):
+        flat, z = depth_pixels(points, intrinsics[c], cam_to_lidar[c], size, post[c])
+        cams.append(np.full(len(flat), c, np.int64))
+        flats.append(flat)
+        values.append(z.astype(np.float32))
+    flat = np.concatenate(flats)
+    index = np.stack([np.concatenate(cams), flat // w, flat % w])
+    # Checked (one pass over the indices), which is also torch's explicit opt-in.
+    with torch.sparse.check_sparse_tensor_invariants(enable=True):  # type: ignore[no-untyped-call]
+        return torch.sparse_coo_tensor(
+            torch.from_numpy(index), torch.from_numpy(np.concatenate(values)),
+            (len(intrinsics), h, w), is_coalesced=True,
+        )  # fmt: skip
+
+
+def images_to_tensor(images: list[np.ndarray], dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """(H, W, 3) uint8 images, one size → (N, 3, H, W) float32 in [0, 1] (one strided copy
+    and one in-place divide: the values of ``astype(float32) / 255``), or uint8 as they
+    are (``dtype`` torch.uint8)."""
+    if dtype not in (torch.float32, torch.uint8):
+        raise ValueError(f"argument 'dtype': torch.float32 or torch.uint8, got {dtype}")
+    h, w = images[0].shape[:2]
+    out = new_tensor((len(images), 3, h, w), dtype)
+    with warnings.catch_warnings():  # Pillow's arrays are read-only; they are only read
+        warnings.filterwarnings("ignore", "The given NumPy array is not writable")
+        for c, img in enumerate(images):
+            if img.shape != (h, w, 3):
+                raise ValueError(f"image {c}: shape {img.shape}, the first is {(h, w, 3)}")
+            out[c].copy_(torch.from_numpy(img).permute(2, 0, 1))
+    return out.div_(255.0) if dtype == torch.float32 else out
 
 
 class NuScenesOccupancy(Dataset[Sample]):
@@ -232,31 +304,20 @@ class NuScenesOccupancy(Dataset[Sample]):
 
     def __getitem__(self, i: int) -> Sample:
         info = self.index.samples[i]
-        key = occ.read_nuscenes_points(self._file(info.lidar_path, f"samples[{i}].lidar_path"))
-        key5 = np.concatenate([key[:, :4], np.zeros((len(key), 1), np.float32)], axis=1)
-        parts, rings = [key5], [key[:, 4]]
-        for j, sw in enumerate(info.sweeps[: max(0, self.sweeps - 1)]):
-            pts = occ.read_nuscenes_points(self._file(sw.path, f"samples[{i}].sweeps[{j}].path"))
-            rings.append(pts[:, 4])
-            t = np.asarray(sw.sweep_to_lidar)
-            xyz = pts[:, :3].astype(np.float64) @ t[:3, :3].T + t[:3, 3]
-            parts.append(
-                np.concatenate([xyz, pts[:, 3:4], np.full((len(pts), 1), sw.time)], axis=1).astype(
-                    np.float32
-                )
-            )
+        points, key5, rings = self.lidar_points(i)
         names = sorted(info.cameras)
-        images = [self._image(i, n) for n in names]
+        rng = np.random.default_rng([self.seed, self.epoch, i]) if self._augmenting() else None
+        augs = draw_image_augs(rng, [info.cameras[n].image_size for n in names], self.aug)
+        images = self.images(i, augs)
         classes = [self._classes(i, n) for n in names] if self.oracle_classes else None
         intr = np.stack([np.asarray(info.cameras[n].intrinsics) for n in names])
         poses = np.stack([np.asarray(info.cameras[n].cam_to_lidar) for n in names])
         if self.ego_frame:
             to_frame = self.lidar_to_frame(i)
             poses = to_frame @ poses
-            for part in parts:  # parts[0] is key5
+            for part in (points, key5):
                 part[:, :3] = part[:, :3].astype(np.float64) @ to_frame[:3, :3].T + to_frame[:3, 3]
         occupancy = self.occupancy(i)
-        rng = np.random.default_rng([self.seed, self.epoch, i]) if self._augmenting() else None
         meta = {
             "token": info.token,
             "scene": info.scene,
@@ -264,15 +325,57 @@ class NuScenesOccupancy(Dataset[Sample]):
             "source": str(self.index_path),
         }
         return _finish(
-            images, intr, poses, np.concatenate(parts), key5, occupancy, self.aug, rng, meta,
-            np.concatenate(rings).astype(np.int64), classes, self.oracle_classes,
+            images, augs, intr, poses, points, key5, occupancy, self.aug, rng, meta, rings, classes,
+            self.oracle_classes,
         )  # fmt: skip
+
+    def lidar_points(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Sample i's LiDAR in its key frame's LiDAR frame: (P, 5) float32 points (x, y, z,
+        intensity, time ≤ 0 s) of the key frame and its ``sweeps − 1`` earlier sweeps,
+        (K, 5) the key frame's alone (time 0; the depth maps' points) and (P,) int64
+        rings."""
+        info = self.index.samples[i]
+        key = occ.read_nuscenes_points(self._file(info.lidar_path, f"samples[{i}].lidar_path"))
+        sweeps = info.sweeps[: max(0, self.sweeps - 1)]
+        scans = [
+            occ.read_nuscenes_points(self._file(sw.path, f"samples[{i}].sweeps[{j}].path"))
+            for j, sw in enumerate(sweeps)
+        ]
+        # One (P, 5) output, each scan moved into its rows (float64 product, cast once).
+        points = np.empty((len(key) + sum(len(s) for s in scans), 5), np.float32)
+        points[: len(key), :4] = key[:, :4]
+        points[: len(key), 4] = 0.0
+        rings = np.empty(len(points), np.int64)
+        rings[: len(key)] = key[:, 4]
+        start = len(key)
+        for sw, pts in zip(sweeps, scans, strict=True):
+            rows = slice(start, start + len(pts))
+            t = np.asarray(sw.sweep_to_lidar)
+            points[rows, :3] = pts[:, :3].astype(np.float64) @ t[:3, :3].T + t[:3, 3]
+            points[rows, 3] = pts[:, 3]
+            points[rows, 4] = sw.time
+            rings[rows] = pts[:, 4]
+            start += len(pts)
+        return points, points[: len(key)].copy(), rings
+
+    def images(self, i: int, augs: list[ImageAug] | None = None) -> list[np.ndarray]:
+        """Sample i's camera images, (H, W, 3) uint8 each, cameras in name order; with
+        ``augs`` (one per camera) each JPEG decoded at the reduction its augmentation
+        allows (an (H / k, W / k) image; ``augs[c].apply`` takes it)."""
+        names = sorted(self.index.samples[i].cameras)
+        if augs is None or not self.aug.fast_images:
+            return [self._image(i, n) for n in names]
+        sizes = [self.index.samples[i].cameras[n].image_size for n in names]
+        return [
+            self._image(i, n, reduce=a.decode_reduction(size))
+            for n, a, size in zip(names, augs, sizes, strict=True)
+        ]
 
     def _classes(self, i: int, name: str) -> np.ndarray:
         """The test bed's per-pixel class image of camera ``name`` (the oracle camera)."""
         return self._image(i, name, classes=True)
 
-    def _image(self, i: int, name: str, classes: bool = False) -> np.ndarray:
+    def _image(self, i: int, name: str, classes: bool = False, reduce: int = 1) -> np.ndarray:
         """Camera ``name`` of sample i (``classes``: its class image beside it), which must
         have the size its index records: the intrinsics hold for that size, so another one
         (a resized copy) would project every point to the wrong pixel. (Resizing to the
@@ -283,7 +386,7 @@ class NuScenesOccupancy(Dataset[Sample]):
         return load_image(
             self._file(path, f"{where}.path" + (" (its class image)" if classes else "")),
             tuple(cam.image_size), f"{self.index_path} {where}.image_size",
-            mode="L" if classes else "RGB",
+            mode="L" if classes else "RGB", reduce=reduce,
         )  # fmt: skip
 
     def _file(self, rel: str, field: str) -> Path:
@@ -398,6 +501,7 @@ class SemanticKittiSSC(Dataset[Sample]):
         }  # fmt: skip
         return _finish(
             images,
+            None,
             np.stack([calib.intrinsics(c) for c in self.cameras]),
             np.stack([calib.cam_to_lidar(c) for c in self.cameras]),
             pts5,

@@ -28,15 +28,16 @@ def project_points(
     return uv, z
 
 
-def depth_map(
+def depth_pixels(
     points: np.ndarray,
     intrinsics: np.ndarray,
     cam_to_lidar: np.ndarray,
     image_size: tuple[int, int],
     post_transform: np.ndarray | None = None,
     min_depth: float = 0.1,
-) -> np.ndarray:
-    """(H, W) float32 camera-z depth of the nearest LiDAR point per pixel, 0 where none."""
+) -> tuple[np.ndarray, np.ndarray]:
+    """The pixels LiDAR points reach: (M,) int64 flat indices ``v·W + u`` in ascending
+    order, each once, and (M,) float64 the camera z of the nearest point there."""
     h, w = image_size
     uv, z = project_points(points, intrinsics, cam_to_lidar, post_transform)
     front = z > min_depth
@@ -44,11 +45,37 @@ def depth_map(
     u = np.round(uv[:, 0]).astype(np.int64)
     v = np.round(uv[:, 1]).astype(np.int64)
     ok = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    flat = v[ok] * w + u[ok]
-    depth = np.full(h * w, np.inf)
-    np.minimum.at(depth, flat, z[ok])
-    depth[~np.isfinite(depth)] = 0.0
-    return depth.reshape(h, w).astype(np.float32)
+    flat, zs = v[ok] * w + u[ok], z[ok]
+    # Sorted by pixel, nearest first: the first of each pixel's run is its depth.
+    order = np.lexsort((zs, flat))
+    flat, zs = flat[order], zs[order]
+    first = np.ones(len(flat), bool)
+    first[1:] = flat[1:] != flat[:-1]
+    return flat[first], zs[first]
+
+
+def depth_map(
+    points: np.ndarray,
+    intrinsics: np.ndarray,
+    cam_to_lidar: np.ndarray,
+    image_size: tuple[int, int],
+    post_transform: np.ndarray | None = None,
+    min_depth: float = 0.1,
+    out: np.ndarray | None = None,
+) -> np.ndarray:
+    """(H, W) float32 camera-z depth of the nearest LiDAR point per pixel, 0 where none
+    (written into ``out``, a C-contiguous (H, W) float32 array, when given)."""
+    h, w = image_size
+    depth = np.empty((h, w), np.float32) if out is None else out
+    if depth.shape != (h, w) or depth.dtype != np.float32 or not depth.flags.c_contiguous:
+        raise ValueError(
+            f"argument 'out': a C-contiguous ({h}, {w}) float32 array, got "
+            f"{depth.shape} {depth.dtype}"
+        )
+    flat, z = depth_pixels(points, intrinsics, cam_to_lidar, image_size, post_transform, min_depth)
+    depth.fill(0.0)
+    depth.reshape(-1)[flat] = z
+    return depth
 
 
 def perturb_pose(

@@ -42,11 +42,19 @@ def image_size(path: Path) -> tuple[int, int]:
 
 
 def load_image(
-    path: Path, expected: tuple[int, ...] | None = None, what: str = "", mode: str = "RGB"
+    path: Path,
+    expected: tuple[int, ...] | None = None,
+    what: str = "",
+    mode: str = "RGB",
+    reduce: int = 1,
 ) -> np.ndarray:
     """(H, W, 3) uint8 RGB (``mode`` "L": (H, W) uint8, e.g. a per-pixel class image).
     With ``expected`` (H, W) a header of another size is an error (naming ``what``, the
-    field that records the size) before any pixel is decoded."""
+    field that records the size) before any pixel is decoded. ``reduce`` k in 1, 2, 4, 8
+    dividing both sides: a JPEG is decoded at (H / k, W / k) by libjpeg's DCT scaling
+    (k² fewer pixels to decode and later resize); other formats at full size."""
+    if reduce not in (1, 2, 4, 8):
+        raise ValueError(f"argument 'reduce': 1, 2, 4 or 8, got {reduce!r}")
     with _open(path) as img:
         h, w = img.size[1], img.size[0]
         if expected is not None and (h, w) != tuple(expected):
@@ -54,8 +62,11 @@ def load_image(
                 path, "image", f"size (H, W) = {(h, w)}, but {what} is {tuple(expected)} "
                 "(the intrinsics are for that size)",
             )  # fmt: skip
+        if reduce > 1 and img.format == "JPEG" and h % reduce == 0 and w % reduce == 0:
+            img.draft(mode, (w // reduce, h // reduce))
         try:
-            return np.asarray(img.convert(mode))
+            img.load()
+            return np.asarray(img if img.mode == mode else img.convert(mode))
         except Exception as e:  # a truncated or corrupt body
             raise DataFormatError(path, "image", f"unreadable ({type(e).__name__}: "
                                   f"{str(e)[:80]})") from None  # fmt: skip

@@ -141,7 +141,7 @@ KEYS_ADDED_WITH_NEUTRAL_DEFAULTS = config_keys(
     "optim.norm_decay", "data.kitti_cameras", "optim.schedule", "optim.min_lr_ratio",
     "optim.warmup_steps", "optim.warmup_ratio", "optim.backbone_lr_mult", "loss.depth_kind",
     "loss.depth_sigma", "data.image_rotation_deg", "camera.neck_norm",
-    "render.depth_loss",
+    "render.depth_loss", "lidar.encoder_backend", "data.image_decode",
 )  # fmt: skip
 
 

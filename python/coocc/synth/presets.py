@@ -34,6 +34,13 @@ def nusc_tiny() -> SynthConfig:
     )
 
 
+def nusc_full() -> SynthConfig:
+    """nusc-tiny's scene at nuScenes' real sizes, for the input-pipeline benchmark: six
+    1600×900 cameras, 10 sweeps of the 32-beam LiDAR (~34k returns each), SurroundOcc GT
+    (0.5 m, 200×200×16)."""
+    return dataclasses.replace(nusc_tiny(), cameras=nuscenes_rig(1.0), sweeps=10)
+
+
 def occ3d_tiny() -> SynthConfig:
     """nusc-tiny's rig on Occ3D-nuScenes' grid: 0.2 m scene, GT at 0.4 m over Occ3D's ego
     range (200×200×16; drawn in the LiDAR frame, the range shifted by the LiDAR's place in
@@ -91,11 +98,11 @@ def nusc_sim() -> SimConfig:
 
 
 PRESETS: dict[str, Callable[[], SynthConfig | SimConfig]] = {
-    "nusc-tiny": nusc_tiny, "occ3d-tiny": occ3d_tiny, "kitti": kitti_like, "nusc-sim": nusc_sim,
-    "openocc-tiny": openocc_tiny,
+    "nusc-tiny": nusc_tiny, "nusc-full": nusc_full, "occ3d-tiny": occ3d_tiny,
+    "kitti": kitti_like, "nusc-sim": nusc_sim, "openocc-tiny": openocc_tiny,
 }  # fmt: skip
 LAYOUTS = {
-    "nusc-tiny": "surroundocc", "occ3d-tiny": "occ3d", "kitti": "kitti",
+    "nusc-tiny": "surroundocc", "nusc-full": "surroundocc", "occ3d-tiny": "occ3d", "kitti": "kitti",
     "nusc-sim": "surroundocc", "openocc-tiny": "nuscenes-occupancy",
 }  # fmt: skip
 """The GT layout each preset writes (all but kitti in the nuScenes layout)."""

@@ -67,10 +67,19 @@ def write_panoptic(path: Path, sweep: Sweep) -> None:
 
 
 def _write_png(path: Path, image: np.ndarray) -> None:
+    _write_image(path, image, "png")
+
+
+def _write_image(path: Path, image: np.ndarray, image_format: str) -> None:
+    """``png`` lossless; ``jpg`` baseline JPEG at quality 90 with 4:2:0 chroma, as
+    nuScenes' camera files are."""
     import io
 
     buf = io.BytesIO()
-    Image.fromarray(image).save(buf, format="PNG")
+    if image_format == "jpg":
+        Image.fromarray(image).save(buf, format="JPEG", quality=90, subsampling="4:2:0")
+    else:
+        Image.fromarray(image).save(buf, format="PNG")
     write_atomic(path, buf.getvalue())
 
 
@@ -90,13 +99,15 @@ def write_nuscenes(
     *,
     gt_layout: str = "surroundocc",
     lidar_in_ego: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    image_format: str = "png",
 ) -> Path:
     """Writes the samples (each as it arrives: a generator keeps one in memory) and returns
     the index path. ``gt_layout``: "surroundocc" (``gts/SCENE/TOKEN.npy``, [x, y, z,
     label]), "nuscenes-occupancy" (OpenOccupancy's ``nuScenes-Occupancy/scene_SCENE/
     occupancy/TOKEN.npy``, [z, y, x, label] on its 0.2 m grid) or "occ3d", which needs
     samples with visibility masks; ``lidar_in_ego`` is then the LiDAR's position in the
-    ego frame (the GT grid is the same voxels in both frames)."""
+    ego frame (the GT grid is the same voxels in both frames). ``image_format``: the camera
+    files, "png" or "jpg" (JPEG at quality 90, like nuScenes')."""
     layouts = {"surroundocc": occ.SURROUNDOCC, "nuscenes-occupancy": occ.NUSC_OCCUPANCY}
     if gt_layout not in (*layouts, "occ3d"):
         raise ValueError(
@@ -105,6 +116,8 @@ def write_nuscenes(
         )
     if not is_safe_name(split):
         raise ValueError(f"argument 'split': not a plain file name ({SAFE_NAME_RULE})")
+    if image_format not in ("png", "jpg"):
+        raise ValueError(f"argument 'image_format': 'png' or 'jpg', got {image_format!r}")
     root = Path(root)
     lidar_to_ego = np.eye(4)
     lidar_to_ego[:3, 3] = lidar_in_ego
@@ -126,8 +139,8 @@ def write_nuscenes(
             sweeps.append(SweepInfo(rel, transform.tolist(), s.sweeps[k].time))
         cams = {}
         for cam, img, written in zip(s.cameras, s.images, s.written_cam_to_lidar, strict=True):
-            rel = f"samples/{cam.name}/{token}.png"
-            _write_png(root / rel, img.image)
+            rel = f"samples/{cam.name}/{token}.{image_format}"
+            _write_image(root / rel, img.image, image_format)
             cams[cam.name] = CameraInfo(
                 rel,
                 cam.intrinsics.astype(np.float64).tolist(),

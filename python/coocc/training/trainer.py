@@ -174,7 +174,9 @@ class Trainer:
         cfg = self.cfg
         self._prepare_run_dir(resume)
         torch.manual_seed(cfg.train.seed)
-        self.train_ds = open_dataset(data, train_split, cfg, train=True)
+        # Compact samples (uint8 images, sparse depth) through the loader; to_device
+        # restores them on the device.
+        self.train_ds = open_dataset(data, train_split, cfg, train=True, compact=True)
         self.val_ds = open_dataset(data, val_split, cfg, train=False) if val_split else None
         self.model = self._build_model(resume)
         self.network = self._build_network()
@@ -346,6 +348,8 @@ class Trainer:
             sampler=self.sampler,
             collate_fn=collate,
             num_workers=workers,
+            # Page-locked batches: the host-to-device copy (non_blocking) overlaps the step.
+            pin_memory=self.info.device.type == "cuda",
             # Its own generator, so building an iterator never draws from the global RNG.
             generator=torch.Generator().manual_seed(self.cfg.train.seed),
         )
