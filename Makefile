@@ -69,6 +69,7 @@ profile: native
 bench-gpu: native
 	$(PY) -m pytest -q -m gpu
 	$(PY) -m benchmarks.gpu --json bench-results/gpu.json
+	$(PY) -m benchmarks.sparse_twin --device cuda --json bench-results/sparse_twin_cuda.json
 
 bench-rust:
 	cargo bench -p coocc-kernels

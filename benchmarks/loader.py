@@ -255,14 +255,21 @@ def median_ms(fn: Callable[[], Any], repeat: int) -> float:
     return statistics.median(times) * 1e3
 
 
-def stage_table(stages: Callable[[int], dict[str, Callable[[], Any]]], samples: int,
-                repeat: int) -> dict[str, float]:  # fmt: skip
-    """Stage → median over samples of its median ms."""
-    per: dict[str, list[float]] = {}
+def stage_tables(
+    pipelines: list[Callable[[int], dict[str, Callable[[], Any]]]], samples: int, repeat: int
+) -> list[dict[str, float]]:
+    """Per pipeline, stage → median over samples of its median ms. The pipelines take
+    turns sample by sample, after one untimed pass of each over the first sample (the
+    first pass over a fresh heap and page cache is slower for whoever goes first)."""
+    for stages in pipelines:
+        for fn in stages(0).values():
+            fn()
+    per: list[dict[str, list[float]]] = [{} for _ in pipelines]
     for i in range(samples):
-        for name, fn in stages(i).items():
-            per.setdefault(name, []).append(median_ms(fn, repeat))
-    return {k: statistics.median(v) for k, v in per.items()}
+        for stages, table in zip(pipelines, per, strict=True):
+            for name, fn in stages(i).items():
+                table.setdefault(name, []).append(median_ms(fn, repeat))
+    return [{k: statistics.median(v) for k, v in table.items()} for table in per]
 
 
 def render_md(out: dict[str, Any]) -> str:
@@ -328,8 +335,10 @@ def main(argv: list[str] | None = None) -> int:
         ds = coocc_dataset(cfg, args.data)
         peer = PeerPipeline(cfg, ds)
         n = min(args.samples, len(ds))
-        ours = stage_table(lambda i: coocc_stages(ds, i), n, args.repeat)  # noqa: B023
-        theirs = stage_table(peer.stages, n, args.repeat)
+        ours, theirs = stage_tables(
+            [lambda i: coocc_stages(ds, i), peer.stages],  # noqa: B023
+            n, args.repeat,
+        )  # fmt: skip
         rates = {
             w: {
                 "coocc": loader_rate(ds, collate, w, args.passes),

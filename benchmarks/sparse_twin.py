@@ -1,7 +1,8 @@
 """The sparse convolution's torch path (what runs on CUDA): its kernel-map twin and its
 gather–GEMM–scatter, before and after they were batched, on CPU.
 
-Run: ``python -m benchmarks.sparse_twin [--baseline DIR] [--json PATH]``; ``DIR`` is an
+Run: ``python -m benchmarks.sparse_twin [--baseline DIR] [--device cuda] [--json PATH]``
+(``make bench-gpu`` runs it on CUDA, where the twin is what runs); ``DIR`` is an
 earlier coocc's ``python/`` folder (e.g. ``git worktree add /tmp/old 921c4d7`` then
 ``--baseline /tmp/old/python``, the build whose twin looped over the offsets in Python).
 Each version is timed in its own fresh process, alternating, ``--rounds`` times; a row is
@@ -32,7 +33,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _median_ms(fn: Callable[[], Any], repeat: int) -> float:
+def _median_ms_of(fn: Callable[[], Any], repeat: int) -> float:
     fn()
     times = []
     for _ in range(repeat):
@@ -42,7 +43,7 @@ def _median_ms(fn: Callable[[], Any], repeat: int) -> float:
     return statistics.median(times) * 1e3
 
 
-def probe(repeat: int, with_grouping: bool) -> dict[str, float]:
+def probe(repeat: int, with_grouping: bool, device: str) -> dict[str, float]:
     """This process's version of coocc on the case: row → median ms."""
     import torch
 
@@ -50,8 +51,18 @@ def probe(repeat: int, with_grouping: bool) -> dict[str, float]:
     from coocc.ops import kernel_map
 
     torch.set_num_threads(os.cpu_count() or 1)
+    dev = torch.device(device)
     sites, shape = lidar_sites(340_000)
-    st = torch.from_numpy(sites)
+    st = torch.from_numpy(sites).to(dev)
+
+    def _median_ms(fn: Callable[[], Any], repeat: int) -> float:
+        def synced() -> None:
+            fn()
+            if dev.type == "cuda":
+                torch.cuda.synchronize()
+
+        return _median_ms_of(synced, repeat)
+
     out = {
         "kernel map twin, SubM 3^3": _median_ms(
             lambda: kernel_map(st, 1, shape, padding=1, subm=True, engine="torch"), repeat
@@ -67,8 +78,8 @@ def probe(repeat: int, with_grouping: bool) -> dict[str, float]:
     kmap = kernel_map(st, 1, shape, padding=1, subm=True, engine="torch")
     torch.manual_seed(0)
     for c in (16, 64):
-        feats = torch.randn(len(sites), c)
-        weight = torch.randn(c, 3, 3, 3, c) * 0.1
+        feats = torch.randn(len(sites), c, device=dev)
+        weight = torch.randn(c, 3, 3, 3, c, device=dev) * 0.1
         for grouping in ("bucket", "offset"):
 
             def fwd_bwd(
@@ -82,10 +93,11 @@ def probe(repeat: int, with_grouping: bool) -> dict[str, float]:
     return out
 
 
-def _run_probe(python_dir: Path, repeat: int, with_grouping: bool) -> dict[str, float]:
+def _run_probe(python_dir: Path, repeat: int, with_grouping: bool, device: str) -> dict[str, float]:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(python_dir), str(ROOT)])
-    cmd = [sys.executable, "-m", "benchmarks.sparse_twin", "--probe", str(repeat)]
+    cmd = [sys.executable, "-m", "benchmarks.sparse_twin", "--probe", str(repeat), "--device",
+           device]  # fmt: skip
     if with_grouping:
         cmd.append("--grouping")
     res = subprocess.run(cmd, env=env, cwd=ROOT, capture_output=True, text=True, check=True)
@@ -98,11 +110,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--json", type=Path, default=Path("bench-results/sparse_twin.json"))
+    parser.add_argument("--device", default="cpu", help="cpu or cuda")
     parser.add_argument("--probe", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--grouping", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.probe is not None:
-        print(json.dumps(probe(args.probe, args.grouping)))
+        print(json.dumps(probe(args.probe, args.grouping, args.device)))
         return 0
     versions = {"now": ROOT / "python"}
     if args.baseline:
@@ -112,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     rounds: dict[str, list[dict[str, float]]] = {v: [] for v in versions}
     for r in range(args.rounds):
         for name, tree in versions.items():
-            rounds[name].append(_run_probe(tree, args.repeat, name == "now"))
+            rounds[name].append(_run_probe(tree, args.repeat, name == "now", args.device))
             print(f"round {r + 1}/{args.rounds}: {name} done", flush=True)
     table = {
         name: {row: statistics.median(x[row] for x in runs) for row in runs[0]}
@@ -125,8 +138,8 @@ def main(argv: list[str] | None = None) -> int:
         )
         print(f"{row:<40}{cells}")
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps({"versions": {k: str(v) for k, v in versions.items()},
-                                     "rows_ms": table}, indent=2))  # fmt: skip
+    meta = {"device": args.device, "versions": {k: str(v) for k, v in versions.items()}}
+    args.json.write_text(json.dumps({**meta, "rows_ms": table}, indent=2))
     print(f"wrote {args.json}")
     return 0
 

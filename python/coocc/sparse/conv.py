@@ -1,9 +1,9 @@
 """Sparse 3D convolutions: submanifold, regular (strided) and inverse.
 
-``out[o] = Σ_k Σ_{(i, o) ∈ map_k} x[i] · W_k`` (+ bias). The offsets are cut into groups
-of similar pair count; per group one gather of the input rows (padded to the group's
-largest count), one ``bmm`` with the group's W_k (C_in × C_out) and one ``index_add_``
-into the output rows (``grouping="offset"``: the same per offset, in a loop). The backward
+``out[o] = Σ_k Σ_{(i, o) ∈ map_k} x[i] · W_k`` (+ bias): per kernel offset one gather of
+the input rows, one ``mm`` with W_k (C_in × C_out) and one ``index_add_`` into the output
+rows (``grouping="bucket"``: the offsets cut into groups of similar pair count, per group
+one padded gather, one ``bmm`` and one ``index_add_``, fewer launches). The backward
 reuses the map: grad_x gathers grad_out by the output rows, multiplies by W_kᵀ and
 scatters into the input rows; grad_W_k is x[in_k]ᵀ · grad_out[out_k]. The inverse
 convolution runs a strided convolution's map backwards (outputs = that convolution's input
@@ -200,17 +200,20 @@ def sparse_conv(
     n_out: int,
     *,
     transposed: bool = False,
-    grouping: str = "bucket",
+    grouping: str = "auto",
 ) -> torch.Tensor:
     """(N, C_in) features through a map with weight (C_out, kx, ky, kz, C_in) → (n_out,
     C_out); ``transposed`` runs the map from its outputs back to its inputs.
 
-    ``grouping``: "bucket" (offsets of similar pair count batched into one ``bmm``; faster
-    on CPU too, see docs/results/sparse-twin.md) or "offset" (one gather–mm–scatter per
-    kernel offset: at most half the gathered rows, for maps that fill memory).
+    ``grouping``: "offset" (one gather–mm–scatter per kernel offset), "bucket" (offsets of
+    similar pair count in one padded ``bmm``: fewer, larger ops) or "auto": offset on
+    CPU, where it is the faster on an idle machine, bucket on CUDA, where launches count
+    (docs/results/sparse-twin.md; ``make bench-gpu`` times both there).
     """
-    if grouping not in ("offset", "bucket"):
-        raise ValueError(f"grouping: expected 'bucket' or 'offset', got {grouping!r}")
+    if grouping not in ("auto", "offset", "bucket"):
+        raise ValueError(f"grouping: expected 'auto', 'bucket' or 'offset', got {grouping!r}")
+    if grouping == "auto":
+        grouping = "bucket" if features.is_cuda else "offset"
     c_out, c_in = weight.shape[0], weight.shape[-1]
     per_offset = weight.reshape(c_out, -1, c_in).permute(1, 2, 0)  # (K, C_in, C_out)
     in_rows, out_rows = (
