@@ -7,13 +7,41 @@ process; here they are only timed, each in a fresh process.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from functools import partial
+from typing import Any
 
 import numpy as np
 import torch
 
 from benchmarks import cases
-from benchmarks.protocol import Contest, Impls
+
+Impls = dict[str, Callable[[], Any]]
+
+
+@dataclass(frozen=True)
+class Contest:
+    """One case, its implementations and what coocc must reach against them.
+
+    Attributes:
+        name: the case's label (unique; ``--only`` takes a substring).
+        setup: quick → {impl name: a zero-argument call to time}; builds the inputs.
+        reference: the impl every ratio divides by (coocc's).
+        targets: peer impl → the ratio (peer / reference) coocc must reach (None: the
+            ratio is reported, nothing is required).
+        repeat: timed calls per process (the probe's median).
+        env: impl → environment variables of its process (e.g. a thread count).
+        absolute_ms: the reference's own time limit (ms), for a contest without a peer.
+    """
+
+    name: str
+    setup: Callable[[bool], Impls]
+    reference: str
+    targets: dict[str, float | None] = field(default_factory=dict)
+    repeat: int = 9
+    env: dict[str, dict[str, str]] = field(default_factory=dict)
+    absolute_ms: float | None = None
 
 
 def _knn(case: cases.KnnCase, shuffled: bool, quick: bool) -> Impls:

@@ -25,37 +25,13 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-Impls = dict[str, Callable[[], Any]]
-
-
-@dataclass(frozen=True)
-class Contest:
-    """One case, its implementations and what coocc must reach against them.
-
-    Attributes:
-        name: the case's label (unique; ``--only`` takes a substring).
-        setup: quick → {impl name: a zero-argument call to time}; builds the inputs.
-        reference: the impl every ratio divides by (coocc's).
-        targets: peer impl → the ratio (peer / reference) coocc must reach (None: the
-            ratio is reported, nothing is required).
-        repeat: timed calls per process (the probe's median).
-        env: impl → environment variables of its process (e.g. a thread count).
-        absolute_ms: the reference's own time limit (ms), for a contest without a peer.
-    """
-
-    name: str
-    setup: Callable[[bool], Impls]
-    reference: str
-    targets: dict[str, float | None] = field(default_factory=dict)
-    repeat: int = 9
-    env: dict[str, dict[str, str]] = field(default_factory=dict)
-    absolute_ms: float | None = None
+from benchmarks.contests import CONTESTS, Contest
 
 
 @dataclass
@@ -83,8 +59,6 @@ def verdict(ratios: list[float], target: float | None) -> dict[str, Any]:
 
 
 def contests() -> list[Contest]:
-    from benchmarks.contests import CONTESTS
-
     return CONTESTS
 
 

@@ -7,7 +7,8 @@ import sys
 from pathlib import Path
 
 import pytest
-from benchmarks.protocol import Contest, play, quartiles, verdict
+from benchmarks.contests import Contest
+from benchmarks.protocol import play, quartiles, verdict
 
 ROOT = Path(__file__).resolve().parents[1]
 

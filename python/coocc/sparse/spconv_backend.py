@@ -14,14 +14,27 @@ sites by value (``SparseTensor.dense``, the fused-grid mask), never by row.
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import torch
+from torch import nn
 
-if TYPE_CHECKING:
-    from coocc.sparse.conv import _SparseConvBase
-    from coocc.sparse.tensor import SparseTensor
+from coocc.sparse.tensor import SparseTensor, SpconvState
+
+
+class SparseConvLayer(Protocol):
+    """What this backend reads of a coocc sparse convolution layer."""
+
+    in_channels: int
+    out_channels: int
+    kernel_size: tuple[int, int, int]
+    stride: tuple[int, int, int]
+    padding: tuple[int, int, int]
+    dilation: tuple[int, int, int]
+    indice_key: str | None
+    weight: nn.Parameter
+    bias: nn.Parameter | None
+    training: bool
 
 
 class SpconvUnavailableError(RuntimeError):
@@ -65,17 +78,7 @@ def state_for(backend: str) -> SpconvState | None:
     return SpconvState()
 
 
-@dataclass
-class SpconvState:
-    """What spconv carries between layers: its rulebooks by ``indice_key`` (its
-    ``indice_dict``) and one spconv convolution per coocc layer (hyper-parameters only:
-    the weights stay the layer's)."""
-
-    indice_dict: dict[str, Any] = field(default_factory=dict)
-    convs: dict[int, Any] = field(default_factory=dict)
-
-
-def _conv_for(layer: _SparseConvBase, kind: str, state: SpconvState) -> Any:
+def _conv_for(layer: SparseConvLayer, kind: str, state: SpconvState) -> Any:
     conv = state.convs.get(id(layer))
     if conv is None:
         from spconv.pytorch.conv import SparseConvolutionBase
@@ -98,10 +101,8 @@ def _conv_for(layer: _SparseConvBase, kind: str, state: SpconvState) -> Any:
     return conv
 
 
-def run(layer: _SparseConvBase, x: SparseTensor, kind: str) -> SparseTensor:
+def run(layer: SparseConvLayer, x: SparseTensor, kind: str) -> SparseTensor:
     """``layer`` ("subm", "strided" or "inverse") applied to ``x`` by spconv."""
-    from coocc.sparse.tensor import SparseTensor
-
     sp = _spconv()
     state = x.spconv
     assert state is not None

@@ -3,14 +3,21 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import Any
 
 import torch
 
 from coocc.ops import KernelMap
 
-if TYPE_CHECKING:
-    from coocc.sparse.spconv_backend import SpconvState
+
+@dataclass
+class SpconvState:
+    """What spconv carries between layers (:mod:`coocc.sparse.spconv_backend`): its
+    rulebooks by ``indice_key`` (its ``indice_dict``) and one spconv convolution per coocc
+    layer (hyper-parameters only: the weights stay the layer's)."""
+
+    indice_dict: dict[str, Any] = field(default_factory=dict)
+    convs: dict[int, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
