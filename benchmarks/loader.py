@@ -41,6 +41,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, default_collate
 
+from benchmarks.harness import median_ms
 from coocc.config import CoOccConfig, load_config
 from coocc.data.batch import collate, to_device
 from coocc.data.build import open_dataset
@@ -243,16 +244,6 @@ def loader_rate(dataset: Any, collate_fn: Callable[[Any], Any], workers: int, pa
         for _ in loader:
             n += 1
     return n / (time.perf_counter() - start)
-
-
-def median_ms(fn: Callable[[], Any], repeat: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times) * 1e3
 
 
 def stage_tables(

@@ -25,7 +25,6 @@ import os
 import statistics
 import subprocess
 import sys
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -33,20 +32,11 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _median_ms_of(fn: Callable[[], Any], repeat: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times) * 1e3
-
-
 def probe(repeat: int, with_grouping: bool, device: str) -> dict[str, float]:
     """This process's version of coocc on the case: row → median ms."""
     import torch
 
+    from benchmarks.harness import median_ms
     from benchmarks.sparse import lidar_sites
     from coocc.ops import kernel_map
 
@@ -61,7 +51,7 @@ def probe(repeat: int, with_grouping: bool, device: str) -> dict[str, float]:
             if dev.type == "cuda":
                 torch.cuda.synchronize()
 
-        return _median_ms_of(synced, repeat)
+        return median_ms(synced, repeat)
 
     out = {
         "kernel map twin, SubM 3^3": _median_ms(
