@@ -227,3 +227,34 @@ def test_synth_writes_jpeg_cameras_and_refuses_them_for_class_images(tmp_path):
         ["synth", "--preset", "nusc-sim", "--out", str(tmp_path / "x"), "--image-format", "jpg"],
     )
     assert bad.exit_code == 2 and "--image-format" in bad.output
+
+
+def test_training_through_a_worker_matches_training_in_process(jpeg_root, tmp_path, monkeypatch):
+    """The trainer's compact samples through a DataLoader worker (shared memory, sparse
+    depth) give the losses of the same steps loaded in the main process."""
+    from coocc.training import trainer as trainer_module
+    from coocc.training.run_dir import read_jsonl
+    from coocc.training.trainer import Trainer
+
+    # One torch thread in both runs (what a worker leaves the step on two cores), so they
+    # reduce in the same order on any machine.
+    monkeypatch.setattr(trainer_module, "intra_op_threads", lambda workers: 1)
+    fast = ["lidar.enabled=false", "camera.image_size=[48,80]", "camera.channels=8",
+            "camera.fpn_channels=16", "decoder.channels=8", "render.n_samples=4",
+            "loss.class_weights=none", "optim.epochs=1", "optim.milestones=[]",
+            "optim.batch_size=1", "train.max_steps=2"]  # fmt: skip
+    losses = []
+    threads = torch.get_num_threads()
+    try:
+        for workers in (0, 1):
+            # One torch thread in both (what a worker leaves the step on two cores), so
+            # the two runs reduce in the same order.
+            torch.set_num_threads(1)
+            cfg = load_config("tiny-synth", [*fast, f"data.workers={workers}"])
+            out = tmp_path / f"w{workers}"
+            with Trainer(cfg, jpeg_root, out, val_split=None, device="cpu", progress=False) as t:
+                t.fit()
+            losses.append([r["loss"] for r in read_jsonl(out / "metrics.jsonl") if "loss" in r])
+    finally:
+        torch.set_num_threads(threads)
+    assert len(losses[0]) == 2 and losses[0] == losses[1]
