@@ -597,5 +597,5 @@ def test_the_openocc_experiment_writes_its_table(tmp_path) -> None:
     assert r.exit_code == 0, r.output
     table = (out / "table.md").read_text()
     assert "| row | IoU | mIoU | " + " | ".join(NUSCENES_CLASSES) + " |" in table
-    assert "Improvement, fused (GSFusion) − M-CONet, paired by seed" in table
+    assert "Improvement, fused (GSFusion) − M-CONet: mIoU " in table
     assert "(n=2)" in table
