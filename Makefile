@@ -70,6 +70,8 @@ bench-gpu: native
 	$(PY) -m pytest -q -m gpu
 	$(PY) -m benchmarks.gpu --json bench-results/gpu.json
 	$(PY) -m benchmarks.sparse_twin --device cuda --json bench-results/sparse_twin_cuda.json
+	$(PY) -m benchmarks.loader --image-decode device --device cuda --workers 0 1 2 \
+	  --json bench-results/loader_cuda.json --md bench-results/loader_cuda.md
 
 bench-rust:
 	cargo bench -p coocc-kernels

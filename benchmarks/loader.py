@@ -10,14 +10,18 @@ nusc-full --image-format jpg`` (six 1600×900 JPEGs at quality 90, ten ~31k-poin
 - stages: one process, per sample, median ms of each stage: decode (6 JPEGs),
   resize/augment (6 images to the network input as a tensor), sweeps (10 scans read and
   moved to the key frame), depth maps (6 cameras), GT, collate; coocc's last row, the
-  uint8 → float conversion ``to_device`` does (on a GPU: there).
+  uint8 → float conversion ``to_device`` does (on a GPU: there). With ``--image-decode
+  device`` the workers only read the JPEG files ("decode"), and "resize/augment" is the
+  decode and augmentation ``to_device`` then does on ``--device`` (nvJPEG on CUDA).
 - peer: the same stages the way the authors' mmdet3d pipeline does them, written out
   plainly (:class:`PeerPipeline`): ``cv2.imread`` (mmcv's backend), ``cv2.resize`` and a
   crop slice, float conversion per image, ``np.fromfile`` and a float64 ``@`` per sweep
   (``LoadPointsFromMultiSweeps``), BEVDepth's per-camera numpy projection, OpenOccupancy's
   LoadOccupancy densify, ``default_collate``.
 - DataLoader: each pipeline as a batch-1 ``DataLoader`` (coocc: the trainer's dataset
-  and collate) with 0, 1 and 2 workers, samples/s over the set after a warm-up pass.
+  and collate) with 0, 1 and 2 workers, samples/s over the set after a warm-up pass
+  (with ``--image-decode device``, each batch also through ``to_device`` on ``--device``:
+  the decode is part of the loader's work there).
 
 Per worker a loader delivers the 1-worker rate; the paper's step on one A40 (0.45 s at
 R50 256×704, 0.58 s at R101 896×1600) needs ⌈1 / (rate · step)⌉ workers to stay fed.
@@ -46,6 +50,7 @@ from coocc.config import CoOccConfig, load_config
 from coocc.data.batch import collate, to_device
 from coocc.data.build import open_dataset
 from coocc.data.datasets import NuScenesOccupancy, draw_image_augs, images_to_tensor, sparse_depth
+from coocc.data.encoded import decode
 
 PRESETS = {"nusc-r50-256x704": 0.45, "nusc-r50-896x1600": 0.58}
 """Preset → the paper's per-sample step on one A40 (s): the time a loader must beat."""
@@ -73,7 +78,9 @@ def coocc_dataset(cfg: CoOccConfig, root: Path) -> NuScenesOccupancy:
     return ds
 
 
-def coocc_stages(ds: NuScenesOccupancy, i: int) -> dict[str, Callable[[], Any]]:
+def coocc_stages(
+    ds: NuScenesOccupancy, i: int, device: torch.device
+) -> dict[str, Callable[[], Any]]:
     """Each stage of coocc's sample i as a call (inputs of later stages computed once)."""
     size = ds.aug.image_size
     assert size is not None
@@ -88,20 +95,37 @@ def coocc_stages(ds: NuScenesOccupancy, i: int) -> dict[str, Callable[[], Any]]:
     post = np.stack([a.matrix() for a in augs])
     sample = ds[i]
     batch = collate([sample])
-
+    if ds.aug.encoded_images:
+        encoded = ds.encoded_images(i, augs)
+        decode_stages = {
+            "decode": lambda: ds.encoded_images(i, augs),
+            "resize/augment": lambda: _synced(device, lambda: decode(encoded, device)),
+        }
+    else:
+        decode_stages = {
+            "decode": lambda: ds.images(i, augs),
+            "resize/augment": lambda: images_to_tensor(
+                [a.apply(im, fast=ds.aug.fast_images) for a, im in zip(augs, images, strict=True)],
+                torch.uint8,
+            ),
+        }
     return {
-        "decode": lambda: ds.images(i, augs),
-        "resize/augment": lambda: images_to_tensor(
-            [a.apply(im, fast=ds.aug.fast_images) for a, im in zip(augs, images, strict=True)],
-            torch.uint8,
-        ),
+        **decode_stages,
         "sweeps": lambda: ds.lidar_points(i),
         "depth maps": lambda: sparse_depth(key5, np.stack(intr), np.stack(poses), post, size),
         "GT": lambda: ds.occupancy(i),
         "collate": lambda: collate([sample]),
         "whole sample": lambda: collate([ds[i]]),
-        "to float (main)": lambda: to_device(batch, torch.device("cpu")),
+        "to float (main)": lambda: _synced(device, lambda: to_device(batch, device)),
     }
+
+
+def _synced(device: torch.device, fn: Callable[[], Any]) -> Any:
+    """``fn()``, finished on ``device`` before it returns (CUDA runs asynchronously)."""
+    out = fn()
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    return out
 
 
 # --- the authors' pipeline, as mmdetection3d runs it -----------------------------------
@@ -231,17 +255,25 @@ class PeerPipeline:
         }
 
 
-def loader_rate(dataset: Any, collate_fn: Callable[[Any], Any], workers: int, passes: int) -> float:
+def loader_rate(
+    dataset: Any,
+    collate_fn: Callable[[Any], Any],
+    workers: int,
+    passes: int,
+    finish: Callable[[Any], Any] = lambda batch: batch,
+) -> float:
     """Samples/s of a batch-1 DataLoader over ``passes`` passes of the set (after one
-    pass that starts the workers and fills the page cache)."""
+    pass that starts the workers and fills the page cache), ``finish`` applied to each
+    batch in the main process."""
     loader = DataLoader(dataset, batch_size=1, shuffle=False, collate_fn=collate_fn,
                         num_workers=workers, persistent_workers=workers > 0)  # fmt: skip
-    for _ in loader:
-        pass
+    for batch in loader:
+        finish(batch)
     start = time.perf_counter()
     n = 0
     for _ in range(passes):
-        for _ in loader:
+        for batch in loader:
+            finish(batch)
             n += 1
     return n / (time.perf_counter() - start)
 
@@ -308,10 +340,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, default=Path("bench-results/loader.json"))
     parser.add_argument("--md", type=Path, help="also write the tables (markdown) here")
     parser.add_argument(
-        "--image-decode", choices=["exact", "fast"], help="override data.image_decode"
+        "--image-decode", choices=["exact", "fast", "device"], help="override data.image_decode"
     )
+    parser.add_argument(
+        "--device", default="cpu", help="where to_device puts (and, with device decode, "
+        "decodes) coocc's batches",
+    )  # fmt: skip
     args = parser.parse_args(argv)
     ensure_data(args.data, args.samples)
+    device = torch.device(args.device)
     torch.set_num_threads(os.cpu_count() or 1)
     out: dict[str, Any] = {
         "meta": {"machine": platform.platform(), "cpus": os.cpu_count(), "data": str(args.data)},
@@ -327,12 +364,17 @@ def main(argv: list[str] | None = None) -> int:
         peer = PeerPipeline(cfg, ds)
         n = min(args.samples, len(ds))
         ours, theirs = stage_tables(
-            [lambda i: coocc_stages(ds, i), peer.stages],  # noqa: B023
+            [lambda i: coocc_stages(ds, i, device), peer.stages],  # noqa: B023
             n, args.repeat,
         )  # fmt: skip
+        finish = (
+            (lambda b: _synced(device, lambda: to_device(b, device)))
+            if ds.aug.encoded_images
+            else (lambda b: b)
+        )
         rates = {
             w: {
-                "coocc": loader_rate(ds, collate, w, args.passes),
+                "coocc": loader_rate(ds, collate, w, args.passes, finish),
                 "peer": loader_rate(peer, default_collate, w, args.passes),
             }
             for w in args.workers
@@ -343,6 +385,7 @@ def main(argv: list[str] | None = None) -> int:
         result = {
             "image_size": list(cfg.camera.image_size),
             "image_decode": cfg.data.image_decode,
+            "device": str(device),
             "stages_ms": {"coocc": ours, "peer": theirs},
             "loader_samples_per_s": {str(w): r for w, r in rates.items()},
             "paper_step_ms": step_ms,

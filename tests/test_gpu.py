@@ -111,3 +111,24 @@ def test_sparse_conv_bucketed_on_cuda_equals_cpu():
     torch.testing.assert_close(yg.cpu(), y)
     torch.testing.assert_close(xg.grad.cpu(), x.grad)
     torch.testing.assert_close(wg.grad.cpu(), w.grad)
+
+
+def test_jpeg_decoded_on_cuda_matches_the_cpu_decode(tmp_path):
+    """nvJPEG's decode and the augmentation on the GPU against the same on the CPU."""
+    from PIL import Image
+
+    from coocc.data.augment import sample_image_aug
+    from coocc.data.encoded import EncodedImages, decode, read_jpeg
+
+    y, x = np.mgrid[0:900, 0:1600]
+    img = np.stack([128 + 100 * np.sin(x / 37), 128 + 100 * np.cos(y / 23), (x // 7) % 256], -1)
+    Image.fromarray(img.astype(np.uint8)).save(tmp_path / "cam.jpg", quality=90)
+    files = tuple(read_jpeg(tmp_path / "cam.jpg", (900, 1600), "image_size") for _ in range(6))
+    augs = tuple(
+        sample_image_aug(np.random.default_rng(s), (900, 1600), (256, 704), 0.2, True, 5.0)
+        for s in range(6)
+    )
+    enc = EncodedImages(files, augs, ("cam.jpg",) * 6, 6)
+    gpu, cpu = decode(enc, CUDA), decode(enc, torch.device("cpu"))
+    assert gpu.device.type == "cuda" and gpu.shape == cpu.shape == (1, 6, 3, 256, 704)
+    assert float((gpu.cpu() - cpu).abs().mean()) * 255 < 1.0  # IDCTs differ by a level

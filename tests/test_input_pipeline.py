@@ -258,3 +258,83 @@ def test_training_through_a_worker_matches_training_in_process(jpeg_root, tmp_pa
     finally:
         torch.set_num_threads(threads)
     assert len(losses[0]) == 2 and losses[0] == losses[1]
+
+
+@pytest.mark.parametrize("rotation", [0.0, 8.0])
+def test_tensor_augmentation_follows_pillow(rotation):
+    """``apply_tensor`` (the device decode's augmentation) against Pillow's ``apply``:
+    one grey level without rotation; with it, the interior within two (the black corners'
+    edges are blended differently by ``grid_sample`` and Pillow)."""
+    y, x = np.mgrid[0:180, 0:320]
+    img = np.stack(
+        [128 + 100 * np.sin(x / 17), 128 + 100 * np.cos(y / 11), 128 + 100 * np.sin((x + y) / 23)],
+        -1,
+    ).astype(np.uint8)
+    for seed in range(3):
+        aug = sample_image_aug(
+            np.random.default_rng(seed), (180, 320), (64, 112), 0.2, True, rotation
+        )
+        ref = aug.apply(img).astype(np.float64)
+        out = aug.apply_tensor(torch.from_numpy(img).permute(2, 0, 1))
+        assert out.dtype == torch.float32 and out.shape == (3, 64, 112)
+        diff = np.abs(out.permute(1, 2, 0).numpy() - ref)
+        if rotation:
+            assert diff[8:-8, 8:-8].max() <= 2.0 and diff.mean() < 2.0
+        else:
+            assert diff.max() <= 1.0
+
+
+def test_device_decode_through_a_worker_matches_fast(jpeg_root):
+    """``data.image_decode = "device"``: the worker hands on JPEG bytes, ``to_device``
+    decodes and augments them; the images are those of ``fast`` within a grey level and a
+    half on average, every other field identical."""
+    index = jpeg_root / "index_train.json"
+    kw = dict(image_size=(64, 112), scale_jitter=0.2, image_flip=True, compact=True)
+    fast = NuScenesOccupancy(index, sweeps=2, aug=AugConfig(fast_images=True, **kw))
+    dev = NuScenesOccupancy(
+        index, sweeps=2, aug=AugConfig(fast_images=True, encoded_images=True, **kw)
+    )
+    s = dev[0]
+    assert "images" not in s and len(s["encoded_images"].files) == 6
+    loader = DataLoader(dev, batch_size=2, collate_fn=collate, num_workers=1)
+    cpu = torch.device("cpu")
+    got = to_device(next(iter(loader)), cpu)
+    want = to_device(collate([fast[0], fast[1]]), cpu)
+    assert "encoded_images" not in got and got["images"].shape == (2, 6, 3, 64, 112)
+    assert float((got["images"] - want["images"]).abs().mean()) * 255 < 1.5
+    for key in ("depth", "post_transform", "projection", "points", "occupancy"):
+        assert torch.equal(got[key], want[key]), key
+
+
+def test_device_decode_is_the_training_loaders_when_configured(jpeg_root):
+    from coocc.data.build import open_dataset
+
+    cfg = load_config("tiny-synth", ["data.image_decode=device", "camera.image_size=[48,80]"])
+    train = open_dataset(jpeg_root, "train", cfg, train=True, compact=True)
+    evaluation = open_dataset(jpeg_root, "train", cfg)
+    assert "encoded_images" in train[0] and "images" in evaluation[0]
+
+
+def test_device_decode_names_a_png_camera_and_a_truncated_jpeg(jpeg_root, tmp_path):
+    from coocc.data.encoded import EncodedImages, decode, read_jpeg
+    from coocc.data.errors import DataFormatError
+
+    img = _smooth_image(180, 320)
+    Image.fromarray(img).save(tmp_path / "a.png")
+    with pytest.raises(DataFormatError, match=r"a\.png.*PNG file.*'device'"):
+        read_jpeg(tmp_path / "a.png", (180, 320), "image_size")
+    Image.fromarray(img).save(tmp_path / "a.jpg", quality=90)
+    with pytest.raises(DataFormatError, match=r"a\.jpg.*\(180, 320\), but image_size"):
+        read_jpeg(tmp_path / "a.jpg", (90, 160), "image_size")
+    good = read_jpeg(tmp_path / "a.jpg", (180, 320), "image_size")
+    (tmp_path / "cut.jpg").write_bytes(bytes(good[: len(good) // 3].numpy()))
+    cut = read_jpeg(tmp_path / "cut.jpg", (180, 320), "image_size")  # the header is whole
+    aug = sample_image_aug(None, (180, 320), (64, 112))
+    enc = EncodedImages(
+        (good, cut), (aug, aug), (str(tmp_path / "a.jpg"), str(tmp_path / "cut.jpg")), 2
+    )
+    with pytest.raises(DataFormatError, match=r"cut\.jpg.*unreadable JPEG"):
+        decode(enc, torch.device("cpu"))
+    (tmp_path / "big.jpg").write_bytes(bytes(good.numpy()) + bytes(6 * 180 * 320 + (1 << 20)))
+    with pytest.raises(DataFormatError, match=r"big\.jpg.*bytes, more than a JPEG"):
+        read_jpeg(tmp_path / "big.jpg", (180, 320), "image_size")

@@ -292,12 +292,16 @@ class DataConfig(_Section):
     image_rotation_deg: Annotated[float, Field(ge=0, le=45)] = 0.0
     """± this many degrees of image rotation about the image centre (BEVDet's ``rot``)."""
     bev_flip: bool = False
-    image_decode: Literal["exact", "fast"] = "exact"
+    image_decode: Literal["exact", "fast", "device"] = "exact"
     """``fast``: a JPEG camera decoded at 1/2, 1/4 or 1/8 size by libjpeg's DCT scaling
     where the network input is no larger (nuScenes 1600×900 at 256×704: 800×450), and
     resized by torch's antialiased uint8 bilinear (within one grey level of Pillow's);
     ``exact``: every pixel decoded and resized by Pillow (the pipeline the stored results
-    were trained with, bit for bit). The paper presets, which read nuScenes' JPEGs: fast."""
+    were trained with, bit for bit). The paper presets, which read nuScenes' JPEGs: fast.
+    ``device``: the training loader's workers pass the JPEG files on undecoded and the
+    training device decodes and augments them (nvJPEG on a GPU; within one grey level of
+    ``fast`` except at a rotated image's black corners) for nuScenes-layout JPEG cameras;
+    SemanticKITTI, evaluation and prediction decode as ``fast``."""
     workers: NonNegative | Literal["auto"] = 0
     """DataLoader worker processes; ``"auto"`` (the paper presets'): on CUDA the cores each
     process's share leaves beside it, at most 8, on CPU none."""

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from PIL import Image
+from torchvision.transforms.v2 import functional as TF
 
 
 @dataclass(frozen=True)
@@ -93,6 +94,30 @@ class ImageAug:
         if self.rotate_deg:
             out = np.asarray(Image.fromarray(out).rotate(self.rotate_deg, resample=mode))
         return out
+
+    def apply_tensor(self, image: torch.Tensor) -> torch.Tensor:
+        """(3, H0, W0) uint8 on any device (or that size / k, as :meth:`apply` takes) →
+        (3, H, W) float32 0..255 there, rounded: :meth:`apply`'s geometry in torch
+        (antialiased bilinear resize, crop with black outside, flip, bilinear rotation),
+        for images decoded where the network runs (``data.image_decode = "device"``)."""
+        h0, w0 = self.in_size or tuple(image.shape[1:])
+        rh, rw = round(h0 * self.scale), round(w0 * self.scale)
+        x = image[None].float()
+        if tuple(x.shape[2:]) != (rh, rw):
+            x = F.interpolate(
+                x, size=(rh, rw), mode="bilinear", antialias=True, align_corners=False
+            )
+        left, top = self.offset
+        h, w = self.out_size
+        out = x.new_zeros((1, x.shape[1], h, w))
+        y0, y1, x0, x1 = max(0, top), min(rh, top + h), max(0, left), min(rw, left + w)
+        if y1 > y0 and x1 > x0:
+            out[..., y0 - top : y1 - top, x0 - left : x1 - left] = x[..., y0:y1, x0:x1]
+        if self.flip:
+            out = out.flip(-1)
+        if self.rotate_deg:
+            out = TF.rotate(out, self.rotate_deg, interpolation=TF.InterpolationMode.BILINEAR)
+        return out[0].round_().clamp_(0, 255)
 
 
 def _resize_bilinear(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:

@@ -14,6 +14,7 @@ from typing import Any, NotRequired, TypedDict, cast
 import torch
 from torch.utils.data import get_worker_info
 
+from coocc.data.encoded import EncodedImages, decode
 from coocc.data.errors import DataFormatError
 
 
@@ -21,7 +22,8 @@ class Sample(TypedDict):
     """One dataset item (no batch axis). Fields as in :class:`Batch`, except that
     ``points`` holds this sample's points only and there is no ``points_batch``."""
 
-    images: torch.Tensor
+    images: NotRequired[torch.Tensor]
+    encoded_images: NotRequired[EncodedImages]
     image_classes: NotRequired[torch.Tensor]
     intrinsics: torch.Tensor
     post_transform: torch.Tensor
@@ -37,11 +39,14 @@ class Sample(TypedDict):
 class Batch(TypedDict):
     """``B`` samples, stacked (points concatenated)."""
 
-    images: torch.Tensor
+    images: NotRequired[torch.Tensor]
     """(B, N, 3, H, W) float32 RGB in [0, 1], as the cameras measured them: the colour
     loss's target and, encoded by the camera branch (``camera.image_scale``,
     ``channel_order``), its input. From a dataset opened with ``compact`` they are uint8
-    0..255 until :func:`to_device`."""
+    0..255 until :func:`to_device`; every batch :func:`to_device` returns has them."""
+    encoded_images: NotRequired[EncodedImages]
+    """In place of ``images`` until :func:`to_device` (which decodes them on its device):
+    the cameras' JPEG files, from a dataset whose ``AugConfig.encoded_images`` is set."""
     image_classes: NotRequired[torch.Tensor]
     """(B, N, K + 1, H, W) float32 one-hot GT classes 0..K of every pixel: the oracle
     camera's input (``camera.input = "oracle"``, the nusc-sim test bed) in place of RGB.
@@ -73,7 +78,6 @@ class Batch(TypedDict):
 
 
 _STACKED = (
-    "images",
     "intrinsics",
     "post_transform",
     "projection",
@@ -83,7 +87,7 @@ _STACKED = (
 )
 
 
-_OPTIONAL_STACKED = ("image_classes",)
+_OPTIONAL_STACKED = ("images", "image_classes")
 _PER_CAMERA = frozenset(_STACKED + _OPTIONAL_STACKED) - {"occupancy"}
 
 
@@ -107,6 +111,7 @@ def _check_shapes(samples: list[Sample]) -> None:
     :class:`DataFormatError` naming the samples (their tokens) and what differs, instead of
     ``torch.stack``'s message. The file named is the samples' ``meta["source"]`` (the index
     or the SemanticKITTI sequence folder they came from), ``<batch>`` if they carry none."""
+    _check_encoded(samples)
     for key in _OPTIONAL_STACKED:
         holding = [key in s for s in samples]
         if any(holding) and not all(holding):
@@ -138,6 +143,22 @@ def _check_shapes(samples: list[Sample]) -> None:
         raise DataFormatError(
             source, key, f"a batch needs one shape per field across its samples, got {listed}"
         )
+
+
+def _check_encoded(samples: list[Sample]) -> None:
+    """Every sample has ``images`` or every sample ``encoded_images`` (of one size)."""
+    encoded = [s["encoded_images"] for s in samples if "encoded_images" in s]
+    if encoded and len(encoded) < len(samples):
+        raise DataFormatError(
+            _source(samples), "encoded_images", "some samples of the batch have JPEG bytes "
+            "and others decoded images (datasets opened with different AugConfig)",
+        )  # fmt: skip
+    sizes = sorted({e.out_size for e in encoded})
+    if len(sizes) > 1:
+        raise DataFormatError(
+            _source(samples), "encoded_images",
+            f"a batch needs one image size across its samples, got {sizes}",
+        )  # fmt: skip
 
 
 def new_tensor(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
@@ -183,7 +204,6 @@ def collate(samples: list[Sample]) -> Batch:
         key: _stack([cast(dict[str, torch.Tensor], s)[key] for s in samples]) for key in _STACKED
     }
     batch = Batch(
-        images=stacked["images"],
         intrinsics=stacked["intrinsics"],
         post_transform=stacked["post_transform"],
         projection=stacked["projection"],
@@ -197,6 +217,10 @@ def collate(samples: list[Sample]) -> Batch:
         points_beam=torch.cat([s["points_beam"] for s in samples]),
         meta=[s["meta"] for s in samples],
     )
+    if "images" in samples[0]:
+        batch["images"] = _stack([s["images"] for s in samples])
+    else:
+        batch["encoded_images"] = EncodedImages.concat([s["encoded_images"] for s in samples])
     if "image_classes" in samples[0]:
         batch["image_classes"] = _stack([s["image_classes"] for s in samples])
     return batch
@@ -205,7 +229,8 @@ def collate(samples: list[Sample]) -> Batch:
 def to_device(batch: Batch, device: torch.device) -> Batch:
     """The batch with every tensor on ``device`` (``meta`` as it is). A ``compact``
     loader's batch is restored there: uint8 images become float32 [0, 1] (the values
-    ``astype(float32) / 255`` gives), the sparse depth dense."""
+    ``astype(float32) / 255`` gives), the sparse depth dense; ``encoded_images`` are
+    decoded and augmented on ``device`` into ``images``."""
     moved = cast(
         Batch,
         {
@@ -213,6 +238,8 @@ def to_device(batch: Batch, device: torch.device) -> Batch:
             for k, v in batch.items()
         },
     )
+    if "encoded_images" in moved:
+        moved["images"] = decode(moved.pop("encoded_images"), device)
     if moved["images"].dtype == torch.uint8:
         moved["images"] = moved["images"].float().div_(255.0)
     if moved["depth"].is_sparse:

@@ -62,8 +62,9 @@ def open_dataset(
         image_flip=d.image_flip and train,
         bev_flip=d.bev_flip and train,
         image_rotation_deg=d.image_rotation_deg if train else 0.0,
-        fast_images=d.image_decode == "fast",
+        fast_images=d.image_decode in ("fast", "device"),
         compact=compact,
+        encoded_images=d.image_decode == "device" and compact,
     )
     ds: Dataset
     if cfg.grid.dataset == "kitti":

@@ -15,6 +15,7 @@ from torch.utils.data import Dataset
 
 from coocc.data.augment import ImageAug, bev_flip_matrix, flip_bev, sample_image_aug
 from coocc.data.batch import Sample, new_tensor
+from coocc.data.encoded import EncodedImages, read_jpeg
 from coocc.data.errors import DataFormatError
 from coocc.data.formats import occ3d
 from coocc.data.formats import occupancy as occ
@@ -51,6 +52,10 @@ class AugConfig:
     """Samples in a loader's transport form: ``images`` uint8 0..255 and ``depth`` a
     sparse COO tensor (a fraction of the bytes a worker hands over);
     :func:`coocc.data.batch.to_device` restores float32 images and the dense depth."""
+    encoded_images: bool = False
+    """JPEG cameras left encoded (the sample's ``encoded_images`` in place of ``images``),
+    decoded and augmented by :func:`coocc.data.batch.to_device` on the batch's device
+    (``data.image_decode = "device"`` in a training loader)."""
 
     @property
     def augments_images(self) -> bool:
@@ -76,7 +81,7 @@ def draw_image_augs(
 
 
 def _finish(
-    images: list[np.ndarray],
+    images: list[np.ndarray] | EncodedImages,
     augs: list[ImageAug] | None,
     intrinsics: np.ndarray,
     cam_to_lidar: np.ndarray,
@@ -95,12 +100,17 @@ def _finish(
     reduced); None draws them here from the images' shapes. With ``classes`` (one (H, W)
     class image per camera: the oracle camera) the sample's ``image_classes`` is their
     one-hot encoding over 0..``num_classes`` (resampled like the images, nearest); the
-    RGB images stay the rendering target."""
-    if augs is None:
+    RGB images stay the rendering target. ``images`` :class:`EncodedImages` (with their
+    ``augs``) stay encoded: the sample's ``encoded_images``, decoded by ``to_device``."""
+    encoded = images if isinstance(images, EncodedImages) else None
+    if isinstance(images, EncodedImages):
+        augs = list(images.augs)
+    elif augs is None:
         augs = draw_image_augs(rng, [img.shape[:2] for img in images], aug)
     outs, posts, hots = [], [], []
-    for c, (img, a) in enumerate(zip(images, augs, strict=True)):
-        outs.append(a.apply(img, fast=aug.fast_images))
+    for c, a in enumerate(augs):
+        if not isinstance(images, EncodedImages):
+            outs.append(a.apply(images[c], fast=aug.fast_images))
         posts.append(a.matrix())
         if classes is not None:
             seen = a.apply(classes[c], nearest=True).astype(np.int64)
@@ -111,17 +121,22 @@ def _finish(
         points, occupancy, cam_to_lidar = flip_bev(points, occupancy, cam_to_lidar, fx, fy)
         key_points = key_points.copy()
         key_points[:, :3] = key_points[:, :3] @ bev_flip_matrix(fx, fy)[:3, :3].T
-    rgb = images_to_tensor(outs, torch.uint8 if aug.compact else torch.float32)
-    h, w = rgb.shape[2:]
+    rgb = None
+    if encoded is None:
+        rgb = images_to_tensor(outs, torch.uint8 if aug.compact else torch.float32)
+        h, w = rgb.shape[2:]
+    elif len({a.out_size for a in augs}) == 1:
+        h, w = encoded.out_size
+    else:
+        raise ValueError(f"images of several sizes {sorted({a.out_size for a in augs})}")
     depth: torch.Tensor
-    if aug.compact:
+    if aug.compact or encoded is not None:
         depth = sparse_depth(key_points, intrinsics, cam_to_lidar, post, (h, w))
     else:
-        depth = new_tensor((len(images), h, w), torch.float32)
+        depth = new_tensor((len(augs), h, w), torch.float32)
         for c, out in enumerate(depth.numpy()):
             depth_map(key_points, intrinsics[c], cam_to_lidar[c], (h, w), post[c], out=out)
     sample = Sample(
-        images=rgb,
         intrinsics=torch.from_numpy(intrinsics.astype(np.float32)),
         post_transform=torch.from_numpy(post),
         projection=torch.from_numpy((post.astype(np.float64) @ intrinsics).astype(np.float32)),
@@ -134,6 +149,11 @@ def _finish(
         occupancy=torch.from_numpy(np.ascontiguousarray(occupancy)),
         meta=meta,
     )
+    if rgb is not None:
+        sample["images"] = rgb
+    else:
+        assert encoded is not None
+        sample["encoded_images"] = encoded
     if classes is not None:
         one_hot = np.stack(hots).transpose(0, 3, 1, 2)
         sample["image_classes"] = torch.from_numpy(np.ascontiguousarray(one_hot))
@@ -308,7 +328,7 @@ class NuScenesOccupancy(Dataset[Sample]):
         names = sorted(info.cameras)
         rng = np.random.default_rng([self.seed, self.epoch, i]) if self._augmenting() else None
         augs = draw_image_augs(rng, [info.cameras[n].image_size for n in names], self.aug)
-        images = self.images(i, augs)
+        images = self.encoded_images(i, augs) if self.aug.encoded_images else self.images(i, augs)
         classes = [self._classes(i, n) for n in names] if self.oracle_classes else None
         intr = np.stack([np.asarray(info.cameras[n].intrinsics) for n in names])
         poses = np.stack([np.asarray(info.cameras[n].cam_to_lidar) for n in names])
@@ -370,6 +390,19 @@ class NuScenesOccupancy(Dataset[Sample]):
             self._image(i, n, reduce=a.decode_reduction(size))
             for n, a, size in zip(names, augs, sizes, strict=True)
         ]
+
+    def encoded_images(self, i: int, augs: list[ImageAug]) -> EncodedImages:
+        """Sample i's JPEG cameras as their files' bytes (name order), each with its
+        augmentation in ``augs``; their headers checked as :meth:`images` checks them."""
+        names = sorted(self.index.samples[i].cameras)
+        files, paths = [], []
+        for name in names:
+            cam = self.index.samples[i].cameras[name]
+            where = f"samples[{i}].cameras.{name}"
+            path = self._file(cam.path, f"{where}.path")
+            files.append(read_jpeg(path, cam.image_size, f"{self.index_path} {where}.image_size"))
+            paths.append(str(path))
+        return EncodedImages(tuple(files), tuple(augs), tuple(paths), len(names))
 
     def _classes(self, i: int, name: str) -> np.ndarray:
         """The test bed's per-pixel class image of camera ``name`` (the oracle camera)."""

@@ -16,7 +16,8 @@ from coocc.data.errors import DataFormatError
 MAX_PIXELS = 50_000_000
 
 
-def _open(path: Path) -> Image.Image:
+def open_image(path: Path) -> Image.Image:
+    """The image at ``path``, its header read and its size checked; no pixel decoded."""
     if not path.is_file():
         raise DataFormatError(path, "image", "file not found")
     try:
@@ -36,7 +37,7 @@ def _open(path: Path) -> Image.Image:
 
 def image_size(path: Path) -> tuple[int, int]:
     """(H, W) of the image at ``path``, from its header."""
-    with _open(path) as img:
+    with open_image(path) as img:
         w, h = img.size
     return int(h), int(w)
 
@@ -55,7 +56,7 @@ def load_image(
     (k² fewer pixels to decode and later resize); other formats at full size."""
     if reduce not in (1, 2, 4, 8):
         raise ValueError(f"argument 'reduce': 1, 2, 4 or 8, got {reduce!r}")
-    with _open(path) as img:
+    with open_image(path) as img:
         h, w = img.size[1], img.size[0]
         if expected is not None and (h, w) != tuple(expected):
             raise DataFormatError(
