@@ -11,11 +11,15 @@
 //!   input `o + (k − ⌊K/2⌋)·dilation` (odd kernels, stride 1).
 //!
 //! Within an offset the pairs are in ascending order of the output row (submanifold) or
-//! of the input row (regular), so the map never depends on the thread count.
+//! of the input row (regular), so the map never depends on the thread count. A regular
+//! map is built from its (output key, offset, input row) candidates: a radix sort by
+//! output key finds the outputs in order, a counting sort by offset groups the pairs.
 
 use rayon::prelude::*;
 
 use crate::error::{require_rows, KernelError, Result};
+use crate::output::SharedMut;
+use crate::sort::{sort_keys, Sorted};
 
 /// Kernel size, stride, padding and dilation per axis (x, y, z).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -39,66 +43,6 @@ pub struct KernelMap {
     pub out_rows: Vec<i64>,
     /// (K + 1,) pairs of offset k are `starts[k]..starts[k + 1]`.
     pub starts: Vec<i64>,
-}
-
-/// Open-addressing table of packed site keys → row (linear probing, power-of-two size).
-struct SiteTable {
-    keys: Vec<u64>,
-    rows: Vec<u32>,
-    mask: usize,
-}
-
-const EMPTY: u64 = u64::MAX;
-
-#[inline]
-fn slot(key: u64, mask: usize) -> usize {
-    // Fibonacci hashing: neighbouring keys land far apart.
-    (key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 20) as usize & mask
-}
-
-impl SiteTable {
-    /// Rows in order; a key seen twice is an error naming `name` and both rows.
-    fn build(keys: &[u64], name: &'static str) -> Result<Self> {
-        let size = (keys.len() * 2).next_power_of_two().max(16);
-        let mut table = Self {
-            keys: vec![EMPTY; size],
-            rows: vec![0; size],
-            mask: size - 1,
-        };
-        for (row, &key) in keys.iter().enumerate() {
-            let mut s = slot(key, table.mask);
-            loop {
-                if table.keys[s] == EMPTY {
-                    table.keys[s] = key;
-                    table.rows[s] = row as u32;
-                    break;
-                }
-                if table.keys[s] == key {
-                    return Err(KernelError::invalid(
-                        name,
-                        format!("rows {} and {row} are the same site", table.rows[s]),
-                    ));
-                }
-                s = (s + 1) & table.mask;
-            }
-        }
-        Ok(table)
-    }
-
-    #[inline]
-    fn get(&self, key: u64) -> Option<u32> {
-        let mut s = slot(key, self.mask);
-        loop {
-            let k = self.keys[s];
-            if k == key {
-                return Some(self.rows[s]);
-            }
-            if k == EMPTY {
-                return None;
-            }
-            s = (s + 1) & self.mask;
-        }
-    }
 }
 
 /// Packs `(b, x, y, z)` of a grid of `shape` with `batch` samples into one key.
@@ -205,6 +149,7 @@ fn sorted_sites(keys: &[u64]) -> Result<Vec<(u64, u32)>> {
             format!("{} sites exceed 2^32 rows", keys.len()),
         ));
     }
+    // pdqsort: sites from voxelize come sorted, which it finds in one pass.
     let mut sorted: Vec<(u64, u32)> = keys
         .iter()
         .enumerate()
@@ -355,44 +300,105 @@ pub fn kernel_map(
         out_shape[a] = reach as usize / stride[a] + 1;
     }
     let out_packer = Packer::new(batch, out_shape, "spatial_shape")?;
-    // The output site input `row` reaches through offset `k`, if any.
-    let target = |r: &[i32], k: &[usize; 3]| -> Option<u64> {
-        let mut o = [0u64; 3];
-        for a in 0..3 {
-            let num = r[a + 1] as i64 + padding[a] as i64 - (k[a] * dilation[a]) as i64;
-            if num < 0 || num % stride[a] as i64 != 0 {
-                return None;
-            }
-            let v = (num / stride[a] as i64) as usize;
-            if v >= out_shape[a] {
-                return None;
-            }
-            o[a] = v as u64;
-        }
-        Some(out_packer.pack(r[0] as u64, o))
+    let out_bound = out_packer.pack(batch as u64, [0; 3]);
+    let axes = AxisTaps {
+        kernel,
+        stride,
+        padding,
+        dilation,
+        out_shape,
     };
-    let mut out_keys: Vec<u64> = coords
-        .par_chunks_exact(4)
-        .flat_map_iter(|r| offs.iter().filter_map(move |k| target(r, k)))
+    // Every (output site, offset, input row) the convolution multiplies, in input-row
+    // order: per chunk of rows, each row's per-axis taps multiplied out.
+    let threads = rayon::current_num_threads().max(1);
+    let rows_per_chunk = (1usize << 12).max(keys.len().div_ceil(4 * threads));
+    let parts: Vec<Candidates> = coords
+        .par_chunks(4 * rows_per_chunk)
+        .enumerate()
+        .map(|(c, chunk)| axes.candidates(chunk, c * rows_per_chunk, out_packer))
         .collect();
-    out_keys.par_sort_unstable();
-    out_keys.dedup();
-    let out_table = SiteTable::build(&out_keys, "coords")?;
-    let per_offset = offs
-        .par_iter()
-        .map(|k| {
-            let (mut ins, mut outs) = (Vec::new(), Vec::new());
-            for (row, r) in coords.chunks_exact(4).enumerate() {
-                if let Some(key) = target(r, k) {
-                    let o = out_table.get(key).expect("every reached site is an output");
-                    ins.push(row as i64);
-                    outs.push(o as i64);
-                }
+    let total: usize = parts.iter().map(|p| p.keys.len()).sum();
+    if total >= u32::MAX as usize {
+        return Err(KernelError::too_large(
+            "coords",
+            format!("{total} (input, output) pairs exceed 2^32"),
+        ));
+    }
+    let mut cand_keys = Vec::with_capacity(total);
+    for p in &parts {
+        cand_keys.extend_from_slice(&p.keys);
+    }
+    // Sorted by (output key, candidate index): equal outputs are adjacent, and the
+    // distinct keys in order are the output sites.
+    let Sorted {
+        order,
+        keys: sorted_keys,
+    } = sort_keys(&cand_keys, out_bound);
+    drop(cand_keys);
+    let mut out_keys = Vec::new();
+    let mut out_row = vec![0u32; total];
+    for (p, (&cand, &key)) in order.iter().zip(&sorted_keys).enumerate() {
+        if p == 0 || key != sorted_keys[p - 1] {
+            out_keys.push(key);
+        }
+        out_row[cand as usize] = (out_keys.len() - 1) as u32;
+    }
+    drop((order, sorted_keys));
+    // Pairs grouped by offset, each offset's in input-row order: a stable counting sort
+    // of the candidates by offset, one histogram per part.
+    let n_offsets = offs.len();
+    let mut hist = vec![0usize; parts.len() * n_offsets];
+    hist.par_chunks_mut(n_offsets)
+        .zip(parts.par_iter())
+        .for_each(|(h, p)| {
+            for &k in &p.offsets {
+                h[k as usize] += 1;
             }
-            (ins, outs)
+        });
+    let mut starts = Vec::with_capacity(n_offsets + 1);
+    let mut at = 0usize;
+    for k in 0..n_offsets {
+        starts.push(at as i64);
+        for c in 0..parts.len() {
+            let count = hist[c * n_offsets + k];
+            hist[c * n_offsets + k] = at;
+            at += count;
+        }
+    }
+    starts.push(at as i64);
+    let mut in_rows: Vec<i64> = Vec::with_capacity(total);
+    let mut out_rows: Vec<i64> = Vec::with_capacity(total);
+    let (ins, outs) = (
+        SharedMut(in_rows.as_mut_ptr()),
+        SharedMut(out_rows.as_mut_ptr()),
+    );
+    let mut first = 0usize;
+    let bases: Vec<usize> = parts
+        .iter()
+        .map(|p| {
+            let b = first;
+            first += p.keys.len();
+            b
         })
         .collect();
-    let (in_rows, out_rows, starts) = concat(per_offset);
+    hist.par_chunks_mut(n_offsets)
+        .zip(parts.par_iter().zip(&bases))
+        .for_each(|(next, (p, &base))| {
+            for (j, (&k, &row)) in p.offsets.iter().zip(&p.rows).enumerate() {
+                let slot = &mut next[k as usize];
+                // SAFETY: the prefix sums give every candidate its own slot below `total`.
+                unsafe {
+                    ins.write(*slot, row as i64);
+                    outs.write(*slot, out_row[base + j] as i64);
+                }
+                *slot += 1;
+            }
+        });
+    // SAFETY: the counting sort wrote each of the `total` slots once.
+    unsafe {
+        in_rows.set_len(total);
+        out_rows.set_len(total);
+    }
     let mut out_coords = vec![0i32; out_keys.len() * 4];
     out_coords
         .par_chunks_mut(4)
@@ -405,6 +411,68 @@ pub fn kernel_map(
         out_rows,
         starts,
     })
+}
+
+/// A regular convolution's geometry, seen from its inputs.
+struct AxisTaps {
+    kernel: [usize; 3],
+    stride: [usize; 3],
+    padding: [usize; 3],
+    dilation: [usize; 3],
+    out_shape: [usize; 3],
+}
+
+/// The (output key, offset, input row) candidates of a chunk of input rows.
+struct Candidates {
+    keys: Vec<u64>,
+    offsets: Vec<u32>,
+    rows: Vec<u32>,
+}
+
+impl AxisTaps {
+    /// Along axis `a`, the (kernel tap, output coordinate) pairs input coordinate `x`
+    /// reaches: `o·stride − padding + k·dilation = x`, `o` inside the output.
+    fn taps(&self, a: usize, x: i64, out: &mut Vec<(usize, u64)>) {
+        out.clear();
+        for k in 0..self.kernel[a] {
+            let num = x + self.padding[a] as i64 - (k * self.dilation[a]) as i64;
+            if num < 0 || num % self.stride[a] as i64 != 0 {
+                continue;
+            }
+            let o = (num / self.stride[a] as i64) as usize;
+            if o < self.out_shape[a] {
+                out.push((k, o as u64));
+            }
+        }
+    }
+
+    /// The candidates of `coords` ((rows, 4), the first being row `row0`), in row order.
+    fn candidates(&self, coords: &[i32], row0: usize, packer: Packer) -> Candidates {
+        let rows = coords.len() / 4;
+        let mut c = Candidates {
+            keys: Vec::with_capacity(rows * 4),
+            offsets: Vec::with_capacity(rows * 4),
+            rows: Vec::with_capacity(rows * 4),
+        };
+        let mut taps: [Vec<(usize, u64)>; 3] = Default::default();
+        let (ky, kz) = (self.kernel[1], self.kernel[2]);
+        for (i, r) in coords.chunks_exact(4).enumerate() {
+            for (a, t) in taps.iter_mut().enumerate() {
+                self.taps(a, r[a + 1] as i64, t);
+            }
+            let b = r[0] as u64;
+            for &(kx, x) in &taps[0] {
+                for &(kyy, y) in &taps[1] {
+                    for &(kzz, z) in &taps[2] {
+                        c.keys.push(packer.pack(b, [x, y, z]));
+                        c.offsets.push(((kx * ky + kyy) * kz + kzz) as u32);
+                        c.rows.push((row0 + i) as u32);
+                    }
+                }
+            }
+        }
+        c
+    }
 }
 
 #[cfg(test)]
