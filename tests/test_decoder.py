@@ -36,6 +36,32 @@ def test_cascade_refines_only_the_chosen_voxels():
     assert not torch.allclose(kids[:, 0], kids[:, -1])
 
 
+@pytest.mark.parametrize("threshold", [0.5, 0.25, 0.1])
+def test_inference_refines_the_coarse_voxels_above_the_threshold(threshold):
+    """Without a target, exactly the coarse voxels whose predicted occupancy 1 − p(free)
+    exceeds ``refine_threshold`` are refined."""
+    torch.manual_seed(1)
+    dec = OccupancyDecoder(8, 5, cascade_ratio=2, max_refine=None, refine_threshold=threshold)
+    # Coarse logits whose occupancies run evenly from 0.03 to 0.97 over the 32 voxels
+    # (class 0's logit log(4 (1 − q) / q) against four classes at 0).
+    q = torch.linspace(0.03, 0.97, 32).view(1, 4, 4, 2)
+    logits = torch.zeros(1, 5, 4, 4, 2)
+    logits[:, 0] = torch.log(4 * (1 - q) / q)
+
+    class Fixed(torch.nn.Module):
+        def forward(self, feat):  # type: ignore[no-untyped-def]
+            return logits
+
+    dec.coarse_head = Fixed()
+    with torch.no_grad():
+        out = dec.eval()(torch.randn(1, 8, 4, 4, 2), _inputs())
+    coarse, fine = out.coarse, out.logits
+    assert torch.allclose(1.0 - coarse.softmax(1)[:, 0], q, atol=1e-5)
+    parent = coarse.repeat_interleave(2, 2).repeat_interleave(2, 3).repeat_interleave(2, 4)
+    changed = (fine != parent).any(dim=1).view(1, 4, 2, 4, 2, 2, 2).any(6).any(4).any(2)
+    assert torch.equal(changed, q > threshold)
+
+
 def test_gradients_reach_the_refine_head():
     dec = OccupancyDecoder(8, 5, cascade_ratio=2)
     x = torch.randn(1, 8, 4, 4, 2, requires_grad=True)

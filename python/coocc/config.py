@@ -195,6 +195,12 @@ class DecoderConfig(_Section):
     cascade_ratio: Positive = 2  # fused grid = GT grid / cascade_ratio
     max_refine: NonNegative | None = 60_000
     """light: most coarse voxels refined per batch (null: every candidate)."""
+    refine_threshold: Annotated[float, Field(gt=0, lt=1)] = 0.5
+    """light, inference: the coarse voxels whose predicted occupancy 1 − p(free) exceeds
+    this are refined (training refines every one holding GT occupancy as well). The
+    coarse head learns the share of its children that are occupied, so at 0.5 a coarse
+    voxel less than half filled (a pole, a bicycle, a wall's edge) keeps its parent's
+    logits, which say free; lower values refine those too, up to ``max_refine``."""
     point_evidence: bool = False
     """light: each refined child also reads log(1 + LiDAR points inside it), the GT-grid
     evidence the fused grid pools away (needs the LiDAR branch)."""

@@ -142,6 +142,7 @@ KEYS_ADDED_WITH_NEUTRAL_DEFAULTS = config_keys(
     "optim.warmup_steps", "optim.warmup_ratio", "optim.backbone_lr_mult", "loss.depth_kind",
     "loss.depth_sigma", "data.image_rotation_deg", "camera.neck_norm",
     "render.depth_loss", "lidar.encoder_backend", "data.image_decode",
+    "decoder.refine_threshold",
 )  # fmt: skip
 
 

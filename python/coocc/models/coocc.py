@@ -147,6 +147,7 @@ class CoOcc(nn.Module):
             decoder = OccupancyDecoder(
                 d.channels, cfg.grid.num_classes + 1, cascade_ratio=d.cascade_ratio,
                 max_refine=d.max_refine, point_evidence=d.point_evidence, refine=d.refine,
+                refine_threshold=d.refine_threshold,
             )  # fmt: skip
             return nn.Conv3d(ch, d.channels, 1), decoder
         image_channels = (

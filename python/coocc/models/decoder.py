@@ -27,7 +27,8 @@ class OccupancyDecoder(nn.Module):
     coarse voxels most likely occupied (and, in training, those holding GT occupancy) are
     split into their r³ children, each predicted from the trilinearly sampled features at
     its centre plus its offset; every other fine voxel keeps its parent's coarse logits.
-    At most ``max_refine`` coarse voxels are refined per batch (None: all candidates).
+    "Most likely occupied": a predicted occupancy above ``refine_threshold``. At most
+    ``max_refine`` coarse voxels are refined per batch (None: all candidates).
     This keeps the GT-resolution work proportional to the occupied space (the 0.2 m grid
     has 10.5 M voxels). With ``point_evidence`` each child also reads log(1 + the LiDAR
     points inside it): the GT-resolution evidence that pooling into the fused grid loses
@@ -45,8 +46,10 @@ class OccupancyDecoder(nn.Module):
         max_refine: int | None = 60_000,
         point_evidence: bool = False,
         refine: bool = True,
+        refine_threshold: float = 0.5,
     ) -> None:
         super().__init__()
+        self.refine_threshold = refine_threshold
         if point_evidence and not refine:
             raise ValueError("argument 'point_evidence': read by the refinement (refine=False)")
         self.cascade_ratio = cascade_ratio
@@ -95,7 +98,7 @@ class OccupancyDecoder(nn.Module):
             gt = occupied.view(b, cx, r, cy, r, cz, r).any(dim=6).any(dim=4).any(dim=2)
             score = score + 2.0 * gt.to(score.dtype)
         flat = score.flatten()
-        candidates = int((flat > 0.5).sum())
+        candidates = int((flat > self.refine_threshold).sum())
         n = candidates if self.max_refine is None else min(self.max_refine, candidates)
         if n == 0:
             return DecoderOutputs(coarse, fine.permute(0, 4, 1, 2, 3))
