@@ -38,12 +38,14 @@ test-slow: native
 
 # Every kernel against its peers: the one-process table (agreement checks, every row), then
 # the protocol that decides the targets (each side in fresh processes, alternating, the
-# lower quartile of the per-pair ratios against the target; PAIRS rounds per case).
+# lower quartile of the per-pair ratios against the target; PAIRS rounds per case), the
+# floors under the rows that miss.
 PAIRS ?= 7
 bench: native $(BENCH_STAMP)
 	$(PY) -m benchmarks.kernels --json bench-results/kernels.json
 	$(PY) -m benchmarks.protocol --pairs $(PAIRS) --json bench-results/protocol.json \
 	  --md bench-results/protocol.md
+	$(PY) -m benchmarks.floors --json bench-results/floors.json --md bench-results/floors.md
 	$(PY) -m benchmarks.step --json bench-results/step.json $(if $(BASELINE),--baseline $(BASELINE))
 
 # The training input pipeline at the paper's two resolutions (a nuScenes-sized JPEG set,
