@@ -133,9 +133,9 @@ def test_sparse_depth_is_the_dense_maps_without_zeros():
     post = np.stack([np.eye(3), np.eye(3), np.diag([0.5, 0.5, 1.0])])
     sparse = sparse_depth(pts, k, poses, post, (48, 64))
     dense = np.stack([depth_map(pts, k[c], poses[c], (48, 64), post[c]) for c in range(3)])
-    assert sparse.is_coalesced() and sparse.shape == (3, 48, 64)
+    assert sparse.shape == (3, 48, 64) and bool((sparse.index.diff() > 0).all())
     assert np.array_equal(sparse.to_dense().numpy(), dense)
-    assert sparse._nnz() == int((dense > 0).sum())
+    assert len(sparse.index) == int((dense > 0).sum())
 
 
 def test_sweeps_are_the_plain_concatenation(jpeg_root):
@@ -168,12 +168,13 @@ def test_compact_transport_gives_the_float_batch(jpeg_root):
         index, sweeps=2, aug=AugConfig(**{**aug.__dict__, "compact": True}), seed=5
     )
     s = bytes_[0]
-    assert s["images"].dtype == torch.uint8 and s["depth"].is_sparse
-    assert s["depth"]._nnz() < s["depth"].numel() / 2  # fewer bytes (far fewer at 896×1600)
+    assert s["images"].dtype == torch.uint8 and "depth" not in s
+    sparse = s["sparse_depth"]
+    assert len(sparse.index) < np.prod(sparse.shape) / 2  # fewer bytes (far fewer at 896×1600)
     for pair in ([s], [s, bytes_[1]]):
         moved = to_device(collate(pair), torch.device("cpu"))
         reference = collate([floats[0], floats[1]][: len(pair)])
-        assert moved["images"].dtype == torch.float32 and not moved["depth"].is_sparse
+        assert moved["images"].dtype == torch.float32 and "sparse_depth" not in moved
         for key in ("images", "depth", "points", "occupancy", "post_transform"):
             assert torch.equal(moved[key], reference[key]), key
 
@@ -304,6 +305,26 @@ def test_device_decode_through_a_worker_matches_fast(jpeg_root):
     assert float((got["images"] - want["images"]).abs().mean()) * 255 < 1.5
     for key in ("depth", "post_transform", "projection", "points", "occupancy"):
         assert torch.equal(got[key], want[key]), key
+
+
+def test_training_with_device_decode_through_a_worker(jpeg_root, tmp_path):
+    """The trainer's loader hands JPEG bytes on and its to_device decodes them: two steps
+    train with finite losses (on the CPU, the decode runs in the main process)."""
+    from coocc.training.run_dir import read_jsonl
+    from coocc.training.trainer import Trainer
+
+    cfg = load_config("tiny-synth", [
+        "lidar.enabled=false", "camera.image_size=[48,80]", "camera.channels=8",
+        "camera.fpn_channels=16", "decoder.channels=8", "render.n_samples=4",
+        "loss.class_weights=none", "optim.milestones=[]",
+        "optim.batch_size=2", "optim.epochs=2", "data.workers=1", "data.image_decode=device",
+        "data.scale_jitter=0.1", "data.image_flip=true",
+    ])  # fmt: skip
+    out = tmp_path / "run"
+    with Trainer(cfg, jpeg_root, out, val_split=None, device="cpu", progress=False) as t:
+        t.fit()
+    losses = [r["loss"] for r in read_jsonl(out / "metrics.jsonl") if "loss" in r]
+    assert len(losses) == 2 and all(np.isfinite(losses))
 
 
 def test_device_decode_is_the_training_loaders_when_configured(jpeg_root):

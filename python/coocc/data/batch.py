@@ -9,6 +9,7 @@ cameras are OpenCV (x right, y down, z forward). ``N`` cameras per sample, image
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any, NotRequired, TypedDict, cast
 
 import torch
@@ -16,6 +17,38 @@ from torch.utils.data import get_worker_info
 
 from coocc.data.encoded import EncodedImages, decode
 from coocc.data.errors import DataFormatError
+
+
+@dataclass(frozen=True)
+class SparseDepth:
+    """Depth maps as their non-zero pixels, the form a ``compact`` loader carries them in
+    (the LiDAR reaches a few per cent of the pixels): plain tensors, so nothing of torch's
+    sparse layout crosses between processes."""
+
+    index: torch.Tensor
+    """(P,) int64 flat positions in the maps, ascending."""
+    values: torch.Tensor
+    """(P,) float32 the depth (camera z, m) there."""
+    shape: tuple[int, ...]
+    """The maps' dense shape: (N, H, W) for a sample, (B, N, H, W) for a batch."""
+
+    def to_dense(self, device: torch.device | None = None) -> torch.Tensor:
+        """The dense float32 maps of ``shape`` on ``device`` (default: the CPU), 0 where
+        there is no point."""
+        dense = torch.zeros(math.prod(self.shape), device=device)
+        dense[self.index.to(dense.device)] = self.values.to(dense.device)
+        return dense.view(self.shape)
+
+    @staticmethod
+    def stack(parts: list[SparseDepth]) -> SparseDepth:
+        """One sample's maps after another along a new leading axis (one shape, which
+        :func:`collate` checks first)."""
+        size = math.prod(parts[0].shape)
+        return SparseDepth(
+            index=torch.cat([p.index + b * size for b, p in enumerate(parts)]),
+            values=torch.cat([p.values for p in parts]),
+            shape=(len(parts), *parts[0].shape),
+        )
 
 
 class Sample(TypedDict):
@@ -31,7 +64,8 @@ class Sample(TypedDict):
     cam_to_lidar: torch.Tensor
     points: torch.Tensor
     points_beam: torch.Tensor
-    depth: torch.Tensor
+    depth: NotRequired[torch.Tensor]
+    sparse_depth: NotRequired[SparseDepth]
     occupancy: torch.Tensor
     meta: dict[str, Any]
 
@@ -68,9 +102,11 @@ class Batch(TypedDict):
     points_beam: torch.Tensor
     """(ΣP,) int64 the beam (ring) of the LiDAR that measured each point, as its scan
     file gives it (coocc synth: 0 the top beam); −1 where the format has none (KITTI)."""
-    depth: torch.Tensor
+    depth: NotRequired[torch.Tensor]
     """(B, N, H, W) float32 projected key-frame LiDAR depth (camera z, m); 0 where none.
-    From a ``compact`` dataset a sparse COO tensor until :func:`to_device`."""
+    Every batch :func:`to_device` returns has it."""
+    sparse_depth: NotRequired[SparseDepth]
+    """In place of ``depth`` from a ``compact`` dataset, until :func:`to_device`."""
     occupancy: torch.Tensor
     """(B, X, Y, Z) uint8 ground truth: 0 free, 1..K classes, 255 ignore."""
     meta: list[dict[str, Any]]
@@ -82,12 +118,11 @@ _STACKED = (
     "post_transform",
     "projection",
     "cam_to_lidar",
-    "depth",
     "occupancy",
 )
 
 
-_OPTIONAL_STACKED = ("images", "image_classes")
+_OPTIONAL_STACKED = ("images", "depth", "image_classes")
 _PER_CAMERA = frozenset(_STACKED + _OPTIONAL_STACKED) - {"occupancy"}
 
 
@@ -111,7 +146,6 @@ def _check_shapes(samples: list[Sample]) -> None:
     :class:`DataFormatError` naming the samples (their tokens) and what differs, instead of
     ``torch.stack``'s message. The file named is the samples' ``meta["source"]`` (the index
     or the SemanticKITTI sequence folder they came from), ``<batch>`` if they carry none."""
-    _check_encoded(samples)
     for key in _OPTIONAL_STACKED:
         holding = [key in s for s in samples]
         if any(holding) and not all(holding):
@@ -143,6 +177,8 @@ def _check_shapes(samples: list[Sample]) -> None:
         raise DataFormatError(
             source, key, f"a batch needs one shape per field across its samples, got {listed}"
         )
+    _check_encoded(samples)
+    _check_sparse_depth(samples)
 
 
 def _check_encoded(samples: list[Sample]) -> None:
@@ -158,6 +194,22 @@ def _check_encoded(samples: list[Sample]) -> None:
         raise DataFormatError(
             _source(samples), "encoded_images",
             f"a batch needs one image size across its samples, got {sizes}",
+        )  # fmt: skip
+
+
+def _check_sparse_depth(samples: list[Sample]) -> None:
+    """Every sample has ``depth`` or every sample ``sparse_depth`` (of one shape)."""
+    sparse = [s["sparse_depth"] for s in samples if "sparse_depth" in s]
+    if sparse and len(sparse) < len(samples):
+        raise DataFormatError(
+            _source(samples), "sparse_depth", "some samples of the batch have sparse depth "
+            "maps and others dense ones (datasets opened with different AugConfig)",
+        )  # fmt: skip
+    shapes = sorted({d.shape for d in sparse})
+    if len(shapes) > 1:
+        raise DataFormatError(
+            _source(samples), "sparse_depth",
+            f"a batch needs one shape per field across its samples, got {shapes}",
         )  # fmt: skip
 
 
@@ -184,8 +236,6 @@ def _stack(tensors: list[torch.Tensor]) -> torch.Tensor:
     tensor is viewed (unless a worker would then copy it into shared memory), and a
     worker stacks straight into shared memory (as ``default_collate`` does)."""
     first = tensors[0]
-    if first.is_sparse:  # a compact sample's depth: its indices and values, no storage
-        return torch.stack(tensors)
     in_worker = get_worker_info() is not None
     if len(tensors) == 1 and (not in_worker or first.is_shared()):  # type: ignore[no-untyped-call]
         return first.unsqueeze(0)
@@ -208,7 +258,6 @@ def collate(samples: list[Sample]) -> Batch:
         post_transform=stacked["post_transform"],
         projection=stacked["projection"],
         cam_to_lidar=stacked["cam_to_lidar"],
-        depth=stacked["depth"],
         occupancy=stacked["occupancy"],
         points=torch.cat([s["points"] for s in samples]),
         points_batch=torch.cat(
@@ -217,6 +266,10 @@ def collate(samples: list[Sample]) -> Batch:
         points_beam=torch.cat([s["points_beam"] for s in samples]),
         meta=[s["meta"] for s in samples],
     )
+    if "depth" in samples[0]:
+        batch["depth"] = _stack([s["depth"] for s in samples])
+    else:
+        batch["sparse_depth"] = SparseDepth.stack([s["sparse_depth"] for s in samples])
     if "images" in samples[0]:
         batch["images"] = _stack([s["images"] for s in samples])
     else:
@@ -242,6 +295,6 @@ def to_device(batch: Batch, device: torch.device) -> Batch:
         moved["images"] = decode(moved.pop("encoded_images"), device)
     if moved["images"].dtype == torch.uint8:
         moved["images"] = moved["images"].float().div_(255.0)
-    if moved["depth"].is_sparse:
-        moved["depth"] = moved["depth"].to_dense()
+    if "sparse_depth" in moved:
+        moved["depth"] = moved.pop("sparse_depth").to_dense(device)
     return moved

@@ -14,7 +14,7 @@ import torch
 from torch.utils.data import Dataset
 
 from coocc.data.augment import ImageAug, bev_flip_matrix, flip_bev, sample_image_aug
-from coocc.data.batch import Sample, new_tensor
+from coocc.data.batch import Sample, SparseDepth, new_tensor
 from coocc.data.encoded import EncodedImages, read_jpeg
 from coocc.data.errors import DataFormatError
 from coocc.data.formats import occ3d
@@ -49,8 +49,8 @@ class AugConfig:
     allows it (:meth:`ImageAug.decode_reduction`) and resized by torch (``data.image_decode
     = "fast"``); False: every pixel decoded, resized by Pillow."""
     compact: bool = False
-    """Samples in a loader's transport form: ``images`` uint8 0..255 and ``depth`` a
-    sparse COO tensor (a fraction of the bytes a worker hands over);
+    """Samples in a loader's transport form: ``images`` uint8 0..255 and the depth maps as
+    their non-zero pixels, ``sparse_depth`` (a fraction of the bytes a worker hands over);
     :func:`coocc.data.batch.to_device` restores float32 images and the dense depth."""
     encoded_images: bool = False
     """JPEG cameras left encoded (the sample's ``encoded_images`` in place of ``images``),
@@ -129,9 +129,9 @@ def _finish(
         h, w = encoded.out_size
     else:
         raise ValueError(f"images of several sizes {sorted({a.out_size for a in augs})}")
-    depth: torch.Tensor
+    sparse = None
     if aug.compact or encoded is not None:
-        depth = sparse_depth(key_points, intrinsics, cam_to_lidar, post, (h, w))
+        sparse = sparse_depth(key_points, intrinsics, cam_to_lidar, post, (h, w))
     else:
         depth = new_tensor((len(augs), h, w), torch.float32)
         for c, out in enumerate(depth.numpy()):
@@ -145,10 +145,13 @@ def _finish(
         points_beam=torch.from_numpy(
             np.full(len(points), -1, np.int64) if beams is None else beams.astype(np.int64)
         ),
-        depth=depth,
         occupancy=torch.from_numpy(np.ascontiguousarray(occupancy)),
         meta=meta,
     )
+    if sparse is not None:
+        sample["sparse_depth"] = sparse
+    else:
+        sample["depth"] = depth
     if rgb is not None:
         sample["images"] = rgb
     else:
@@ -166,24 +169,20 @@ def sparse_depth(
     cam_to_lidar: np.ndarray,
     post: np.ndarray,
     size: tuple[int, int],
-) -> torch.Tensor:
-    """The (N, H, W) depth maps as one coalesced sparse COO float32 tensor (indices
-    camera, v, u): the values :func:`depth_map` writes, without the zeros."""
+) -> SparseDepth:
+    """The (N, H, W) depth maps as their non-zero pixels (flat positions ascending): the
+    values :func:`depth_map` writes, without the zeros."""
     h, w = size
-    cams, flats, values = [], [], []
+    flats, values = [], []
     for c in range(len(intrinsics)):
         flat, z = depth_pixels(points, intrinsics[c], cam_to_lidar[c], size, post[c])
-        cams.append(np.full(len(flat), c, np.int64))
-        flats.append(flat)
+        flats.append(flat + c * h * w)  # ascending within and across cameras
         values.append(z.astype(np.float32))
-    flat = np.concatenate(flats)
-    index = np.stack([np.concatenate(cams), flat // w, flat % w])
-    # Checked (one pass over the indices), which is also torch's explicit opt-in.
-    with torch.sparse.check_sparse_tensor_invariants(enable=True):  # type: ignore[no-untyped-call]
-        return torch.sparse_coo_tensor(
-            torch.from_numpy(index), torch.from_numpy(np.concatenate(values)),
-            (len(intrinsics), h, w), is_coalesced=True,
-        )  # fmt: skip
+    return SparseDepth(
+        index=torch.from_numpy(np.concatenate(flats).astype(np.int64)),
+        values=torch.from_numpy(np.concatenate(values)),
+        shape=(len(intrinsics), h, w),
+    )
 
 
 def images_to_tensor(images: list[np.ndarray], dtype: torch.dtype = torch.float32) -> torch.Tensor:
