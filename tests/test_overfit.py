@@ -88,7 +88,11 @@ OPENOCCUPANCY = [
 def test_tiny_model_overfits_one_sample(tmp_path, decoder):
     """With the OpenOccupancy head, ``loss_ce`` / ``loss_lovasz`` are its fine-point
     terms and the mIoU counts unrefined voxels as free, as its inference does."""
-    overrides = OVERRIDES + (OPENOCCUPANCY if decoder == "openoccupancy" else [])
+    # The light decoder's inference refines coarse voxels predicted over 25 % occupied:
+    # at its default 0.5 the sample's bicycle, which fills its four coarse voxels by
+    # halves, is never refined and stays free (docs/results/overfit.md).
+    light = ["decoder.refine_threshold=0.25"]
+    overrides = OVERRIDES + (OPENOCCUPANCY if decoder == "openoccupancy" else light)
     first, history = overfit(tmp_path, max_steps=600, lr=3e-3, overrides=overrides)
     _, last, total, miou, _ = history[-1]
     print(f"occupancy loss {first:.3f} → {last:.3f}; history {history}")
