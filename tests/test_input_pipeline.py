@@ -359,3 +359,19 @@ def test_device_decode_names_a_png_camera_and_a_truncated_jpeg(jpeg_root, tmp_pa
     (tmp_path / "big.jpg").write_bytes(bytes(good.numpy()) + bytes(6 * 180 * 320 + (1 << 20)))
     with pytest.raises(DataFormatError, match=r"big\.jpg.*bytes, more than a JPEG"):
         read_jpeg(tmp_path / "big.jpg", (180, 320), "image_size")
+
+
+def test_a_batch_refuses_mixed_transport_forms(jpeg_root):
+    from coocc.data.errors import DataFormatError
+
+    index = jpeg_root / "index_train.json"
+    plain = NuScenesOccupancy(index, sweeps=1, aug=AugConfig(image_size=(64, 112)))[0]
+    compact = NuScenesOccupancy(index, sweeps=1, aug=AugConfig(image_size=(64, 112), compact=True))
+    with pytest.raises(DataFormatError, match="depth: some samples of the batch have it"):
+        collate([plain, compact[0]])
+    encoded = [
+        NuScenesOccupancy(index, sweeps=1, aug=AugConfig(image_size=size, encoded_images=True))[0]
+        for size in ((64, 112), (48, 80))
+    ]
+    with pytest.raises(DataFormatError, match=r"encoded_images: a batch needs one image size"):
+        collate(encoded)

@@ -9,6 +9,7 @@ cameras are OpenCV (x right, y down, z forward). ``N`` cameras per sample, image
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, NotRequired, TypedDict, cast
 
@@ -177,40 +178,20 @@ def _check_shapes(samples: list[Sample]) -> None:
         raise DataFormatError(
             source, key, f"a batch needs one shape per field across its samples, got {listed}"
         )
-    _check_encoded(samples)
-    _check_sparse_depth(samples)
+    _check_carried(samples, "encoded_images", lambda e: e.out_size, "image size")
+    _check_carried(samples, "sparse_depth", lambda d: d.shape, "depth map shape")
 
 
-def _check_encoded(samples: list[Sample]) -> None:
-    """Every sample has ``images`` or every sample ``encoded_images`` (of one size)."""
-    encoded = [s["encoded_images"] for s in samples if "encoded_images" in s]
-    if encoded and len(encoded) < len(samples):
-        raise DataFormatError(
-            _source(samples), "encoded_images", "some samples of the batch have JPEG bytes "
-            "and others decoded images (datasets opened with different AugConfig)",
-        )  # fmt: skip
-    sizes = sorted({e.out_size for e in encoded})
+def _check_carried(
+    samples: list[Sample], key: str, size: Callable[[Any], tuple[int, ...]], what: str
+) -> None:
+    """A field in a loader's transport form (``key``; the check of the field it stands
+    for has seen that every sample or none carries it) has one ``size`` across them."""
+    sizes = sorted({size(cast(dict[str, Any], s)[key]) for s in samples if key in s})
     if len(sizes) > 1:
         raise DataFormatError(
-            _source(samples), "encoded_images",
-            f"a batch needs one image size across its samples, got {sizes}",
-        )  # fmt: skip
-
-
-def _check_sparse_depth(samples: list[Sample]) -> None:
-    """Every sample has ``depth`` or every sample ``sparse_depth`` (of one shape)."""
-    sparse = [s["sparse_depth"] for s in samples if "sparse_depth" in s]
-    if sparse and len(sparse) < len(samples):
-        raise DataFormatError(
-            _source(samples), "sparse_depth", "some samples of the batch have sparse depth "
-            "maps and others dense ones (datasets opened with different AugConfig)",
-        )  # fmt: skip
-    shapes = sorted({d.shape for d in sparse})
-    if len(shapes) > 1:
-        raise DataFormatError(
-            _source(samples), "sparse_depth",
-            f"a batch needs one shape per field across its samples, got {shapes}",
-        )  # fmt: skip
+            _source(samples), key, f"a batch needs one {what} across its samples, got {sizes}"
+        )
 
 
 def new_tensor(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
