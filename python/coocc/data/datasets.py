@@ -102,15 +102,18 @@ def _finish(
     one-hot encoding over 0..``num_classes`` (resampled like the images, nearest); the
     RGB images stay the rendering target. ``images`` :class:`EncodedImages` (with their
     ``augs``) stay encoded: the sample's ``encoded_images``, decoded by ``to_device``."""
-    encoded = images if isinstance(images, EncodedImages) else None
+    encoded: EncodedImages | None = None
+    decoded: list[np.ndarray] | None = None
     if isinstance(images, EncodedImages):
-        augs = list(images.augs)
-    elif augs is None:
-        augs = draw_image_augs(rng, [img.shape[:2] for img in images], aug)
+        encoded, augs = images, list(images.augs)
+    else:
+        decoded = images
+        if augs is None:
+            augs = draw_image_augs(rng, [img.shape[:2] for img in images], aug)
     outs, posts, hots = [], [], []
     for c, a in enumerate(augs):
-        if not isinstance(images, EncodedImages):
-            outs.append(a.apply(images[c], fast=aug.fast_images))
+        if decoded is not None:
+            outs.append(a.apply(decoded[c], fast=aug.fast_images))
         posts.append(a.matrix())
         if classes is not None:
             seen = a.apply(classes[c], nearest=True).astype(np.int64)
@@ -122,11 +125,11 @@ def _finish(
         key_points = key_points.copy()
         key_points[:, :3] = key_points[:, :3] @ bev_flip_matrix(fx, fy)[:3, :3].T
     rgb = None
-    if encoded is None:
+    if decoded is not None:
         rgb = images_to_tensor(outs, torch.uint8 if aug.compact else torch.float32)
         h, w = rgb.shape[2:]
     elif len({a.out_size for a in augs}) == 1:
-        h, w = encoded.out_size
+        h, w = augs[0].out_size
     else:
         raise ValueError(f"images of several sizes {sorted({a.out_size for a in augs})}")
     sparse = None
@@ -152,11 +155,11 @@ def _finish(
         sample["sparse_depth"] = sparse
     else:
         sample["depth"] = depth
-    if rgb is not None:
-        sample["images"] = rgb
-    else:
-        assert encoded is not None
+    if encoded is not None:
         sample["encoded_images"] = encoded
+    else:
+        assert rgb is not None
+        sample["images"] = rgb
     if classes is not None:
         one_hot = np.stack(hots).transpose(0, 3, 1, 2)
         sample["image_classes"] = torch.from_numpy(np.ascontiguousarray(one_hot))
