@@ -9,7 +9,7 @@ export PATH := $(abspath $(VENV))/bin:$(PATH)
 DEV_STAMP := $(VENV)/.dev-installed
 BENCH_STAMP := $(VENV)/.bench-installed
 
-.PHONY: all venv native test test-slow bench bench-loader bench-model bench-step bench-gpu bench-rust profile lint format demo experiments kitti openocc testbed testbed-paper testbed-curves clean
+.PHONY: all venv native test test-slow bench bench-loader bench-model bench-step bench-gpu bench-rust profile lint format demo experiments kitti openocc testbed testbed-paper testbed-curves testbed-gate clean
 
 all: native
 
@@ -217,9 +217,16 @@ testbed-paper: native $(SIM_DATA)/index_val.json
 # Learning curves on the tables' training set (the suite's 80 scenes), scored on its val
 # split after every epoch: every modalities row, two seeds, twice the tables' budget (12
 # epochs, the learning-rate step at 10), from which the tables' budget is chosen.
+CURVE_SETS = --seeds 2 --set optim.epochs=12 --set 'optim.milestones=[10]'
 testbed-curves: native $(EXP_DATA)/index_test.json
 	coocc experiment curves --config nusc-sim --data $(EXP_DATA) --runs $(EXP_RUNS) \
-	  --out $(EXP_OUT)/curves --seeds 2 --set optim.epochs=12 --set 'optim.milestones=[10]'
+	  --out $(EXP_OUT)/curves $(CURVE_SETS)
+
+# The light decoder's refinement gate, chosen on the same val split: the curves' models
+# (the same runs; trained by testbed-curves) scored at their own gate and at 0.4-0.1.
+testbed-gate: native $(EXP_DATA)/index_test.json
+	coocc experiment gate --config nusc-sim --data $(EXP_DATA) --runs $(EXP_RUNS) \
+	  --out $(EXP_OUT)/gate $(CURVE_SETS)
 
 clean:
 	rm -rf target $(VENV) bench-results runs

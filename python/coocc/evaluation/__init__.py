@@ -1,8 +1,15 @@
 """Evaluation's typed ends: in, a :class:`Condition` (a name and its
-:class:`Perturbation` s); out, :class:`Scores`."""
+:class:`Perturbation` s, optionally a refinement gate); out, :class:`Scores`."""
 
 from coocc.evaluation.baseline import ColumnModeBaseline, score_baseline
-from coocc.evaluation.condition import CLEAN, Condition, ablated, degraded, miscalibrated
+from coocc.evaluation.condition import (
+    CLEAN,
+    Condition,
+    ablated,
+    degraded,
+    gated,
+    miscalibrated,
+)
 from coocc.evaluation.evaluator import Evaluator, evaluate, range_masks, score_model
 from coocc.evaluation.perturbations import (
     ABLATIONS,
@@ -28,6 +35,6 @@ __all__ = [
     "ABLATIONS", "CLEAN", "METRICS", "Ablation", "BoxScores", "CalibrationError",
     "ColumnModeBaseline", "Condition", "Degradation", "Evaluator", "Metric", "NotApplicable",
     "Outcome", "Perturbation", "PerturbationError", "RayScores", "Scores",
-    "ablated", "camera_derangement", "degraded", "evaluate", "miscalibrated",
+    "ablated", "camera_derangement", "degraded", "evaluate", "gated", "miscalibrated",
     "parse_degradation", "range_masks", "score_baseline", "score_model",
 ]  # fmt: skip

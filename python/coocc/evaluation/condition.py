@@ -1,5 +1,7 @@
-"""A test-time condition: a name and the perturbations applied, in order, to every batch
-(:mod:`coocc.evaluation.perturbations`); ``clean`` has none."""
+"""A test-time condition: a name, the perturbations applied, in order, to every batch
+(:mod:`coocc.evaluation.perturbations`; ``clean`` has none) and, optionally, the light
+decoder's refinement gate the model is run with (an inference setting, not a change of
+its input)."""
 
 from __future__ import annotations
 
@@ -13,6 +15,7 @@ from coocc.evaluation.perturbations import (
     CalibrationError,
     Degradation,
     Perturbation,
+    PerturbationError,
     Sensor,
     parse_degradation,
 )
@@ -24,6 +27,9 @@ class Condition:
 
     name: str
     perturbations: tuple[Perturbation, ...] = ()
+    refine_threshold: float | None = None
+    """The light decoder's ``refine_threshold`` while scoring (None: the model's own,
+    ``decoder.refine_threshold``)."""
 
     @property
     def needs(self) -> frozenset[Sensor]:
@@ -37,9 +43,15 @@ class Condition:
         return all(have[s] for s in self.needs)
 
     def check(self, cfg: CoOccConfig) -> None:
-        """Each perturbation's check (a PerturbationError names the first that fails)."""
+        """Each perturbation's check, then the gate's (a PerturbationError names the first
+        that fails)."""
         for p in self.perturbations:
             p.check(cfg)
+        if self.refine_threshold is not None:
+            d = cfg.decoder
+            if d.kind != "light" or not d.refine:
+                why = f"decoder.kind={d.kind}" if d.kind != "light" else "decoder.refine=false"
+                raise PerturbationError(self.name, f"the model has no refinement gate ({why})")
 
     @property
     def ablation(self) -> Ablation | None:
@@ -71,3 +83,11 @@ def degraded(text: str) -> Condition:
     """``KIND=LEVEL`` (:func:`coocc.evaluation.perturbations.parse_degradation`)."""
     d = parse_degradation(text)
     return Condition(d.name, (d,))
+
+
+def gated(threshold: float) -> Condition:
+    """``gate=T``: clean input, the light decoder refining the coarse voxels predicted more
+    than ``T`` occupied (:func:`coocc.models.decoder.refinement_gate`)."""
+    if not 0.0 < threshold < 1.0:
+        raise ValueError(f"argument 'threshold': {threshold} is not in (0, 1)")
+    return Condition(f"gate={threshold:g}", refine_threshold=threshold)

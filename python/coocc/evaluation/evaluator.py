@@ -9,6 +9,7 @@ range, shrunk towards the ego at the origin, over the full height.
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Iterator, Sequence
+from contextlib import nullcontext
 from typing import Any
 
 import numpy as np
@@ -25,6 +26,7 @@ from coocc.evaluation.perturbations import generator
 from coocc.evaluation.scores import BoxScores, RayScores, Scores
 from coocc.labels import IGNORE, class_names
 from coocc.metrics import ConfusionMatrix, RayIoU, query_origins
+from coocc.models.decoder import refinement_gate
 
 RANGE_FRACTIONS = (0.25, 0.5, 1.0)
 
@@ -157,22 +159,37 @@ def evaluate(
     """Runs the model in eval mode over the batches, accumulating into ``evaluator``;
     every batch is first changed by the ``condition``'s perturbations in order, each
     drawing from its own stream of ``seed``
-    (:func:`coocc.evaluation.perturbations.generator`). The model is given the whole
-    batch: in eval mode it does not look at the GT."""
+    (:func:`coocc.evaluation.perturbations.generator`), and the model runs with the
+    condition's refinement gate when it names one. The model is given the whole batch: in
+    eval mode it does not look at the GT."""
     was_training = model.training
     model.eval()
     rngs = [generator(p, seed) for p in condition.perturbations]
+    gate = condition.refine_threshold
     try:
-        for batch in batches:
-            for p, rng in zip(condition.perturbations, rngs, strict=True):
-                batch = p.apply(batch, rng)
-            target = batch["occupancy"]
-            with torch.autocast(device.type, enabled=amp and device.type == "cuda"):
-                logits = model(to_device(batch, device)).logits
-            evaluator.update(logits.argmax(1), target, batch["meta"])
+        with refinement_gate(model, gate) if gate is not None else nullcontext():
+            _run(model, batches, evaluator, device, condition, rngs, amp)
     finally:
         model.train(was_training)
     return evaluator
+
+
+def _run(
+    model: nn.Module,
+    batches: Iterable[Batch],
+    evaluator: Evaluator,
+    device: torch.device,
+    condition: Condition,
+    rngs: list[np.random.Generator],
+    amp: bool,
+) -> None:
+    for batch in batches:
+        for p, rng in zip(condition.perturbations, rngs, strict=True):
+            batch = p.apply(batch, rng)
+        target = batch["occupancy"]
+        with torch.autocast(device.type, enabled=amp and device.type == "cuda"):
+            logits = model(to_device(batch, device)).logits
+        evaluator.update(logits.argmax(1), target, batch["meta"])
 
 
 def score_model(

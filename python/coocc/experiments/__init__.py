@@ -14,6 +14,7 @@ TABLE_NAMES = (
     "kitti",
     "openocc",
     "curves",
+    "gate",
     "controls",
     "efficiency",
 )

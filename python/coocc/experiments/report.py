@@ -247,6 +247,7 @@ class Report:
             Layout.ROBUSTNESS: self._md_robustness,
             Layout.BENCHMARK: self._md_benchmark,
             Layout.CURVES: self._md_curves,
+            Layout.GATE: self._md_gate,
         }
 
     def _plotters(self) -> dict[Plot, tuple[str, Callable[[], bytes]]]:
@@ -256,6 +257,7 @@ class Report:
             Plot.CALIBRATION: ("calibration.png", self._plot_calibration),
             Plot.SENSORS: ("sensors.png", self._plot_sensors),
             Plot.CURVES: ("curves.png", self._plot_curves),
+            Plot.GATE: ("gate.png", self._plot_gate),
         }
 
     def _md_generic(self) -> list[str]:
@@ -478,6 +480,89 @@ class Report:
         ax.set_ylabel("validation mIoU (%)")
         ax.legend(fontsize=8)
         fig.suptitle(f"{self.table.name}: mean and range over the seeds", fontsize=10)
+        return _png(fig)
+
+    def own_gate(self) -> str:
+        """The rows' own ``decoder.refine_threshold`` (the clean column's gate), as stored."""
+        gates = {
+            r.config.get("decoder", {}).get("refine_threshold", 0.5)
+            for r in self.records if r.config is not None
+        }  # fmt: skip
+        return ", ".join(f"{g:g}" for g in sorted(gates)) or "the model's own"
+
+    def gate_columns(self) -> list[tuple[Condition, str]]:
+        """(condition, column name): the model's own gate first, then each scored gate."""
+        own = f"own gate ({self.own_gate()})"
+        return [(c, own if c.refine_threshold is None else c.name) for c in self.table.conditions]
+
+    def chosen_gate(self) -> tuple[str, float] | None:
+        """The column of the highest mean mIoU over the rows (each row's mean over its
+        seeds; a column counts only where every row has a score), and that mean."""
+        best: tuple[str, float] | None = None
+        for c, column in self.gate_columns():
+            means = [self.stat(r.label, c.name).mean for r in self.table.rows]
+            if not means or any(math.isnan(m) for m in means):
+                continue
+            value = statistics.fmean(means)
+            if best is None or value > best[1]:
+                best = (column, value)
+        return best
+
+    def _md_gate(self) -> list[str]:
+        columns = self.gate_columns()
+        out: list[str] = []
+        for key, name in _METRICS:
+            out += ["", f"### {name}", ""]
+            head = ["row", *(column for _, column in columns)]
+            out += [_md_row(head), _md_rule(len(head))]
+            for row in self.table.rows:
+                out.append(_md_row([row.label] + [
+                    str(self.stat(row.label, c.name, key)) if self.applies(row.label, c)
+                    else "n/a" for c, _ in columns
+                ]))  # fmt: skip
+        clean, lower = columns[0], columns[1:]
+        out += ["", f"### Δ mIoU from the {clean[1]}, paired by seed", ""]
+        head = ["row", *(column for _, column in lower)]
+        out += [_md_row(head), _md_rule(len(head))]
+        effects = [
+            PairedEffect.by_seed(
+                {r.seed: metric(r, c.name) for r in self.by_row[row.label]},
+                {r.seed: metric(r, clean[0].name) for r in self.by_row[row.label]},
+            )
+            for row in self.table.rows
+            for c, _ in lower
+        ]
+        found = verdicts(effects)
+        for i, row in enumerate(self.table.rows):
+            cells = found[i * len(lower) : (i + 1) * len(lower)]
+            out.append(_md_row([row.label, *map(str, cells)]))
+        out += ["", family_note(found), ""]
+        chosen = self.chosen_gate()
+        if chosen is None:
+            out.append("No gate chosen: a row lacks scores.")
+        else:
+            out.append(
+                f"Highest mean mIoU over the rows: **{chosen[0]}** ({chosen[1]:.1f}); the "
+                "tables are run at this gate (`--set decoder.refine_threshold=...`)."
+            )
+        return out
+
+    def _plot_gate(self) -> bytes:
+        columns = self.gate_columns()
+        fig, axes = _figure(1, 2, (12, 4))
+        xs = list(range(len(columns)))
+        for ax, (key, name) in zip(axes, _PLOT_METRICS, strict=False):
+            for row in self.table.rows:
+                stats = [self.stat(row.label, c.name, key) for c, _ in columns]
+                line = ax.plot(xs, [s.mean for s in stats], marker="o", label=row.label)[0]
+                band = [s.interval() for s in stats]
+                ax.fill_between(xs, [lo for lo, _ in band], [hi for _, hi in band],
+                                color=line.get_color(), alpha=0.15, linewidth=0)  # fmt: skip
+            ax.set_xticks(xs, [column for _, column in columns], fontsize=8)
+            ax.set_xlabel("refinement gate")
+            ax.set_ylabel(name)
+        axes[0].legend(fontsize=7)
+        fig.suptitle(f"{self.table.name}: mean over the seeds and its 95 % t band", fontsize=10)
         return _png(fig)
 
     def _md_ranges(self) -> list[str]:

@@ -23,7 +23,15 @@ from coocc.config import (
     config_keys,
     parse_override,
 )
-from coocc.evaluation import ABLATIONS, CLEAN, Condition, ablated, degraded, miscalibrated
+from coocc.evaluation import (
+    ABLATIONS,
+    CLEAN,
+    Condition,
+    ablated,
+    degraded,
+    gated,
+    miscalibrated,
+)
 from coocc.experiments import TABLE_NAMES
 
 
@@ -58,6 +66,7 @@ class Layout(Enum):
     ROBUSTNESS = "one column per test-time condition, grouped by kind"
     BENCHMARK = "one row per model: IoU, mIoU and every class's IoU in the benchmark's order"
     CURVES = "each model's validation mIoU at every evaluation, its plateau and when it nears it"
+    GATE = "each model at each refinement gate, its paired Δ from its own gate, the gate chosen"
 
 
 class Plot(Enum):
@@ -71,6 +80,7 @@ class Plot(Enum):
     )
     SENSORS = "sensors.png: each metric under each sensor degradation"
     CURVES = "curves.png: validation mIoU against the training step, mean and range over seeds"
+    GATE = "gate.png: mIoU and geometry IoU against the refinement gate, mean over seeds"
 
 
 @dataclass(frozen=True)
@@ -153,6 +163,16 @@ ORACLE_FUSED = Row("fused, oracle camera", ("camera.input=oracle",))
 # Co-Occ's model, its fusion (VisFuser), its KL depth loss and no rendering (its depth
 # weight × 3 is moot under its loss normalisation and is not carried over).
 MCONET = Row("M-CONet", ("fusion.kind=weighted", "loss.depth_kind=kld", "render.enabled=false"))
+
+# The modalities rows scored on the validation split after every epoch (the curves
+# table); the gate table scores the same models, so it trains nothing after it.
+CURVE_ROWS = tuple(
+    dataclasses.replace(r, overrides=(*r.overrides, "train.eval_every=1"))
+    for r in (CAMERA_ONLY, LIDAR_ONLY, LIDAR_ONLY_REFINED, FUSED, ORACLE_FUSED)
+)
+
+GATES = (0.4, 0.3, 0.2, 0.1)
+"""The refinement gates the gate table scores beside the model's own (0.5 by default)."""
 
 PLATEAU_TOLERANCE = 0.3
 """mIoU points: a learning curve has reached its plateau once it stays this close."""
@@ -293,12 +313,21 @@ TABLES: dict[str, Table] = {
             "validation split after every epoch; the plateau is the mean of the last three "
             "evaluations, and a budget is reached when the mean curve stays within "
             f"{PLATEAU_TOLERANCE} mIoU of it",
-            tuple(
-                dataclasses.replace(r, overrides=(*r.overrides, "train.eval_every=1"))
-                for r in (CAMERA_ONLY, LIDAR_ONLY, LIDAR_ONLY_REFINED, FUSED, ORACLE_FUSED)
-            ),
+            CURVE_ROWS,
             layout=Layout.CURVES,
             plots=(Plot.CURVES,),
+        ),
+        Table(
+            "gate",
+            "The light decoder's refinement gate (beyond the paper; an inference setting): "
+            "the curves table's models scored on the validation split with the coarse "
+            "voxels predicted more than T occupied refined, T their own "
+            "`decoder.refine_threshold` (clean) and each lower gate; the tables' gate is "
+            "the one of the highest mean mIoU over the rows",
+            tuple(r for r in CURVE_ROWS if r.label != LIDAR_ONLY.label),  # it does not refine
+            (CLEAN, *(gated(t) for t in GATES)),
+            layout=Layout.GATE,
+            plots=(Plot.GATE,),
         ),
         Table(
             "controls",

@@ -3,6 +3,9 @@ on the fused grid and an occupancy head with cascade refinement to the GT grid."
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -147,3 +150,25 @@ class OccupancyDecoder(nn.Module):
             ce = children_ce(outputs.coarse, target, self.cascade_ratio, weights)
             groups.append({"loss_coarse": ce})
         return groups
+
+
+@contextmanager
+def refinement_gate(model: nn.Module, threshold: float) -> Iterator[None]:
+    """Inside the block, every refining :class:`OccupancyDecoder` of ``model`` refines the
+    coarse voxels predicted more than ``threshold`` occupied (its ``refine_threshold``);
+    each is restored on leaving. An inference setting: the weights do not depend on it
+    (training refines every GT-occupied coarse voxel whatever the gate). A ValueError when
+    ``model`` has no refining decoder, or the threshold is outside (0, 1)."""
+    if not 0.0 < threshold < 1.0:
+        raise ValueError(f"argument 'threshold': {threshold} is not in (0, 1)")
+    decoders = [m for m in model.modules() if isinstance(m, OccupancyDecoder) and m.refines]
+    if not decoders:
+        raise ValueError("argument 'model': has no refining light decoder (no gate to set)")
+    kept = [d.refine_threshold for d in decoders]
+    try:
+        for d in decoders:
+            d.refine_threshold = threshold
+        yield
+    finally:
+        for d, value in zip(decoders, kept, strict=True):
+            d.refine_threshold = value
