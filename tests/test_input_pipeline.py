@@ -136,6 +136,12 @@ def test_sparse_depth_is_the_dense_maps_without_zeros():
     assert sparse.shape == (3, 48, 64) and bool((sparse.index.diff() > 0).all())
     assert np.array_equal(sparse.to_dense().numpy(), dense)
     assert len(sparse.index) == int((dense > 0).sum())
+    default = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)  # as the float64 gradient tests run
+    try:
+        assert sparse.to_dense().dtype == torch.float32  # the values' dtype, not the default
+    finally:
+        torch.set_default_dtype(default)
 
 
 def test_sweeps_are_the_plain_concatenation(jpeg_root):

@@ -36,7 +36,7 @@ class SparseDepth:
     def to_dense(self, device: torch.device | None = None) -> torch.Tensor:
         """The dense float32 maps of ``shape`` on ``device`` (default: the CPU), 0 where
         there is no point."""
-        dense = torch.zeros(math.prod(self.shape), device=device)
+        dense = torch.zeros(math.prod(self.shape), dtype=self.values.dtype, device=device)
         dense[self.index.to(dense.device)] = self.values.to(dense.device)
         return dense.view(self.shape)
 
