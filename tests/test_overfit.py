@@ -36,7 +36,14 @@ OVERRIDES = ["camera.channels=16", "lidar.channels=16", "decoder.channels=16",
 OCCUPANCY_TERMS = ("loss_ce", "loss_lovasz")
 
 
-def overfit(tmp_path, max_steps: int, lr: float, overrides=OVERRIDES, check_every: int = 25):
+def overfit(
+    tmp_path, max_steps: int, lr: float, overrides=OVERRIDES, check_every: int = 25,
+    on_check=None, stop_early: bool = True,
+):  # fmt: skip
+    """Trains the tiny model on one sample; every ``check_every`` steps scores it (and calls
+    ``on_check(step, model, batch)`` with the model in eval mode); stops once the criterion
+    holds unless ``stop_early`` is False. Returns the first occupancy loss and the history
+    (step, occupancy loss, total loss, mIoU, geometry IoU)."""
     torch.manual_seed(0)
     write_nuscenes(tmp_path, [make_sample(50, preset("nusc-tiny", sweeps=1, ignore_interior=True))])
     cfg = load_config("tiny-synth", overrides)
@@ -72,7 +79,9 @@ def overfit(tmp_path, max_steps: int, lr: float, overrides=OVERRIDES, check_ever
             terms = {k: round(float(v.detach()), 3) for k, v in out.items() if k.startswith("loss")}
             ious = [round(float(x), 2) for x in cm.iou()[1:]]
             print(step, history[-1][1:], terms, ious, flush=True)
-            if occupancy * 10 <= first and cm.miou() >= 0.9:
+            if on_check is not None:
+                on_check(step, model, batch)
+            if stop_early and occupancy * 10 <= first and cm.miou() >= 0.9:
                 break
     return first, history
 
