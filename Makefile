@@ -9,7 +9,7 @@ export PATH := $(abspath $(VENV))/bin:$(PATH)
 DEV_STAMP := $(VENV)/.dev-installed
 BENCH_STAMP := $(VENV)/.bench-installed
 
-.PHONY: all venv native test test-slow bench bench-loader bench-model bench-step bench-gpu bench-rust profile lint format demo experiments kitti openocc testbed testbed-paper testbed-curves testbed-gate clean
+.PHONY: all venv native test test-slow bench bench-loader bench-model bench-step bench-gpu bench-rust profile lint format demo experiments experiments-plan kitti openocc testbed testbed-paper testbed-curves testbed-gate clean
 
 all: native
 
@@ -136,6 +136,9 @@ $(EXP_DATA)-miscalib/index_train.json: | native
 	coocc synth --preset nusc-sim --out $(EXP_DATA)-miscalib --samples 80 --seed 1000 \
 	  --split train --miscalib-rot 1 --miscalib-trans 5
 
+EXP_ARGS = --config nusc-sim --data $(EXP_DATA) --val-split test \
+  --data-miscalib $(EXP_DATA)-miscalib --runs $(EXP_RUNS) --seeds $(EXP_SEEDS) $(EXP_SETS)
+EXP_MDE_ARGS = --target-mde $(EXP_MDE) --max-seeds $(EXP_MAX_SEEDS)
 experiments: native $(EXP_DATA)/index_test.json $(EXP_DATA)-miscalib/index_train.json
 	@set -e; \
 	reuse=""; \
@@ -143,10 +146,15 @@ experiments: native $(EXP_DATA)/index_test.json $(EXP_DATA)-miscalib/index_train
 	  case $$f in */efficiency/*) ;; *) if [ -f $$f ]; then reuse="$$reuse --reuse $$f"; fi;; esac; \
 	done; \
 	for table in $(TABLES); do \
-	  coocc experiment $$table --config nusc-sim --data $(EXP_DATA) --val-split test \
-	    --data-miscalib $(EXP_DATA)-miscalib --runs $(EXP_RUNS) --out $(EXP_OUT)/$$table \
-	    --seeds $(EXP_SEEDS) $(EXP_SETS) \
-	    $$([ $$table = efficiency ] || echo --target-mde $(EXP_MDE) --max-seeds $(EXP_MAX_SEEDS) $$reuse); \
+	  coocc experiment $$table $(EXP_ARGS) --out $(EXP_OUT)/$$table \
+	    $$([ $$table = efficiency ] || echo $(EXP_MDE_ARGS) $$reuse); \
+	done
+
+# What `make experiments` would do now, table by table (a run shared by several tables is
+# listed under each and trained once), with the training time at the store's median rate.
+experiments-plan: native
+	@for table in $(filter-out efficiency,$(TABLES)); do \
+	  coocc experiment $$table $(EXP_ARGS) --out $(EXP_OUT)/$$table $(EXP_MDE_ARGS) --plan; \
 	done
 
 # SemanticKITTI (Table III) on the synthetic KITTI layout: 40 training frames (sequence 00),

@@ -25,6 +25,7 @@ console = Console()
 
 if TYPE_CHECKING:
     from coocc.evaluation import Scores
+    from coocc.experiments.runner import Plan
     from coocc.scene_frames import SceneFrame
     from coocc.synth.sample import SynthSample
 
@@ -839,6 +840,11 @@ def eval_cmd(
     help="Write the report from the runs the store holds; train and score nothing.",
 )  # fmt: skip
 @click.option(
+    "--plan", is_flag=True,
+    help="Print what a run would do now (each row × seed: done, to score, to resume, to "
+    "train) and the training time it needs at the store's measured rate; train nothing.",
+)  # fmt: skip
+@click.option(
     "--reuse", multiple=True, metavar="RESULTS",
     type=click.Path(exists=True, dir_okay=False, path_type=Path),
     help="A committed results.json (repeat): its finished runs with this table's key and "
@@ -880,6 +886,7 @@ def experiment(
     data_miscalib: Path | None,
     rows: tuple[str, ...],
     report_only: bool,
+    plan: bool,
     reuse: tuple[Path, ...],
     target_mde: float | None,
     max_seeds: int,
@@ -897,9 +904,12 @@ def experiment(
 
     if budget_steps is not None and budget_minutes is not None:
         raise click.UsageError("--budget-steps / --budget-minutes: give one budget, not both")
-    if report_only and table == "efficiency":
-        raise click.UsageError("--report-only: efficiency keeps no runs; it measures anew")
-    if reuse and (report_only or table == "efficiency"):
+    for flag, given in (("--report-only", report_only), ("--plan", plan)):
+        if given and table == "efficiency":
+            raise click.UsageError(f"{flag}: efficiency keeps no runs; it measures anew")
+    if plan and report_only:
+        raise click.UsageError("--plan / --report-only: give one, not both")
+    if reuse and (report_only or plan or table == "efficiency"):
         raise click.UsageError("--reuse: it fills a run store for training; give it to a run")
     resolve_device(device)
     check_writable(out, directory=True)
@@ -973,6 +983,9 @@ def experiment(
         except ValueError as e:
             raise click.ClickException(f"--reuse: {one_line(str(e))}") from None
     runner = TableRunner(x, chosen, console, reuse)
+    if plan:
+        _print_plan(runner.plan(), table)
+        return
     records, baseline = runner.collect() if report_only else runner.run()
     written = Report(x, chosen, records, baseline, command).write(out)
     if chosen.submission is not None and not report_only:
@@ -986,6 +999,30 @@ def experiment(
         raise click.ClickException(
             f"{len(failed)} of {len(records)} run(s) failed (listed in {out / 'table.md'}); "
             "run the command again to retry them"
+        )
+
+
+def _print_plan(plan: Plan, table: str) -> None:
+    from coocc.experiments.runner import format_clock
+
+    view = Table(title=f"{table}: what a run would do now")
+    for name in ("row", "seed", "run", "state", "to score"):
+        view.add_column(name)
+    for r in plan.runs:
+        state = r.state if r.state != "error" else f"error: {r.detail}"
+        view.add_row(r.row, str(r.seed), r.run or "—", state, str(r.scorings) if r.scorings else "")
+    console.print(view)
+    counts = ", ".join(f"{plan.count(s)} {s}" for s in ("done", "score", "resume", "train"))
+    console.print(f"{len(plan.runs)} runs: {counts}", soft_wrap=True)
+    seconds = plan.training_seconds
+    if seconds is None:
+        console.print("training time: not known (the store holds no finished run)")
+    else:
+        assert plan.seconds_per_run is not None
+        console.print(
+            f"training ≈ {format_clock(seconds)} at {format_clock(plan.seconds_per_run)} a run "
+            f"(the median of {plan.measured_from} finished run(s)); scoring not included",
+            soft_wrap=True,
         )
 
 

@@ -39,7 +39,7 @@ import time
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import torch
 from rich.console import Console
@@ -243,6 +243,48 @@ def loss_summary(run_dir: Path, tail: float = 0.25) -> dict[str, float]:
     return {k: statistics.fmean(r[k] for r in last if k in r) for k in keys}
 
 
+RunState = Literal["done", "score", "resume", "train", "error"]
+
+
+@dataclass(frozen=True)
+class PlannedRun:
+    """What running the table would do for one row × seed: ``done`` (nothing), ``score``
+    (trained; ``scorings`` conditions to score, a pending diagnosis counted as one),
+    ``resume`` (a checkpoint, not finished), ``train`` (from scratch), ``error`` (its
+    config fails: ``detail``)."""
+
+    row: str
+    seed: int
+    run: str | None
+    state: RunState
+    scorings: int = 0
+    detail: str = ""
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A table's pending work and its training time, estimated from finished runs."""
+
+    runs: tuple[PlannedRun, ...]
+    seconds_per_run: float | None
+    """Median training seconds of the store's finished runs (the table's own where it has
+    some, else every run in the store; a run reused from a results file counts with the
+    time it took where it was trained): a median, as a run slowed by other work on the
+    machine is common; None: the store has none."""
+    measured_from: int  # how many finished runs that median is over
+
+    def count(self, state: RunState) -> int:
+        return sum(1 for r in self.runs if r.state == state)
+
+    @property
+    def training_seconds(self) -> float | None:
+        """Training left, a resumed run counted whole (its part already done is not known
+        without reading its checkpoint): an upper bound at the measured rate."""
+        if self.seconds_per_run is None:
+            return None
+        return self.seconds_per_run * (self.count("train") + self.count("resume"))
+
+
 class TableRunner:
     """Trains and scores one table's rows × seeds in ``experiment.runs``; ``reuse`` names
     committed ``results.json`` files whose finished runs fill the store's absent folders."""
@@ -279,9 +321,9 @@ class TableRunner:
                         left = sum(1 for r, s in tasks[i:] if not self._finished(r, s))
                         eta = statistics.fmean(durations) * left
                         self.console.print(
-                            f"  done in {_clock(durations[-1])}; elapsed "
-                            f"{_clock(time.perf_counter() - started)}, ETA {_clock(eta)} "
-                            f"({left} run(s) to go)"
+                            f"  done in {format_clock(durations[-1])}; elapsed "
+                            f"{format_clock(time.perf_counter() - started)}, "
+                            f"ETA {format_clock(eta)} ({left} run(s) to go)"
                         )
                 tasks = self.more_seeds(records)
                 if tasks:
@@ -320,6 +362,47 @@ class TableRunner:
             ]
         configs = [r.config for r in records if r.config is not None]
         return records, self._cached_baseline(configs[0]) if configs else None
+
+    def plan(self) -> Plan:
+        """What :meth:`run` would do now, training and scoring nothing: every row × seed
+        the store holds or the table asks for, with the headline seeds a target MDE adds
+        (estimated from the scores so far, as :meth:`run` does after its first pass)."""
+        records, _ = self.collect()
+        by_label = {row.label: row for row in self.table.rows}
+        tasks = [(by_label[r.row], r.seed) for r in records]
+        tasks += self.more_seeds(records)
+        planned, own = [], []
+        for row, seed in tasks:
+            try:
+                cfg = self.experiment.config(row, seed)
+                run_dir = self.experiment.runs / run_digest(cfg, self.experiment.train_data(row))
+            except ValueError as e:
+                planned.append(PlannedRun(row.label, seed, None, "error", detail=str(e)))
+                continue
+            train = _read_json(run_dir / "train.json")
+            pending = len(self._pending(cfg, run_dir)) + int(self._wants_diagnosis(run_dir))
+            state: RunState
+            if isinstance(train, dict):
+                state = "score" if pending else "done"
+                if isinstance(train.get("seconds"), (int, float)):
+                    own.append(float(train["seconds"]))
+            else:
+                state = "resume" if (run_dir / "last.pt").is_file() else "train"
+            planned.append(PlannedRun(row.label, seed, run_dir.name, state, pending))
+        measured = own or self._store_seconds()
+        median = statistics.median(measured) if measured else None
+        return Plan(tuple(planned), median, len(measured))
+
+    def _store_seconds(self) -> list[float]:
+        """Training seconds of every finished run in the store."""
+        out = []
+        for path in sorted(self.experiment.runs.glob("*/train.json")):
+            train = _read_json(path)
+            if isinstance(train, dict):
+                seconds = train.get("seconds")
+                if isinstance(seconds, (int, float)):
+                    out.append(float(seconds))
+        return out
 
     def more_seeds(self, records: list[RunRecord]) -> list[tuple[Row, int]]:
         """With a target MDE: the (row, seed) runs to add so that every headline
@@ -583,6 +666,6 @@ def _read_json(path: Path) -> Any:
         return None
 
 
-def _clock(seconds: float) -> str:
+def format_clock(seconds: float) -> str:
     s = round(seconds)
     return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
