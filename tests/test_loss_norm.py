@@ -46,3 +46,35 @@ def test_sum_of_normalised_terms_weights_each_term_equally():
         (g,) = torch.autograd.grad(t, x)
         expected += g / (t.detach() + 1e-9)
     torch.testing.assert_close(got, expected, rtol=1e-12, atol=0)
+
+
+def test_the_model_sums_the_normalised_terms_and_returns_the_raw_ones():
+    """``loss.normalise``: the total is one per occupancy / depth term plus the rendering
+    terms, while each returned term is its value without it (what a log should show)."""
+    from benchmarks.batches import random_batch
+
+    from coocc.config import load_config
+    from coocc.models.coocc import CoOcc
+    from tests.test_training import FAST
+
+    plain_cfg = load_config("tiny-synth", FAST)
+    norm_cfg = load_config("tiny-synth", [*FAST, "loss.normalise=true"])
+    batch = random_batch(plain_cfg, 1, (48, 80), n_points=600, seed=2)
+    torch.manual_seed(0)
+    plain = CoOcc(plain_cfg)
+    norm = CoOcc(norm_cfg)
+    norm.load_state_dict(plain.state_dict())
+    with torch.no_grad():
+        torch.manual_seed(1)
+        raw = plain.loss(plain(batch), batch)
+        torch.manual_seed(1)
+        out = norm.loss(norm(batch), batch)
+    assert out.keys() == raw.keys()
+    rendering = [k for k in out if k.startswith("loss_render")]
+    normalised = [k for k in out if k.startswith("loss_") and k not in rendering]
+    assert rendering and len(normalised) >= 4  # ce, lovasz, coarse, depth_net at least
+    for k in normalised + rendering:
+        assert float(out[k]) == pytest.approx(float(raw[k]), rel=1e-5), k
+    expected = len(normalised) + sum(float(out[k]) for k in rendering)
+    assert float(out["loss"]) == pytest.approx(expected, rel=1e-5)
+    assert float(raw["loss"]) == pytest.approx(sum(float(raw[k]) for k in raw if k != "loss"))

@@ -158,8 +158,11 @@ def test_model_with_openoccupancy_decoder_trains_every_parameter(branch):
     assert out.decoded.point_logits is not None and out.decoded.point_logits.shape[0] > 0
     terms = model.loss(out, batch)
     assert {"loss_coarse_ce", "loss_ce", "loss_coarse_lovasz", "loss_lovasz"} <= set(terms)
-    normalised = [v for k, v in terms.items() if k != "loss" and "render" not in k]
-    torch.testing.assert_close(torch.stack(normalised), torch.ones(len(normalised)))
+    # loss.normalise: each occupancy / depth term adds 1 to the total (terms returned raw)
+    normalised = [k for k in terms if k != "loss" and "render" not in k]
+    rendering = sum(float(v.detach()) for k, v in terms.items() if "render" in k)
+    total = float(terms["loss"].detach())
+    assert total == pytest.approx(len(normalised) + rendering, rel=1e-5)
     terms["loss"].backward()
     missing = [n for n, p in model.named_parameters() if p.grad is None]
     assert not missing, missing

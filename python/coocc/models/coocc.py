@@ -237,8 +237,9 @@ class CoOcc(nn.Module):
         occupancy terms (:meth:`Decoder.loss <coocc.models.decoding.Decoder.loss>`), the
         camera branch's DepthNet term, then the rendering head's. Non-finite values are
         returned as they are: the caller decides what a NaN means. ``loss.normalise``
-        divides every occupancy and depth term by its own value; the rendering terms are
-        added after."""
+        divides every occupancy and depth term by its own value in the sum (the authors'
+        ``loss_norm``; the rendering terms are added after); the terms returned are their
+        values before it, so a log shows each term's course rather than 1.0."""
         cfg = self.cfg
         target = batch["occupancy"].long()
         groups = self.decoder.loss(outputs.decoded, target, self.class_weights, self.terms)
@@ -247,11 +248,12 @@ class CoOcc(nn.Module):
                 outputs.depth_logits, batch["depth"]
             )})  # fmt: skip
         out = {k: v for g in groups for k, v in g.items()}
-        if cfg.loss.normalise:
-            out = normalise_terms(out)
+        summed = normalise_terms(out) if cfg.loss.normalise else dict(out)
         if self.render is not None:
-            out |= self.render.loss(outputs.fused, batch)
-        values = list(out.values())
+            rendering = self.render.loss(outputs.fused, batch)
+            out |= rendering
+            summed |= rendering
+        values = list(summed.values())
         first = len(groups[0]) if groups else 0
         total = torch.stack(values[:first]).sum() if first else outputs.logits.sum() * 0.0
         for v in values[first:]:
