@@ -151,7 +151,7 @@ experiments: native $(EXP_DATA)/index_test.json $(EXP_DATA)-miscalib/index_train
 	done
 
 # What `make experiments` would do now, table by table (a run shared by several tables is
-# listed under each and trained once), with the training time at the store's median rate.
+# listed under each and trained once), with the training time left at the store's rates.
 experiments-plan: native
 	@for table in $(filter-out efficiency,$(TABLES)); do \
 	  coocc experiment $$table $(EXP_ARGS) --out $(EXP_OUT)/$$table $(EXP_MDE_ARGS) --plan; \

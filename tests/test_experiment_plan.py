@@ -19,7 +19,7 @@ from coocc.experiments.tables import TABLES
 
 def _store(tmp_path: Path) -> tuple[Experiment, list[str]]:
     """The components table's first three rows at seed 0 laid out as done, trained and
-    checkpointed (training 100, 300 and 900 s: median 300); every other run absent."""
+    checkpointed (the first two trained in 100 and 300 s); every other run absent."""
     data = tmp_path / "data"
     data.mkdir()
     x = Experiment(base="tiny-synth", data=data, out=tmp_path / "out", runs=tmp_path / "runs",
@@ -55,9 +55,9 @@ def test_the_plan_reads_each_runs_state_from_the_store(tmp_path: Path) -> None:
     assert states[:3] == ["done", "score", "resume"] and set(states[3:]) == {"train"}
     assert [r.run for r in plan.runs[:3]] == digests
     assert plan.runs[1].scorings == 1  # the components table scores clean only
-    # The table's own two finished runs (the resumed one has no train.json): median 200.
-    assert plan.measured_from == 2 and plan.seconds_per_run == 200
-    assert plan.training_seconds == 200 * (1 + 7)  # one resume, seven to train
+    # The table's own two finished runs (the resumed one has no train.json): 100 and 300.
+    assert sorted(plan.measured) == [100, 300] and plan.per_run() == (100, 200)
+    assert plan.to_train == 1 + 7  # one resume, seven to train
     assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
 
 
@@ -68,7 +68,10 @@ def test_the_plan_command_prints_and_trains_nothing(tmp_path: Path) -> None:
     result = CliRunner().invoke(main, args)
     assert result.exit_code == 0, result.output
     assert "10 runs: 1 done, 1 score, 1 resume, 7 train" in result.output
-    assert "training ≈ 0:26:40 at 0:03:20 a run (the median of 2 finished run(s))" in result.output
+    assert (
+        "training ≈ 0:13:20–0:26:40 for 8 run(s), at the fastest / the median of 2 finished "
+        "run(s) (0:01:40 / 0:03:20 a run)" in " ".join(result.output.split())
+    )
     assert not x.out.exists()
     for bad, flag in ((["--report-only"], "--plan / --report-only"), ([], "--plan")):
         table = "efficiency" if not bad else "components"

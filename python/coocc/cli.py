@@ -1014,14 +1014,16 @@ def _print_plan(plan: Plan, table: str) -> None:
     console.print(view)
     counts = ", ".join(f"{plan.count(s)} {s}" for s in ("done", "score", "resume", "train"))
     console.print(f"{len(plan.runs)} runs: {counts}", soft_wrap=True)
-    seconds = plan.training_seconds
-    if seconds is None:
+    rates = plan.per_run()
+    if rates is None:
         console.print("training time: not known (the store holds no finished run)")
     else:
-        assert plan.seconds_per_run is not None
+        fast, typical = rates
+        n = plan.to_train
         console.print(
-            f"training ≈ {format_clock(seconds)} at {format_clock(plan.seconds_per_run)} a run "
-            f"(the median of {plan.measured_from} finished run(s)); scoring not included",
+            f"training ≈ {format_clock(n * fast)}–{format_clock(n * typical)} for {n} run(s), at "
+            f"the fastest / the median of {len(plan.measured)} finished run(s) "
+            f"({format_clock(fast)} / {format_clock(typical)} a run); scoring not included",
             soft_wrap=True,
         )
 

@@ -266,23 +266,26 @@ class Plan:
     """A table's pending work and its training time, estimated from finished runs."""
 
     runs: tuple[PlannedRun, ...]
-    seconds_per_run: float | None
-    """Median training seconds of the store's finished runs (the table's own where it has
-    some, else every run in the store; a run reused from a results file counts with the
-    time it took where it was trained): a median, as a run slowed by other work on the
-    machine is common; None: the store has none."""
-    measured_from: int  # how many finished runs that median is over
+    measured: tuple[float, ...]
+    """Training seconds of the store's finished runs (the table's own where it has some,
+    else every run in the store; a run reused from a results file counts with the time it
+    took where it was trained). They include whatever else ran on the machine meanwhile,
+    so the estimate is a range: from the fastest to the median."""
 
     def count(self, state: RunState) -> int:
         return sum(1 for r in self.runs if r.state == state)
 
     @property
-    def training_seconds(self) -> float | None:
-        """Training left, a resumed run counted whole (its part already done is not known
-        without reading its checkpoint): an upper bound at the measured rate."""
-        if self.seconds_per_run is None:
+    def to_train(self) -> int:
+        """Runs to train, a resumed one counted whole (the part it has done is not known
+        without reading its checkpoint)."""
+        return self.count("train") + self.count("resume")
+
+    def per_run(self) -> tuple[float, float] | None:
+        """The fastest and the median finished run's training seconds (None: none)."""
+        if not self.measured:
             return None
-        return self.seconds_per_run * (self.count("train") + self.count("resume"))
+        return min(self.measured), statistics.median(self.measured)
 
 
 class TableRunner:
@@ -390,8 +393,7 @@ class TableRunner:
                 state = "resume" if (run_dir / "last.pt").is_file() else "train"
             planned.append(PlannedRun(row.label, seed, run_dir.name, state, pending))
         measured = own or self._store_seconds()
-        median = statistics.median(measured) if measured else None
-        return Plan(tuple(planned), median, len(measured))
+        return Plan(tuple(planned), tuple(measured))
 
     def _store_seconds(self) -> list[float]:
         """Training seconds of every finished run in the store."""
