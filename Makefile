@@ -25,8 +25,13 @@ $(BENCH_STAMP): $(DEV_STAMP) requirements/bench.txt
 
 venv: $(DEV_STAMP)
 
-# The native module, built in release mode into the venv (editable install of coocc).
-native: $(DEV_STAMP)
+# The native module, built in release mode into the venv (editable install of coocc); rebuilt
+# only when the Rust sources, the build files or the venv change, so a make target never
+# replaces the module under a process that has it loaded (a background experiment) for nothing.
+NATIVE_SO := python/coocc/_native.abi3.so
+NATIVE_SOURCES := $(shell find rust -name '*.rs' -o -name Cargo.toml) Cargo.toml Cargo.lock pyproject.toml
+native: $(NATIVE_SO)
+$(NATIVE_SO): $(DEV_STAMP) $(NATIVE_SOURCES)
 	$(VENV)/bin/maturin develop --release --quiet
 
 test: native
