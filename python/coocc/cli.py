@@ -1003,8 +1003,6 @@ def experiment(
 
 
 def _print_plan(plan: Plan, table: str) -> None:
-    from coocc.experiments.runner import format_clock
-
     view = Table(title=f"{table}: what a run would do now")
     for name in ("row", "seed", "run", "state", "to score"):
         view.add_column(name)
@@ -1012,20 +1010,8 @@ def _print_plan(plan: Plan, table: str) -> None:
         state = r.state if r.state != "error" else f"error: {r.detail}"
         view.add_row(r.row, str(r.seed), r.run or "—", state, str(r.scorings) if r.scorings else "")
     console.print(view)
-    counts = ", ".join(f"{plan.count(s)} {s}" for s in ("done", "score", "resume", "train"))
-    console.print(f"{len(plan.runs)} runs: {counts}", soft_wrap=True)
-    rates = plan.per_run()
-    if rates is None:
-        console.print("training time: not known (the store holds no finished run)")
-    else:
-        fast, typical = rates
-        n = plan.to_train
-        console.print(
-            f"training ≈ {format_clock(n * fast)}–{format_clock(n * typical)} for {n} run(s), at "
-            f"the fastest / the median of {len(plan.measured)} finished run(s) "
-            f"({format_clock(fast)} / {format_clock(typical)} a run); scoring not included",
-            soft_wrap=True,
-        )
+    for line in plan.summary():
+        console.print(line, soft_wrap=True)
 
 
 @main.command()

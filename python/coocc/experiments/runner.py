@@ -287,6 +287,22 @@ class Plan:
             return None
         return min(self.measured), statistics.median(self.measured)
 
+    def summary(self) -> list[str]:
+        """Two lines: the runs by state, and the training time left."""
+        counts = ", ".join(f"{self.count(s)} {s}" for s in ("done", "score", "resume", "train"))
+        lines = [f"{len(self.runs)} runs: {counts}"]
+        rates = self.per_run()
+        if rates is None:
+            return [*lines, "training time: not known (the store holds no finished run)"]
+        fast, typical = rates
+        n = self.to_train
+        return [
+            *lines,
+            f"training ≈ {format_clock(n * fast)}–{format_clock(n * typical)} for {n} run(s), "
+            f"at the fastest / the median of {len(self.measured)} finished run(s) "
+            f"({format_clock(fast)} / {format_clock(typical)} a run); scoring not included",
+        ]
+
 
 class TableRunner:
     """Trains and scores one table's rows × seeds in ``experiment.runs``; ``reuse`` names
@@ -309,6 +325,8 @@ class TableRunner:
             for path in self.reuse:
                 count = reuse_results(path, self.experiment)
                 self.console.print(f"reused {count} finished run(s) from {path}", soft_wrap=True)
+            for line in self.plan().summary():  # the ETA before the first run has one
+                self.console.print(line, soft_wrap=True)
             tasks = [
                 (row, seed) for seed in range(self.experiment.seeds) for row in self.table.rows
             ]
