@@ -405,8 +405,8 @@ class TableRunner:
             state: RunState
             if isinstance(train, dict):
                 state = "score" if pending else "done"
-                if isinstance(train.get("seconds"), (int, float)):
-                    own.append(float(train["seconds"]))
+                seconds = _train_seconds(train)
+                own += [] if seconds is None else [seconds]
             else:
                 state = "resume" if (run_dir / "last.pt").is_file() else "train"
             planned.append(PlannedRun(row.label, seed, run_dir.name, state, pending))
@@ -415,14 +415,10 @@ class TableRunner:
 
     def _store_seconds(self) -> list[float]:
         """Training seconds of every finished run in the store."""
-        out = []
-        for path in sorted(self.experiment.runs.glob("*/train.json")):
-            train = _read_json(path)
-            if isinstance(train, dict):
-                seconds = train.get("seconds")
-                if isinstance(seconds, (int, float)):
-                    out.append(float(seconds))
-        return out
+        found = (
+            _train_seconds(_read_json(p)) for p in sorted(self.experiment.runs.glob("*/train.json"))
+        )
+        return [s for s in found if s is not None]
 
     def more_seeds(self, records: list[RunRecord]) -> list[tuple[Row, int]]:
         """With a target MDE: the (row, seed) runs to add so that every headline
@@ -684,6 +680,12 @@ def _read_json(path: Path) -> Any:
         return json.loads(path.read_text())
     except (OSError, ValueError):
         return None
+
+
+def _train_seconds(train: Any) -> float | None:
+    """A ``train.json``'s training seconds (None: unreadable or without them)."""
+    seconds = train.get("seconds") if isinstance(train, dict) else None
+    return float(seconds) if isinstance(seconds, (int, float)) else None
 
 
 def format_clock(seconds: float) -> str:
