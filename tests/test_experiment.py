@@ -387,3 +387,44 @@ def test_a_row_with_a_learning_curve_keeps_its_validation_scores(
     assert step == 2  # the trainer's final evaluation, on the val split
     clean = record.scores("clean")
     assert clean is not None and last.miou == pytest.approx(clean.miou)
+
+
+def _fusion_diagnosis(omega_mean: float) -> dict[str, object]:
+    observed = {"voxels": 100, "occupied": 0.5, "class": 0.25}
+    return {
+        "observed": {"with_return": observed, "without_return": observed},
+        "fusion": {"camera_nonempty": 0.5, "lidar_nonempty": 0.05,
+                   "input_share": {"camera": 0.3, "lidar": 0.7}, "neighbours": [0.1, 0.2, 0.7],
+                   "omega_zero": 0.7, "omega_mean": omega_mean, "omega_p90": 0.3},
+    }  # fmt: skip
+
+
+def test_the_diagnosis_is_reported_per_run_and_a_reused_run_without_model_is_not_pending(
+    data: Path, tmp_path: Path
+) -> None:
+    table = TABLES["components"]
+    x = _experiment(data, tmp_path)
+    # Two seeds of one row whose gates differ: a mean over seeds would show neither.
+    records = [
+        RunRecord("+ GSFusion", 0, evals={"clean": Scores(0.0239, 0.45, {}, 1)},
+                  diagnosis=_fusion_diagnosis(0.04)),
+        RunRecord("+ GSFusion", 1, evals={"clean": Scores(0.0565, 0.61, {}, 1)},
+                  diagnosis=_fusion_diagnosis(0.09)),
+        RunRecord("base (concat)", 0, evals={"clean": Scores(0.0563, 0.58, {}, 1)}),
+    ]  # fmt: skip
+    text = Report(x, table, records, None, "coocc experiment components").markdown()
+    lines = text.splitlines()
+    gated = [line for line in lines if line.startswith("| + GSFusion · ")]
+    for seed0, seed1 in (("2.39", "5.65"), ("0.040", "0.090")):  # mIoU, then ω mean
+        assert any(seed0 in line for line in gated) and any(seed1 in line for line in gated)
+    assert "Not diagnosed (no model kept, e.g. scores reused): base (concat) · 0." in lines
+
+    # A run whose scores were reused without its model: done, not a diagnosis to make.
+    runner = TableRunner(x, table, Console(quiet=True))
+    row = table.rows[0]
+    run_dir = x.runs / run_digest(x.config(row, 0), x.train_data(row))
+    run_dir.mkdir(parents=True)
+    (run_dir / "train.json").write_text(json.dumps({"steps": 2, "reused_from": "r.json"}))
+    assert not runner._wants_diagnosis(run_dir)
+    (run_dir / "last.pt").write_bytes(b"")  # its model kept: the diagnosis is wanted
+    assert runner._wants_diagnosis(run_dir)

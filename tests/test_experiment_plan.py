@@ -38,6 +38,7 @@ def _store(tmp_path: Path) -> tuple[Experiment, list[str]]:
         if state == "done":
             evals = {c.name: Scores(0.1, 0.5, {}, 1) for c in table.conditions}
             (run / f"evals-{x.eval_key}.json").write_text(json.dumps(outcomes_to_json(evals)))
+            (run / f"diagnosis-{x.eval_key}.json").write_text(json.dumps({"observed": {}}))
     # A finished run of another table in the same store: not the table's own, not counted.
     other = x.runs / "0123456789abcdef"
     other.mkdir()
@@ -54,7 +55,7 @@ def test_the_plan_reads_each_runs_state_from_the_store(tmp_path: Path) -> None:
     states = [r.state for r in plan.runs]
     assert states[:3] == ["done", "score", "resume"] and set(states[3:]) == {"train"}
     assert [r.run for r in plan.runs[:3]] == digests
-    assert plan.runs[1].scorings == 1  # the components table scores clean only
+    assert plan.runs[1].scorings == 2  # the components table scores clean, then diagnoses
     # The table's own two finished runs (the resumed one has no train.json): 100 and 300.
     assert sorted(plan.measured) == [100, 300] and plan.per_run() == (100, 200)
     assert plan.to_train == 1 + 7  # one resume, seven to train

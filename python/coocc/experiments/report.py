@@ -19,7 +19,6 @@ from typing import Any
 
 from coocc.atomic import write_bytes_atomic, write_text_atomic
 from coocc.evaluation import Condition, Metric, NotApplicable, Scores, miscalibrated
-from coocc.experiments.diagnose import average_dicts
 from coocc.experiments.effects import PairedEffect, family_note, verdicts
 from coocc.experiments.runner import (
     Baseline,
@@ -638,31 +637,39 @@ class Report:
         ]  # fmt: skip
 
     def _md_diagnosis(self) -> list[str]:
-        """coocc.experiments.diagnose's statistics, mean over seeds, per row."""
+        """coocc.experiments.diagnose's statistics, a line per run: a collapse or a gate
+        that closed is one seed's event, which a mean over seeds would hide."""
         out = [
-            "On the first 4 evaluation samples (clean input), mean over seeds. GT-occupied "
-            "voxels holding a LiDAR return (any sweep) and those without one: the share "
-            "predicted occupied, and with the right class.",
+            "On the first 4 evaluation samples (clean input), one line per run beside its "
+            "clean mIoU. GT-occupied voxels holding a LiDAR return (any sweep) and those "
+            "without one: the share predicted occupied, and with the right class.",
             "",
         ]
-        head = ["row", "with a return: voxels / occupied / class",
+        head = ["row · seed", "mIoU", "with a return: voxels / occupied / class",
                 "without: voxels / occupied / class"]  # fmt: skip
         out += [_md_row(head), _md_rule(len(head))]
-        fused = []
+        fused, missing = [], []
         for label, runs in self.by_row.items():
-            diags = [r.diagnosis for r in runs if r.diagnosis and "observed" in r.diagnosis]
-            if not diags:
-                continue
-            avg = average_dicts(diags)
-            cells = [label]
-            for part in ("with_return", "without_return"):
-                o = avg["observed"][part]
-                cells.append(
-                    f"{o['voxels']:.0f} / {100 * o['occupied']:.0f} % / {100 * o['class']:.0f} %"
-                )
-            out.append(_md_row(cells))
-            if "fusion" in avg:
-                fused.append((label, avg["fusion"]))
+            for r in sorted(runs, key=lambda r: r.seed):
+                name = f"{label} · {r.seed}"
+                if not r.diagnosis:
+                    missing.append(name)
+                    continue
+                if "observed" not in r.diagnosis:
+                    continue  # its error is listed under Errors
+                miou = metric(r, "clean")
+                cells = [name, "—" if miou is None else f"{miou:.2f}"]
+                for part in ("with_return", "without_return"):
+                    o = r.diagnosis["observed"][part]
+                    cells.append(
+                        f"{o['voxels']:.0f} / {100 * o['occupied']:.0f} % / "
+                        f"{100 * o['class']:.0f} %"
+                    )
+                out.append(_md_row(cells))
+                if "fusion" in r.diagnosis:
+                    fused.append((name, r.diagnosis["fusion"]))
+        if missing:
+            out += ["", f"Not diagnosed (no model kept, e.g. scores reused): {', '.join(missing)}."]
         if not fused:
             return out
         out += [
@@ -674,13 +681,13 @@ class Report:
             "percentile).",
             "",
         ]
-        head = ["row", "camera / LiDAR non-empty", "input share", "neighbours 0..k", "ω = 0",
-                "ω mean", "ω p90"]  # fmt: skip
+        head = ["row · seed", "camera / LiDAR non-empty", "input share", "neighbours 0..k",
+                "ω = 0", "ω mean", "ω p90"]  # fmt: skip
         out += [_md_row(head), _md_rule(len(head))]
-        for label, f in fused:
+        for name, f in fused:
             share = f.get("input_share", {})
             cells = [
-                label,
+                name,
                 f"{100 * f['camera_nonempty']:.0f} % / {100 * f['lidar_nonempty']:.1f} %",
                 ", ".join(f"{k} {100 * v:.0f} %" for k, v in share.items()) or "—",
                 " / ".join(f"{100 * v:.0f} %" for v in f.get("neighbours", [])) or "—",

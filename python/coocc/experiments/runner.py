@@ -513,7 +513,22 @@ class TableRunner:
         return run_dir / f"diagnosis-{self.experiment.eval_key}.json"
 
     def _wants_diagnosis(self, run_dir: Path) -> bool:
-        return self.table.diagnose and not self._diagnosis_path(run_dir).is_file()
+        """A diagnosis this table asks for and can make: a run whose scores were reused
+        without its model has none (the report lists it as not diagnosed)."""
+        return (
+            self.table.diagnose
+            and not self._diagnosis_path(run_dir).is_file()
+            and not self._model_missing(run_dir)
+        )
+
+    @staticmethod
+    def _model_missing(run_dir: Path) -> bool:
+        train = _read_json(run_dir / "train.json")
+        return (
+            isinstance(train, dict)
+            and "reused_from" in train
+            and not (run_dir / "last.pt").is_file()
+        )
 
     def _pending(self, cfg: CoOccConfig, run_dir: Path) -> list[Condition]:
         done = self._read_evals(self._evals_path(run_dir))
@@ -557,10 +572,10 @@ class TableRunner:
             return
         from coocc.predict import load_model
 
-        train = _read_json(run_dir / "train.json") or {}
-        if "reused_from" in train and not (run_dir / "last.pt").is_file():
+        if self._model_missing(run_dir):
+            reused = (_read_json(run_dir / "train.json") or {})["reused_from"]
             raise ValueError(
-                f"{run_dir}: its scores were reused from {train['reused_from']} without its "
+                f"{run_dir}: its scores were reused from {reused} without its "
                 "model; remove the folder to train it again"
             )
         cfg, model = load_model(run_dir / "last.pt", device=self.device)

@@ -225,6 +225,7 @@ TABLES: dict[str, Table] = {
             },
             compare="previous",
             headline=(("+ GSFusion", "base (concat)"), ("+ L_rd", "+ GSFusion")),
+            diagnose=True,  # the gate's activity and what the LiDAR voxels predict, per run
         ),
         Table(
             "fusion",
