@@ -9,7 +9,7 @@ export PATH := $(abspath $(VENV))/bin:$(PATH)
 DEV_STAMP := $(VENV)/.dev-installed
 BENCH_STAMP := $(VENV)/.bench-installed
 
-.PHONY: all venv native test test-slow bench bench-loader bench-model bench-step bench-gpu bench-rust profile lint format demo experiments experiments-plan kitti openocc testbed testbed-paper testbed-curves testbed-gate clean
+.PHONY: all venv native test test-slow bench bench-loader bench-model bench-step bench-scoring bench-gpu bench-rust profile lint format demo experiments experiments-plan kitti openocc testbed testbed-paper testbed-curves testbed-gate clean
 
 all: native
 
@@ -66,6 +66,11 @@ bench-model: native
 # process (BASELINE=dir adds an earlier build's python/ folder side by side).
 bench-step: native
 	$(PY) -m benchmarks.step --json bench-results/step.json $(if $(BASELINE),--baseline $(BASELINE))
+
+# The robustness table's conditions scored one pass each vs in the runner's groups (the
+# test bed's model on 3 val scenes of data/nusc-sim, written by `make testbed`).
+bench-scoring: native
+	$(PY) -m benchmarks.scoring --config nusc-sim --data data/nusc-sim --samples 3
 
 # One profiled training step of the demo config and of tiny-synth (docs/results/profile.md).
 profile: native

@@ -81,13 +81,16 @@ def test_a_fixed_rig_reuses_its_pooling_plan_and_a_new_one_replans():
     post = torch.eye(3).expand(1, 2, 3, 3) * torch.tensor([0.05, 0.05, 1.0])[:, None]
     with torch.no_grad():
         first, _ = lss(feats, ki, post, ti)
-        plan = lss._last_plan[2]
+        kept = lss._last_plan.get((ki, post, ti), (4, 6))
+        assert kept is not None
         again, _ = lss(feats, ki, post.clone(), ti)
-        assert lss._last_plan[2] is plan and torch.equal(first, again)
+        assert lss._last_plan.get((ki, post, ti), (4, 6)) is kept and torch.equal(first, again)
         moved = post.clone()
         moved[..., 0, 2] = 10.0  # a crop: other pixels, other voxels
         shifted, _ = lss(feats, ki, moved, ti)
-        assert lss._last_plan[2] is not plan and not torch.equal(first, shifted)
+        now = lss._last_plan.get((ki, moved, ti), (4, 6))
+        assert now is not None and now[0] is not kept[0] and not torch.equal(first, shifted)
+        assert lss._last_plan.get((ki, post, ti), (4, 6)) is None  # one rig kept
         pts = frustum_points(ki, moved, ti, (4, 6), 16, depth_values((2.0, 30.0, 2.0), "cpu"))
         logits, context = lss.depthnet(feats.flatten(0, 1))
         want = splat(logits.softmax(1), context, pts, 1.0, lss.pc_range)

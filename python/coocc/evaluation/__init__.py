@@ -10,7 +10,14 @@ from coocc.evaluation.condition import (
     gated,
     miscalibrated,
 )
-from coocc.evaluation.evaluator import Evaluator, evaluate, range_masks, score_model
+from coocc.evaluation.evaluator import (
+    Evaluator,
+    evaluate,
+    evaluate_conditions,
+    range_masks,
+    score_conditions,
+    score_model,
+)
 from coocc.evaluation.perturbations import (
     ABLATIONS,
     Ablation,
@@ -35,6 +42,7 @@ __all__ = [
     "ABLATIONS", "CLEAN", "METRICS", "Ablation", "BoxScores", "CalibrationError",
     "ColumnModeBaseline", "Condition", "Degradation", "Evaluator", "Metric", "NotApplicable",
     "Outcome", "Perturbation", "PerturbationError", "RayScores", "Scores",
-    "ablated", "camera_derangement", "degraded", "evaluate", "gated", "miscalibrated",
-    "parse_degradation", "range_masks", "score_baseline", "score_model",
+    "ablated", "camera_derangement", "degraded", "evaluate", "evaluate_conditions", "gated",
+    "miscalibrated", "parse_degradation", "range_masks", "score_baseline", "score_conditions",
+    "score_model",
 ]  # fmt: skip

@@ -26,6 +26,7 @@ from coocc.evaluation.perturbations import generator
 from coocc.evaluation.scores import BoxScores, RayScores, Scores
 from coocc.labels import IGNORE, class_names
 from coocc.metrics import ConfusionMatrix, RayIoU, query_origins
+from coocc.models.camera import reusing_image_features
 from coocc.models.decoder import refinement_gate
 
 RANGE_FRACTIONS = (0.25, 0.5, 1.0)
@@ -162,34 +163,58 @@ def evaluate(
     (:func:`coocc.evaluation.perturbations.generator`), and the model runs with the
     condition's refinement gate when it names one. The model is given the whole batch: in
     eval mode it does not look at the GT."""
-    was_training = model.training
-    model.eval()
-    rngs = [generator(p, seed) for p in condition.perturbations]
-    gate = condition.refine_threshold
-    try:
-        with refinement_gate(model, gate) if gate is not None else nullcontext():
-            _run(model, batches, evaluator, device, condition, rngs, amp)
-    finally:
-        model.train(was_training)
+    evaluate_conditions(model, batches, [(condition, evaluator)], device, seed=seed, amp=amp)
     return evaluator
 
 
-def _run(
+@torch.no_grad()
+def evaluate_conditions(
     model: nn.Module,
     batches: Iterable[Batch],
+    scoring: Sequence[tuple[Condition, Evaluator]],
+    device: torch.device,
+    *,
+    seed: int = 0,
+    amp: bool = False,
+) -> None:
+    """:func:`evaluate` of every (condition, evaluator) pair in one pass: each batch is
+    read once and given to the model under each condition in turn, and the camera
+    encoder's features are reused where a condition leaves the images as they are
+    (:func:`coocc.models.camera.reusing_image_features`). Each condition's perturbations
+    draw from their own streams, so every evaluator ends as :func:`evaluate` alone would
+    leave it."""
+    was_training = model.training
+    model.eval()
+    rngs = [[generator(p, seed) for p in c.perturbations] for c, _ in scoring]
+    try:
+        # One entry per condition: the images of a sample are compared only with the
+        # same sample's (cleared between samples), each encoded once.
+        with reusing_image_features(model, capacity=len(scoring)) as memo:
+            for batch in batches:
+                memo.clear()
+                for (condition, evaluator), streams in zip(scoring, rngs, strict=True):
+                    gate = condition.refine_threshold
+                    with refinement_gate(model, gate) if gate is not None else nullcontext():
+                        _score(model, batch, evaluator, device, condition, streams, amp)
+    finally:
+        model.train(was_training)
+
+
+def _score(
+    model: nn.Module,
+    batch: Batch,
     evaluator: Evaluator,
     device: torch.device,
     condition: Condition,
     rngs: list[np.random.Generator],
     amp: bool,
 ) -> None:
-    for batch in batches:
-        for p, rng in zip(condition.perturbations, rngs, strict=True):
-            batch = p.apply(batch, rng)
-        target = batch["occupancy"]
-        with torch.autocast(device.type, enabled=amp and device.type == "cuda"):
-            logits = model(to_device(batch, device)).logits
-        evaluator.update(logits.argmax(1), target, batch["meta"])
+    for p, rng in zip(condition.perturbations, rngs, strict=True):
+        batch = p.apply(batch, rng)
+    target = batch["occupancy"]
+    with torch.autocast(device.type, enabled=amp and device.type == "cuda"):
+        logits = model(to_device(batch, device)).logits
+    evaluator.update(logits.argmax(1), target, batch["meta"])
 
 
 def score_model(
@@ -212,12 +237,38 @@ def score_model(
     skipped, not scored. ``ray_iou``: also RayIoU (nuScenes-layout data), cast from the
     LiDAR positions of each sample's scene frames through its unmasked GT. ``on_sample``
     is called after each sample is scored (a progress bar)."""
+    (scores,) = score_conditions(
+        model, ds, cfg, device, [condition], seed=seed, info=info, ray_iou=ray_iou,
+        on_sample=on_sample,
+    )  # fmt: skip
+    return scores
+
+
+def score_conditions(
+    model: nn.Module,
+    ds: Dataset,
+    cfg: CoOccConfig,
+    device: torch.device,
+    conditions: Sequence[Condition],
+    *,
+    seed: int = 0,
+    info: DistInfo | None = None,
+    ray_iou: bool = False,
+    on_sample: Callable[[], None] | None = None,
+) -> list[Scores]:
+    """:func:`score_model` under each of ``conditions`` (in their order), from one pass
+    over ``ds`` (:func:`evaluate_conditions`): each sample is loaded once, and its images
+    are encoded once for the conditions that do not change them (calibration errors,
+    LiDAR degradations). Equal to scoring the conditions one by one. Every condition is
+    checked first (the first PerturbationError is raised before anything is scored);
+    ``on_sample`` is called once a sample is scored under all of them."""
     if not ds.require_gt:
         raise ValueError("argument 'ds': opened with require_gt=False; evaluation needs GT")
-    condition.check(cfg)
+    for condition in conditions:
+        condition.check(cfg)
     if ray_iou and not isinstance(ds, NuScenesOccupancy):
         raise ValueError("argument 'ray_iou': RayIoU needs a nuScenes-layout dataset (poses)")
-    evaluator = Evaluator.for_grid(cfg.grid, ray_iou=ray_iou)
+    evaluators = [Evaluator.for_grid(cfg.grid, ray_iou=ray_iou) for _ in conditions]
     rank, world = (info.rank, info.world_size) if info is not None else (0, 1)
 
     def batches() -> Iterator[Batch]:
@@ -226,8 +277,12 @@ def score_model(
             if on_sample is not None:  # the sample above has been scored by now
                 on_sample()
 
-    evaluate(model, batches(), evaluator, device, condition=condition, seed=seed, amp=cfg.optim.amp)
-    return evaluator.results(info, class_names(cfg.grid.dataset))
+    evaluate_conditions(
+        model, batches(), list(zip(conditions, evaluators, strict=True)), device, seed=seed,
+        amp=cfg.optim.amp,
+    )  # fmt: skip
+    names = class_names(cfg.grid.dataset)
+    return [e.results(info, names) for e in evaluators]
 
 
 def _with_rays(ds: Dataset, i: int, cfg: CoOccConfig) -> Any:

@@ -57,7 +57,7 @@ from coocc.evaluation import (
     PerturbationError,
     Scores,
     score_baseline,
-    score_model,
+    score_conditions,
 )
 from coocc.evaluation.scores import outcomes_from_json, outcomes_to_json
 from coocc.experiments.diagnose import model_statistics
@@ -71,6 +71,9 @@ from coocc.training.trainer import Trainer
 EVAL_SEED = 0
 """Seed of every test-time perturbation: each model sees the same calibration errors and
 the same dropped points."""
+
+SCORING_GROUP = 6
+"""Conditions scored in one pass over the evaluation split (the work a stop can lose)."""
 
 
 @dataclass(frozen=True)
@@ -582,13 +585,21 @@ class TableRunner:
         ds = open_dataset(self.experiment.data, self.experiment.val_split, cfg, train=False)
         path = self._evals_path(run_dir)
         evals = self._read_evals(path)
+        applicable = []
         for condition in todo:
-            outcome: Outcome
             try:
-                outcome = score_model(model, ds, cfg, self.device, condition, seed=EVAL_SEED)
+                condition.check(cfg)
+                applicable.append(condition)
             except PerturbationError as e:  # e.g. 'cameras' on a one-camera dataset
-                outcome = NotApplicable(e.reason)
-            evals[condition.name] = outcome
+                evals[condition.name] = NotApplicable(e.reason)
+        # One pass per group (each sample read, and its images encoded, once per group);
+        # each group's scores are written when it ends, so a stop loses one group at most.
+        if len(applicable) < len(todo):
+            write_text_atomic(path, json.dumps(outcomes_to_json(evals), indent=2))
+        for i in range(0, len(applicable), SCORING_GROUP):
+            group = applicable[i : i + SCORING_GROUP]
+            scores = score_conditions(model, ds, cfg, self.device, group, seed=EVAL_SEED)
+            evals |= {c.name: s for c, s in zip(group, scores, strict=True)}
             write_text_atomic(path, json.dumps(outcomes_to_json(evals), indent=2))
         if diagnose:
             try:

@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -15,6 +17,7 @@ from coocc.config import ConfigError, CoOccConfig
 from coocc.models.blocks import conv_norm_act
 from coocc.models.image_encoding import ImageEncoding
 from coocc.models.lss import LSSViewTransform
+from coocc.models.tensor_memo import TensorMemo
 from coocc.torch_files import UnreadableTorchFileError, load_plain
 
 _RESNETS = {
@@ -276,6 +279,7 @@ class CameraBranch(nn.Module):
         neck_bn: tuple[float, float] = (1e-5, 0.1),
     ) -> None:
         super().__init__()
+        self._reuse: TensorMemo[torch.Tensor] | None = None  # see reusing_image_features
         if depth_loss_kind not in ("ce", "kld"):
             raise ValueError(f"argument 'depth_loss_kind': {depth_loss_kind!r}; choose ce, kld")
         self.depth_bins = depth_bins
@@ -350,12 +354,24 @@ class CameraBranch(nn.Module):
         """images (B, N, 3, H, W) RGB in [0, 1], encoded here (:attr:`encoding`), or with
         no encoding the input as it is (the oracle's one-hot classes); intrinsics and post
         (B, N, 3, 3), cam_to_lidar (B, N, 4, 4) → :class:`CameraOutputs`."""
-        b, n = images.shape[:2]
-        x = images if self.encoding is None else self.encoding(images)
-        feats = self.encoder(x.flatten(0, 1))
-        feats = feats.view(b, n, *feats.shape[1:])
+        feats = self._encode(images)
         volume, logits = self.view(feats, intrinsics, post, cam_to_lidar)
         return CameraOutputs(self.volume_encoder(volume), logits, feats)
+
+    def _encode(self, images: torch.Tensor) -> torch.Tensor:
+        """(B, N, Cin, H, W) → the neck's (B, N, C', H/s, W/s); inside
+        :func:`reusing_image_features`, in eval mode without grad, the last call's for the
+        same images."""
+        memo = self._reuse if not self.training and not torch.is_grad_enabled() else None
+        if memo is not None and (kept := memo.get((images,))) is not None:
+            return kept
+        b, n = images.shape[:2]
+        x = images if self.encoding is None else self.encoding(images)
+        flat: torch.Tensor = self.encoder(x.flatten(0, 1))
+        feats = flat.view(b, n, *flat.shape[1:])
+        if memo is not None:
+            memo.put((images,), feats)
+        return feats
 
     def depth_loss(self, logits: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
         """The DepthNet loss of the (B, N, D, Hf, Wf) bin logits against the nearest
@@ -390,3 +406,33 @@ class CameraBranch(nn.Module):
         """Channels of :attr:`CameraOutputs.features` (and the DepthNet's input): the
         neck's, fpn_channels for ``fpn``, 4 × fpn_channels for ``secondfpn``."""
         return self.encoder.out_channels
+
+
+@contextlib.contextmanager
+def reusing_image_features(model: nn.Module, capacity: int = 1) -> Iterator[ImageFeatureMemo]:
+    """Inside the block, each :class:`CameraBranch` of ``model`` (in eval mode, without
+    grad) gives the neck's features again for images it has encoded in the last
+    ``capacity`` distinct calls, unchanged or equal: scoring one sample under several
+    conditions that change only its calibration or its LiDAR encodes its images once. The
+    block's value clears the memo (call it between samples); it is dropped on leaving,
+    with the images and features it held."""
+    memos = []
+    for branch in (m for m in model.modules() if isinstance(m, CameraBranch)):
+        branch._reuse = TensorMemo(capacity)
+        memos.append(branch._reuse)
+    try:
+        yield ImageFeatureMemo(memos)
+    finally:
+        for branch in (m for m in model.modules() if isinstance(m, CameraBranch)):
+            branch._reuse = None
+
+
+@dataclass(frozen=True)
+class ImageFeatureMemo:
+    """The memos :func:`reusing_image_features` set, one per camera branch."""
+
+    memos: list[TensorMemo[torch.Tensor]]
+
+    def clear(self) -> None:
+        for memo in self.memos:
+            memo.clear()

@@ -20,6 +20,7 @@ from torchvision.ops import DeformConv2d
 
 from coocc.config import ConfigError, depth_bin_count
 from coocc.models.blocks import conv_norm_act
+from coocc.models.tensor_memo import TensorMemo
 from coocc.ops.pool import PoolPlan, frustum_pool, frustum_pool_plan
 from coocc.ops.voxelize import grid_shape
 
@@ -310,15 +311,9 @@ class LSSViewTransform(nn.Module):
         super().__init__()
         self.depth_bins, self.stride, self.depth_topk = depth_bins, stride, depth_topk
         self.voxel_size, self.pc_range = voxel_size, pc_range
-        self._last_plan: (
-            tuple[
-                tuple[int, int],
-                tuple[torch.Tensor, ...],
-                PoolPlan[torch.Tensor],
-                tuple[int, int, int],
-            ]
-            | None
-        ) = None
+        self._last_plan: TensorMemo[tuple[PoolPlan[torch.Tensor], tuple[int, int, int]]] = (
+            TensorMemo()
+        )
         d = depth_bin_count(depth_bins)
         self.depthnet: DepthNet | BEVDepthNet
         if depthnet == "simple":
@@ -367,18 +362,12 @@ class LSSViewTransform(nn.Module):
         """The pooling plan of this rig; the last one is kept, so a fixed rig (evaluation,
         a video without augmentation) computes its float64 geometry and sort once."""
         rig = (intrinsics, post, cam_to_lidar)
-        last = self._last_plan
-        if (
-            last is not None
-            and last[0] == feature_hw
-            and all(
-                a.shape == r.shape and a.device == r.device and torch.equal(a, r)
-                for a, r in zip(last[1], rig, strict=True)
-            )
-        ):
-            return last[2], last[3]
+        kept = self._last_plan.get(rig, feature_hw)
+        if kept is not None:
+            return kept
         depths = depth_values(self.depth_bins, intrinsics.device)
         pts = frustum_points(intrinsics, post, cam_to_lidar, feature_hw, self.stride, depths)
-        plan, dims = frustum_plan(pts, self.voxel_size, self.pc_range)
-        self._last_plan = (feature_hw, tuple(r.detach().clone() for r in rig), plan, dims)
+        plan, dims = self._last_plan.put(
+            rig, frustum_plan(pts, self.voxel_size, self.pc_range), feature_hw
+        )
         return plan, dims
