@@ -111,11 +111,29 @@ def test_scal_losses_match_loops():
     occ_p = 1 - probs[0]
     valid = labels != 255
     occ_t = (labels > 0) & valid
-    prec = (occ_p * occ_t).sum() / occ_p[valid].sum()
-    rec = (occ_p * occ_t).sum() / occ_t.sum()
-    spec = ((1 - occ_p) * (~occ_t & valid)).sum() / (~occ_t & valid).sum()
+    eps = 1e-5  # OpenOccupancy's, in each denominator
+    prec = (occ_p * occ_t).sum() / (occ_p[valid].sum() + eps)
+    rec = (occ_p * occ_t).sum() / (occ_t.sum() + eps)
+    spec = ((1 - occ_p) * (~occ_t & valid)).sum() / ((~occ_t & valid).sum() + eps)
     expect = -math.log(prec) - math.log(rec) - math.log(spec)
     assert float(geo_scal_loss(t_logits, t_labels)) == pytest.approx(expect)
+
+
+@pytest.mark.parametrize("occupied", [False, True], ids=["all free", "all occupied"])
+def test_geo_scal_of_a_one_sided_target_has_finite_gradients(occupied: bool) -> None:
+    """A cascade's fine points can all lie in free space (or all in occupied): recall (or
+    specificity) is then 0 / eps, its BCE at the log clamp, and its gradient must be
+    zero, not the inf × 0 a vanishing eps gives."""
+    torch.manual_seed(0)
+    logits = torch.randn(1, 5, 6, 6, 3, requires_grad=True)
+    target = torch.full((1, 6, 6, 3), 2 if occupied else 0)
+    loss = geo_scal_loss(logits, target)
+    loss.backward()
+    value = float(loss.detach())
+    assert math.isfinite(value) and value > 99  # one ratio at the clamp (−log 0 → 100)
+    assert logits.grad is not None and bool(torch.isfinite(logits.grad).all())
+    # The other two ratios still pull: the gradient is not zero.
+    assert float(logits.grad.abs().sum()) > 0
 
 
 def test_total_loss_ignores_255_and_rejects_nan():

@@ -133,7 +133,11 @@ def _geo_scal_flat(p: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     occupied = 1.0 - p[:, 0]
     occ_t = (t > 0).to(p.dtype)
     nominator = (occupied * occ_t).sum()
-    eps = torch.finfo(p.dtype).tiny
+    # OpenOccupancy's 1e-5 (semkitti.py geo_scal_loss). A target with no occupied voxel (a
+    # cascade's fine points all in free space) makes recall 0 / eps with a zero gradient;
+    # with a vanishing eps (float32's tiny) d recall / d nominator = 1 / eps times the
+    # BCE's −1e12 overflows to inf, and inf × 0 gives the NaN gradient that stopped a run.
+    eps = 1e-5
     precision = nominator / (occupied.sum() + eps)
     recall = nominator / (occ_t.sum() + eps)
     specificity = ((1 - occupied) * (1 - occ_t)).sum() / ((1 - occ_t).sum() + eps)
